@@ -1,0 +1,1 @@
+//! dks-select (under construction)

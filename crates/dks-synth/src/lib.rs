@@ -1,0 +1,1 @@
+//! dks-synth (under construction)

@@ -1,0 +1,1 @@
+//! dkspose facade (under construction)

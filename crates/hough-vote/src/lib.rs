@@ -1,0 +1,1 @@
+//! hough-vote (under construction)

@@ -1,0 +1,1 @@
+//! rgbd-io (under construction)
