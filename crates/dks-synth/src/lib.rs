@@ -1,1 +1,38 @@
-//! dks-synth (under construction)
+//! dks-synth: synthetic RGB-D training/test data for dkspose.
+//!
+//! - [`objects`]: procedurally generated, textured, closed test meshes (m) and their
+//!   BOP / FFB6D side files (models in mm, keypoints in m).
+//! - [`raster`]: an exact CPU z-buffer rasterizer (pixel centres at integer
+//!   coordinates, metric z-depth, perspective-correct interpolation) with an analytic
+//!   ground plane.
+//! - [`scene`]: random non-colliding table-top scenes, hemisphere cameras, GT
+//!   computation and the parallel, deterministic, resumable BOP writer
+//!   [`generate_dataset`].
+//!
+//! Conventions as in `dks-geom`: metres, OpenCV camera frame, model→camera poses,
+//! row-major H×W images.
+
+pub mod objects;
+pub mod raster;
+pub mod scene;
+
+pub use objects::{builtin_objects, fps_keypoints, write_builtin_objects, BuiltinObject};
+pub use raster::{render, render_full_masks, RenderInstance, RenderOptions, RenderOutput};
+pub use scene::{generate_dataset, write_dataset_root, GenStats, SynthConfig};
+
+/// Errors of dks-synth.
+#[derive(Debug, thiserror::Error)]
+pub enum SynthError {
+    /// Reading or writing a dataset file failed.
+    #[error(transparent)]
+    Io(#[from] rgbd_io::IoError),
+    /// JSON encoding failed.
+    #[error("JSON encoding failed: {0}")]
+    Json(#[from] serde_json::Error),
+    /// The configuration is inconsistent (the message says what).
+    #[error("invalid synthesis config: {0}")]
+    InvalidConfig(String),
+    /// `generate_dataset` was given no object models.
+    #[error("no object models given")]
+    NoModels,
+}

@@ -1,0 +1,736 @@
+//! A CPU z-buffer triangle rasterizer producing exact RGB-D + instance images.
+//!
+//! Conventions (see `dks-geom`): OpenCV camera frame (x right, y down, z forward),
+//! metres, pixel `(u, v)` (column, row) is sampled at its centre, the integer point
+//! `(u, v)` of the image plane, with `u = fx·x/z + cx` and no half-pixel offset.
+//!
+//! - **Coverage**: a pixel centre is covered when it lies strictly inside the
+//!   projected triangle; centres exactly on an edge are resolved by a consistent tie
+//!   rule (top-left style: for an edge shared by two triangles exactly one of them
+//!   draws it). Edge functions are evaluated in a canonical vertex order, so the value
+//!   computed for a shared edge is bit-exactly negated in the two triangles: no cracks
+//!   and no double hits.
+//! - **Near plane**: triangles with any vertex at `z ≤ near` are skipped (no
+//!   clipping); keep the objects farther than `near` (default 0.05 m).
+//! - **Depth** is metric z-depth (not ray length), interpolated perspective-correctly
+//!   (1/z is linear in screen space), hence exact for planar triangles up to rounding.
+//!   `0` = nothing.
+//! - **Colour**: per-vertex colours interpolated perspective-correctly, times
+//!   Lambertian shading `ambient + diffuse·max(0, n·l)` with the face normal `n`
+//!   (turned towards the camera) and one directional light `l`.
+//! - **Background**: an optional textured ground plane, intersected analytically per
+//!   pixel (exact depth); rays that miss it or hit it beyond `max_depth` get depth 0.
+
+use dks_geom::DepthMap;
+use dks_geom::{Intrinsics, Mask, Mesh, Pose, Rgb8};
+use nalgebra::Vector3;
+
+/// One object to draw: a mesh (model frame, m), its model→camera pose and a non-zero
+/// id written to [`RenderOutput::instance`].
+#[derive(Debug, Clone, Copy)]
+pub struct RenderInstance<'a> {
+    pub mesh: &'a Mesh,
+    pub pose: Pose,
+    /// Must be ≥ 1 (0 is the background).
+    pub instance_id: u16,
+}
+
+/// One directional light plus ambient term (camera frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Light {
+    /// Unit direction from the surface *towards* the light, camera frame.
+    pub dir_cam: Vector3<f64>,
+    /// Ambient factor (0–1).
+    pub ambient: f64,
+    /// Diffuse factor (0–1).
+    pub diffuse: f64,
+}
+
+impl Default for Light {
+    fn default() -> Self {
+        Light { dir_cam: Vector3::new(0.3, -0.5, -0.8).normalize(), ambient: 0.35, diffuse: 0.65 }
+    }
+}
+
+/// A textured ground plane `z = 0` of a world frame, with a checker of cells
+/// `cell_m` (m) in world xy coordinates, colours `color_a`/`color_b` modulated by a
+/// random brightness per small square tile of side `noise_cell_m` (m), of relative
+/// amplitude `noise_amp`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GroundPlane {
+    /// World→camera transform (m).
+    pub world_to_cam: Pose,
+    /// Plane points farther than this z-depth (m) are left empty (depth 0).
+    pub max_depth: f64,
+    pub color_a: [u8; 3],
+    pub color_b: [u8; 3],
+    pub cell_m: f64,
+    pub noise_amp: f64,
+    pub noise_cell_m: f64,
+    /// Seed of the noise pattern.
+    pub noise_seed: u32,
+}
+
+/// Rendering options.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RenderOptions {
+    /// Triangles with any vertex at `z ≤ near` (m) are skipped. Default 0.05 m.
+    pub near: f64,
+    /// Skip triangles facing away from the camera (valid for closed meshes with
+    /// outward faces). Default true.
+    pub cull_backfaces: bool,
+    pub light: Light,
+    /// Optional ground plane drawn behind everything (its own depth test applies).
+    pub background: Option<GroundPlane>,
+    /// Colour of pixels where nothing is drawn.
+    pub empty_rgb: [u8; 3],
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        RenderOptions {
+            near: 0.05,
+            cull_backfaces: true,
+            light: Light::default(),
+            background: None,
+            empty_rgb: [0, 0, 0],
+        }
+    }
+}
+
+/// The rendered images, all `k.width × k.height`, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderOutput {
+    pub rgb: Rgb8,
+    /// Metric z-depth (m); 0 where nothing was drawn.
+    pub depth: DepthMap,
+    /// Per pixel: 0 = background or nothing, else the `instance_id` drawn there.
+    pub instance: Vec<u16>,
+}
+
+/// The full (unoccluded) silhouette of one instance rendered alone.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FullMask {
+    /// In-image part of the silhouette (`k.width × k.height`).
+    pub mask: Mask,
+    /// Silhouette pixels on a canvas three times the image size in each direction
+    /// (image in the middle), so truncated parts count too (as bop_toolkit's
+    /// `px_count_all`).
+    pub px_count_all: u64,
+    /// Untruncated box `[x, y, w, h]` in image pixel coordinates (may extend outside
+    /// the image), bop_toolkit style (`w = x_max − x_min`, no +1); `None` when empty.
+    pub bbox: Option<[i32; 4]>,
+}
+
+/// A rectangular window `[ou, ou + w) × [ov, ov + h)` of image pixel coordinates with
+/// its buffers.
+struct Target {
+    ou: i64,
+    ov: i64,
+    w: usize,
+    h: usize,
+    depth: Vec<f64>,
+    id: Vec<u16>,
+    color: Option<Vec<[f32; 3]>>,
+}
+
+impl Target {
+    fn new(ou: i64, ov: i64, w: usize, h: usize, with_color: bool, empty: [u8; 3]) -> Self {
+        let n = w * h;
+        Target {
+            ou,
+            ov,
+            w,
+            h,
+            depth: vec![f64::INFINITY; n],
+            id: vec![0; n],
+            color: with_color.then(|| vec![empty.map(f32::from); n]),
+        }
+    }
+}
+
+/// Projected vertex: pixel coordinates and camera z (m).
+#[derive(Clone, Copy)]
+struct PVert {
+    u: f64,
+    v: f64,
+    z: f64,
+}
+
+/// Edge function `(b − a) × (p − a)` evaluated in a canonical order of `a` and `b`
+/// (so the value for a shared edge is exactly negated between two triangles).
+#[inline]
+fn edge(a: PVert, b: PVert, pu: f64, pv: f64) -> f64 {
+    if (a.u, a.v) <= (b.u, b.v) {
+        (b.u - a.u) * (pv - a.v) - (b.v - a.v) * (pu - a.u)
+    } else {
+        -((a.u - b.u) * (pv - b.v) - (a.v - b.v) * (pu - b.u))
+    }
+}
+
+/// Tie rule for a pixel centre exactly on the directed edge `a → b` of a triangle with
+/// positive area: drawn iff the edge goes down (dv > 0) or is horizontal going left.
+/// The reverse edge gets the opposite answer, so shared edges are drawn once.
+#[inline]
+fn owns_edge(a: PVert, b: PVert) -> bool {
+    let (du, dv) = (b.u - a.u, b.v - a.v);
+    dv > 0.0 || (dv == 0.0 && du < 0.0)
+}
+
+/// Edge function of the directed edge `p → q`, with its coefficients computed from
+/// the canonically ordered endpoints only (so two triangles sharing the edge get
+/// exactly negated values), split into a per-row and a per-pixel term.
+#[derive(Clone, Copy)]
+struct EdgeEq {
+    su: f64,
+    sv: f64,
+    a: f64,
+    b: f64,
+    sign: f64,
+    own: bool,
+}
+
+impl EdgeEq {
+    fn new(p: PVert, q: PVert) -> Self {
+        let (s, e, sign) = if (p.u, p.v) <= (q.u, q.v) { (p, q, 1.0) } else { (q, p, -1.0) };
+        EdgeEq { su: s.u, sv: s.v, a: -(e.v - s.v), b: e.u - s.u, sign, own: owns_edge(p, q) }
+    }
+
+    /// Row term at pixel row `pv`.
+    #[inline]
+    fn row(&self, pv: f64) -> f64 {
+        self.b * (pv - self.sv)
+    }
+
+    /// Same value as [`edge`]`(p, q, pu, pv)`, bit for bit.
+    #[inline]
+    fn eval(&self, pu: f64, row: f64) -> f64 {
+        self.sign * (self.a * (pu - self.su) + row)
+    }
+}
+
+#[inline]
+fn inside(w: f64, owns: bool) -> bool {
+    w > 0.0 || (w == 0.0 && owns)
+}
+
+/// Rasterizes one instance into `t` (depth test against what is there).
+fn draw_instance(k: &Intrinsics, inst: &RenderInstance, opts: &RenderOptions, t: &mut Target) {
+    let mesh = inst.mesh;
+    let cam: Vec<Vector3<f64>> = mesh.vertices.iter().map(|p| inst.pose.apply_f32(p)).collect();
+    let proj: Vec<PVert> = cam
+        .iter()
+        .map(|p| {
+            let (u, v) = if p.z > 0.0 {
+                (k.fx * p.x / p.z + k.cx, k.fy * p.y / p.z + k.cy)
+            } else {
+                (f64::NAN, f64::NAN)
+            };
+            PVert { u, v, z: p.z }
+        })
+        .collect();
+    let colors = mesh.colors.as_ref().filter(|c| c.len() == mesh.vertices.len());
+    let light_dir = opts.light.dir_cam.try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
+    let nv = mesh.vertices.len();
+    let (u_lo, v_lo) = (t.ou as f64, t.ov as f64);
+    let (u_hi, v_hi) = ((t.ou + t.w as i64 - 1) as f64, (t.ov + t.h as i64 - 1) as f64);
+    for f in &mesh.faces {
+        let [i0, i1, i2] = f.map(|i| i as usize);
+        if i0 >= nv || i1 >= nv || i2 >= nv {
+            continue;
+        }
+        let (a, mut b, mut c) = (proj[i0], proj[i1], proj[i2]);
+        if a.z <= opts.near || b.z <= opts.near || c.z <= opts.near {
+            continue;
+        }
+        let (pa, pb, pc) = (cam[i0], cam[i1], cam[i2]);
+        let mut n = (pb - pa).cross(&(pc - pa));
+        let facing = n.dot(&pa); // < 0: front face (normal towards the camera)
+        if facing >= 0.0 && opts.cull_backfaces {
+            continue;
+        }
+        if facing > 0.0 {
+            n = -n;
+        }
+        let mut ci = [i0, i1, i2];
+        let mut area = edge(a, b, c.u, c.v);
+        if area < 0.0 {
+            std::mem::swap(&mut b, &mut c);
+            ci.swap(1, 2);
+            area = -area;
+        }
+        if area.is_nan() || area <= 0.0 {
+            continue;
+        }
+        let umin = a.u.min(b.u).min(c.u).ceil().max(u_lo);
+        let umax = a.u.max(b.u).max(c.u).floor().min(u_hi);
+        let vmin = a.v.min(b.v).min(c.v).ceil().max(v_lo);
+        let vmax = a.v.max(b.v).max(c.v).floor().min(v_hi);
+        if umin > umax || vmin > vmax {
+            continue;
+        }
+        let eq = [EdgeEq::new(b, c), EdgeEq::new(c, a), EdgeEq::new(a, b)];
+        let inv_area = 1.0 / area;
+        let iz = [1.0 / a.z, 1.0 / b.z, 1.0 / c.z];
+        // Shaded, depth-divided vertex colours.
+        let shade_cols = match (&mut t.color, colors) {
+            (Some(_), cols) => {
+                let nn = n.try_normalize(1e-30).unwrap_or_else(Vector3::zeros);
+                let s = opts.light.ambient + opts.light.diffuse * nn.dot(&light_dir).max(0.0);
+                let col = |i: usize| -> [f64; 3] {
+                    let cc = cols.map_or([180u8; 3], |c| c[i]);
+                    cc.map(|x| x as f64 * s)
+                };
+                Some([0, 1, 2].map(|j| col(ci[j]).map(|x| x * iz[j])))
+            }
+            (None, _) => None,
+        };
+        for v in vmin as i64..=vmax as i64 {
+            let pv = v as f64;
+            let row = (v - t.ov) as usize * t.w;
+            let r = [eq[0].row(pv), eq[1].row(pv), eq[2].row(pv)];
+            for u in umin as i64..=umax as i64 {
+                let pu = u as f64;
+                let w0 = eq[0].eval(pu, r[0]);
+                if !inside(w0, eq[0].own) {
+                    continue;
+                }
+                let w1 = eq[1].eval(pu, r[1]);
+                if !inside(w1, eq[1].own) {
+                    continue;
+                }
+                let w2 = eq[2].eval(pu, r[2]);
+                if !inside(w2, eq[2].own) {
+                    continue;
+                }
+                let (b0, b1, b2) = (w0 * inv_area, w1 * inv_area, w2 * inv_area);
+                let inv_z = b0 * iz[0] + b1 * iz[1] + b2 * iz[2];
+                let z = 1.0 / inv_z;
+                let idx = row + (u - t.ou) as usize;
+                if z.is_nan() || z >= t.depth[idx] {
+                    continue;
+                }
+                t.depth[idx] = z;
+                t.id[idx] = inst.instance_id;
+                if let (Some(buf), Some(sc)) = (&mut t.color, &shade_cols) {
+                    buf[idx] = [0, 1, 2]
+                        .map(|ch| ((b0 * sc[0][ch] + b1 * sc[1][ch] + b2 * sc[2][ch]) * z) as f32);
+                }
+            }
+        }
+    }
+}
+
+/// `x.floor() as i64` without a libm call (the baseline x86-64 target has no
+/// rounding instruction); exact for |x| < 2⁶³.
+#[inline]
+fn floor_i64(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x {
+        i - 1
+    } else {
+        i
+    }
+}
+
+/// Deterministic hash of an integer lattice point to [0, 1).
+fn hash01(x: i64, y: i64, seed: u32) -> f64 {
+    let mut h = (x as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (y as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+        ^ (seed as u64).wrapping_mul(0x1656_67B1_9E37_79F9);
+    h ^= h >> 33;
+    h = h.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
+    h ^= h >> 33;
+    (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Draws the ground plane into the whole target (before any object).
+fn draw_plane(k: &Intrinsics, gp: &GroundPlane, light: &Light, t: &mut Target) {
+    let w2c = &gp.world_to_cam;
+    let c2w = w2c.inverse();
+    // Camera centre in the world; the ray of pixel (u, v) has camera direction
+    // d = ((u − cx)/fx, (v − cy)/fy, 1), i.e. world direction R_c2w·d, so the plane
+    // z_w = 0 is hit at camera z-depth z = −C_z / (R_c2w·d)_z.
+    let cw = c2w.t;
+    let rc = c2w.r;
+    let ex = rc.column(0) / k.fx; // change of the world direction per pixel column
+    let ey = rc.column(1) / k.fy;
+    let e0 = rc.column(2) - ex * k.cx - ey * k.cy; // world direction at pixel (0, 0)
+                                                   // Plane normal facing the camera, in the camera frame, for shading.
+    let n_cam = w2c.r.column(2).into_owned();
+    let nn = if cw.z >= 0.0 { n_cam } else { -n_cam };
+    let l = light.dir_cam.try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
+    let shade = light.ambient + light.diffuse * nn.dot(&l).max(0.0);
+    let ca = gp.color_a.map(|x| x as f64 * shade);
+    let cb = gp.color_b.map(|x| x as f64 * shade);
+    let (inv_cell, inv_noise) = (1.0 / gp.cell_m, 1.0 / gp.noise_cell_m);
+    for j in 0..t.h {
+        let v = (t.ov + j as i64) as f64;
+        let row_dir = e0 + ey * v;
+        for i in 0..t.w {
+            let u = (t.ou + i as i64) as f64;
+            let dz = row_dir.z + ex.z * u;
+            let z = -cw.z / dz;
+            if !(z > 0.0 && z <= gp.max_depth) {
+                continue;
+            }
+            let idx = j * t.w + i;
+            t.depth[idx] = z;
+            t.id[idx] = 0;
+            if let Some(buf) = &mut t.color {
+                let px = cw.x + z * (row_dir.x + ex.x * u);
+                let py = cw.y + z * (row_dir.y + ex.y * u);
+                let checker = (floor_i64(px * inv_cell) + floor_i64(py * inv_cell)) & 1;
+                let base = if checker == 0 { ca } else { cb };
+                let nz =
+                    hash01(floor_i64(px * inv_noise), floor_i64(py * inv_noise), gp.noise_seed);
+                let m = 1.0 + gp.noise_amp * (2.0 * nz - 1.0);
+                buf[idx] = base.map(|x| (x * m) as f32);
+            }
+        }
+    }
+}
+
+/// Renders the instances (and the optional ground plane) into `k.width × k.height`
+/// images. Instances with `instance_id == 0` are drawn but indistinguishable from the
+/// background in [`RenderOutput::instance`].
+pub fn render(k: &Intrinsics, instances: &[RenderInstance], opts: &RenderOptions) -> RenderOutput {
+    let (w, h) = (k.width, k.height);
+    let mut t = Target::new(0, 0, w, h, true, opts.empty_rgb);
+    if let Some(gp) = &opts.background {
+        draw_plane(k, gp, &opts.light, &mut t);
+    }
+    for inst in instances {
+        draw_instance(k, inst, opts, &mut t);
+    }
+    let depth = DepthMap {
+        width: w,
+        height: h,
+        data: t.depth.iter().map(|&z| if z.is_finite() { z as f32 } else { 0.0 }).collect(),
+    };
+    let mut rgb = Rgb8::new(w, h);
+    if let Some(buf) = &t.color {
+        for (px, c) in rgb.data.chunks_exact_mut(3).zip(buf) {
+            for ch in 0..3 {
+                // Round half up; `as` saturates (NaN → 0).
+                px[ch] = (c[ch] + 0.5) as u8;
+            }
+        }
+    }
+    RenderOutput { rgb, depth, instance: t.id }
+}
+
+/// Full (unoccluded) silhouettes: each instance rendered alone, without the ground
+/// plane and without shading, on a window of the 3W × 3H canvas (image in the middle)
+/// that covers its projection. Same coverage rule as [`render`].
+pub fn render_full_masks(
+    k: &Intrinsics,
+    instances: &[RenderInstance],
+    opts: &RenderOptions,
+) -> Vec<FullMask> {
+    let (w, h) = (k.width as i64, k.height as i64);
+    instances
+        .iter()
+        .map(|inst| {
+            let empty =
+                FullMask { mask: Mask::new(k.width, k.height), px_count_all: 0, bbox: None };
+            // Projected bounding box of the vertices in front of the near plane.
+            let (mut u0, mut v0, mut u1, mut v1) =
+                (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+            for p in &inst.mesh.vertices {
+                let q = inst.pose.apply_f32(p);
+                if q.z > opts.near {
+                    let (u, v) = (k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy);
+                    u0 = u0.min(u);
+                    v0 = v0.min(v);
+                    u1 = u1.max(u);
+                    v1 = v1.max(v);
+                }
+            }
+            if !(u0.is_finite() && v0.is_finite() && u1.is_finite() && v1.is_finite()) {
+                return empty;
+            }
+            let ou = (u0.ceil() as i64).max(-w);
+            let ov = (v0.ceil() as i64).max(-h);
+            let ou1 = (u1.floor() as i64).min(2 * w - 1);
+            let ov1 = (v1.floor() as i64).min(2 * h - 1);
+            if ou > ou1 || ov > ov1 {
+                return empty;
+            }
+            let (tw, th) = ((ou1 - ou + 1) as usize, (ov1 - ov + 1) as usize);
+            let mut t = Target::new(ou, ov, tw, th, false, [0; 3]);
+            let mut one = *inst;
+            one.instance_id = 1;
+            draw_instance(k, &one, opts, &mut t);
+            let mut mask = Mask::new(k.width, k.height);
+            let mut count = 0u64;
+            let (mut x0, mut y0, mut x1, mut y1) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
+            for j in 0..th {
+                for i in 0..tw {
+                    if t.id[j * tw + i] == 0 {
+                        continue;
+                    }
+                    count += 1;
+                    let (x, y) = (ou + i as i64, ov + j as i64);
+                    x0 = x0.min(x);
+                    y0 = y0.min(y);
+                    x1 = x1.max(x);
+                    y1 = y1.max(y);
+                    if (0..w).contains(&x) && (0..h).contains(&y) {
+                        mask.data[y as usize * k.width + x as usize] = true;
+                    }
+                }
+            }
+            let bbox =
+                (count > 0).then(|| [x0 as i32, y0 as i32, (x1 - x0) as i32, (y1 - y0) as i32]);
+            FullMask { mask, px_count_all: count, bbox }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::objects::cube_sphere;
+    use nalgebra::{Matrix3, Rotation3};
+
+    fn k160() -> Intrinsics {
+        // Deliberately off-centre principal point with fractional parts.
+        Intrinsics { fx: 200.0, fy: 210.0, cx: 81.3, cy: 57.7, width: 160, height: 120 }
+    }
+
+    fn quad(x0: f32, y0: f32, x1: f32, y1: f32) -> Mesh {
+        // Facing the camera (normal −z): (b − a) × (c − a) must point to −z.
+        Mesh {
+            vertices: vec![[x0, y0, 0.0], [x0, y1, 0.0], [x1, y1, 0.0], [x1, y0, 0.0]],
+            faces: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        }
+    }
+
+    fn translate(t: [f64; 3]) -> Pose {
+        Pose::new(Matrix3::identity(), Vector3::new(t[0], t[1], t[2]))
+    }
+
+    #[test]
+    fn fronto_parallel_square_is_exact() {
+        let k = k160();
+        let z0 = 0.6;
+        let (x0, y0, x1, y1) = (-0.072f32, -0.05f32, 0.09f32, 0.06f32);
+        let mesh = quad(x0, y0, x1, y1);
+        let inst = RenderInstance { mesh: &mesh, pose: translate([0.0, 0.0, z0]), instance_id: 3 };
+        let out = render(&k, &[inst], &RenderOptions::default());
+        let (ua, ub) = (k.fx * x0 as f64 / z0 + k.cx, k.fx * x1 as f64 / z0 + k.cx);
+        let (va, vb) = (k.fy * y0 as f64 / z0 + k.cy, k.fy * y1 as f64 / z0 + k.cy);
+        // The edges really are at fractional pixel positions.
+        for e in [ua, ub, va, vb] {
+            assert!((e - e.round()).abs() > 0.05, "edge {e} too close to a pixel centre");
+        }
+        let mut covered = 0;
+        for v in 0..k.height {
+            for u in 0..k.width {
+                let inside =
+                    (u as f64) > ua && (u as f64) < ub && (v as f64) > va && (v as f64) < vb;
+                let i = v * k.width + u;
+                assert_eq!(out.instance[i] == 3, inside, "pixel ({u},{v})");
+                if inside {
+                    covered += 1;
+                    assert!((out.depth.data[i] as f64 - z0).abs() < 1e-6);
+                } else {
+                    assert_eq!(out.depth.data[i], 0.0);
+                }
+            }
+        }
+        assert!(covered > 1000);
+    }
+
+    #[test]
+    fn tilted_triangle_depth_matches_ray_plane_intersection() {
+        let k = k160();
+        let rot = Rotation3::from_euler_angles(0.6, -0.4, 0.3);
+        let pose = Pose::new(*rot.matrix(), Vector3::new(0.01, -0.02, 0.5));
+        let mesh = Mesh {
+            vertices: vec![[-0.1, -0.08, 0.0], [0.12, -0.05, 0.0], [0.0, 0.1, 0.0]],
+            faces: vec![[0, 1, 2]],
+            ..Default::default()
+        };
+        let opts = RenderOptions { cull_backfaces: false, ..Default::default() };
+        let out = render(&k, &[RenderInstance { mesh: &mesh, pose, instance_id: 1 }], &opts);
+        let p: Vec<Vector3<f64>> = mesh.vertices.iter().map(|v| pose.apply_f32(v)).collect();
+        let n = (p[1] - p[0]).cross(&(p[2] - p[0]));
+        let mut covered = 0;
+        for v in 0..k.height {
+            for u in 0..k.width {
+                let i = v * k.width + u;
+                if out.instance[i] == 0 {
+                    continue;
+                }
+                covered += 1;
+                let d = Vector3::new((u as f64 - k.cx) / k.fx, (v as f64 - k.cy) / k.fy, 1.0);
+                let z = n.dot(&p[0]) / n.dot(&d);
+                assert!((out.depth.data[i] as f64 - z).abs() < 1e-5, "({u},{v})");
+            }
+        }
+        assert!(covered > 500, "{covered}");
+    }
+
+    #[test]
+    fn sphere_silhouette_matches_analytic_projection() {
+        let k = k160();
+        let r = 0.07;
+        let c = Vector3::new(0.04, -0.03, 0.55);
+        let mesh = cube_sphere(r, 24);
+        let out = render(
+            &k,
+            &[RenderInstance { mesh: &mesh, pose: translate([c.x, c.y, c.z]), instance_id: 1 }],
+            &RenderOptions::default(),
+        );
+        let (mut inter, mut uni) = (0usize, 0usize);
+        let (mut sr, mut sa) = ([0.0f64; 2], [0.0f64; 2]);
+        let (mut nr, mut na) = (0.0, 0.0);
+        for v in 0..k.height {
+            for u in 0..k.width {
+                let d = Vector3::new((u as f64 - k.cx) / k.fx, (v as f64 - k.cy) / k.fy, 1.0);
+                let disc = d.dot(&c).powi(2) - d.norm_squared() * (c.norm_squared() - r * r);
+                let analytic = disc >= 0.0;
+                let rendered = out.instance[v * k.width + u] == 1;
+                inter += usize::from(analytic && rendered);
+                uni += usize::from(analytic || rendered);
+                if rendered {
+                    sr[0] += u as f64;
+                    sr[1] += v as f64;
+                    nr += 1.0;
+                    // Depth: the mesh lies inside the sphere, slightly behind it.
+                    let z = (d.dot(&c) - disc.max(0.0).sqrt()) / d.norm_squared();
+                    if analytic {
+                        let dz = out.depth.data[v * k.width + u] as f64 - z;
+                        assert!(dz > -1e-6, "mesh in front of the sphere at ({u},{v})");
+                    }
+                }
+                if analytic {
+                    sa[0] += u as f64;
+                    sa[1] += v as f64;
+                    na += 1.0;
+                }
+            }
+        }
+        let iou = inter as f64 / uni as f64;
+        let off = ((sr[0] / nr - sa[0] / na).powi(2) + (sr[1] / nr - sa[1] / na).powi(2)).sqrt();
+        assert!(iou >= 0.98, "IoU {iou}");
+        assert!(off < 0.3, "centroid offset {off} px");
+    }
+
+    #[test]
+    fn nearer_instance_wins_and_masks_agree() {
+        let k = k160();
+        let near = quad(-0.05, -0.05, 0.03, 0.03);
+        let far = quad(-0.02, -0.03, 0.08, 0.06);
+        let insts = [
+            RenderInstance { mesh: &far, pose: translate([0.0, 0.0, 0.7]), instance_id: 2 },
+            RenderInstance { mesh: &near, pose: translate([0.0, 0.0, 0.5]), instance_id: 1 },
+        ];
+        let opts = RenderOptions::default();
+        let out = render(&k, &insts, &opts);
+        let full = render_full_masks(&k, &insts, &opts);
+        let mut overlap = 0;
+        for i in 0..k.width * k.height {
+            let (f_far, f_near) = (full[0].mask.data[i], full[1].mask.data[i]);
+            let expect = if f_near {
+                1
+            } else if f_far {
+                2
+            } else {
+                0
+            };
+            assert_eq!(out.instance[i], expect);
+            let z = out.depth.data[i] as f64;
+            match expect {
+                1 => assert!((z - 0.5).abs() < 1e-6),
+                2 => assert!((z - 0.7).abs() < 1e-6),
+                _ => assert_eq!(z, 0.0),
+            }
+            overlap += usize::from(f_far && f_near);
+        }
+        assert!(overlap > 100);
+        // Each full mask equals the instance rendered alone.
+        for (j, inst) in insts.iter().enumerate() {
+            let alone = render(&k, &[*inst], &opts);
+            let m: Vec<bool> = alone.instance.iter().map(|&x| x != 0).collect();
+            assert_eq!(m, full[j].mask.data);
+            assert_eq!(full[j].px_count_all, full[j].mask.count() as u64);
+        }
+    }
+
+    #[test]
+    fn shared_edges_have_no_cracks_or_double_hits() {
+        // A fan of thin triangles around a point; every covered pixel centre must be
+        // hit exactly once, including centres exactly on the shared edges.
+        let k = Intrinsics { fx: 100.0, fy: 100.0, cx: 40.0, cy: 30.0, width: 80, height: 60 };
+        let n: u32 = 7;
+        let mut vertices = vec![[0.0f32, 0.0, 0.0]];
+        for i in 0..n {
+            let a = std::f64::consts::TAU * i as f64 / n as f64;
+            vertices.push([(0.2 * a.cos()) as f32, (0.2 * a.sin()) as f32, 0.0]);
+        }
+        // The edge to the vertex at angle 0 runs along the pixel-centre row v = 30.
+        let faces: Vec<[u32; 3]> = (0..n).map(|i| [0, 1 + (i + 1) % n, 1 + i]).collect();
+        let mesh = Mesh { vertices, faces, ..Default::default() };
+        let pose = translate([0.0, 0.0, 1.0]);
+        let opts = RenderOptions { cull_backfaces: false, ..Default::default() };
+        let mut hits = vec![0u32; k.width * k.height];
+        for f in &mesh.faces {
+            let one =
+                Mesh { vertices: mesh.vertices.clone(), faces: vec![*f], ..Default::default() };
+            let out = render(&k, &[RenderInstance { mesh: &one, pose, instance_id: 1 }], &opts);
+            for (h, &id) in hits.iter_mut().zip(&out.instance) {
+                *h += u32::from(id != 0);
+            }
+        }
+        let all = render(&k, &[RenderInstance { mesh: &mesh, pose, instance_id: 1 }], &opts);
+        for (i, h) in hits.iter().enumerate() {
+            assert!(*h <= 1, "pixel {i} drawn {h} times");
+            assert_eq!(*h == 1, all.instance[i] != 0);
+        }
+        // The centre pixel (40, 30) is a vertex shared by all triangles: drawn once.
+        assert_eq!(hits[30 * 80 + 40], 1);
+    }
+
+    #[test]
+    fn ground_plane_depth_is_exact_and_textured() {
+        let k = k160();
+        // Camera 0.6 m above the plane, looking 50° down.
+        let tilt = 50f64.to_radians();
+        let eye = Vector3::new(0.0, -0.6 / tilt.tan(), 0.6);
+        let f = (-eye).normalize();
+        let right = f.cross(&Vector3::z()).normalize();
+        let down = f.cross(&right);
+        let r = Matrix3::from_rows(&[right.transpose(), down.transpose(), f.transpose()]);
+        let w2c = Pose::new(r, -(r * eye));
+        let gp = GroundPlane {
+            world_to_cam: w2c,
+            max_depth: 3.0,
+            color_a: [200, 200, 200],
+            color_b: [60, 60, 60],
+            cell_m: 0.05,
+            noise_amp: 0.1,
+            noise_cell_m: 0.02,
+            noise_seed: 7,
+        };
+        let opts = RenderOptions { background: Some(gp), ..Default::default() };
+        let out = render(&k, &[], &opts);
+        let c2w = w2c.inverse();
+        for v in (0..k.height).step_by(7) {
+            for u in (0..k.width).step_by(5) {
+                let z = out.depth.data[v * k.width + u] as f64;
+                assert!(z > 0.0);
+                let p = c2w.apply(&k.backproject(u as f64, v as f64, z));
+                assert!(p.z.abs() < 1e-6, "point off the plane by {}", p.z);
+            }
+        }
+        let mut cols: Vec<[u8; 3]> =
+            (0..k.width * k.height).map(|i| out.rgb.get(i % k.width, i / k.width)).collect();
+        cols.sort();
+        cols.dedup();
+        assert!(cols.len() > 20);
+    }
+}

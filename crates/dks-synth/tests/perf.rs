@@ -1,0 +1,95 @@
+//! Render-speed measurement (ignored by default; run with
+//! `cargo test --release -p dks-synth --test perf -- --ignored --nocapture`).
+//! Set `DKS_SYNTH_PREVIEW=dir` to also write preview PNGs there.
+
+use std::time::Instant;
+
+use dks_synth::scene::{render_view, sample_layout, sample_view, ycbv_intrinsics};
+use dks_synth::{builtin_objects, SynthConfig};
+use dks_synth::{render, render_full_masks, RenderInstance, RenderOptions};
+
+#[test]
+#[ignore]
+fn render_speed() {
+    let models: Vec<_> = builtin_objects().iter().map(|o| o.to_object_model()).collect();
+    for scale in [0.25, 1.0] {
+        let k = ycbv_intrinsics().scaled(scale);
+        let cfg = SynthConfig {
+            width: k.width,
+            height: k.height,
+            k,
+            objects_per_scene: (6, 6),
+            ..Default::default()
+        };
+        let n = 20;
+        let layouts: Vec<_> = (0..n).map(|s| sample_layout(&cfg, &models, s)).collect();
+        let t0 = Instant::now();
+        let mut instances = 0;
+        let mut frames = Vec::new();
+        for (s, lay) in layouts.iter().enumerate() {
+            let f = render_view(&cfg, &models, lay, s as u32, 0);
+            instances += f.gt.len();
+            if s < 2 {
+                frames.push(f);
+            }
+        }
+        let dt = t0.elapsed().as_secs_f64() / n as f64;
+        println!(
+            "{}x{}: {:.2} ms per frame (render + full masks + GT, {:.1} objects avg, 1 thread)",
+            k.width,
+            k.height,
+            dt * 1e3,
+            instances as f64 / n as f64
+        );
+        // Breakdown: plain render (with table) vs full masks, same instances.
+        let (mut t_render, mut t_masks, mut t_table) = (0.0, 0.0, 0.0);
+        for (s, lay) in layouts.iter().enumerate() {
+            let vs = sample_view(&cfg, lay, s as u32, 0);
+            let insts: Vec<RenderInstance> = lay
+                .objects
+                .iter()
+                .enumerate()
+                .map(|(i, o)| RenderInstance {
+                    mesh: &models[o.model_index].mesh,
+                    pose: vs.world_to_cam.compose(&o.model_to_world),
+                    instance_id: i as u16 + 1,
+                })
+                .collect();
+            let opts = RenderOptions { light: vs.light, ..Default::default() };
+            let gp = dks_synth::raster::GroundPlane {
+                world_to_cam: vs.world_to_cam,
+                max_depth: 3.0,
+                color_a: [200, 180, 160],
+                color_b: [90, 80, 70],
+                cell_m: 0.05,
+                noise_amp: 0.2,
+                noise_cell_m: 0.01,
+                noise_seed: 3,
+            };
+            let t = Instant::now();
+            let table = render(&k, &[], &RenderOptions { background: Some(gp), ..opts });
+            t_table += t.elapsed().as_secs_f64();
+            assert!(table.depth.data[0] > 0.0);
+            let t = Instant::now();
+            let out = render(&k, &insts, &opts);
+            t_render += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let masks = render_full_masks(&k, &insts, &opts);
+            t_masks += t.elapsed().as_secs_f64();
+            assert_eq!(masks.len(), insts.len());
+            assert!(out.instance.iter().any(|&i| i != 0));
+        }
+        println!(
+            "  objects-only render {:.2} ms, full masks {:.2} ms, table-only render {:.2} ms",
+            t_render / n as f64 * 1e3,
+            t_masks / n as f64 * 1e3,
+            t_table / n as f64 * 1e3
+        );
+        if let Ok(dir) = std::env::var("DKS_SYNTH_PREVIEW") {
+            for (i, f) in frames.iter().enumerate() {
+                let p = std::path::Path::new(&dir).join(format!("preview_{}_{i}.png", k.width));
+                rgbd_io::write_rgb_png(&p, &f.rgb).unwrap();
+            }
+        }
+    }
+}
