@@ -1,1 +1,165 @@
-fn main() {}
+//! `cargo xtask <command>`: project automation. The alias builds this crate in debug;
+//! every heavy step builds the release `dkspose` binary and calls it.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(name = "xtask", about = "dkspose project tasks")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// The main job: synthetic train/test sets from data/objects, train the `tiny`
+    /// model for a bounded time, evaluate on held-out scenes, write tables and overlays.
+    Demo {
+        /// Training budget in minutes.
+        #[arg(long, default_value_t = 9.0)]
+        minutes: f64,
+        /// Output directory (datasets, run, results).
+        #[arg(long, default_value = "runs/demo")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Regenerate the built-in objects in data/objects.
+    Objects,
+    /// `dkspose synth ...` from the release build.
+    Synth {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+    /// `dkspose train ...` from the release build.
+    Train {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+    /// `dkspose eval ...` from the release build.
+    Eval {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+    /// Run the criterion benchmarks (release).
+    Bench {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_default()
+}
+
+fn cargo() -> String {
+    std::env::var("CARGO").unwrap_or_else(|_| "cargo".into())
+}
+
+/// Builds the release binary and returns its path.
+fn build_release() -> Result<PathBuf> {
+    let t = Instant::now();
+    eprintln!("xtask: building the release dkspose binary (first build takes a few minutes)");
+    let st = Command::new(cargo())
+        .current_dir(root())
+        .args(["build", "--release", "-p", "dkspose", "--bin", "dkspose"])
+        .status()
+        .context("running cargo build --release")?;
+    if !st.success() {
+        bail!("cargo build --release -p dkspose failed ({st})");
+    }
+    eprintln!("xtask: release build ready in {:.0} s", t.elapsed().as_secs_f64());
+    let target = std::env::var("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| root().join("target"));
+    Ok(target.join("release").join("dkspose"))
+}
+
+fn run(bin: &Path, args: &[String]) -> Result<()> {
+    eprintln!("xtask: {} {}", bin.display(), args.join(" "));
+    let st = Command::new(bin)
+        .current_dir(root())
+        .args(args)
+        .status()
+        .with_context(|| format!("starting {}", bin.display()))?;
+    if !st.success() {
+        bail!("{} {} failed ({st})", bin.display(), args.join(" "));
+    }
+    Ok(())
+}
+
+fn s(v: &[&str]) -> Vec<String> {
+    v.iter().map(|x| x.to_string()).collect()
+}
+
+fn demo(minutes: f64, out: &Path, seed: u64) -> Result<()> {
+    let t0 = Instant::now();
+    let bin = build_release()?;
+    let objects = root().join("data/objects");
+    if !objects.join("models/models_info.json").exists() {
+        run(&bin, &s(&["objects", "--out", &objects.to_string_lossy()]))?;
+    }
+    let out = if out.is_absolute() { out.to_path_buf() } else { root().join(out) };
+    let data = out.join("dataset");
+    let (o, d) = (objects.to_string_lossy().to_string(), data.to_string_lossy().to_string());
+    let seed_s = seed.to_string();
+    let test_seed = (seed + 1_000_000).to_string();
+    run(&bin, &s(&["synth", "--objects", &o, "--out", &d, "--split", "train", "--scenes", "80", "--views", "5", "--seed", &seed_s]))?;
+    run(&bin, &s(&["synth", "--objects", &o, "--out", &d, "--split", "test", "--scenes", "12", "--views", "2", "--seed", &test_seed]))?;
+    let run_dir = out.join("run").to_string_lossy().to_string();
+    let mins = minutes.to_string();
+    run(&bin, &s(&["train", "--dataset", &d, "--objects", &o, "--out", &run_dir, "--steps", "100000", "--minutes", &mins, "--seed", &seed_s, "--resume"]))?;
+    let results = out.join("results");
+    let r = results.to_string_lossy().to_string();
+    let ck = out.join("run/model.safetensors").to_string_lossy().to_string();
+    run(&bin, &s(&["eval", "--dataset", &d, "--objects", &o, "--split", "test", "--checkpoint", &ck, "--out", &r]))?;
+    let json_path = results.join("eval.json");
+    let text = std::fs::read_to_string(&json_path)
+        .with_context(|| format!("reading {}", json_path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", json_path.display()))?;
+    let mean = &v["table"]["mean"];
+    let (Some(adds), Some(ad)) = (mean["adds_auc"].as_f64(), mean["add_s_auc"].as_f64()) else {
+        bail!("{}: no class-mean AUCs in the report", json_path.display());
+    };
+    let n_obj = v["table"]["rows"].as_array().map_or(0, |r| r.len());
+    let n_frames = v["n_frames"].as_u64().unwrap_or(0);
+    eprintln!(
+        "xtask: demo finished in {:.1} min; results in {} (eval.md, eval.json, overlay_*.png)",
+        t0.elapsed().as_secs_f64() / 60.0,
+        results.display()
+    );
+    println!("demo: ADD-S AUC {adds:.2} ADD(S) AUC {ad:.2} ({n_obj} objects, {n_frames} test frames)");
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Demo { minutes, out, seed } => demo(minutes, &out, seed),
+        Cmd::Objects => {
+            let bin = build_release()?;
+            run(&bin, &s(&["objects", "--out", &root().join("data/objects").to_string_lossy()]))
+        }
+        Cmd::Synth { args } => run(&build_release()?, &[vec!["synth".into()], args].concat()),
+        Cmd::Train { args } => run(&build_release()?, &[vec!["train".into()], args].concat()),
+        Cmd::Eval { args } => run(&build_release()?, &[vec!["eval".into()], args].concat()),
+        Cmd::Bench { args } => {
+            let st = Command::new(cargo())
+                .current_dir(root())
+                .args(["bench", "-p", "dkspose-benches"])
+                .args(&args)
+                .status()
+                .context("running cargo bench")?;
+            if !st.success() {
+                bail!("cargo bench failed ({st})");
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,166 @@
+//! The object set a model is trained for: ids, names, symmetry flags, keypoints and
+//! model points, read from an objects directory.
+//!
+//! Layout of an objects directory (what `dkspose objects` writes for the built-in set,
+//! and what a user provides for their own objects):
+//! - `models/obj_%06d.ply` (millimetres) and `models/models_info.json` (BOP);
+//! - `keypoints/obj_%06d_8_kps.txt` (FFB6D format, metres, model frame) and optionally
+//!   `keypoints/obj_%06d_center.txt` (one row; default: the bbox centre);
+//! - optionally `objects.json`: `[{"obj_id": 1, "name": "...", "symmetric": false}, ...]`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use dks_geom::Mesh;
+use nalgebra::Vector3;
+use rgbd_io::{LengthUnit, ModelInfo};
+
+use crate::{Error, Result};
+
+/// Maximum number of model points kept per object for ADD / ADD-S.
+pub const MAX_METRIC_POINTS: usize = 2000;
+
+/// One object of the set.
+#[derive(Debug, Clone)]
+pub struct ObjectEntry {
+    pub obj_id: u32,
+    pub name: String,
+    /// Evaluated with ADD-S in ADD(S) (symmetric object).
+    pub symmetric: bool,
+    /// Keypoints in the model frame (m), FFB6D order.
+    pub keypoints: Vec<Vector3<f64>>,
+    /// The object centre in the model frame (m).
+    pub center: Vector3<f64>,
+    /// Model points used by the metrics (m), at most [`MAX_METRIC_POINTS`].
+    pub metric_points: Vec<Vector3<f64>>,
+    pub info: ModelInfo,
+    pub mesh: Mesh,
+}
+
+/// The ordered object set. Class index `c` (1-based; 0 = background) is
+/// `entries[c - 1]`.
+#[derive(Debug, Clone)]
+pub struct ObjectSet {
+    pub dir: PathBuf,
+    pub entries: Vec<ObjectEntry>,
+}
+
+#[derive(serde::Deserialize)]
+struct ObjectsJsonEntry {
+    obj_id: u32,
+    name: String,
+    #[serde(default)]
+    symmetric: bool,
+}
+
+impl ObjectSet {
+    /// Reads an objects directory (see the module docs).
+    pub fn load(dir: &Path) -> Result<Self> {
+        let models_dir = dir.join("models");
+        let info_path = models_dir.join("models_info.json");
+        let infos = rgbd_io::read_models_info(&info_path)?;
+        if infos.is_empty() {
+            return Err(Error::Data(format!("{}: no objects listed", info_path.display())));
+        }
+        let names: BTreeMap<u32, (String, bool)> = {
+            let p = dir.join("objects.json");
+            if p.exists() {
+                let text = std::fs::read_to_string(&p)
+                    .map_err(|e| Error::Data(format!("{}: cannot read: {e}", p.display())))?;
+                let list: Vec<ObjectsJsonEntry> = serde_json::from_str(&text)
+                    .map_err(|e| Error::Data(format!("{}: invalid JSON: {e}", p.display())))?;
+                list.into_iter().map(|e| (e.obj_id, (e.name, e.symmetric))).collect()
+            } else {
+                BTreeMap::new()
+            }
+        };
+        let mut entries = Vec::new();
+        for (&obj_id, info) in &infos {
+            let ply = models_dir.join(format!("obj_{obj_id:06}.ply"));
+            let mesh = rgbd_io::read_ply(&ply, LengthUnit::Millimetre)?;
+            if mesh.vertices.len() < 4 {
+                return Err(Error::Data(format!("{}: fewer than 4 vertices", ply.display())));
+            }
+            let kp_path = dir.join("keypoints").join(format!("obj_{obj_id:06}_8_kps.txt"));
+            let kps = rgbd_io::read_keypoints_txt(&kp_path)?;
+            if kps.len() < 3 {
+                return Err(Error::Data(format!(
+                    "{}: {} keypoints, need at least 3",
+                    kp_path.display(),
+                    kps.len()
+                )));
+            }
+            let ctr_path = dir.join("keypoints").join(format!("obj_{obj_id:06}_center.txt"));
+            let center = if ctr_path.exists() {
+                let c = rgbd_io::read_keypoints_txt(&ctr_path)?;
+                match c.first() {
+                    Some(c) => Vector3::new(c[0], c[1], c[2]),
+                    None => {
+                        return Err(Error::Data(format!("{}: empty centre file", ctr_path.display())))
+                    }
+                }
+            } else {
+                let (lo, hi) = mesh.bbox();
+                Vector3::new(
+                    (lo[0] + hi[0]) as f64 / 2.0,
+                    (lo[1] + hi[1]) as f64 / 2.0,
+                    (lo[2] + hi[2]) as f64 / 2.0,
+                )
+            };
+            let (name, sym_flag) =
+                names.get(&obj_id).cloned().unwrap_or_else(|| (format!("obj_{obj_id:06}"), false));
+            let symmetric = sym_flag
+                || !info.symmetries_continuous.is_empty()
+                || !info.symmetries_discrete.is_empty();
+            let stride = mesh.vertices.len().div_ceil(MAX_METRIC_POINTS).max(1);
+            let metric_points =
+                mesh.vertices.iter().step_by(stride).map(dks_geom::v3).collect::<Vec<_>>();
+            entries.push(ObjectEntry {
+                obj_id,
+                name,
+                symmetric,
+                keypoints: kps.iter().map(|k| Vector3::new(k[0], k[1], k[2])).collect(),
+                center,
+                metric_points,
+                info: info.clone(),
+                mesh,
+            });
+        }
+        let n_kps = entries[0].keypoints.len();
+        if let Some(bad) = entries.iter().find(|e| e.keypoints.len() != n_kps) {
+            return Err(Error::Data(format!(
+                "{}: object {} has {} keypoints but object {} has {n_kps}; all objects need the same count",
+                dir.display(),
+                bad.obj_id,
+                bad.keypoints.len(),
+                entries[0].obj_id
+            )));
+        }
+        Ok(ObjectSet { dir: dir.to_path_buf(), entries })
+    }
+
+    /// Number of classes including background.
+    pub fn n_classes(&self) -> usize {
+        self.entries.len() + 1
+    }
+
+    /// Keypoints per object (without the centre).
+    pub fn n_kps(&self) -> usize {
+        self.entries.first().map_or(0, |e| e.keypoints.len())
+    }
+
+    /// Class index (1-based) of an object id.
+    pub fn class_of(&self, obj_id: u32) -> Option<u32> {
+        self.entries.iter().position(|e| e.obj_id == obj_id).map(|i| i as u32 + 1)
+    }
+
+    /// The entry of a class index (1-based).
+    pub fn by_class(&self, class: u32) -> Option<&ObjectEntry> {
+        (class as usize).checked_sub(1).and_then(|i| self.entries.get(i))
+    }
+
+    /// The entry of an object id.
+    pub fn by_id(&self, obj_id: u32) -> Option<&ObjectEntry> {
+        self.entries.iter().find(|e| e.obj_id == obj_id)
+    }
+}

@@ -1,0 +1,217 @@
+//! Frame → network sample: point sampling, neighbour indices, image resizing and
+//! (for training) per-point targets from the ground truth.
+
+use dks_geom::{Intrinsics, Rgb8};
+use fusion_net::Sample;
+use nalgebra::Vector3;
+use rgbd_io::Frame;
+use serde::{Deserialize, Serialize};
+
+use crate::objects::ObjectSet;
+use crate::{Error, Result};
+
+/// ImageNet mean and standard deviation used to normalise the network's RGB input.
+pub const RGB_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const RGB_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// How a frame becomes a network sample.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PrepConfig {
+    /// Points sampled per frame (N).
+    pub n_points: usize,
+    /// Self-neighbours per point for the point branch.
+    pub knn_k: usize,
+    /// Network image size (H × W); frames of another size are resampled.
+    pub img_height: usize,
+    pub img_width: usize,
+    /// Points farther than this (m) are not sampled.
+    pub max_depth: f32,
+}
+
+impl PrepConfig {
+    /// The `tiny` preset: 120×160 images, 1,024 points, k = 16.
+    pub fn tiny() -> Self {
+        PrepConfig { n_points: 1024, knn_k: 16, img_height: 120, img_width: 160, max_depth: 3.0 }
+    }
+}
+
+/// Resamples an RGB image to `w × h` (bilinear, pixel centres at integers: the source
+/// coordinate of target pixel `u'` is `(u' + 0.5)·W/w − 0.5`).
+pub fn resize_rgb(img: &Rgb8, w: usize, h: usize) -> Rgb8 {
+    if img.width == w && img.height == h {
+        return img.clone();
+    }
+    let mut out = Rgb8::new(w, h);
+    let sx = img.width as f32 / w as f32;
+    let sy = img.height as f32 / h as f32;
+    for v in 0..h {
+        let fy = ((v as f32 + 0.5) * sy - 0.5).clamp(0.0, (img.height - 1) as f32);
+        let y0 = fy.floor() as usize;
+        let y1 = (y0 + 1).min(img.height - 1);
+        let ay = fy - y0 as f32;
+        for u in 0..w {
+            let fx = ((u as f32 + 0.5) * sx - 0.5).clamp(0.0, (img.width - 1) as f32);
+            let x0 = fx.floor() as usize;
+            let x1 = (x0 + 1).min(img.width - 1);
+            let ax = fx - x0 as f32;
+            let mut c = [0u8; 3];
+            for (k, ck) in c.iter_mut().enumerate() {
+                let p = |x: usize, y: usize| img.data[(y * img.width + x) * 3 + k] as f32;
+                let top = p(x0, y0) * (1.0 - ax) + p(x1, y0) * ax;
+                let bot = p(x0, y1) * (1.0 - ax) + p(x1, y1) * ax;
+                *ck = (top * (1.0 - ay) + bot * ay).round().clamp(0.0, 255.0) as u8;
+            }
+            out.put(u, v, c);
+        }
+    }
+    out
+}
+
+/// Per-point ground truth of a frame: class (0 = background), the instance index in
+/// `frame.gt` (or `usize::MAX`), for every sampled point.
+#[derive(Debug, Clone)]
+pub struct PointTargets {
+    pub labels: Vec<u32>,
+    pub instance: Vec<usize>,
+}
+
+/// Assigns each sampled pixel the GT instance whose visible mask covers it.
+pub fn point_targets(frame: &Frame, objects: &ObjectSet, pixels: &[u32]) -> Result<PointTargets> {
+    let mut labels = vec![0u32; pixels.len()];
+    let mut instance = vec![usize::MAX; pixels.len()];
+    for (gi, g) in frame.gt.iter().enumerate() {
+        let Some(class) = objects.class_of(g.obj_id) else {
+            return Err(Error::Data(format!(
+                "scene {} image {}: ground-truth object id {} is not in the object set {}",
+                frame.scene_id,
+                frame.im_id,
+                g.obj_id,
+                objects.dir.display()
+            )));
+        };
+        let Some(mask) = &g.mask_visib else {
+            return Err(Error::Data(format!(
+                "scene {} image {}: object {} (gt {}) has no mask_visib; training and GT-sanity need visible masks",
+                frame.scene_id, frame.im_id, g.obj_id, g.gt_index
+            )));
+        };
+        if mask.width != frame.depth.width || mask.height != frame.depth.height {
+            return Err(Error::Data(format!(
+                "scene {} image {}: mask of gt {} is {}×{}, depth is {}×{}",
+                frame.scene_id,
+                frame.im_id,
+                g.gt_index,
+                mask.width,
+                mask.height,
+                frame.depth.width,
+                frame.depth.height
+            )));
+        }
+        for (i, &p) in pixels.iter().enumerate() {
+            if mask.data[p as usize] {
+                labels[i] = class;
+                instance[i] = gi;
+            }
+        }
+    }
+    Ok(PointTargets { labels, instance })
+}
+
+/// A prepared frame: the network sample plus what voting needs afterwards.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    pub sample: Sample,
+    /// Sampled points in the camera frame (m), N.
+    pub xyz: Vec<[f32; 3]>,
+    /// Source pixel (v·W + u at the frame's resolution) of each point.
+    pub pixel: Vec<u32>,
+    /// Per-point GT (only when prepared with targets).
+    pub targets: Option<PointTargets>,
+}
+
+/// Prepares one frame. With `with_targets`, per-point labels and offsets come from the
+/// frame's ground truth (visible masks and poses) and the object set's keypoints.
+pub fn prepare(
+    frame: &Frame,
+    objects: &ObjectSet,
+    cfg: &PrepConfig,
+    with_targets: bool,
+    seed: u64,
+) -> Result<Prepared> {
+    let k: &Intrinsics = &frame.intrinsics;
+    let cloud = point_sampling::sample_points(&frame.depth, &frame.rgb, k, cfg.n_points, seed)
+        .map_err(|e| {
+            Error::Data(format!("scene {} image {}: {e}", frame.scene_id, frame.im_id))
+        })?;
+    let n = cloud.xyz.len();
+    let knn = point_sampling::knn_self(&cloud.xyz, cfg.knn_k);
+    let img = resize_rgb(&frame.rgb, cfg.img_width, cfg.img_height);
+    let hw = cfg.img_width * cfg.img_height;
+    let mut rgb = vec![0f32; 3 * hw];
+    for i in 0..hw {
+        for c in 0..3 {
+            rgb[c * hw + i] = (img.data[i * 3 + c] as f32 / 255.0 - RGB_MEAN[c]) / RGB_STD[c];
+        }
+    }
+    let sx = cfg.img_width as f64 / frame.depth.width as f64;
+    let sy = cfg.img_height as f64 / frame.depth.height as f64;
+    let pix: Vec<u32> = cloud
+        .pixel
+        .iter()
+        .map(|&p| {
+            let u = (p as usize % frame.depth.width) as f64;
+            let v = (p as usize / frame.depth.width) as f64;
+            let u2 = (((u + 0.5) * sx).floor() as usize).min(cfg.img_width - 1);
+            let v2 = (((v + 0.5) * sy).floor() as usize).min(cfg.img_height - 1);
+            (v2 * cfg.img_width + u2) as u32
+        })
+        .collect();
+    let mut points = Vec::with_capacity(n * 9);
+    for i in 0..n {
+        points.extend_from_slice(&cloud.xyz[i]);
+        points.extend_from_slice(&cloud.rgb[i]);
+        points.extend_from_slice(&cloud.normals[i]);
+    }
+    let mut sample = Sample {
+        height: cfg.img_height,
+        width: cfg.img_width,
+        rgb,
+        points,
+        pix,
+        knn,
+        labels: Vec::new(),
+        ctr_of: Vec::new(),
+        kp_of: Vec::new(),
+    };
+    let mut targets = None;
+    if with_targets {
+        let t = point_targets(frame, objects, &cloud.pixel)?;
+        let n_kps = objects.n_kps();
+        let mut ctr_of = vec![0f32; n * 3];
+        let mut kp_of = vec![0f32; n * n_kps * 3];
+        for i in 0..n {
+            let gi = t.instance[i];
+            if gi == usize::MAX {
+                continue;
+            }
+            let g = &frame.gt[gi];
+            let Some(obj) = objects.by_id(g.obj_id) else { continue };
+            let p = Vector3::new(cloud.xyz[i][0] as f64, cloud.xyz[i][1] as f64, cloud.xyz[i][2] as f64);
+            let c = p - g.pose.apply(&obj.center);
+            for d in 0..3 {
+                ctr_of[i * 3 + d] = c[d] as f32;
+            }
+            for (j, kp) in obj.keypoints.iter().enumerate() {
+                let o = p - g.pose.apply(kp);
+                for d in 0..3 {
+                    kp_of[(i * n_kps + j) * 3 + d] = o[d] as f32;
+                }
+            }
+        }
+        sample.labels = t.labels.clone();
+        sample.ctr_of = ctr_of;
+        sample.kp_of = kp_of;
+        targets = Some(t);
+    }
+    Ok(Prepared { sample, xyz: cloud.xyz, pixel: cloud.pixel, targets })
+}

@@ -1,0 +1,277 @@
+//! The training loop: frames of a BOP split → fresh point samples every step (a new
+//! random subset of points each time, plus colour jitter) → DKS-weighted losses →
+//! AdamW with warm-up and cosine decay. Checkpoints are written atomically; a rerun
+//! with `resume` continues from the last checkpoint's weights and step count.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use fusion_net::{DksConfig, Model, NetConfig, Sample, TrainConfig, Trainer};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use rgbd_io::{BopDataset, Frame};
+use serde::{Deserialize, Serialize};
+
+use crate::objects::ObjectSet;
+use crate::prep::{prepare, PrepConfig};
+use crate::{Error, Result};
+
+/// Everything a training run needs; saved as `train_config.json` beside the checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainOptions {
+    pub dataset: PathBuf,
+    pub split: String,
+    pub objects_dir: PathBuf,
+    pub out_dir: PathBuf,
+    /// Optimiser steps (upper bound).
+    pub steps: usize,
+    /// Wall-clock budget in minutes (upper bound; the learning-rate schedule follows
+    /// whichever of steps and time runs out first).
+    pub max_minutes: f64,
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub seed: u64,
+    /// DKS loss weights (`None` = FFB6D-style: 1 on foreground, 0 on background).
+    pub dks: Option<DksConfig>,
+    pub ckpt_every: usize,
+    pub prep: PrepConfig,
+    /// Network config; `None` = `NetConfig::tiny(n_classes)`.
+    pub net: Option<NetConfig>,
+    pub resume: bool,
+    pub progress: bool,
+    /// Maximum frames used (all when `None`).
+    pub max_frames: Option<usize>,
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainSummary {
+    pub steps: usize,
+    pub final_loss: f32,
+    pub elapsed_s: f64,
+    pub checkpoint: PathBuf,
+    pub n_frames: usize,
+    pub n_params: usize,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct RunState {
+    step: usize,
+}
+
+/// Path of the latest checkpoint of a run directory.
+pub fn checkpoint_path(out_dir: &Path) -> PathBuf {
+    out_dir.join("model.safetensors")
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
+    move |source| Error::File { path: path.to_path_buf(), source }
+}
+
+/// Loads every frame of a split (in parallel), keeping those with at least one GT object.
+pub fn load_split(ds: &BopDataset, split: &str, max: Option<usize>) -> Result<Vec<Frame>> {
+    let mut ids = Vec::new();
+    for scene in ds.scenes(split)? {
+        for im in ds.image_ids(split, scene)? {
+            ids.push((scene, im));
+        }
+    }
+    if let Some(m) = max {
+        ids.truncate(m);
+    }
+    let frames: Vec<Frame> = ids
+        .par_iter()
+        .map(|&(s, i)| ds.load_frame(split, s, i).map_err(Error::from))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(frames.into_iter().filter(|f| !f.gt.is_empty()).collect())
+}
+
+/// Random per-channel gain and offset (colour jitter), in place.
+fn jitter(rgb: &mut dks_geom::Rgb8, rng: &mut ChaCha8Rng) {
+    let gain: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.8..1.2));
+    let off: [f32; 3] = std::array::from_fn(|_| rng.random_range(-12.0..12.0));
+    for px in rgb.data.chunks_exact_mut(3) {
+        for c in 0..3 {
+            px[c] = (px[c] as f32 * gain[c] + off[c]).clamp(0.0, 255.0) as u8;
+        }
+    }
+}
+
+fn make_batch(
+    frames: &[Frame],
+    idx: &[usize],
+    objects: &ObjectSet,
+    prep: &PrepConfig,
+    seed: u64,
+) -> Result<Vec<Sample>> {
+    idx.par_iter()
+        .enumerate()
+        .map(|(j, &fi)| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((j as u64 + 1) << 40));
+            let mut f = frames[fi].clone();
+            jitter(&mut f.rgb, &mut rng);
+            prepare(&f, objects, prep, true, rng.random()).map(|p| p.sample)
+        })
+        .collect()
+}
+
+/// Learning rate at progress `p` ∈ [0, 1]: linear warm-up over the first 3 %, then
+/// cosine decay to 5 % of `lr`.
+pub fn lr_at(lr: f64, p: f64) -> f64 {
+    let p = p.clamp(0.0, 1.0);
+    if p < 0.03 {
+        lr * (0.1 + 0.9 * p / 0.03)
+    } else {
+        let q = (p - 0.03) / 0.97;
+        lr * (0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * q).cos()))
+    }
+}
+
+/// Trains a model; see [`TrainOptions`].
+pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
+    let t_start = Instant::now();
+    std::fs::create_dir_all(&opts.out_dir).map_err(io_err(&opts.out_dir))?;
+    let objects = ObjectSet::load(&opts.objects_dir)?;
+    let ds = BopDataset::open(&opts.dataset)?;
+    let frames = load_split(&ds, &opts.split, opts.max_frames)?;
+    if frames.is_empty() {
+        return Err(Error::Data(format!(
+            "{}: split '{}' has no frames with ground-truth objects",
+            opts.dataset.display(),
+            opts.split
+        )));
+    }
+    // Fail early, naming the frame, if any frame cannot be prepared.
+    for f in frames.iter().take(4) {
+        prepare(f, &objects, &opts.prep, true, 0)?;
+    }
+    let cfg_path = opts.out_dir.join("train_config.json");
+    let cfg_json = serde_json::to_vec_pretty(opts)
+        .map_err(|e| Error::Data(format!("{}: {e}", cfg_path.display())))?;
+    rgbd_io::atomic_write(&cfg_path, &cfg_json)?;
+
+    let ckpt = checkpoint_path(&opts.out_dir);
+    let state_path = opts.out_dir.join("state.json");
+    let (model, start_step) = if opts.resume && ckpt.exists() && state_path.exists() {
+        let text = std::fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
+        let st: RunState = serde_json::from_str(&text)
+            .map_err(|e| Error::Data(format!("{}: invalid run state: {e}", state_path.display())))?;
+        (Model::load(&ckpt)?, st.step)
+    } else {
+        let net = opts.net.clone().unwrap_or_else(|| {
+            let mut n = NetConfig::tiny(objects.n_classes());
+            n.n_kps = objects.n_kps();
+            n.knn_k = opts.prep.knn_k;
+            n
+        });
+        (Model::new(net, opts.seed)?, 0)
+    };
+    let n_params = model.n_params();
+    let tcfg = TrainConfig {
+        lr: opts.lr,
+        weight_decay: opts.weight_decay,
+        dks: opts.dks,
+        ..TrainConfig::default()
+    };
+    let mut trainer = Trainer::new(model, tcfg)?;
+    let log_path = opts.out_dir.join("log.jsonl");
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .map_err(io_err(&log_path))?;
+
+    let bar = if opts.progress {
+        indicatif::ProgressBar::new(opts.steps as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "train [{elapsed_precise}] {bar:30} {pos}/{len} {per_sec} {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_position(start_step as u64);
+
+    let budget_s = opts.max_minutes * 60.0;
+    let t_loop = Instant::now();
+    let mut order: Vec<usize> = Vec::new();
+    let mut cursor = 0usize;
+    let mut epoch = 0u64;
+    let mut step = start_step;
+    let mut last_loss = f32::NAN;
+    let save = |trainer: &Trainer, step: usize| -> Result<()> {
+        trainer.model().save(&ckpt)?;
+        let st = serde_json::to_vec(&RunState { step })
+            .map_err(|e| Error::Data(format!("{}: {e}", state_path.display())))?;
+        rgbd_io::atomic_write(&state_path, &st)?;
+        Ok(())
+    };
+    while step < opts.steps {
+        let elapsed = t_loop.elapsed().as_secs_f64();
+        if budget_s > 0.0 && elapsed >= budget_s {
+            break;
+        }
+        let p_steps = step as f64 / opts.steps as f64;
+        let p_time = if budget_s > 0.0 { elapsed / budget_s } else { 0.0 };
+        trainer.set_lr(lr_at(opts.lr, p_steps.max(p_time)));
+        let mut idx = Vec::with_capacity(opts.batch);
+        while idx.len() < opts.batch {
+            if cursor >= order.len() {
+                order = (0..frames.len()).collect();
+                order.shuffle(&mut ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(epoch)));
+                epoch += 1;
+                cursor = 0;
+            }
+            idx.push(order[cursor]);
+            cursor += 1;
+        }
+        let batch = make_batch(
+            &frames,
+            &idx,
+            &objects,
+            &opts.prep,
+            opts.seed.wrapping_mul(0x9E37_79B9).wrapping_add(step as u64),
+        )?;
+        let l = trainer.step(&batch)?;
+        if !l.total.is_finite() {
+            return Err(Error::Data(format!(
+                "step {step}: loss is not finite (seg {}, ctr {}, kp {}); lower the learning rate",
+                l.seg, l.ctr, l.kp
+            )));
+        }
+        last_loss = l.total;
+        step += 1;
+        let _ = writeln!(
+            log,
+            "{{\"step\":{step},\"loss\":{:.6},\"seg\":{:.6},\"ctr\":{:.6},\"kp\":{:.6},\"n_selected\":{},\"lr\":{:.3e},\"t\":{:.2}}}",
+            l.total,
+            l.seg,
+            l.ctr,
+            l.kp,
+            l.n_selected,
+            lr_at(opts.lr, p_steps.max(p_time)),
+            t_start.elapsed().as_secs_f64()
+        );
+        bar.set_position(step as u64);
+        bar.set_message(format!("loss {:.3} (seg {:.3} ctr {:.4} kp {:.4})", l.total, l.seg, l.ctr, l.kp));
+        if opts.ckpt_every > 0 && step % opts.ckpt_every == 0 {
+            save(&trainer, step)?;
+        }
+    }
+    save(&trainer, step)?;
+    bar.finish_and_clear();
+    Ok(TrainSummary {
+        steps: step,
+        final_loss: last_loss,
+        elapsed_s: t_start.elapsed().as_secs_f64(),
+        checkpoint: ckpt,
+        n_frames: frames.len(),
+        n_params,
+    })
+}

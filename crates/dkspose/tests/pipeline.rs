@@ -1,0 +1,217 @@
+//! End-to-end tests on a tiny generated dataset: GT-sanity (voting + fitting from
+//! ground-truth offsets), a few training steps followed by evaluation, and clear
+//! errors for corrupt dataset files.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use dkspose::dks_synth;
+use dkspose::eval::{evaluate, EvalConfig, Source};
+use dkspose::hough_vote::VoteConfig;
+use dkspose::prep::PrepConfig;
+use dkspose::rgbd_io::{self, BopDataset};
+use dkspose::train::{train, TrainOptions};
+use dkspose::{ObjectSet, Predictor, PredictorConfig};
+
+fn tmp(name: &str) -> PathBuf {
+    let p = std::env::temp_dir().join(format!("dkspose-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&p);
+    std::fs::create_dir_all(&p).unwrap();
+    p
+}
+
+/// A tiny dataset (objects + train/test splits), generated once per test binary.
+fn fixture() -> &'static (PathBuf, PathBuf) {
+    static F: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    F.get_or_init(|| {
+        let root = tmp("fixture");
+        let objects_dir = root.join("objects");
+        dks_synth::objects::write_builtin_objects(&objects_dir).unwrap();
+        let objects = ObjectSet::load(&objects_dir).unwrap();
+        let models: Vec<rgbd_io::ObjectModel> = objects
+            .entries
+            .iter()
+            .map(|e| rgbd_io::ObjectModel {
+                obj_id: e.obj_id,
+                mesh: e.mesh.clone(),
+                info: e.info.clone(),
+            })
+            .collect();
+        let ds = root.join("ds");
+        for (split, scenes, seed) in [("train", 3, 5u64), ("test", 2, 99)] {
+            let cfg = dks_synth::scene::SynthConfig {
+                n_scenes: scenes,
+                views_per_scene: 2,
+                seed,
+                ..Default::default()
+            };
+            dks_synth::scene::write_dataset_root(&ds, &cfg, &models).unwrap();
+            dks_synth::scene::generate_dataset(&cfg, &models, &ds.join(split), &|_, _| {}).unwrap();
+        }
+        (objects_dir, ds)
+    })
+}
+
+#[test]
+fn gt_sanity_gives_near_perfect_auc() {
+    let (objects_dir, ds_root) = fixture();
+    let objects = ObjectSet::load(objects_dir).unwrap();
+    let ds = BopDataset::open(ds_root).unwrap();
+    for split in ["train", "test"] {
+        let source = Source::GtSanity {
+            prep: PrepConfig::tiny(),
+            vote: VoteConfig::default(),
+            seed: 3,
+        };
+        let cfg = EvalConfig { split: split.into(), ..Default::default() };
+        let r = evaluate(&ds, &objects, &source, &cfg, |_, _, _, _| {}).unwrap();
+        assert!(r.n_instances >= 4, "{split}: only {} instances", r.n_instances);
+        let all = r.table.all();
+        let mean = r.table.mean();
+        assert!(all.adds_auc >= 99.9, "{split}: GT-sanity ADD-S AUC (ALL) {}", all.adds_auc);
+        assert!(all.add_s_auc >= 99.9, "{split}: ADD(S) AUC (ALL) {}", all.add_s_auc);
+        assert!(mean.adds_auc >= 99.9, "{split}: ADD-S AUC (mean) {}", mean.adds_auc);
+        assert!(mean.add_s_auc >= 99.9, "{split}: ADD(S) AUC (mean) {}", mean.add_s_auc);
+    }
+}
+
+#[test]
+fn smoke_train_few_steps_then_evaluate() {
+    let (objects_dir, ds_root) = fixture();
+    let out = tmp("smoke-run");
+    let prep = PrepConfig { n_points: 384, ..PrepConfig::tiny() };
+    let opts = TrainOptions {
+        dataset: ds_root.clone(),
+        split: "train".into(),
+        objects_dir: objects_dir.clone(),
+        out_dir: out.clone(),
+        steps: 6,
+        max_minutes: 0.0,
+        batch: 2,
+        lr: 1e-3,
+        weight_decay: 0.0,
+        seed: 1,
+        dks: Some(Default::default()),
+        ckpt_every: 3,
+        prep,
+        net: None,
+        resume: false,
+        progress: false,
+        max_frames: None,
+    };
+    let s = train(&opts).unwrap();
+    assert_eq!(s.steps, 6);
+    assert!(s.final_loss.is_finite());
+    assert!(s.checkpoint.exists());
+    let log = std::fs::read_to_string(out.join("log.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 6);
+
+    // Resuming a finished run does no further steps and keeps the checkpoint.
+    let s2 = train(&TrainOptions { resume: true, ..opts.clone() }).unwrap();
+    assert_eq!(s2.steps, 6);
+
+    let objects = ObjectSet::load(objects_dir).unwrap();
+    let predictor =
+        Predictor::new(&s.checkpoint, objects.clone(), PredictorConfig { prep, ..Default::default() })
+            .unwrap();
+    let ds = BopDataset::open(ds_root).unwrap();
+    let mut frames = 0;
+    let r = evaluate(
+        &ds,
+        &objects,
+        &Source::Network(&predictor),
+        &EvalConfig::default(),
+        |_, _, _, _| frames += 1,
+    )
+    .unwrap();
+    assert_eq!(frames, r.n_frames);
+    assert!(r.n_instances > 0);
+    let m = r.table.mean();
+    assert!((0.0..=100.0).contains(&m.adds_auc));
+    assert!(r.timings.network_ms > 0.0);
+}
+
+fn copy_dir(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        let to = dst.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &to);
+        } else {
+            std::fs::copy(e.path(), &to).unwrap();
+        }
+    }
+}
+
+#[test]
+fn corrupt_bop_files_give_clear_errors_and_nonzero_exit() {
+    let (objects_dir, ds_root) = fixture();
+    let bin = env!("CARGO_BIN_EXE_dkspose");
+    let cases: [(&str, &[u8]); 3] = [
+        ("test/000000/scene_gt.json", b"{\"0\": [{\"obj_id\": 1, \"cam_R_m2c\": [1, 0"),
+        ("test/000000/depth/000000.png", b"\x89PNG\r\n\x1a\n truncated"),
+        ("test/000000/scene_camera.json", b"{\"0\": {\"cam_K\": [1, 2, 3], \"depth_scale\": 0.1}}"),
+    ];
+    for (i, (file, bytes)) in cases.iter().enumerate() {
+        let ds = tmp(&format!("corrupt-{i}"));
+        copy_dir(ds_root, &ds);
+        std::fs::write(ds.join(file), bytes).unwrap();
+        let out = Command::new(bin)
+            .args(["eval", "--gt-sanity", "--quiet", "--dataset"])
+            .arg(&ds)
+            .arg("--objects")
+            .arg(objects_dir)
+            .arg("--out")
+            .arg(ds.join("eval-out"))
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{file}: exit status {:?}", out.status);
+        let name = Path::new(file).file_name().unwrap().to_string_lossy();
+        assert!(stderr.contains(&*name), "{file}: error does not name the file:\n{stderr}");
+        assert!(!stderr.contains("panicked"), "{file}: panicked:\n{stderr}");
+    }
+    // A missing file.
+    let ds = tmp("missing");
+    copy_dir(ds_root, &ds);
+    std::fs::remove_file(ds.join("test/000000/rgb/000000.png")).unwrap();
+    let out = Command::new(bin)
+        .args(["eval", "--gt-sanity", "--quiet", "--dataset"])
+        .arg(&ds)
+        .arg("--objects")
+        .arg(objects_dir)
+        .arg("--out")
+        .arg(ds.join("eval-out"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("000000.png"), "missing file not named:\n{stderr}");
+}
+
+/// The committed built-in objects are exactly what the generator writes today.
+#[test]
+fn committed_objects_match_the_generator() {
+    let committed = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/objects");
+    assert!(
+        committed.join("models/models_info.json").exists(),
+        "{} is missing; run `cargo xtask objects`",
+        committed.display()
+    );
+    let fresh = tmp("objects-fresh");
+    dks_synth::objects::write_builtin_objects(&fresh).unwrap();
+    let mut n = 0;
+    for sub in ["models", "keypoints"] {
+        for e in std::fs::read_dir(fresh.join(sub)).unwrap() {
+            let e = e.unwrap();
+            let a = std::fs::read(e.path()).unwrap();
+            let b = std::fs::read(committed.join(sub).join(e.file_name()))
+                .unwrap_or_else(|_| panic!("data/objects/{sub}/{:?} missing", e.file_name()));
+            assert!(a == b, "data/objects/{sub}/{:?} differs from the generator; run `cargo xtask objects`", e.file_name());
+            n += 1;
+        }
+    }
+    assert!(n >= 12);
+}
