@@ -21,7 +21,7 @@ enum Cmd {
     /// model for a bounded time, evaluate on held-out scenes, write tables and overlays.
     Demo {
         /// Training budget in minutes.
-        #[arg(long, default_value_t = 9.0)]
+        #[arg(long, default_value_t = 8.0)]
         minutes: f64,
         /// Output directory (datasets, run, results).
         #[arg(long, default_value = "runs/demo")]
@@ -109,15 +109,82 @@ fn demo(minutes: f64, out: &Path, seed: u64) -> Result<()> {
     let (o, d) = (objects.to_string_lossy().to_string(), data.to_string_lossy().to_string());
     let seed_s = seed.to_string();
     let test_seed = (seed + 1_000_000).to_string();
-    run(&bin, &s(&["synth", "--objects", &o, "--out", &d, "--split", "train", "--scenes", "80", "--views", "5", "--seed", &seed_s]))?;
-    run(&bin, &s(&["synth", "--objects", &o, "--out", &d, "--split", "test", "--scenes", "12", "--views", "2", "--seed", &test_seed]))?;
+    run(
+        &bin,
+        &s(&[
+            "synth",
+            "--objects",
+            &o,
+            "--out",
+            &d,
+            "--split",
+            "train",
+            "--scenes",
+            "80",
+            "--views",
+            "5",
+            "--seed",
+            &seed_s,
+        ]),
+    )?;
+    run(
+        &bin,
+        &s(&[
+            "synth",
+            "--objects",
+            &o,
+            "--out",
+            &d,
+            "--split",
+            "test",
+            "--scenes",
+            "12",
+            "--views",
+            "2",
+            "--seed",
+            &test_seed,
+        ]),
+    )?;
     let run_dir = out.join("run").to_string_lossy().to_string();
     let mins = minutes.to_string();
-    run(&bin, &s(&["train", "--dataset", &d, "--objects", &o, "--out", &run_dir, "--steps", "100000", "--minutes", &mins, "--seed", &seed_s, "--resume"]))?;
+    run(
+        &bin,
+        &s(&[
+            "train",
+            "--dataset",
+            &d,
+            "--objects",
+            &o,
+            "--out",
+            &run_dir,
+            "--steps",
+            "100000",
+            "--minutes",
+            &mins,
+            "--seed",
+            &seed_s,
+            "--resume",
+        ]),
+    )?;
     let results = out.join("results");
     let r = results.to_string_lossy().to_string();
     let ck = out.join("run/model.safetensors").to_string_lossy().to_string();
-    run(&bin, &s(&["eval", "--dataset", &d, "--objects", &o, "--split", "test", "--checkpoint", &ck, "--out", &r]))?;
+    run(
+        &bin,
+        &s(&[
+            "eval",
+            "--dataset",
+            &d,
+            "--objects",
+            &o,
+            "--split",
+            "test",
+            "--checkpoint",
+            &ck,
+            "--out",
+            &r,
+        ]),
+    )?;
     let json_path = results.join("eval.json");
     let text = std::fs::read_to_string(&json_path)
         .with_context(|| format!("reading {}", json_path.display()))?;
@@ -134,7 +201,9 @@ fn demo(minutes: f64, out: &Path, seed: u64) -> Result<()> {
         t0.elapsed().as_secs_f64() / 60.0,
         results.display()
     );
-    println!("demo: ADD-S AUC {adds:.2} ADD(S) AUC {ad:.2} ({n_obj} objects, {n_frames} test frames)");
+    println!(
+        "demo: ADD-S AUC {adds:.2} ADD(S) AUC {ad:.2} ({n_obj} objects, {n_frames} test frames)"
+    );
     Ok(())
 }
 

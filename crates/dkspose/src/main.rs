@@ -164,7 +164,11 @@ fn cmd_synth(a: &SynthArgs) -> Result<()> {
     let models: Vec<rgbd_io::ObjectModel> = objects
         .entries
         .iter()
-        .map(|e| rgbd_io::ObjectModel { obj_id: e.obj_id, mesh: e.mesh.clone(), info: e.info.clone() })
+        .map(|e| rgbd_io::ObjectModel {
+            obj_id: e.obj_id,
+            mesh: e.mesh.clone(),
+            info: e.info.clone(),
+        })
         .collect();
     let base = dks_synth::scene::SynthConfig::default();
     let k = base.k.scaled(a.width as f64 / base.width as f64);
@@ -237,8 +241,9 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         Source::GtSanity { prep, vote: VoteConfig::default(), seed: 0 }
     } else {
         let Some(ck) = &a.checkpoint else { bail!("--checkpoint is required without --gt-sanity") };
-        predictor = Predictor::new(ck, objects.clone(), PredictorConfig { prep, ..Default::default() })
-            .with_context(|| format!("loading checkpoint {}", ck.display()))?;
+        predictor =
+            Predictor::new(ck, objects.clone(), PredictorConfig { prep, ..Default::default() })
+                .with_context(|| format!("loading checkpoint {}", ck.display()))?;
         Source::Network(&predictor)
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;

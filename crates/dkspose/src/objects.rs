@@ -96,7 +96,10 @@ impl ObjectSet {
                 match c.first() {
                     Some(c) => Vector3::new(c[0], c[1], c[2]),
                     None => {
-                        return Err(Error::Data(format!("{}: empty centre file", ctr_path.display())))
+                        return Err(Error::Data(format!(
+                            "{}: empty centre file",
+                            ctr_path.display()
+                        )))
                     }
                 }
             } else {

@@ -57,7 +57,15 @@ fn proj(k: &Intrinsics, pose: &Pose, p: &Vector3<f64>, s: f64) -> Option<[f64; 2
     Some([(u + 0.5) * s - 0.5, (v + 0.5) * s - 0.5])
 }
 
-fn draw_box(img: &mut Rgb8, k: &Intrinsics, pose: &Pose, lo: [f32; 3], hi: [f32; 3], s: f64, c: [u8; 3]) {
+fn draw_box(
+    img: &mut Rgb8,
+    k: &Intrinsics,
+    pose: &Pose,
+    lo: [f32; 3],
+    hi: [f32; 3],
+    s: f64,
+    c: [u8; 3],
+) {
     let corner = |i: usize| {
         Vector3::new(
             if i & 1 == 0 { lo[0] } else { hi[0] } as f64,

@@ -140,9 +140,7 @@ pub fn prepare(
 ) -> Result<Prepared> {
     let k: &Intrinsics = &frame.intrinsics;
     let cloud = point_sampling::sample_points(&frame.depth, &frame.rgb, k, cfg.n_points, seed)
-        .map_err(|e| {
-            Error::Data(format!("scene {} image {}: {e}", frame.scene_id, frame.im_id))
-        })?;
+        .map_err(|e| Error::Data(format!("scene {} image {}: {e}", frame.scene_id, frame.im_id)))?;
     let n = cloud.xyz.len();
     let knn = point_sampling::knn_self(&cloud.xyz, cfg.knn_k);
     let img = resize_rgb(&frame.rgb, cfg.img_width, cfg.img_height);
@@ -196,7 +194,11 @@ pub fn prepare(
             }
             let g = &frame.gt[gi];
             let Some(obj) = objects.by_id(g.obj_id) else { continue };
-            let p = Vector3::new(cloud.xyz[i][0] as f64, cloud.xyz[i][1] as f64, cloud.xyz[i][2] as f64);
+            let p = Vector3::new(
+                cloud.xyz[i][0] as f64,
+                cloud.xyz[i][1] as f64,
+                cloud.xyz[i][2] as f64,
+            );
             let c = p - g.pose.apply(&obj.center);
             for d in 0..3 {
                 ctr_of[i * 3 + d] = c[d] as f32;

@@ -158,8 +158,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let state_path = opts.out_dir.join("state.json");
     let (model, start_step) = if opts.resume && ckpt.exists() && state_path.exists() {
         let text = std::fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
-        let st: RunState = serde_json::from_str(&text)
-            .map_err(|e| Error::Data(format!("{}: invalid run state: {e}", state_path.display())))?;
+        let st: RunState = serde_json::from_str(&text).map_err(|e| {
+            Error::Data(format!("{}: invalid run state: {e}", state_path.display()))
+        })?;
         (Model::load(&ckpt)?, st.step)
     } else {
         let net = opts.net.clone().unwrap_or_else(|| {
@@ -259,7 +260,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             t_start.elapsed().as_secs_f64()
         );
         bar.set_position(step as u64);
-        bar.set_message(format!("loss {:.3} (seg {:.3} ctr {:.4} kp {:.4})", l.total, l.seg, l.ctr, l.kp));
+        bar.set_message(format!(
+            "loss {:.3} (seg {:.3} ctr {:.4} kp {:.4})",
+            l.total, l.seg, l.ctr, l.kp
+        ));
         if opts.ckpt_every > 0 && step % opts.ckpt_every == 0 {
             save(&trainer, step)?;
         }

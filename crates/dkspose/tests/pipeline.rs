@@ -2,6 +2,8 @@
 //! ground-truth offsets), a few training steps followed by evaluation, and clear
 //! errors for corrupt dataset files.
 
+#![allow(clippy::unwrap_used)] // test helpers outside #[test] functions
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
@@ -59,11 +61,8 @@ fn gt_sanity_gives_near_perfect_auc() {
     let objects = ObjectSet::load(objects_dir).unwrap();
     let ds = BopDataset::open(ds_root).unwrap();
     for split in ["train", "test"] {
-        let source = Source::GtSanity {
-            prep: PrepConfig::tiny(),
-            vote: VoteConfig::default(),
-            seed: 3,
-        };
+        let source =
+            Source::GtSanity { prep: PrepConfig::tiny(), vote: VoteConfig::default(), seed: 3 };
         let cfg = EvalConfig { split: split.into(), ..Default::default() };
         let r = evaluate(&ds, &objects, &source, &cfg, |_, _, _, _| {}).unwrap();
         assert!(r.n_instances >= 4, "{split}: only {} instances", r.n_instances);
@@ -112,9 +111,12 @@ fn smoke_train_few_steps_then_evaluate() {
     assert_eq!(s2.steps, 6);
 
     let objects = ObjectSet::load(objects_dir).unwrap();
-    let predictor =
-        Predictor::new(&s.checkpoint, objects.clone(), PredictorConfig { prep, ..Default::default() })
-            .unwrap();
+    let predictor = Predictor::new(
+        &s.checkpoint,
+        objects.clone(),
+        PredictorConfig { prep, ..Default::default() },
+    )
+    .unwrap();
     let ds = BopDataset::open(ds_root).unwrap();
     let mut frames = 0;
     let r = evaluate(
@@ -209,7 +211,11 @@ fn committed_objects_match_the_generator() {
             let a = std::fs::read(e.path()).unwrap();
             let b = std::fs::read(committed.join(sub).join(e.file_name()))
                 .unwrap_or_else(|_| panic!("data/objects/{sub}/{:?} missing", e.file_name()));
-            assert!(a == b, "data/objects/{sub}/{:?} differs from the generator; run `cargo xtask objects`", e.file_name());
+            assert!(
+                a == b,
+                "data/objects/{sub}/{:?} differs from the generator; run `cargo xtask objects`",
+                e.file_name()
+            );
             n += 1;
         }
     }
