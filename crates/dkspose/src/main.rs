@@ -303,12 +303,23 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
-fn main() -> Result<()> {
-    let cli = Cli::parse();
+fn run(cli: &Cli) -> Result<()> {
     match &cli.cmd {
         Cmd::Objects { out } => cmd_objects(out),
         Cmd::Synth(a) => cmd_synth(a),
         Cmd::Train(a) => cmd_train(a),
         Cmd::Eval(a) => cmd_eval(a),
+    }
+}
+
+/// Prints the error chain on one line per cause (no backtrace) and exits with 1.
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    match run(&cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
     }
 }
