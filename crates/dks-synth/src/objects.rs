@@ -380,7 +380,7 @@ fn scale(c: [u8; 3], s: f64) -> [u8; 3] {
 }
 
 /// HSV (h in turns, s, v ∈ [0, 1]) to sRGB bytes.
-fn hsv(h: f64, s: f64, v: f64) -> [u8; 3] {
+pub(crate) fn hsv(h: f64, s: f64, v: f64) -> [u8; 3] {
     let h6 = h.rem_euclid(1.0) * 6.0;
     let c = v * s;
     let x = c * (1.0 - ((h6 % 2.0) - 1.0).abs());

@@ -268,8 +268,9 @@ pub fn sample_layout(cfg: &SynthConfig, models: &[ObjectModel], scene: u32) -> S
         center += Vector3::new(c[0], c[1], 0.0) / placed.len() as f64;
     }
     let hue = rng.random::<f64>();
-    let color_a = hsv_bytes(hue, rng.random_range(0.1..0.6), rng.random_range(0.55..0.95));
-    let color_b = hsv_bytes(
+    let color_a =
+        crate::objects::hsv(hue, rng.random_range(0.1..0.6), rng.random_range(0.55..0.95));
+    let color_b = crate::objects::hsv(
         hue + rng.random_range(-0.15..0.15),
         rng.random_range(0.1..0.7),
         rng.random_range(0.2..0.6),
@@ -283,21 +284,6 @@ pub fn sample_layout(cfg: &SynthConfig, models: &[ObjectModel], scene: u32) -> S
         noise_seed: rng.random::<u32>(),
     };
     SceneLayout { objects: placed.into_iter().map(|(p, _, _)| p).collect(), table, center }
-}
-
-fn hsv_bytes(h: f64, s: f64, v: f64) -> [u8; 3] {
-    let h6 = h.rem_euclid(1.0) * 6.0;
-    let c = v * s;
-    let x = c * (1.0 - ((h6 % 2.0) - 1.0).abs());
-    let (r, g, b) = match h6 as u32 {
-        0 => (c, x, 0.0),
-        1 => (x, c, 0.0),
-        2 => (0.0, c, x),
-        3 => (0.0, x, c),
-        4 => (x, 0.0, c),
-        _ => (c, 0.0, x),
-    };
-    [r, g, b].map(|ch| ((ch + v - c) * 255.0).round().clamp(0.0, 255.0) as u8)
 }
 
 /// World→camera pose of a camera at `eye` looking at `target` (world z up), OpenCV

@@ -161,15 +161,7 @@ fn cmd_objects(out: &Path) -> Result<()> {
 fn cmd_synth(a: &SynthArgs) -> Result<()> {
     let objects = ObjectSet::load(&a.objects)
         .with_context(|| format!("loading objects from {}", a.objects.display()))?;
-    let models: Vec<rgbd_io::ObjectModel> = objects
-        .entries
-        .iter()
-        .map(|e| rgbd_io::ObjectModel {
-            obj_id: e.obj_id,
-            mesh: e.mesh.clone(),
-            info: e.info.clone(),
-        })
-        .collect();
+    let models = objects.models();
     let base = dks_synth::scene::SynthConfig::default();
     let k = base.k.scaled(a.width as f64 / base.width as f64);
     let cfg = dks_synth::scene::SynthConfig {

@@ -142,6 +142,19 @@ impl ObjectSet {
         Ok(ObjectSet { dir: dir.to_path_buf(), entries })
     }
 
+    /// The objects as rgbd-io models (mesh in metres + BOP model info), e.g. for the
+    /// synthetic generator.
+    pub fn models(&self) -> Vec<rgbd_io::ObjectModel> {
+        self.entries
+            .iter()
+            .map(|e| rgbd_io::ObjectModel {
+                obj_id: e.obj_id,
+                mesh: e.mesh.clone(),
+                info: e.info.clone(),
+            })
+            .collect()
+    }
+
     /// Number of classes including background.
     pub fn n_classes(&self) -> usize {
         self.entries.len() + 1

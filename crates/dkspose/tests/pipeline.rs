@@ -12,7 +12,7 @@ use dkspose::dks_synth;
 use dkspose::eval::{evaluate, EvalConfig, Source};
 use dkspose::hough_vote::VoteConfig;
 use dkspose::prep::PrepConfig;
-use dkspose::rgbd_io::{self, BopDataset};
+use dkspose::rgbd_io::BopDataset;
 use dkspose::train::{train, TrainOptions};
 use dkspose::{ObjectSet, Predictor, PredictorConfig};
 
@@ -31,15 +31,7 @@ fn fixture() -> &'static (PathBuf, PathBuf) {
         let objects_dir = root.join("objects");
         dks_synth::objects::write_builtin_objects(&objects_dir).unwrap();
         let objects = ObjectSet::load(&objects_dir).unwrap();
-        let models: Vec<rgbd_io::ObjectModel> = objects
-            .entries
-            .iter()
-            .map(|e| rgbd_io::ObjectModel {
-                obj_id: e.obj_id,
-                mesh: e.mesh.clone(),
-                info: e.info.clone(),
-            })
-            .collect();
+        let models = objects.models();
         let ds = root.join("ds");
         for (split, scenes, seed) in [("train", 3, 5u64), ("test", 2, 99)] {
             let cfg = dks_synth::scene::SynthConfig {
