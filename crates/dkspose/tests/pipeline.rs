@@ -139,10 +139,22 @@ fn copy_dir(src: &Path, dst: &Path) {
     }
 }
 
+/// Runs `dkspose eval --gt-sanity` on a dataset and returns its output.
+fn eval_gt_sanity(ds: &Path, objects_dir: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_dkspose"))
+        .args(["eval", "--gt-sanity", "--quiet", "--dataset"])
+        .arg(ds)
+        .arg("--objects")
+        .arg(objects_dir)
+        .arg("--out")
+        .arg(ds.join("eval-out"))
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn corrupt_bop_files_give_clear_errors_and_nonzero_exit() {
     let (objects_dir, ds_root) = fixture();
-    let bin = env!("CARGO_BIN_EXE_dkspose");
     let cases: [(&str, &[u8]); 3] = [
         ("test/000000/scene_gt.json", b"{\"0\": [{\"obj_id\": 1, \"cam_R_m2c\": [1, 0"),
         ("test/000000/depth/000000.png", b"\x89PNG\r\n\x1a\n truncated"),
@@ -152,15 +164,7 @@ fn corrupt_bop_files_give_clear_errors_and_nonzero_exit() {
         let ds = tmp(&format!("corrupt-{i}"));
         copy_dir(ds_root, &ds);
         std::fs::write(ds.join(file), bytes).unwrap();
-        let out = Command::new(bin)
-            .args(["eval", "--gt-sanity", "--quiet", "--dataset"])
-            .arg(&ds)
-            .arg("--objects")
-            .arg(objects_dir)
-            .arg("--out")
-            .arg(ds.join("eval-out"))
-            .output()
-            .unwrap();
+        let out = eval_gt_sanity(&ds, objects_dir);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{file}: exit status {:?}", out.status);
         let name = Path::new(file).file_name().unwrap().to_string_lossy();
@@ -171,15 +175,7 @@ fn corrupt_bop_files_give_clear_errors_and_nonzero_exit() {
     let ds = tmp("missing");
     copy_dir(ds_root, &ds);
     std::fs::remove_file(ds.join("test/000000/rgb/000000.png")).unwrap();
-    let out = Command::new(bin)
-        .args(["eval", "--gt-sanity", "--quiet", "--dataset"])
-        .arg(&ds)
-        .arg("--objects")
-        .arg(objects_dir)
-        .arg("--out")
-        .arg(ds.join("eval-out"))
-        .output()
-        .unwrap();
+    let out = eval_gt_sanity(&ds, objects_dir);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(stderr.contains("000000.png"), "missing file not named:\n{stderr}");
