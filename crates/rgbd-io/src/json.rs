@@ -217,7 +217,7 @@ fn ints4(path: &Path, obj: &Map<String, Value>, ctx: &str, name: &str) -> Result
 }
 
 /// Checks a row-major 3×3 rotation read from a file and returns the nearest exact one.
-fn rotation(path: &Path, r: &[f64], ctx: &str, name: &str) -> Result<Matrix3<f64>> {
+pub(crate) fn rotation(path: &Path, r: &[f64], ctx: &str, name: &str) -> Result<Matrix3<f64>> {
     let m = Matrix3::from_row_slice(r);
     let orth = (m.transpose() * m - Matrix3::identity()).abs().max();
     let det = m.determinant();
