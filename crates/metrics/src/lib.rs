@@ -21,6 +21,8 @@ use nalgebra::{Matrix3, Vector3};
 
 mod table;
 pub use table::{AucRow, AucTable, InstanceResult};
+mod protocols;
+pub use protocols::{RecallRow, RecallTable, TargetErrors};
 
 /// Errors of the fallible constructors in this crate.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
