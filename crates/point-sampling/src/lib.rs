@@ -7,6 +7,16 @@
 
 use std::num::NonZero;
 
+pub mod ffb6d;
+pub mod grid_knn;
+pub mod normalspeed;
+pub mod pyramid;
+
+pub use ffb6d::{prepare_ffb6d, Ffb6dConfig, Ffb6dInput};
+pub use grid_knn::{knn_brute_force, ProjectedIndex, Projection};
+pub use normalspeed::{normal_map_ffb6d, normals_at_ffb6d, NormalSpeedParams};
+pub use pyramid::{DsLevel, IndexPyramid, PyramidConfig, UpLevel};
+
 use dks_geom::{DepthMap, Intrinsics, Rgb8};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
@@ -78,10 +88,16 @@ pub enum SampleError {
     /// `n = 0` points were requested.
     #[error("the number of points to sample must be positive")]
     ZeroPoints,
+    /// Fewer valid-depth pixels than FFB6D's minimum (it skips such frames).
+    #[error("only {got} pixels have valid depth, at least {min} are needed")]
+    TooFewValidPixels { got: usize, min: usize },
+    /// The index pyramid cannot be built with this configuration and input.
+    #[error("index pyramid: {0}")]
+    InvalidPyramid(String),
 }
 
 /// Checks that the depth buffer matches its declared size and the intrinsics.
-fn check_depth(depth: &DepthMap, k: &Intrinsics) -> Result<(), SampleError> {
+pub(crate) fn check_depth(depth: &DepthMap, k: &Intrinsics) -> Result<(), SampleError> {
     let (w, h) = (depth.width, depth.height);
     let expected = w.checked_mul(h).ok_or(SampleError::ImageTooLarge(usize::MAX))?;
     if depth.data.len() != expected {

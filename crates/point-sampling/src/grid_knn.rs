@@ -1,0 +1,589 @@
+//! Exact k-nearest-neighbour search for camera-frame point sets, accelerated by binning
+//! the points by their image projection.
+//!
+//! Every point set FFB6D searches (sampled points, sub-sampled levels, the stride-`s`
+//! xyz grids) is seen by one camera, so a point's projection `u = fx·X/Z + cx`,
+//! `v = fy·Y/Z + cy` locates it in a 2-D bucket grid ("cells" of `cell × cell`
+//! projected pixels). A query with `Z > 0` visits cells in Chebyshev rings around its
+//! own projection and stops once its current k-th distance `r` is provably covered:
+//! any point `c` with `|c − q| ≤ r < Z_q` has
+//! `|u_c − u_q| ≤ fx·r·√(X_q² + Z_q²) / ((Z_q − r)·Z_q)` (and the same in `v` with
+//! `fy`, `Y_q`), by Cauchy–Schwarz on `X_c/Z_c − X_q/Z_q`. The bound holds for any
+//! positive `fx`, `fy`, so the intrinsics only affect speed, never the result.
+//!
+//! Semantics (those of scipy's `cKDTree.query` on float32-rounded points):
+//! * distance: squared Euclidean, evaluated in f64 from the f32 coordinates as
+//!   `(dx² + dy²) + dz²`;
+//! * order: nearest first; equal distances are ordered by ascending point index,
+//!   except that in a self-query ([`ProjectedIndex::knn_self_into`]) the query point
+//!   itself comes first among the points at distance 0;
+//! * points exactly at the origin `[0, 0, 0]` (FFB6D's zero-xyz hole pixels) are
+//!   ordinary candidates; points with `Z ≤ 0` or non-finite coordinates are checked by
+//!   brute force for every query (non-finite distances sort last, `f64::total_cmp`);
+//! * a query with `Z ≤ 0` (e.g. a hole pixel) is answered by brute force;
+//! * when the set has fewer than `k` points the result holds all of them.
+
+/// Pinhole projection used to bin points: `u = fx·X/Z + cx`, `v = fy·Y/Z + cy`
+/// (pixels). `fx`, `fy` must be finite and positive.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Projection {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Projection {
+    /// The projection of camera intrinsics `k`.
+    pub fn from_intrinsics(k: &dks_geom::Intrinsics) -> Self {
+        Projection { fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy }
+    }
+
+    fn is_valid(&self) -> bool {
+        self.fx.is_finite()
+            && self.fy.is_finite()
+            && self.cx.is_finite()
+            && self.cy.is_finite()
+            && self.fx > 0.0
+            && self.fy > 0.0
+    }
+}
+
+/// Squared distance in f64 from f32 coordinates, summed as `(dx² + dy²) + dz²`.
+#[inline(always)]
+pub fn dist2_f64(a: &[f32; 3], b: &[f32; 3]) -> f64 {
+    let dx = a[0] as f64 - b[0] as f64;
+    let dy = a[1] as f64 - b[1] as f64;
+    let dz = a[2] as f64 - b[2] as f64;
+    dx * dx + dy * dy + dz * dz
+}
+
+/// The `k` best (distance, rank, index) entries seen so far, sorted ascending.
+/// `rank` is 0 for the query itself (self-queries) and `index + 1` otherwise, so that
+/// ties at equal distance order by index with the query first.
+#[derive(Debug, Clone)]
+pub(crate) struct TopK {
+    k: usize,
+    d: Vec<f64>,
+    rank: Vec<u64>,
+}
+
+impl TopK {
+    pub(crate) fn new(k: usize) -> Self {
+        TopK { k, d: Vec::with_capacity(k + 1), rank: Vec::with_capacity(k + 1) }
+    }
+
+    fn clear(&mut self) {
+        self.d.clear();
+        self.rank.clear();
+    }
+
+    fn full(&self) -> bool {
+        self.d.len() >= self.k
+    }
+
+    /// The current k-th distance (`+inf` until full).
+    #[inline(always)]
+    fn worst(&self) -> f64 {
+        if self.full() {
+            self.d[self.k - 1]
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    #[inline(always)]
+    fn push(&mut self, d: f64, rank: u64) {
+        if self.full() {
+            let last = self.k - 1;
+            // NaN never enters a full list (it would sort last).
+            match d.total_cmp(&self.d[last]) {
+                std::cmp::Ordering::Greater => return,
+                std::cmp::Ordering::Equal if rank > self.rank[last] => return,
+                _ => {}
+            }
+            self.d.pop();
+            self.rank.pop();
+        }
+        let mut i = self.d.len();
+        while i > 0 {
+            let o = self.d[i - 1].total_cmp(&d).then(self.rank[i - 1].cmp(&rank));
+            if o == std::cmp::Ordering::Greater {
+                i -= 1;
+            } else {
+                break;
+            }
+        }
+        self.d.insert(i, d);
+        self.rank.insert(i, rank);
+    }
+
+    /// Writes the indices (rank → index) into `out` (length ≤ k).
+    fn write(&self, out: &mut [u32], self_idx: u32) {
+        for (o, &r) in out.iter_mut().zip(&self.rank) {
+            *o = if r == 0 { self_idx } else { (r - 1) as u32 };
+        }
+    }
+}
+
+/// A point set binned by image projection for exact k-NN queries (see the module
+/// docs for the semantics). Point indices are positions in the slice given to
+/// [`ProjectedIndex::new`]; at most `u32::MAX` points.
+#[derive(Debug, Clone)]
+pub struct ProjectedIndex {
+    proj: Projection,
+    n: usize,
+    /// Cell size in projected pixels.
+    cell: f64,
+    u0: f64,
+    v0: f64,
+    cw: usize,
+    ch: usize,
+    /// CSR cell offsets, `cw·ch + 1` entries.
+    start: Vec<u32>,
+    /// Binned points in cell order (within a cell by ascending index).
+    pts: Vec<[f32; 3]>,
+    idx: Vec<u32>,
+    /// Indices of the points exactly at the origin (hole pixels), ascending.
+    holes: Vec<u32>,
+    /// Other points with `Z ≤ 0` or non-finite coordinates, ascending index.
+    other_pts: Vec<[f32; 3]>,
+    other_idx: Vec<u32>,
+    /// All points, in index order (for brute-force queries).
+    all: Vec<[f32; 3]>,
+}
+
+/// Error of [`ProjectedIndex::new`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IndexError {
+    /// More points than `u32` indices can address.
+    #[error("point set of {0} points is too large for u32 indices")]
+    TooManyPoints(usize),
+    /// The projection has a non-finite value or a non-positive focal length.
+    #[error("projection is not valid (non-finite values or non-positive focal length)")]
+    InvalidProjection,
+}
+
+impl ProjectedIndex {
+    /// Bins `points` (camera frame, m) by projection with about `per_cell` points per
+    /// occupied cell on average (≥ 1). O(n).
+    pub fn new(points: &[[f32; 3]], proj: Projection, per_cell: f64) -> Result<Self, IndexError> {
+        if u32::try_from(points.len()).is_err() {
+            return Err(IndexError::TooManyPoints(points.len()));
+        }
+        if !proj.is_valid() {
+            return Err(IndexError::InvalidProjection);
+        }
+        let mut uv: Vec<(f64, f64, u32)> = Vec::with_capacity(points.len());
+        let mut other_pts = Vec::new();
+        let mut other_idx = Vec::new();
+        let mut holes = Vec::new();
+        let (mut umin, mut umax, mut vmin, mut vmax) =
+            (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        for (i, p) in points.iter().enumerate() {
+            let finite = p.iter().all(|c| c.is_finite());
+            if finite && p[2] > 0.0 {
+                let z = p[2] as f64;
+                let u = proj.fx * p[0] as f64 / z + proj.cx;
+                let v = proj.fy * p[1] as f64 / z + proj.cy;
+                if u.is_finite() && v.is_finite() {
+                    umin = umin.min(u);
+                    umax = umax.max(u);
+                    vmin = vmin.min(v);
+                    vmax = vmax.max(v);
+                    uv.push((u, v, i as u32));
+                    continue;
+                }
+            }
+            if *p == [0.0; 3] {
+                holes.push(i as u32);
+            } else {
+                other_pts.push(*p);
+                other_idx.push(i as u32);
+            }
+        }
+        let nb = uv.len();
+        let (cell, cw, ch) = if nb == 0 {
+            (1.0, 1, 1)
+        } else {
+            let span_u = (umax - umin).max(1.0);
+            let span_v = (vmax - vmin).max(1.0);
+            let mut cell = (span_u * span_v * per_cell.max(1.0) / nb as f64).sqrt().max(1e-9);
+            // Keep the number of cells O(n).
+            let max_cells = (4 * nb + 16) as f64;
+            let cells = |c: f64| ((span_u / c).floor() + 1.0) * ((span_v / c).floor() + 1.0);
+            while cells(cell) > max_cells {
+                cell *= 1.5;
+            }
+            (cell, (span_u / cell).floor() as usize + 1, (span_v / cell).floor() as usize + 1)
+        };
+        let (u0, v0) = if nb == 0 { (0.0, 0.0) } else { (umin, vmin) };
+        let cell_of = |u: f64, v: f64| {
+            let cu = (((u - u0) / cell).floor() as usize).min(cw - 1);
+            let cv = (((v - v0) / cell).floor() as usize).min(ch - 1);
+            cv * cw + cu
+        };
+        let mut count = vec![0u32; cw * ch + 1];
+        let cells: Vec<usize> = uv.iter().map(|&(u, v, _)| cell_of(u, v)).collect();
+        for &c in &cells {
+            count[c + 1] += 1;
+        }
+        for c in 0..cw * ch {
+            count[c + 1] += count[c];
+        }
+        let start = count.clone();
+        let mut fill = count;
+        let mut pts = vec![[0f32; 3]; nb];
+        let mut idx = vec![0u32; nb];
+        for (&(_, _, i), &c) in uv.iter().zip(&cells) {
+            let slot = fill[c] as usize;
+            fill[c] += 1;
+            pts[slot] = points[i as usize];
+            idx[slot] = i;
+        }
+        Ok(ProjectedIndex {
+            proj,
+            n: points.len(),
+            cell,
+            u0,
+            v0,
+            cw,
+            ch,
+            start,
+            pts,
+            idx,
+            holes,
+            other_pts,
+            other_idx,
+            all: points.to_vec(),
+        })
+    }
+
+    /// Number of points in the set.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// True when the set is empty.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// The `k` nearest points of `q`, nearest first (see module docs); returns
+    /// `min(k, len)` indices.
+    pub fn knn(&self, q: &[f32; 3], k: usize) -> Vec<u32> {
+        let mut top = TopK::new(k);
+        let mut out = vec![0u32; k.min(self.n)];
+        self.query(q, None, &mut top);
+        top.write(&mut out, 0);
+        out
+    }
+
+    /// As [`ProjectedIndex::knn`], writing into `out` (whose length is `k`, at most
+    /// `len`), using `top` as scratch.
+    pub(crate) fn knn_into(&self, q: &[f32; 3], out: &mut [u32], top: &mut TopK) {
+        self.query(q, None, top);
+        top.write(out, 0);
+    }
+
+    /// Self-query of point `i` of the set: as `knn_into(points[i])`, with `i` placed
+    /// first among the points at distance 0.
+    pub(crate) fn knn_self_into(&self, i: u32, out: &mut [u32], top: &mut TopK) {
+        let q = self.all[i as usize];
+        self.query(&q, Some(i), top);
+        top.write(out, i);
+    }
+
+    #[inline(always)]
+    fn rank(i: u32, self_idx: Option<u32>) -> u64 {
+        if Some(i) == self_idx {
+            0
+        } else {
+            i as u64 + 1
+        }
+    }
+
+    fn brute(&self, q: &[f32; 3], self_idx: Option<u32>, top: &mut TopK) {
+        for (i, p) in self.all.iter().enumerate() {
+            top.push(dist2_f64(p, q), Self::rank(i as u32, self_idx));
+        }
+    }
+
+    fn query(&self, q: &[f32; 3], self_idx: Option<u32>, top: &mut TopK) {
+        top.clear();
+        if top.k == 0 || self.n == 0 {
+            return;
+        }
+        let finite = q.iter().all(|c| c.is_finite());
+        if !finite || q[2] <= 0.0 || self.pts.is_empty() {
+            self.brute(q, self_idx, top);
+            return;
+        }
+        for (p, &i) in self.other_pts.iter().zip(&self.other_idx) {
+            top.push(dist2_f64(p, q), Self::rank(i, self_idx));
+        }
+        // All holes are at the same distance: only the k lowest indices can enter.
+        let dh = dist2_f64(&[0.0; 3], q);
+        for &i in self.holes.iter().take(top.k) {
+            top.push(dh, Self::rank(i, self_idx));
+        }
+        let (x, y, z) = (q[0] as f64, q[1] as f64, q[2] as f64);
+        let uq = self.proj.fx * x / z + self.proj.cx;
+        let vq = self.proj.fy * y / z + self.proj.cy;
+        if !uq.is_finite() || !vq.is_finite() {
+            top.clear();
+            self.brute(q, self_idx, top);
+            return;
+        }
+        // Projection-bound factors: B_u = r·ku/(Z − r), B_v = r·kv/(Z − r).
+        let ku = self.proj.fx * (x * x + z * z).sqrt() / z;
+        let kv = self.proj.fy * (y * y + z * z).sqrt() / z;
+        let cell = self.cell;
+        let fu = ((uq - self.u0) / cell).floor();
+        let fv = ((vq - self.v0) / cell).floor();
+        // Query cell (may lie outside the grid), clamped to a sane range.
+        let lim = (self.cw.max(self.ch) + 2) as f64;
+        let qcu = fu.clamp(-lim, lim) as i64;
+        let qcv = fv.clamp(-lim, lim) as i64;
+        let (cw, ch) = (self.cw as i64, self.ch as i64);
+        let r_max = [qcu, cw - 1 - qcu, qcv, ch - 1 - qcv].into_iter().map(i64::abs).max();
+        let r_max = r_max.unwrap_or(0) + 1;
+        let margin = 1e-3 + 1e-9 * (uq.abs() + vq.abs() + cell);
+        let mut ring: i64 = 0;
+        loop {
+            self.visit_ring(q, qcu, qcv, ring, self_idx, top);
+            if ring >= r_max {
+                break;
+            }
+            if top.full() {
+                let r = top.worst().sqrt();
+                if r < z {
+                    let bu = r * ku / (z - r) + margin;
+                    let bv = r * kv / (z - r) + margin;
+                    // Projected region fully covered after this ring.
+                    let lo_u = self.u0 + (qcu - ring) as f64 * cell;
+                    let hi_u = self.u0 + (qcu + ring + 1) as f64 * cell;
+                    let lo_v = self.v0 + (qcv - ring) as f64 * cell;
+                    let hi_v = self.v0 + (qcv + ring + 1) as f64 * cell;
+                    if uq - bu > lo_u && uq + bu < hi_u && vq - bv > lo_v && vq + bv < hi_v {
+                        break;
+                    }
+                }
+            }
+            ring += 1;
+        }
+    }
+
+    #[inline(always)]
+    fn visit_cell(&self, q: &[f32; 3], c: usize, self_idx: Option<u32>, top: &mut TopK) {
+        let (a, b) = (self.start[c] as usize, self.start[c + 1] as usize);
+        for s in a..b {
+            let d = dist2_f64(&self.pts[s], q);
+            if d <= top.worst() {
+                top.push(d, Self::rank(self.idx[s], self_idx));
+            }
+        }
+    }
+
+    fn visit_ring(
+        &self,
+        q: &[f32; 3],
+        qcu: i64,
+        qcv: i64,
+        ring: i64,
+        self_idx: Option<u32>,
+        top: &mut TopK,
+    ) {
+        let (cw, ch) = (self.cw as i64, self.ch as i64);
+        let row = |v: i64, top: &mut TopK| {
+            if v < 0 || v >= ch {
+                return;
+            }
+            let lo = (qcu - ring).max(0);
+            let hi = (qcu + ring).min(cw - 1);
+            for u in lo..=hi {
+                self.visit_cell(q, (v * cw + u) as usize, self_idx, top);
+            }
+        };
+        if ring == 0 {
+            if qcu >= 0 && qcu < cw && qcv >= 0 && qcv < ch {
+                self.visit_cell(q, (qcv * cw + qcu) as usize, self_idx, top);
+            }
+            return;
+        }
+        row(qcv - ring, top);
+        row(qcv + ring, top);
+        let vlo = (qcv - ring + 1).max(0);
+        let vhi = (qcv + ring - 1).min(ch - 1);
+        for u in [qcu - ring, qcu + ring] {
+            if u < 0 || u >= cw {
+                continue;
+            }
+            for v in vlo..=vhi {
+                self.visit_cell(q, (v * cw + u) as usize, self_idx, top);
+            }
+        }
+    }
+}
+
+/// Brute-force reference with the same semantics as [`ProjectedIndex`] (distance
+/// `(dx² + dy²) + dz²` in f64, ties by index, `self_idx` first among equals).
+pub fn knn_brute_force(
+    points: &[[f32; 3]],
+    q: &[f32; 3],
+    k: usize,
+    self_idx: Option<u32>,
+) -> Vec<u32> {
+    let mut d: Vec<(f64, u64)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (dist2_f64(p, q), ProjectedIndex::rank(i as u32, self_idx)))
+        .collect();
+    d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    d.into_iter()
+        .take(k)
+        .map(|(_, r)| if r == 0 { self_idx.unwrap_or(0) } else { (r - 1) as u32 })
+        .collect()
+}
+
+/// `k`-NN rows of many queries, row-major `queries.len() × min(k, len)`, in parallel.
+/// Queries exactly at the origin (hole pixels) share one brute-force answer.
+pub fn knn_rows(index: &ProjectedIndex, queries: &[[f32; 3]], k: usize) -> Vec<u32> {
+    use rayon::prelude::*;
+    let kk = k.min(index.len());
+    if kk == 0 {
+        return Vec::new();
+    }
+    let origin_row = if queries.contains(&[0.0; 3]) { index.knn(&[0.0; 3], kk) } else { vec![] };
+    let mut out = vec![0u32; queries.len() * kk];
+    out.par_chunks_mut(kk * 64).zip(queries.par_chunks(64)).for_each(|(o, qs)| {
+        let mut top = TopK::new(kk);
+        for (row, q) in o.chunks_mut(kk).zip(qs) {
+            if *q == [0.0; 3] {
+                row.copy_from_slice(&origin_row);
+            } else {
+                index.knn_into(q, row, &mut top);
+            }
+        }
+    });
+    out
+}
+
+/// Self-k-NN rows of every point of the set (the point itself first), row-major
+/// `len × min(k, len)`, in parallel.
+pub fn knn_self_rows(index: &ProjectedIndex, k: usize) -> Vec<u32> {
+    use rayon::prelude::*;
+    let kk = k.min(index.len());
+    if kk == 0 {
+        return Vec::new();
+    }
+    let mut out = vec![0u32; index.len() * kk];
+    out.par_chunks_mut(kk * 64).enumerate().for_each(|(c, o)| {
+        let mut top = TopK::new(kk);
+        for (j, row) in o.chunks_mut(kk).enumerate() {
+            index.knn_self_into((c * 64 + j) as u32, row, &mut top);
+        }
+    });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn proj() -> Projection {
+        Projection { fx: 500.0, fy: 480.0, cx: 40.0, cy: 30.0 }
+    }
+
+    /// Points on a wavy surface seen by `proj()`, with some holes, a few duplicates,
+    /// some behind the camera and a few far outliers.
+    fn scene(seed: u64, n: usize) -> Vec<[f32; 3]> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut v = Vec::with_capacity(n);
+        for _ in 0..n {
+            let r: f64 = rng.random();
+            if r < 0.08 {
+                v.push([0.0; 3]);
+                continue;
+            }
+            if r < 0.12 && !v.is_empty() {
+                let j = rng.random_range(0..v.len());
+                let p = v[j];
+                v.push(p);
+                continue;
+            }
+            if r < 0.13 {
+                v.push([rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), -0.5]);
+                continue;
+            }
+            let u = rng.random_range(0.0..80.0f64);
+            let w = rng.random_range(0.0..60.0f64);
+            let mut z = 0.8 + 0.1 * (u / 7.0).sin() + if u > 50.0 { 0.3 } else { 0.0 };
+            if r > 0.98 {
+                z = rng.random_range(0.05..5.0);
+            }
+            // Quantise to get exact ties (equal-distance neighbours on a grid).
+            let z = (z * 200.0).round() / 200.0;
+            let x = (u.round() - 40.0) * z / 500.0;
+            let y = (w.round() - 30.0) * z / 480.0;
+            v.push([x as f32, y as f32, z as f32]);
+        }
+        v
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+        #[test]
+        fn projected_knn_equals_brute_force(seed in 0u64..10_000, n in 1usize..400, k in 1usize..20, per_cell in 1.0f64..8.0) {
+            let pts = scene(seed, n);
+            let queries = scene(seed + 77, 60);
+            let idx = ProjectedIndex::new(&pts, proj(), per_cell).unwrap();
+            let rows = knn_rows(&idx, &queries, k);
+            let kk = k.min(n);
+            for (q, row) in queries.iter().zip(rows.chunks(kk)) {
+                prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, q, kk, None));
+            }
+            let selfr = knn_self_rows(&idx, k);
+            for (i, row) in selfr.chunks(kk).enumerate() {
+                prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, &pts[i], kk, Some(i as u32)));
+                prop_assert_eq!(row[0], i as u32);
+            }
+        }
+
+        #[test]
+        fn wrong_projection_only_changes_speed(seed in 0u64..1000, fx in 1.0f64..5000.0, cx in -500.0f64..500.0) {
+            let pts = scene(seed, 300);
+            let queries = scene(seed + 1, 40);
+            let p = Projection { fx, fy: fx * 0.7, cx, cy: -cx };
+            let idx = ProjectedIndex::new(&pts, p, 3.0).unwrap();
+            for q in &queries {
+                prop_assert_eq!(idx.knn(q, 16), knn_brute_force(&pts, q, 16, None));
+            }
+        }
+    }
+
+    #[test]
+    fn ties_order_by_index_and_self_first() {
+        // Four points at the same position, one query there.
+        let pts = vec![[0.1, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.0, 1.0], [0.1, 0.0, 1.0]];
+        let idx = ProjectedIndex::new(&pts, proj(), 2.0).unwrap();
+        assert_eq!(idx.knn(&[0.1, 0.0, 1.0], 4), vec![0, 1, 3, 2]);
+        assert_eq!(knn_self_rows(&idx, 3), vec![0, 1, 3, 1, 0, 3, 2, 0, 1, 3, 0, 1]);
+    }
+
+    #[test]
+    fn holes_and_small_sets() {
+        let pts = vec![[0.0; 3], [0.0, 0.0, 1.0], [0.0; 3]];
+        let idx = ProjectedIndex::new(&pts, proj(), 2.0).unwrap();
+        // Origin query: the two holes at distance 0 first.
+        assert_eq!(knn_rows(&idx, &[[0.0; 3]], 5), vec![0, 2, 1]);
+        assert_eq!(idx.knn(&[0.0, 0.0, 0.9], 2), vec![1, 0]);
+        let empty = ProjectedIndex::new(&[], proj(), 2.0).unwrap();
+        assert!(empty.knn(&[0.0, 0.0, 1.0], 3).is_empty());
+        assert!(knn_rows(&empty, &[[0.0; 3]], 3).is_empty());
+        let bad = Projection { fx: 0.0, ..proj() };
+        assert_eq!(ProjectedIndex::new(&pts, bad, 2.0).unwrap_err(), IndexError::InvalidProjection);
+    }
+}

@@ -1,0 +1,354 @@
+//! FFB6D's RandLA-Net index pyramid and the pixel ↔ point fusion indices
+//! (`ffb6d/datasets/ycb/ycb_dataset.py::get_item`, FFB6D commit e90baf7).
+//!
+//! With `L = ds_strides.len()` levels (FFB6D: 4) and `N_0 = N` points:
+//! * level `i` holds the first `N_i` points of the cloud, `N_{i+1} = N_i / sub_ratio`;
+//! * `nei[i]`  `[N_i × k]`: k-NN of each level-`i` point among level `i` (self first);
+//! * `sub[i]`  `[N_{i+1} × k]`: the first `N_{i+1}` rows of `nei[i]`;
+//! * `interp[i]` `[N_i]`: nearest level-`i+1` point of each level-`i` point;
+//! * `r2p_ds[i]` `[N_{i+1} × k]`: k nearest pixels of the stride-`ds_strides[i]` grid of
+//!   each level-`i+1` point;
+//! * `p2r_ds[i]` `[(H/s)·(W/s)]`: nearest level-`i+1` point of each grid pixel;
+//! * decoder `j = 0..up_strides.len()`, level `l = L − 1 − j`:
+//!   `r2p_up[j]` `[N_l × k]`: k nearest pixels of the stride-`up_strides[j]` grid of
+//!   each level-`l` point; `p2r_up[j]` `[(H/s)·(W/s)]`: nearest level-`l` point of each
+//!   grid pixel.
+//!
+//! The stride-`s` grid is the full-resolution xyz map sampled at `[::s, ::s]`: pixel
+//! `(i, j)` of the `(H/s) × (W/s)` grid (row-major, index `i·(W/s) + j`) is full-res
+//! pixel `(u, v) = (s·j, s·i)`, zero-xyz hole pixels included. All arrays are row-major
+//! `u32`. Searches are exact ([`crate::grid_knn`]: f64 distances of the f32 points,
+//! nearest first, equal distances by ascending index with the query itself first in
+//! self-queries), which is scipy `cKDTree` on float32 points up to the order of
+//! equal-distance ties.
+
+use dks_geom::Intrinsics;
+use rayon::prelude::*;
+
+use crate::grid_knn::{knn_rows, knn_self_rows, IndexError, ProjectedIndex, Projection};
+use crate::SampleError;
+
+/// Shape of the pyramid. [`Default`] is FFB6D's: k = 16, ratio 4,
+/// `ds_strides = [4, 8, 8, 8]`, `up_strides = [4, 2, 2]`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PyramidConfig {
+    /// Neighbours per point (RandLA `k_n`, also the r2p pixel count).
+    pub k: usize,
+    /// Sub-sampling ratio between levels.
+    pub sub_ratio: usize,
+    /// Pixel stride of the fusion grid of each encoder level (its length is the number
+    /// of levels).
+    pub ds_strides: Vec<usize>,
+    /// Pixel stride of the fusion grid of each decoder stage.
+    pub up_strides: Vec<usize>,
+}
+
+impl Default for PyramidConfig {
+    fn default() -> Self {
+        PyramidConfig {
+            k: 16,
+            sub_ratio: 4,
+            ds_strides: vec![4, 8, 8, 8],
+            up_strides: vec![4, 2, 2],
+        }
+    }
+}
+
+/// Indices of one encoder level `i` (see the module docs for shapes).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DsLevel {
+    /// `N_i`.
+    pub n_points: usize,
+    /// `nei`, `[N_i × k]`, into level `i`.
+    pub nei_idx: Vec<u32>,
+    /// `interp`, `[N_i]`, into level `i + 1`.
+    pub interp_idx: Vec<u32>,
+    /// Grid stride `s` of the fusion at this level.
+    pub stride: usize,
+    /// `r2p_ds`, `[N_{i+1} × k]`, into the stride-`s` grid.
+    pub r2p_idx: Vec<u32>,
+    /// `p2r_ds`, `[(H/s)·(W/s)]`, into level `i + 1`.
+    pub p2r_idx: Vec<u32>,
+}
+
+/// Indices of one decoder stage `j` (see the module docs for shapes).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct UpLevel {
+    /// Point level `l = L − 1 − j` the stage works on.
+    pub level: usize,
+    /// Grid stride `s`.
+    pub stride: usize,
+    /// `r2p_up`, `[N_l × k]`, into the stride-`s` grid.
+    pub r2p_idx: Vec<u32>,
+    /// `p2r_up`, `[(H/s)·(W/s)]`, into level `l`.
+    pub p2r_idx: Vec<u32>,
+}
+
+/// The full RandLA-Net + fusion index pyramid of one frame.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct IndexPyramid {
+    /// Neighbours per point.
+    pub k: usize,
+    /// Full-resolution image size the grids come from.
+    pub width: usize,
+    pub height: usize,
+    /// `N_0 … N_L` (`L + 1` entries; the last is the size after the final
+    /// sub-sampling).
+    pub n_points: Vec<usize>,
+    /// Encoder levels `0 … L − 1`.
+    pub ds: Vec<DsLevel>,
+    /// Decoder stages.
+    pub up: Vec<UpLevel>,
+}
+
+impl IndexPyramid {
+    /// `sub[i]` = the first `N_{i+1}` rows of `nei[i]`, `[N_{i+1} × k]`.
+    pub fn sub_idx(&self, level: usize) -> &[u32] {
+        let d = &self.ds[level];
+        &d.nei_idx[..self.n_points[level + 1] * self.k]
+    }
+
+    /// Size `(H/s, W/s)` of the stride-`s` grid.
+    pub fn grid_size(&self, stride: usize) -> (usize, usize) {
+        (self.height / stride, self.width / stride)
+    }
+
+    /// Builds the pyramid of `cloud` (level-0 points, camera frame, m; FFB6D: the
+    /// sampled points in sampling order) with the fusion grids taken from `xyz_map`
+    /// (the full-resolution back-projected depth, row-major `height × width`, zero
+    /// where depth is missing). `k` only speeds the searches up (see
+    /// [`crate::grid_knn`]).
+    ///
+    /// Errors: `xyz_map` of the wrong length, invalid intrinsics, a zero stride or ratio,
+    /// or too few points/pixels (every level must have at least `k` points, every level
+    /// after sub-sampling at least one, and every grid at least `k` pixels).
+    pub fn build(
+        cloud: &[[f32; 3]],
+        xyz_map: &[[f32; 3]],
+        width: usize,
+        height: usize,
+        k: &Intrinsics,
+        cfg: &PyramidConfig,
+    ) -> Result<Self, SampleError> {
+        let expected = width.checked_mul(height).ok_or(SampleError::ImageTooLarge(usize::MAX))?;
+        if xyz_map.len() != expected {
+            return Err(SampleError::DepthDataLength {
+                width,
+                height,
+                expected,
+                got: xyz_map.len(),
+            });
+        }
+        if cfg.sub_ratio == 0 || cfg.ds_strides.contains(&0) || cfg.up_strides.contains(&0) {
+            return Err(SampleError::InvalidPyramid("zero stride or sub-sampling ratio".into()));
+        }
+        if cfg.up_strides.len() > cfg.ds_strides.len() {
+            return Err(SampleError::InvalidPyramid(format!(
+                "{} decoder stages but only {} levels",
+                cfg.up_strides.len(),
+                cfg.ds_strides.len()
+            )));
+        }
+        let proj = Projection::from_intrinsics(k);
+        let n_levels = cfg.ds_strides.len();
+        let mut n_points = vec![cloud.len()];
+        for i in 0..n_levels {
+            n_points.push(n_points[i] / cfg.sub_ratio);
+        }
+        for (i, &n) in n_points.iter().enumerate() {
+            if (i < n_levels && n < cfg.k.max(1)) || n == 0 {
+                return Err(SampleError::InvalidPyramid(format!(
+                    "level {i} has {n} points, needs at least {}",
+                    if i < n_levels { cfg.k.max(1) } else { 1 }
+                )));
+            }
+        }
+        // Grids of every distinct stride.
+        let mut strides: Vec<usize> =
+            cfg.ds_strides.iter().chain(&cfg.up_strides).copied().collect();
+        strides.sort_unstable();
+        strides.dedup();
+        let grids: Vec<(usize, Vec<[f32; 3]>)> = strides
+            .iter()
+            .map(|&s| {
+                let (gh, gw) = (height / s, width / s);
+                let g: Vec<[f32; 3]> =
+                    (0..gh * gw).map(|gi| xyz_map[(gi / gw) * s * width + (gi % gw) * s]).collect();
+                (s, g)
+            })
+            .collect();
+        for (s, g) in &grids {
+            if g.len() < cfg.k.max(1) {
+                return Err(SampleError::InvalidPyramid(format!(
+                    "stride-{s} grid of {width}×{height} has {} pixels, needs at least {}",
+                    g.len(),
+                    cfg.k.max(1)
+                )));
+            }
+        }
+        let to_err = |e: IndexError| SampleError::InvalidPyramid(e.to_string());
+        // Binned indices: point levels 0..=L, then the grids. Grids hold ~1 point per
+        // s² pixels; 3 per cell keeps the rings short.
+        let level_idx: Vec<ProjectedIndex> = (0..=n_levels)
+            .into_par_iter()
+            .map(|i| ProjectedIndex::new(&cloud[..n_points[i]], proj, 3.0))
+            .collect::<Result<_, _>>()
+            .map_err(to_err)?;
+        let grid_idx: Vec<ProjectedIndex> = grids
+            .par_iter()
+            .map(|(_, g)| ProjectedIndex::new(g, proj, 4.0))
+            .collect::<Result<_, _>>()
+            .map_err(to_err)?;
+        let grid_of = |s: usize| {
+            let p = strides.iter().position(|&t| t == s).unwrap_or(0);
+            (&grids[p].1, &grid_idx[p])
+        };
+        let kk = cfg.k;
+        let ds: Vec<DsLevel> = (0..n_levels)
+            .into_par_iter()
+            .map(|i| {
+                let s = cfg.ds_strides[i];
+                let (grid, gidx) = grid_of(s);
+                let sub_pts = &cloud[..n_points[i + 1]];
+                let ((nei_idx, interp_idx), (r2p_idx, p2r_idx)) = rayon::join(
+                    || {
+                        rayon::join(
+                            || knn_self_rows(&level_idx[i], kk),
+                            || knn_rows(&level_idx[i + 1], &cloud[..n_points[i]], 1),
+                        )
+                    },
+                    || {
+                        rayon::join(
+                            || knn_rows(gidx, sub_pts, kk),
+                            || knn_rows(&level_idx[i + 1], grid, 1),
+                        )
+                    },
+                );
+                DsLevel { n_points: n_points[i], nei_idx, interp_idx, stride: s, r2p_idx, p2r_idx }
+            })
+            .collect();
+        let up: Vec<UpLevel> = (0..cfg.up_strides.len())
+            .into_par_iter()
+            .map(|j| {
+                let level = n_levels - 1 - j;
+                let s = cfg.up_strides[j];
+                let (grid, gidx) = grid_of(s);
+                let (r2p_idx, p2r_idx) = rayon::join(
+                    || knn_rows(gidx, &cloud[..n_points[level]], kk),
+                    || knn_rows(&level_idx[level], grid, 1),
+                );
+                UpLevel { level, stride: s, r2p_idx, p2r_idx }
+            })
+            .collect();
+        Ok(IndexPyramid { k: kk, width, height, n_points, ds, up })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid_knn::knn_brute_force;
+
+    fn k(w: usize, h: usize) -> Intrinsics {
+        Intrinsics {
+            fx: 100.0,
+            fy: 100.0,
+            cx: w as f64 / 2.0,
+            cy: h as f64 / 2.0,
+            width: w,
+            height: h,
+        }
+    }
+
+    /// Back-projected bumpy surface with a hole.
+    fn xyz_map(kk: &Intrinsics) -> Vec<[f32; 3]> {
+        let (w, h) = (kk.width, kk.height);
+        (0..w * h)
+            .map(|p| {
+                let (u, v) = (p % w, p / w);
+                if (10..14).contains(&u) && (5..9).contains(&v) {
+                    return [0.0; 3];
+                }
+                let z = 0.8 + 0.05 * ((u as f64) * 0.3).sin() + if v > 20 { 0.2 } else { 0.0 };
+                let q = kk.backproject(u as f64, v as f64, z);
+                [q.x as f32, q.y as f32, q.z as f32]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn shapes_and_brute_force_equality() {
+        let (w, h) = (64, 48);
+        let kk = k(w, h);
+        let map = xyz_map(&kk);
+        // 1200 points: every other valid pixel, permuted.
+        let mut cloud: Vec<[f32; 3]> =
+            map.iter().copied().filter(|p| p[2] > 0.0).step_by(2).take(1200).collect();
+        let n = cloud.len();
+        for i in 0..n {
+            cloud.swap(i, (i * 7919) % n);
+        }
+        let cfg = PyramidConfig::default();
+        let p = IndexPyramid::build(&cloud, &map, w, h, &kk, &cfg).unwrap();
+        assert_eq!(p.n_points, vec![1200, 300, 75, 18, 4]);
+        assert_eq!(p.ds.len(), 4);
+        assert_eq!(p.up.len(), 3);
+        for (i, d) in p.ds.iter().enumerate() {
+            let (ni, ns) = (p.n_points[i], p.n_points[i + 1]);
+            let (gh, gw) = p.grid_size(d.stride);
+            let grid: Vec<[f32; 3]> =
+                (0..gh * gw).map(|g| map[(g / gw) * d.stride * w + (g % gw) * d.stride]).collect();
+            assert_eq!(d.nei_idx.len(), ni * 16);
+            assert_eq!(p.sub_idx(i).len(), ns * 16);
+            assert_eq!(d.interp_idx.len(), ni);
+            assert_eq!(d.r2p_idx.len(), ns * 16);
+            assert_eq!(d.p2r_idx.len(), gh * gw);
+            let lvl = &cloud[..ni];
+            let sub = &cloud[..ns];
+            for q in 0..ni {
+                assert_eq!(
+                    &d.nei_idx[q * 16..][..16],
+                    knn_brute_force(lvl, &lvl[q], 16, Some(q as u32))
+                );
+                assert_eq!(d.nei_idx[q * 16], q as u32);
+                assert_eq!(d.interp_idx[q..=q], knn_brute_force(sub, &lvl[q], 1, None));
+            }
+            for q in 0..ns {
+                assert_eq!(&d.r2p_idx[q * 16..][..16], knn_brute_force(&grid, &sub[q], 16, None));
+            }
+            for g in 0..gh * gw {
+                assert_eq!(d.p2r_idx[g..=g], knn_brute_force(sub, &grid[g], 1, None));
+            }
+        }
+        for (j, u) in p.up.iter().enumerate() {
+            assert_eq!(u.level, 3 - j);
+            assert_eq!(u.stride, [4, 2, 2][j]);
+            let lvl = &cloud[..p.n_points[u.level]];
+            let (gh, gw) = p.grid_size(u.stride);
+            let grid: Vec<[f32; 3]> =
+                (0..gh * gw).map(|g| map[(g / gw) * u.stride * w + (g % gw) * u.stride]).collect();
+            assert_eq!(u.r2p_idx.len(), lvl.len() * 16);
+            assert_eq!(u.p2r_idx.len(), gh * gw);
+            for (q, row) in u.r2p_idx.chunks(16).enumerate() {
+                assert_eq!(row, knn_brute_force(&grid, &lvl[q], 16, None));
+            }
+            for g in 0..gh * gw {
+                assert_eq!(u.p2r_idx[g..=g], knn_brute_force(lvl, &grid[g], 1, None));
+            }
+        }
+    }
+
+    #[test]
+    fn too_small_inputs_are_errors() {
+        let kk = k(64, 48);
+        let map = xyz_map(&kk);
+        let cloud: Vec<[f32; 3]> = map.iter().copied().filter(|p| p[2] > 0.0).take(300).collect();
+        // 300 → 75 → 18 → 4 < 16 at level 3.
+        let e = IndexPyramid::build(&cloud, &map, 64, 48, &kk, &PyramidConfig::default());
+        assert!(matches!(e, Err(SampleError::InvalidPyramid(ref m)) if m.contains("level 3")));
+        let e = IndexPyramid::build(&cloud, &map[1..], 64, 48, &kk, &PyramidConfig::default());
+        assert!(matches!(e, Err(SampleError::DepthDataLength { .. })));
+        let cfg = PyramidConfig { sub_ratio: 0, ..PyramidConfig::default() };
+        assert!(IndexPyramid::build(&cloud, &map, 64, 48, &kk, &cfg).is_err());
+    }
+}
