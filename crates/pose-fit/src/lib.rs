@@ -7,10 +7,21 @@
 //! (camera) frame, `scene_i ≈ R·model_i + t`, in the units of the inputs (metres by
 //! project convention).
 //!
-//! Bad input never panics: it yields a [`FitError`].
+//! Also: [`fit_rigid_ransac`] (RANSAC over the correspondences), [`refine_icp`]
+//! (optional point-to-plane ICP against a scene cloud) and [`check_pose`] (sanity
+//! flags of an estimate).
+//!
+//! Bad input never panics: it yields a [`FitError`] / [`IcpError`].
 
 use dks_geom::Pose;
 use nalgebra::{DMatrix, Matrix3, Vector3};
+
+mod check;
+mod icp;
+mod ransac;
+pub use check::{check_pose, PoseFlags};
+pub use icp::{refine_icp, IcpConfig, IcpError, IcpResult, SceneCloud};
+pub use ransac::{fit_rigid_ransac, RansacConfig, RansacFit};
 
 /// Relative tolerance on the second singular value of the centred, weighted point
 /// spread: a set with `σ₂ < COLLINEAR_REL_TOL · σ₁` is treated as collinear.
@@ -67,6 +78,40 @@ pub enum FitError {
     /// The SVD did not converge (should not happen for finite input).
     #[error("SVD did not converge")]
     SvdFailed,
+    /// RANSAC found no hypothesis with enough inliers (or its threshold is not a
+    /// positive finite number).
+    #[error("RANSAC found no consensus: best hypothesis has {best} inliers, {needed} needed")]
+    NoConsensus { best: usize, needed: usize },
+}
+
+/// Checks lengths, count, finiteness and weights as [`fit_rigid`] documents.
+pub(crate) fn validate(
+    model: &[Vector3<f64>],
+    scene: &[Vector3<f64>],
+    weights: Option<&[f64]>,
+) -> Result<(), FitError> {
+    let n = model.len();
+    if scene.len() != n || weights.is_some_and(|w| w.len() != n) {
+        return Err(FitError::LengthMismatch {
+            model: n,
+            scene: scene.len(),
+            weights: weights.map(<[f64]>::len),
+        });
+    }
+    if n < 3 {
+        return Err(FitError::TooFewPoints(n));
+    }
+    for (set, pts) in [(PointSet::Model, model), (PointSet::Scene, scene)] {
+        if let Some(index) = pts.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
+            return Err(FitError::NonFinitePoint { set, index });
+        }
+    }
+    if let Some(w) = weights {
+        if let Some(index) = w.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
+            return Err(FitError::InvalidWeight { index, value: w[index] });
+        }
+    }
+    Ok(())
 }
 
 /// Weighted least-squares rigid transform with `scene_i ≈ R·model_i + t`.
@@ -87,29 +132,10 @@ pub fn fit_rigid(
     weights: Option<&[f64]>,
 ) -> Result<Pose, FitError> {
     let n = model.len();
-    if scene.len() != n || weights.is_some_and(|w| w.len() != n) {
-        return Err(FitError::LengthMismatch {
-            model: n,
-            scene: scene.len(),
-            weights: weights.map(<[f64]>::len),
-        });
-    }
-    if n < 3 {
-        return Err(FitError::TooFewPoints(n));
-    }
-    for (set, pts) in [(PointSet::Model, model), (PointSet::Scene, scene)] {
-        if let Some(index) = pts.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
-            return Err(FitError::NonFinitePoint { set, index });
-        }
-    }
+    validate(model, scene, weights)?;
     let ones;
     let w: &[f64] = match weights {
-        Some(w) => {
-            if let Some(index) = w.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
-                return Err(FitError::InvalidWeight { index, value: w[index] });
-            }
-            w
-        }
+        Some(w) => w,
         None => {
             ones = vec![1.0; n];
             &ones
