@@ -14,6 +14,7 @@ mod images;
 mod json;
 mod keypoints;
 pub mod mat;
+pub mod obj;
 mod ply;
 pub mod ycb;
 
