@@ -18,7 +18,7 @@ use crate::json::{
     write_scene_camera, write_scene_gt, write_scene_gt_info, CameraJson, GtEntry, GtInfo,
     ModelInfo, SceneCamera,
 };
-use crate::ply::{read_ply, LengthUnit};
+use crate::ply::LengthUnit;
 use crate::{IoError, Result};
 
 /// One annotated object instance of a frame.
@@ -68,7 +68,7 @@ fn scene_dir(root: &Path, split: &str, scene: u32) -> PathBuf {
     root.join(split).join(format!("{scene:06}"))
 }
 
-fn read_dir_sorted(dir: &Path) -> Result<Vec<PathBuf>> {
+pub(crate) fn read_dir_sorted(dir: &Path) -> Result<Vec<PathBuf>> {
     let rd = std::fs::read_dir(dir).map_err(|e| IoError::io(dir, e))?;
     let mut out = Vec::new();
     for e in rd {
@@ -132,6 +132,40 @@ impl BopDataset {
         Ok(out)
     }
 
+    /// The split folders under `root` (`test`, `train_pbr`, `train_real`, `val`, …):
+    /// every subdirectory other than `models*` that holds at least one scene folder
+    /// named by 6 digits, sorted by name.
+    pub fn find_splits(root: &Path) -> Result<Vec<String>> {
+        let mut out = Vec::new();
+        for p in read_dir_sorted(root)? {
+            let Some(name) = p.file_name().and_then(|n| n.to_str()) else { continue };
+            if !p.is_dir() || name.starts_with("models") {
+                continue;
+            }
+            let Ok(rd) = std::fs::read_dir(&p) else { continue };
+            let has_scene = rd.flatten().any(|e| {
+                let n = e.file_name();
+                let n = n.to_string_lossy();
+                n.len() == 6 && n.bytes().all(|b| b.is_ascii_digit()) && e.path().is_dir()
+            });
+            if has_scene {
+                out.push(name.to_string());
+            }
+        }
+        Ok(out)
+    }
+
+    /// The split folders of this dataset (see [`find_splits`](Self::find_splits)).
+    pub fn splits(&self) -> Result<Vec<String>> {
+        Self::find_splits(&self.root)
+    }
+
+    /// `test_targets_bop19.json` (or another targets file under the root), when it
+    /// exists: the (scene, image, object, instance count) tuples to evaluate.
+    pub fn test_targets(&self, file_name: &str) -> Result<Vec<crate::json::TestTarget>> {
+        crate::json::read_test_targets(&self.root.join(file_name))
+    }
+
     /// Image ids of a scene (the keys of its `scene_camera.json`), sorted.
     pub fn image_ids(&self, split: &str, scene: u32) -> Result<Vec<u32>> {
         let path = scene_dir(&self.root, split, scene).join("scene_camera.json");
@@ -152,9 +186,24 @@ impl BopDataset {
             .ok_or_else(|| IoError::invalid(&cam_path, format!("no entry for image {im_id}")))?;
 
         let stem = format!("{im_id:06}");
-        let png = dir.join("rgb").join(format!("{stem}.png"));
-        let jpg = dir.join("rgb").join(format!("{stem}.jpg"));
-        let rgb = if !png.exists() && jpg.exists() { read_rgb(&jpg)? } else { read_rgb(&png)? };
+        // T-LESS has gray/ instead of rgb/ in some splits; gray images read as RGB.
+        let img_dir = if !dir.join("rgb").is_dir() && dir.join("gray").is_dir() {
+            dir.join("gray")
+        } else {
+            dir.join("rgb")
+        };
+        let png = img_dir.join(format!("{stem}.png"));
+        let jpg = img_dir.join(format!("{stem}.jpg"));
+        let tif = img_dir.join(format!("{stem}.tif"));
+        let rgb = if png.exists() {
+            read_rgb(&png)?
+        } else if jpg.exists() {
+            read_rgb(&jpg)?
+        } else if tif.exists() {
+            read_rgb(&tif)?
+        } else {
+            read_rgb(&png)?
+        };
         let depth_path = dir.join("depth").join(format!("{stem}.png"));
         let depth = read_depth(&depth_path, cam.depth_scale)?;
         if (depth.width, depth.height) != (rgb.width, rgb.height) {
@@ -242,10 +291,57 @@ impl BopDataset {
         let info = read_models_info(&dir.join("models_info.json"))?;
         let mut out = BTreeMap::new();
         for (id, info) in info {
-            let mesh = read_ply(&dir.join(format!("obj_{id:06}.ply")), LengthUnit::Millimetre)?;
+            let mesh = crate::dataset::read_model_ply(
+                &dir.join(format!("obj_{id:06}.ply")),
+                LengthUnit::Millimetre,
+            )?;
             out.insert(id, ObjectModel { obj_id: id, mesh, info });
         }
         Ok(out)
+    }
+}
+
+impl crate::dataset::RgbdDataset for BopDataset {
+    fn name(&self) -> &str {
+        "bop"
+    }
+
+    fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Every image of every scene of every split (keys of `scene_camera.json`).
+    fn frame_ids(&self) -> Result<Vec<crate::dataset::FrameId>> {
+        let mut out = Vec::new();
+        for split in self.splits()? {
+            for scene in self.scenes(&split)? {
+                for image in self.image_ids(&split, scene)? {
+                    out.push(crate::dataset::FrameId { split: split.clone(), scene, image });
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    fn load_frame(&self, id: &crate::dataset::FrameId) -> Result<Frame> {
+        BopDataset::load_frame(self, &id.split, id.scene, id.image)
+    }
+
+    /// The keys of `models/models_info.json`.
+    fn object_ids(&self) -> Result<Vec<u32>> {
+        match &self.models_info {
+            Some(m) => Ok(m.keys().copied().collect()),
+            None => Err(IoError::NotFound { path: self.root.join("models/models_info.json") }),
+        }
+    }
+
+    /// `models/obj_OBJID.ply` (millimetres in the file), extent-checked.
+    fn model(&self, obj_id: u32) -> Result<Mesh> {
+        crate::dataset::read_model_ply(&self.model_path(obj_id), LengthUnit::Millimetre)
+    }
+
+    fn model_path(&self, obj_id: u32) -> PathBuf {
+        self.root.join("models").join(format!("obj_{obj_id:06}.ply"))
     }
 }
 

@@ -288,6 +288,47 @@ fn top_level(path: &Path) -> Result<Vec<(u32, Value)>> {
     obj.iter().map(|(k, v)| Ok((parse_id(path, k)?, v.clone()))).collect()
 }
 
+// ---------------------------------------------------------------- test targets
+
+/// One entry of `test_targets_bop19.json`: evaluate `inst_count` instances of
+/// `obj_id` in image `im_id` of scene `scene_id`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub struct TestTarget {
+    pub scene_id: u32,
+    pub im_id: u32,
+    pub obj_id: u32,
+    pub inst_count: u32,
+}
+
+/// Reads a BOP test-targets file (a JSON list of `{im_id, inst_count, obj_id,
+/// scene_id}`).
+pub fn read_test_targets(path: &Path) -> Result<Vec<TestTarget>> {
+    let v = parse_json(path)?;
+    let Value::Array(list) = &v else {
+        return Err(IoError::invalid(
+            path,
+            format!("top level is {}, expected a list of targets", kind(&v)),
+        ));
+    };
+    let mut out = Vec::with_capacity(list.len());
+    for (i, e) in list.iter().enumerate() {
+        let ctx = format!("target {i}: ");
+        let o = as_object(path, e, &ctx)?;
+        let get = |name: &str| -> Result<u32> {
+            let x = uint(path, o, &ctx, name)?;
+            u32::try_from(x)
+                .map_err(|_| IoError::invalid(path, format!("{ctx}{name} {x} is too large")))
+        };
+        out.push(TestTarget {
+            scene_id: get("scene_id")?,
+            im_id: get("im_id")?,
+            obj_id: get("obj_id")?,
+            inst_count: get("inst_count")?,
+        });
+    }
+    Ok(out)
+}
+
 // ---------------------------------------------------------------- camera.json
 
 /// Reads a BOP `camera.json`. `depth_scale` defaults to 1 when absent.

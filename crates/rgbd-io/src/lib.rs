@@ -10,25 +10,30 @@ use std::path::{Path, PathBuf};
 
 mod bop;
 pub mod bop_csv;
+pub mod dataset;
 mod images;
 mod json;
 mod keypoints;
+pub mod linemod;
 pub mod mat;
-pub mod obj;
 mod ply;
 pub mod ycb;
 
 pub use bop::{BopDataset, BopSceneWriter, Frame, GtInstance, ObjectModel};
 pub use bop_csv::{read_results_csv, write_results_csv, BopResult};
+pub use dataset::{open_dataset, FrameId, Layout, RgbdDataset};
 pub use images::{read_depth, read_mask, read_rgb, write_depth_png, write_mask_png, write_rgb_png};
 pub use json::{
     read_camera_json, read_models_info, read_scene_camera, read_scene_gt, read_scene_gt_info,
-    write_camera_json, write_models_info, write_scene_camera, write_scene_gt, write_scene_gt_info,
-    CameraJson, ContinuousSym, GtEntry, GtInfo, ModelInfo, SceneCamera,
+    read_test_targets, write_camera_json, write_models_info, write_scene_camera, write_scene_gt,
+    write_scene_gt_info, CameraJson, ContinuousSym, GtEntry, GtInfo, ModelInfo, SceneCamera,
+    TestTarget,
 };
 pub use keypoints::{read_keypoints_txt, write_keypoints_txt};
+pub use linemod::LinemodDataset;
 pub use mat::{read_mat, MatArray, MatFile};
 pub use ply::{read_ply, write_ply, write_ply_with, LengthUnit, PlyFormat};
+pub use ycb::YcbDataset;
 pub use ycb::{read_meta, YcbMeta};
 
 /// Errors of this crate. The `Display` text always starts with the file path.

@@ -15,7 +15,9 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use dks_geom::{DepthMap, Intrinsics, Mask, Pose};
+use dks_geom::{DepthMap, Intrinsics, Mask, Mesh, Pose};
+
+use crate::Frame;
 use nalgebra::Vector3;
 
 use crate::json::rotation;
@@ -274,4 +276,262 @@ pub fn read_ycb_depth(path: &Path, factor_depth: f64) -> Result<DepthMap> {
 /// Class names of `classes.txt` keyed by their 1-based id.
 pub fn class_map(names: &[String]) -> BTreeMap<u32, String> {
     names.iter().enumerate().map(|(i, n)| (i as u32 + 1, n.clone())).collect()
+}
+
+/// The two real YCB-Video cameras: `(fx, fy, cx, cy)` of videos 0000–0059
+/// (`asus-uw.json`) and 0060–0091 (`asus-cmu.json`).
+pub const YCB_CAMERAS: [(f64, f64, f64, f64); 2] =
+    [(1066.778, 1067.487, 312.9869, 241.3109), (1077.836, 1078.189, 323.7872, 279.6921)];
+
+/// The camera of a real video: the first for videos < 60, the second otherwise
+/// (640×480). Synthetic frames carry their own K in the meta file.
+pub fn ycb_camera(video: u32) -> Intrinsics {
+    let (fx, fy, cx, cy) = YCB_CAMERAS[usize::from(video >= 60)];
+    Intrinsics { fx, fy, cx, cy, width: YCB_WIDTH, height: YCB_HEIGHT }
+}
+
+/// Reads a frame list (`image_sets/keyframe.txt`, `train.txt`, FFB6D's
+/// `test_data_list.txt`): one `VVVV/NNNNNN`, `data/VVVV/NNNNNN` or
+/// `data_syn/NNNNNN` per line.
+pub fn read_frame_list(path: &Path) -> Result<Vec<YcbFrameId>> {
+    read_list_txt(path)?
+        .iter()
+        .enumerate()
+        .map(|(i, l)| {
+            YcbFrameId::parse(l).ok_or_else(|| {
+                IoError::parse(
+                    path,
+                    format!("line {}: \"{l}\" is not a frame id like 0048/000001", i + 1),
+                )
+            })
+        })
+        .collect()
+}
+
+/// A YCB-Video dataset in its native layout (see the module documentation).
+#[derive(Debug, Clone)]
+pub struct YcbDataset {
+    root: PathBuf,
+    classes: Vec<String>,
+    list: Option<Vec<YcbFrameId>>,
+}
+
+fn frame_id_of(id: &YcbFrameId) -> crate::dataset::FrameId {
+    match *id {
+        YcbFrameId::Real { video, frame } => {
+            crate::dataset::FrameId { split: "data".into(), scene: video, image: frame }
+        }
+        YcbFrameId::Syn { frame } => {
+            crate::dataset::FrameId { split: "data_syn".into(), scene: 0, image: frame }
+        }
+    }
+}
+
+fn ycb_id_of(root: &Path, id: &crate::dataset::FrameId) -> Result<YcbFrameId> {
+    match id.split.as_str() {
+        "data" => Ok(YcbFrameId::Real { video: id.scene, frame: id.image }),
+        "data_syn" => Ok(YcbFrameId::Syn { frame: id.image }),
+        s => Err(IoError::invalid(
+            root,
+            format!("frame {id}: split \"{s}\" is not a YCB-Video split (data, data_syn)"),
+        )),
+    }
+}
+
+fn meta_frames(dir: &Path) -> Result<Vec<u32>> {
+    let mut out = Vec::new();
+    for p in crate::bop::read_dir_sorted(dir)? {
+        let Some(n) = p.file_name().and_then(|n| n.to_str()) else { continue };
+        if let Some(stem) = n.strip_suffix("-meta.mat") {
+            if let Ok(f) = stem.parse::<u32>() {
+                out.push(f);
+            }
+        }
+    }
+    out.sort_unstable();
+    Ok(out)
+}
+
+impl YcbDataset {
+    /// Opens a root; reads `image_sets/classes.txt` (else `dataset_config/classes.txt`).
+    /// [`frame_ids`](crate::RgbdDataset::frame_ids) lists every frame with a
+    /// `-meta.mat` under `data/` and `data_syn/`; see [`with_list`](Self::with_list).
+    pub fn open(root: &Path) -> Result<Self> {
+        if !root.is_dir() {
+            return Err(IoError::NotFound { path: root.to_path_buf() });
+        }
+        let a = root.join("image_sets").join("classes.txt");
+        let b = root.join("dataset_config").join("classes.txt");
+        let classes = read_list_txt(if a.is_file() || !b.is_file() { &a } else { &b })?;
+        Ok(YcbDataset { root: root.to_path_buf(), classes, list: None })
+    }
+
+    /// Restricts the frames to a list file relative to the root, e.g.
+    /// `image_sets/keyframe.txt`.
+    pub fn with_list(mut self, rel: &str) -> Result<Self> {
+        self.list = Some(read_frame_list(&self.root.join(rel))?);
+        Ok(self)
+    }
+
+    /// Class names, index `i` = class id `i + 1`.
+    pub fn classes(&self) -> &[String] {
+        &self.classes
+    }
+
+    /// Name of a 1-based class id.
+    pub fn class_name(&self, obj_id: u32) -> Result<&str> {
+        obj_id
+            .checked_sub(1)
+            .and_then(|i| self.classes.get(i as usize))
+            .map(String::as_str)
+            .ok_or_else(|| {
+                IoError::invalid(
+                    &self.root.join("image_sets/classes.txt"),
+                    format!(
+                        "unknown class id {obj_id} (classes.txt has 1..={})",
+                        self.classes.len()
+                    ),
+                )
+            })
+    }
+
+    /// `models/<class>/textured.obj` of a class (read it with the OBJ loader).
+    pub fn textured_obj_path(&self, obj_id: u32) -> Result<PathBuf> {
+        Ok(self.root.join("models").join(self.class_name(obj_id)?).join("textured.obj"))
+    }
+
+    /// Every frame of the native layout (or of the list given to `with_list`).
+    pub fn ycb_frame_ids(&self) -> Result<Vec<YcbFrameId>> {
+        if let Some(l) = &self.list {
+            return Ok(l.clone());
+        }
+        let mut out = Vec::new();
+        let data = self.root.join("data");
+        if data.is_dir() {
+            for d in crate::bop::read_dir_sorted(&data)? {
+                let Some(n) = d.file_name().and_then(|n| n.to_str()) else { continue };
+                let Ok(video) = n.parse::<u32>() else { continue };
+                if d.is_dir() {
+                    out.extend(
+                        meta_frames(&d)?.into_iter().map(|frame| YcbFrameId::Real { video, frame }),
+                    );
+                }
+            }
+        }
+        let syn = self.root.join("data_syn");
+        if syn.is_dir() {
+            out.extend(meta_frames(&syn)?.into_iter().map(|frame| YcbFrameId::Syn { frame }));
+        }
+        Ok(out)
+    }
+
+    /// Loads a frame: `-color.png` (RGB), `-depth.png` / `factor_depth` (metres),
+    /// `-meta.mat` (poses, K) and `-label.png`, whose pixels equal to an
+    /// instance's class id give its visible mask. All images must be the same size
+    /// and every class id must be in `classes.txt`.
+    pub fn load_ycb_frame(&self, id: &YcbFrameId) -> Result<Frame> {
+        let pre = id.prefix(&self.root).to_string_lossy().into_owned();
+        let color = PathBuf::from(format!("{pre}-color.png"));
+        let depth_p = PathBuf::from(format!("{pre}-depth.png"));
+        let label_p = PathBuf::from(format!("{pre}-label.png"));
+        let meta_p = PathBuf::from(format!("{pre}-meta.mat"));
+        let meta = read_meta(&meta_p)?;
+        for (cls, _) in &meta.poses {
+            if *cls as usize > self.classes.len() {
+                return Err(IoError::invalid(
+                    &meta_p,
+                    format!(
+                        "unknown class id {cls} in cls_indexes (classes.txt has 1..={})",
+                        self.classes.len()
+                    ),
+                ));
+            }
+        }
+        let rgb = crate::images::read_rgb(&color)?;
+        let depth = read_ycb_depth(&depth_p, meta.factor_depth)?;
+        let (lw, lh, label) = read_label_png(&label_p)?;
+        let size = (rgb.width, rgb.height);
+        for (p, w, h) in [(&depth_p, depth.width, depth.height), (&label_p, lw, lh)] {
+            if (w, h) != size {
+                return Err(IoError::invalid(
+                    p,
+                    format!(
+                        "size mismatch: image is {w}×{h} but the colour image is {}×{}",
+                        size.0, size.1
+                    ),
+                ));
+            }
+        }
+        let mut intrinsics = meta.intrinsics;
+        intrinsics.width = rgb.width;
+        intrinsics.height = rgb.height;
+        let classes: Vec<u32> = meta.poses.iter().map(|(c, _)| *c).collect();
+        let masks = masks_from_label(&label, lw, lh, &classes);
+        let gt = meta
+            .poses
+            .into_iter()
+            .zip(masks)
+            .enumerate()
+            .map(|(i, ((obj_id, pose), m))| crate::GtInstance {
+                obj_id,
+                gt_index: i,
+                pose,
+                mask_visib: Some(m),
+                visib_fract: None,
+            })
+            .collect();
+        let (scene_id, im_id) = match *id {
+            YcbFrameId::Real { video, frame } => (video, frame),
+            YcbFrameId::Syn { frame } => (0, frame),
+        };
+        Ok(Frame { scene_id, im_id, rgb, depth, intrinsics, gt })
+    }
+}
+
+impl crate::dataset::RgbdDataset for YcbDataset {
+    fn name(&self) -> &str {
+        "ycbv"
+    }
+
+    fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// `data/VVVV/NNNNNN` → split `data`, scene = video, image = frame;
+    /// `data_syn/NNNNNN` → split `data_syn`, scene 0.
+    fn frame_ids(&self) -> Result<Vec<crate::dataset::FrameId>> {
+        Ok(self.ycb_frame_ids()?.iter().map(frame_id_of).collect())
+    }
+
+    fn load_frame(&self, id: &crate::dataset::FrameId) -> Result<Frame> {
+        self.load_ycb_frame(&ycb_id_of(&self.root, id)?)
+    }
+
+    /// 1..=number of lines of classes.txt.
+    fn object_ids(&self) -> Result<Vec<u32>> {
+        Ok((1..=self.classes.len() as u32).collect())
+    }
+
+    /// `models/<class>/points.xyz` (metres) as a mesh without faces, extent-checked.
+    fn model(&self, obj_id: u32) -> Result<Mesh> {
+        let p = self.model_path(obj_id);
+        self.class_name(obj_id)?;
+        let pts = read_points_xyz(&p)?;
+        let vertices: Vec<[f32; 3]> =
+            pts.iter().map(|v| [v[0] as f32, v[1] as f32, v[2] as f32]).collect();
+        crate::dataset::check_model_extent(&p, &vertices, crate::LengthUnit::Metre)?;
+        Ok(Mesh {
+            vertices,
+            faces: Vec::new(),
+            colors: None,
+            normals: None,
+            uvs: None,
+            texture: None,
+        })
+    }
+
+    fn model_path(&self, obj_id: u32) -> PathBuf {
+        let name = self.class_name(obj_id).unwrap_or("unknown_class");
+        self.root.join("models").join(name).join("points.xyz")
+    }
 }
