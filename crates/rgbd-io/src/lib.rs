@@ -16,6 +16,7 @@ mod json;
 mod keypoints;
 pub mod linemod;
 pub mod mat;
+pub mod obj;
 mod ply;
 pub mod ycb;
 
