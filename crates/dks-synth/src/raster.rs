@@ -14,12 +14,23 @@
 //!   clipping); keep the objects farther than `near` (default 0.05 m).
 //! - **Depth** is metric z-depth (not ray length), interpolated perspective-correctly
 //!   (1/z is linear in screen space), hence exact for planar triangles up to rounding.
-//!   `0` = nothing.
-//! - **Colour**: per-vertex colours interpolated perspective-correctly, times
-//!   Lambertian shading `ambient + diffuse·max(0, n·l)` with the face normal `n`
-//!   (turned towards the camera) and one directional light `l`.
-//! - **Background**: an optional textured ground plane, intersected analytically per
-//!   pixel (exact depth); rays that miss it or hit it beyond `max_depth` get depth 0.
+//!   `0` = nothing. Depth and instance ids are always sampled at the pixel centres,
+//!   also when the colour is supersampled.
+//! - **Colour**: albedo = per-vertex colour (sRGB bytes, default grey 180) × the UV
+//!   texture (bilinear, wrapping, OBJ convention: origin bottom-left, texel row
+//!   `(1 − v)·H`), all attributes interpolated perspective-correctly; shaded by
+//!   Lambert: `ambient + Σ_lights colour·intensity·max(0, n·l)` with the interpolated
+//!   vertex normals (rotated into the camera frame) when the mesh has them and
+//!   [`RenderOptions::smooth_shading`] is on, else the face normal; normals are turned
+//!   towards the camera. Lights: one directional light plus an optional point light
+//!   (inverse-square fall-off, distance in m).
+//! - **Anti-aliasing**: with [`RenderOptions::supersample`] `s > 1` the colour is
+//!   rendered at `s×` resolution (intrinsics scaled with `(c + 0.5)·s − 0.5`, so
+//!   sub-pixel centres are uniformly spread over each pixel) and box-filtered; depth and
+//!   ids come from a separate exact pass at the pixel centres.
+//! - **Background**: an optional ground plane (checker + noise, or a tiled image),
+//!   intersected analytically per pixel (exact depth); rays that miss it or hit it
+//!   beyond `max_depth` get depth 0 and the [`Backdrop`] colour.
 
 use dks_geom::DepthMap;
 use dks_geom::{Intrinsics, Mask, Mesh, Pose, Rgb8};
@@ -35,64 +46,138 @@ pub struct RenderInstance<'a> {
     pub instance_id: u16,
 }
 
-/// One directional light plus ambient term (camera frame).
+/// One directional light plus the ambient term (camera frame).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Light {
     /// Unit direction from the surface *towards* the light, camera frame.
     pub dir_cam: Vector3<f64>,
-    /// Ambient factor (0–1).
+    /// Ambient factor (0–1), white.
     pub ambient: f64,
-    /// Diffuse factor (0–1).
+    /// Diffuse factor (0–1) of the directional light.
     pub diffuse: f64,
+    /// RGB colour of the directional light (multiplies `diffuse`; 1 = white).
+    pub color: [f64; 3],
 }
 
 impl Default for Light {
     fn default() -> Self {
-        Light { dir_cam: Vector3::new(0.3, -0.5, -0.8).normalize(), ambient: 0.35, diffuse: 0.65 }
+        Light {
+            dir_cam: Vector3::new(0.3, -0.5, -0.8).normalize(),
+            ambient: 0.35,
+            diffuse: 0.65,
+            color: [1.0; 3],
+        }
     }
 }
 
-/// A textured ground plane `z = 0` of a world frame, with a checker of cells
-/// `cell_m` (m) in world xy coordinates, colours `color_a`/`color_b` modulated by a
-/// random brightness per small square tile of side `noise_cell_m` (m), of relative
-/// amplitude `noise_amp`.
+/// A point light (camera frame): contributes `intensity·color·max(0, n·l) / d²`
+/// with `d` the distance in metres (clamped to ≥ 0.1 m).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GroundPlane {
+pub struct PointLight {
+    /// Position, camera frame (m).
+    pub pos_cam: Vector3<f64>,
+    /// Intensity at 1 m.
+    pub intensity: f64,
+    /// RGB colour (1 = white).
+    pub color: [f64; 3],
+}
+
+/// How the ground plane is coloured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PlaneTexture<'a> {
+    /// A checker of cells `cell_m` (m) in world xy, colours `color_a` / `color_b`.
+    Checker { color_a: [u8; 3], color_b: [u8; 3], cell_m: f64 },
+    /// An image tiled over world xy, one copy per `tile_m × tile_m` square (m),
+    /// bilinear, image row 0 at the +y side of a tile.
+    Image { image: &'a Rgb8, tile_m: f64 },
+}
+
+/// A textured ground plane `z = 0` of a world frame, with the [`PlaneTexture`]
+/// modulated by a random brightness per small square tile of side `noise_cell_m`
+/// (m), of relative amplitude `noise_amp`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GroundPlane<'a> {
     /// World→camera transform (m).
     pub world_to_cam: Pose,
     /// Plane points farther than this z-depth (m) are left empty (depth 0).
     pub max_depth: f64,
-    pub color_a: [u8; 3],
-    pub color_b: [u8; 3],
-    pub cell_m: f64,
+    pub texture: PlaneTexture<'a>,
     pub noise_amp: f64,
     pub noise_cell_m: f64,
     /// Seed of the noise pattern.
     pub noise_seed: u32,
 }
 
+impl<'a> GroundPlane<'a> {
+    /// A checker plane (the original constructor's fields).
+    pub fn checker(
+        world_to_cam: Pose,
+        max_depth: f64,
+        color_a: [u8; 3],
+        color_b: [u8; 3],
+        cell_m: f64,
+        noise_amp: f64,
+        noise_cell_m: f64,
+        noise_seed: u32,
+    ) -> Self {
+        GroundPlane {
+            world_to_cam,
+            max_depth,
+            texture: PlaneTexture::Checker { color_a, color_b, cell_m },
+            noise_amp,
+            noise_cell_m,
+            noise_seed,
+        }
+    }
+}
+
+/// Colour of pixels where nothing (no object, no plane) is drawn; depth stays 0.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Backdrop<'a> {
+    /// One colour.
+    Flat([u8; 3]),
+    /// Value noise of two octaves, features of about `cell_px` pixels, blending
+    /// `color_a` and `color_b`.
+    Noise { color_a: [u8; 3], color_b: [u8; 3], cell_px: f64, seed: u32 },
+    /// An image stretched over the whole frame (bilinear).
+    Image(&'a Rgb8),
+}
+
 /// Rendering options.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RenderOptions {
+pub struct RenderOptions<'a> {
     /// Triangles with any vertex at `z ≤ near` (m) are skipped. Default 0.05 m.
     pub near: f64,
     /// Skip triangles facing away from the camera (valid for closed meshes with
     /// outward faces). Default true.
     pub cull_backfaces: bool,
     pub light: Light,
+    /// Optional point light. Default none.
+    pub point_light: Option<PointLight>,
+    /// Interpolate vertex normals when the mesh has them. Default true.
+    pub smooth_shading: bool,
+    /// Colour supersampling factor per axis (1 = off). Default 1.
+    pub supersample: u32,
     /// Optional ground plane drawn behind everything (its own depth test applies).
-    pub background: Option<GroundPlane>,
-    /// Colour of pixels where nothing is drawn.
+    pub background: Option<GroundPlane<'a>>,
+    /// Colour of pixels where nothing is drawn. Default black.
+    pub backdrop: Backdrop<'a>,
+    /// Kept for compatibility: the colour of empty pixels when `backdrop` is
+    /// `Flat` — `backdrop` wins when both are set to different colours.
     pub empty_rgb: [u8; 3],
 }
 
-impl Default for RenderOptions {
+impl Default for RenderOptions<'_> {
     fn default() -> Self {
         RenderOptions {
             near: 0.05,
             cull_backfaces: true,
             light: Light::default(),
+            point_light: None,
+            smooth_shading: true,
+            supersample: 1,
             background: None,
+            backdrop: Backdrop::Flat([0, 0, 0]),
             empty_rgb: [0, 0, 0],
         }
     }
@@ -131,7 +216,10 @@ struct Target {
     h: usize,
     depth: Vec<f64>,
     id: Vec<u16>,
+    /// Linear-in-sRGB-byte colour (0–255 scale), when colour is rendered.
     color: Option<Vec<[f32; 3]>>,
+    /// Where the plane or an object was drawn (for the backdrop).
+    drawn: Vec<bool>,
 }
 
 impl Target {
@@ -145,6 +233,7 @@ impl Target {
             depth: vec![f64::INFINITY; n],
             id: vec![0; n],
             color: with_color.then(|| vec![empty.map(f32::from); n]),
+            drawn: if with_color { vec![false; n] } else { Vec::new() },
         }
     }
 }
@@ -214,6 +303,60 @@ fn inside(w: f64, owns: bool) -> bool {
     w > 0.0 || (w == 0.0 && owns)
 }
 
+/// Bilinear sample of `tex` at OBJ-convention `(u, v)` (origin bottom-left, wrapping),
+/// texel centres at `((i + 0.5)/W, 1 − (j + 0.5)/H)`. Returns 0–255 floats.
+#[inline]
+fn sample_bilinear(tex: &Rgb8, u: f64, v: f64) -> [f64; 3] {
+    let (w, h) = (tex.width as i64, tex.height as i64);
+    if w == 0 || h == 0 || tex.data.len() < (w * h * 3) as usize {
+        return [255.0; 3];
+    }
+    let x = u * w as f64 - 0.5;
+    let y = (1.0 - v) * h as f64 - 0.5;
+    if !(x.is_finite() && y.is_finite()) {
+        return [255.0; 3];
+    }
+    let (xf, yf) = (floor_i64(x), floor_i64(y));
+    let (fx, fy) = (x - xf as f64, y - yf as f64);
+    let x0 = xf.rem_euclid(w) as usize;
+    let x1 = (xf + 1).rem_euclid(w) as usize;
+    let y0 = yf.rem_euclid(h) as usize;
+    let y1 = (yf + 1).rem_euclid(h) as usize;
+    let tw = tex.width;
+    let px = |x: usize, y: usize| -> [f64; 3] {
+        let i = 3 * (y * tw + x);
+        [tex.data[i] as f64, tex.data[i + 1] as f64, tex.data[i + 2] as f64]
+    };
+    let (a, b, c, d) = (px(x0, y0), px(x1, y0), px(x0, y1), px(x1, y1));
+    [0, 1, 2].map(|k| {
+        let top = a[k] + (b[k] - a[k]) * fx;
+        let bot = c[k] + (d[k] - c[k]) * fx;
+        top + (bot - top) * fy
+    })
+}
+
+/// Lambert shading factor per channel for unit normal `n` at camera point `p`.
+#[inline]
+fn shade(
+    n: &Vector3<f64>,
+    p: &Vector3<f64>,
+    light: &Light,
+    ldir: &Vector3<f64>,
+    pl: &Option<PointLight>,
+) -> [f64; 3] {
+    let d = light.diffuse * n.dot(ldir).max(0.0);
+    let mut s = [0, 1, 2].map(|k| light.ambient + d * light.color[k]);
+    if let Some(pl) = pl {
+        let to = pl.pos_cam - p;
+        let d2 = to.norm_squared().max(0.01);
+        let c = pl.intensity * (n.dot(&to) / d2.sqrt()).max(0.0) / d2;
+        for k in 0..3 {
+            s[k] += c * pl.color[k];
+        }
+    }
+    s
+}
+
 /// Rasterizes one instance into `t` (depth test against what is there).
 fn draw_instance(k: &Intrinsics, inst: &RenderInstance, opts: &RenderOptions, t: &mut Target) {
     let mesh = inst.mesh;
@@ -229,11 +372,21 @@ fn draw_instance(k: &Intrinsics, inst: &RenderInstance, opts: &RenderOptions, t:
             PVert { u, v, z: p.z }
         })
         .collect();
-    let colors = mesh.colors.as_ref().filter(|c| c.len() == mesh.vertices.len());
-    let light_dir = opts.light.dir_cam.try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
     let nv = mesh.vertices.len();
+    let colors = mesh.colors.as_ref().filter(|c| c.len() == nv);
+    let with_color = t.color.is_some();
+    let uvs = mesh.uvs.as_ref().filter(|c| c.len() == nv && with_color);
+    let texture = mesh.texture.as_ref().filter(|_| uvs.is_some());
+    let uvs = uvs.filter(|_| texture.is_some());
+    let vnormals: Option<Vec<Vector3<f64>>> = mesh
+        .normals
+        .as_ref()
+        .filter(|n| n.len() == nv && opts.smooth_shading && with_color)
+        .map(|ns| ns.iter().map(|n| inst.pose.r * dks_geom::v3(n)).collect());
+    let light_dir = opts.light.dir_cam.try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
     let (u_lo, v_lo) = (t.ou as f64, t.ov as f64);
     let (u_hi, v_hi) = ((t.ou + t.w as i64 - 1) as f64, (t.ov + t.h as i64 - 1) as f64);
+    let (ifx, ify) = (1.0 / k.fx, 1.0 / k.fy);
     for f in &mesh.faces {
         let [i0, i1, i2] = f.map(|i| i as usize);
         if i0 >= nv || i1 >= nv || i2 >= nv {
@@ -272,19 +425,27 @@ fn draw_instance(k: &Intrinsics, inst: &RenderInstance, opts: &RenderOptions, t:
         let eq = [EdgeEq::new(b, c), EdgeEq::new(c, a), EdgeEq::new(a, b)];
         let inv_area = 1.0 / area;
         let iz = [1.0 / a.z, 1.0 / b.z, 1.0 / c.z];
-        // Shaded, depth-divided vertex colours.
-        let shade_cols = match (&mut t.color, colors) {
-            (Some(_), cols) => {
-                let nn = n.try_normalize(1e-30).unwrap_or_else(Vector3::zeros);
-                let s = opts.light.ambient + opts.light.diffuse * nn.dot(&light_dir).max(0.0);
-                let col = |i: usize| -> [f64; 3] {
-                    let cc = cols.map_or([180u8; 3], |c| c[i]);
-                    cc.map(|x| x as f64 * s)
-                };
-                Some([0, 1, 2].map(|j| col(ci[j]).map(|x| x * iz[j])))
-            }
-            (None, _) => None,
-        };
+        // Depth-divided attributes per corner: albedo rgb, uv, normal.
+        let face_n = n.try_normalize(1e-30).unwrap_or_else(Vector3::zeros);
+        let attrs: Option<[[f64; 8]; 3]> = with_color.then(|| {
+            [0, 1, 2].map(|j| {
+                let vi = ci[j];
+                let col = colors.map_or([180u8; 3], |c| c[vi]);
+                let uv = uvs.map_or([0.0; 2], |u| u[vi]);
+                let nn = vnormals.as_ref().map_or(face_n, |ns| ns[vi]);
+                let r = [
+                    col[0] as f64,
+                    col[1] as f64,
+                    col[2] as f64,
+                    uv[0] as f64,
+                    uv[1] as f64,
+                    nn.x,
+                    nn.y,
+                    nn.z,
+                ];
+                r.map(|x| x * iz[j])
+            })
+        });
         for v in vmin as i64..=vmax as i64 {
             let pv = v as f64;
             let row = (v - t.ov) as usize * t.w;
@@ -312,9 +473,27 @@ fn draw_instance(k: &Intrinsics, inst: &RenderInstance, opts: &RenderOptions, t:
                 }
                 t.depth[idx] = z;
                 t.id[idx] = inst.instance_id;
-                if let (Some(buf), Some(sc)) = (&mut t.color, &shade_cols) {
-                    buf[idx] = [0, 1, 2]
-                        .map(|ch| ((b0 * sc[0][ch] + b1 * sc[1][ch] + b2 * sc[2][ch]) * z) as f32);
+                if let (Some(buf), Some(at)) = (&mut t.color, &attrs) {
+                    let it = |m: usize| (b0 * at[0][m] + b1 * at[1][m] + b2 * at[2][m]) * z;
+                    let mut alb = [it(0), it(1), it(2)];
+                    if let (Some(tex), true) = (texture, uvs.is_some()) {
+                        let tc = sample_bilinear(tex, it(3), it(4));
+                        for ch in 0..3 {
+                            alb[ch] *= tc[ch] * (1.0 / 255.0);
+                        }
+                    }
+                    let mut nn = if vnormals.is_some() {
+                        Vector3::new(it(5), it(6), it(7)).try_normalize(1e-12).unwrap_or(face_n)
+                    } else {
+                        face_n
+                    };
+                    let p = Vector3::new((pu - k.cx) * ifx * z, (pv - k.cy) * ify * z, z);
+                    if nn.dot(&p) > 0.0 {
+                        nn = -nn;
+                    }
+                    let s = shade(&nn, &p, &opts.light, &light_dir, &opts.point_light);
+                    buf[idx] = [0, 1, 2].map(|ch| (alb[ch] * s[ch]) as f32);
+                    t.drawn[idx] = true;
                 }
             }
         }
@@ -344,6 +523,21 @@ fn hash01(x: i64, y: i64, seed: u32) -> f64 {
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
+/// Smooth value noise in [0, 1) at `(x, y)` (lattice units).
+fn value_noise(x: f64, y: f64, seed: u32) -> f64 {
+    let (xi, yi) = (floor_i64(x), floor_i64(y));
+    let (fx, fy) = (x - xi as f64, y - yi as f64);
+    let s = |t: f64| t * t * (3.0 - 2.0 * t);
+    let (sx, sy) = (s(fx), s(fy));
+    let a = hash01(xi, yi, seed);
+    let b = hash01(xi + 1, yi, seed);
+    let c = hash01(xi, yi + 1, seed);
+    let d = hash01(xi + 1, yi + 1, seed);
+    let top = a + (b - a) * sx;
+    let bot = c + (d - c) * sx;
+    top + (bot - top) * sy
+}
+
 /// Draws the ground plane into the whole target (before any object).
 fn draw_plane(k: &Intrinsics, gp: &GroundPlane, light: &Light, t: &mut Target) {
     let w2c = &gp.world_to_cam;
@@ -360,10 +554,9 @@ fn draw_plane(k: &Intrinsics, gp: &GroundPlane, light: &Light, t: &mut Target) {
     let n_cam = w2c.r.column(2).into_owned();
     let nn = if cw.z >= 0.0 { n_cam } else { -n_cam };
     let l = light.dir_cam.try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
-    let shade = light.ambient + light.diffuse * nn.dot(&l).max(0.0);
-    let ca = gp.color_a.map(|x| x as f64 * shade);
-    let cb = gp.color_b.map(|x| x as f64 * shade);
-    let (inv_cell, inv_noise) = (1.0 / gp.cell_m, 1.0 / gp.noise_cell_m);
+    let d = light.diffuse * nn.dot(&l).max(0.0);
+    let sh = [0, 1, 2].map(|c| light.ambient + d * light.color[c]);
+    let inv_noise = 1.0 / gp.noise_cell_m;
     for j in 0..t.h {
         let v = (t.ov + j as i64) as f64;
         let row_dir = e0 + ey * v;
@@ -380,15 +573,76 @@ fn draw_plane(k: &Intrinsics, gp: &GroundPlane, light: &Light, t: &mut Target) {
             if let Some(buf) = &mut t.color {
                 let px = cw.x + z * (row_dir.x + ex.x * u);
                 let py = cw.y + z * (row_dir.y + ex.y * u);
-                let checker = (floor_i64(px * inv_cell) + floor_i64(py * inv_cell)) & 1;
-                let base = if checker == 0 { ca } else { cb };
+                let base = match gp.texture {
+                    PlaneTexture::Checker { color_a, color_b, cell_m } => {
+                        let inv_cell = 1.0 / cell_m;
+                        let checker = (floor_i64(px * inv_cell) + floor_i64(py * inv_cell)) & 1;
+                        (if checker == 0 { color_a } else { color_b }).map(f64::from)
+                    }
+                    PlaneTexture::Image { image, tile_m } => {
+                        sample_bilinear(image, px / tile_m, py / tile_m)
+                    }
+                };
                 let nz =
                     hash01(floor_i64(px * inv_noise), floor_i64(py * inv_noise), gp.noise_seed);
                 let m = 1.0 + gp.noise_amp * (2.0 * nz - 1.0);
-                buf[idx] = base.map(|x| (x * m) as f32);
+                buf[idx] = [0, 1, 2].map(|c| (base[c] * m * sh[c]) as f32);
+                t.drawn[idx] = true;
             }
         }
     }
+}
+
+/// Fills the pixels nothing was drawn on with the backdrop colour. `(sw, sh)` is the
+/// size of the full (possibly supersampled) image the target covers.
+fn fill_backdrop(bd: &Backdrop, empty: [u8; 3], scale: f64, t: &mut Target) {
+    let Some(buf) = &mut t.color else { return };
+    for j in 0..t.h {
+        for i in 0..t.w {
+            let idx = j * t.w + i;
+            if t.drawn[idx] {
+                continue;
+            }
+            let (x, y) = ((t.ou + i as i64) as f64 / scale, (t.ov + j as i64) as f64 / scale);
+            let c: [f64; 3] = match *bd {
+                Backdrop::Flat(c) => if c == [0, 0, 0] { empty } else { c }.map(f64::from),
+                Backdrop::Noise { color_a, color_b, cell_px, seed } => {
+                    let s = 1.0 / cell_px.max(1.0);
+                    let n = 0.65 * value_noise(x * s, y * s, seed)
+                        + 0.35 * value_noise(x * s * 4.0, y * s * 4.0, seed ^ 0x5bd1);
+                    [0, 1, 2]
+                        .map(|k| color_a[k] as f64 + (color_b[k] as f64 - color_a[k] as f64) * n)
+                }
+                Backdrop::Image(img) => {
+                    let w = (t.w as f64 / scale).max(1.0);
+                    let h = (t.h as f64 / scale).max(1.0);
+                    // Map pixel centres to the image's texel centres (no wrap at edges:
+                    // clamp by mapping into [0, 1]).
+                    let uu = ((x + 0.5) / w).clamp(0.0, 1.0);
+                    let vv = ((y + 0.5) / h).clamp(0.0, 1.0);
+                    let xs = (uu * img.width as f64 - 0.5).clamp(0.0, img.width as f64 - 1.0);
+                    let ys = (vv * img.height as f64 - 0.5).clamp(0.0, img.height as f64 - 1.0);
+                    sample_bilinear(
+                        img,
+                        (xs + 0.5) / img.width as f64,
+                        1.0 - (ys + 0.5) / img.height as f64,
+                    )
+                }
+            };
+            buf[idx] = c.map(|x| x as f32);
+        }
+    }
+}
+
+fn to_rgb8(w: usize, h: usize, buf: &[[f32; 3]]) -> Rgb8 {
+    let mut rgb = Rgb8::new(w, h);
+    for (px, c) in rgb.data.chunks_exact_mut(3).zip(buf) {
+        for ch in 0..3 {
+            // Round half up; `as` saturates (NaN → 0).
+            px[ch] = (c[ch] + 0.5) as u8;
+        }
+    }
+    rgb
 }
 
 /// Renders the instances (and the optional ground plane) into `k.width × k.height`
@@ -396,7 +650,8 @@ fn draw_plane(k: &Intrinsics, gp: &GroundPlane, light: &Light, t: &mut Target) {
 /// background in [`RenderOutput::instance`].
 pub fn render(k: &Intrinsics, instances: &[RenderInstance], opts: &RenderOptions) -> RenderOutput {
     let (w, h) = (k.width, k.height);
-    let mut t = Target::new(0, 0, w, h, true, opts.empty_rgb);
+    let ss = opts.supersample.max(1) as usize;
+    let mut t = Target::new(0, 0, w, h, ss == 1, opts.empty_rgb);
     if let Some(gp) = &opts.background {
         draw_plane(k, gp, &opts.light, &mut t);
     }
@@ -408,15 +663,34 @@ pub fn render(k: &Intrinsics, instances: &[RenderInstance], opts: &RenderOptions
         height: h,
         data: t.depth.iter().map(|&z| if z.is_finite() { z as f32 } else { 0.0 }).collect(),
     };
-    let mut rgb = Rgb8::new(w, h);
-    if let Some(buf) = &t.color {
-        for (px, c) in rgb.data.chunks_exact_mut(3).zip(buf) {
-            for ch in 0..3 {
-                // Round half up; `as` saturates (NaN → 0).
-                px[ch] = (c[ch] + 0.5) as u8;
+    let rgb = if ss == 1 {
+        fill_backdrop(&opts.backdrop, opts.empty_rgb, 1.0, &mut t);
+        to_rgb8(w, h, t.color.as_deref().unwrap_or(&[]))
+    } else {
+        // Colour pass at ss× resolution, then a box filter.
+        let ks = k.scaled(ss as f64);
+        let mut ts = Target::new(0, 0, ks.width, ks.height, true, opts.empty_rgb);
+        if let Some(gp) = &opts.background {
+            draw_plane(&ks, gp, &opts.light, &mut ts);
+        }
+        for inst in instances {
+            draw_instance(&ks, inst, opts, &mut ts);
+        }
+        fill_backdrop(&opts.backdrop, opts.empty_rgb, ss as f64, &mut ts);
+        let src = ts.color.unwrap_or_default();
+        let mut acc = vec![[0f32; 3]; w * h];
+        let norm = 1.0 / (ss * ss) as f32;
+        for (y, row) in src.chunks_exact(ks.width).enumerate().take(h * ss) {
+            let out_row = &mut acc[(y / ss) * w..(y / ss + 1) * w];
+            for (x, c) in row.iter().enumerate().take(w * ss) {
+                let o = &mut out_row[x / ss];
+                for ch in 0..3 {
+                    o[ch] += c[ch] * norm;
+                }
             }
         }
-    }
+        to_rgb8(w, h, &acc)
+    };
     RenderOutput { rgb, depth, instance: t.id }
 }
 
@@ -706,16 +980,7 @@ mod tests {
         let down = f.cross(&right);
         let r = Matrix3::from_rows(&[right.transpose(), down.transpose(), f.transpose()]);
         let w2c = Pose::new(r, -(r * eye));
-        let gp = GroundPlane {
-            world_to_cam: w2c,
-            max_depth: 3.0,
-            color_a: [200, 200, 200],
-            color_b: [60, 60, 60],
-            cell_m: 0.05,
-            noise_amp: 0.1,
-            noise_cell_m: 0.02,
-            noise_seed: 7,
-        };
+        let gp = GroundPlane::checker(w2c, 3.0, [200, 200, 200], [60, 60, 60], 0.05, 0.1, 0.02, 7);
         let opts = RenderOptions { background: Some(gp), ..Default::default() };
         let out = render(&k, &[], &opts);
         let c2w = w2c.inverse();

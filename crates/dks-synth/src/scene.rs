@@ -318,6 +318,7 @@ pub fn sample_view(cfg: &SynthConfig, layout: &SceneLayout, scene: u32, view: u3
         dir_cam: world_to_cam.r * dir_world,
         ambient: rng.random_range(0.25..0.45),
         diffuse: rng.random_range(0.45..0.75),
+        ..Default::default()
     };
     ViewSample { world_to_cam, light }
 }
@@ -346,16 +347,16 @@ pub fn render_view(
     let t = &layout.table;
     let opts = RenderOptions {
         light: vs.light,
-        background: Some(GroundPlane {
-            world_to_cam: vs.world_to_cam,
-            max_depth: cfg.plane_max_depth_m,
-            color_a: t.color_a,
-            color_b: t.color_b,
-            cell_m: t.cell_m,
-            noise_amp: t.noise_amp,
-            noise_cell_m: t.noise_cell_m,
-            noise_seed: t.noise_seed,
-        }),
+        background: Some(GroundPlane::checker(
+            vs.world_to_cam,
+            cfg.plane_max_depth_m,
+            t.color_a,
+            t.color_b,
+            t.cell_m,
+            t.noise_amp,
+            t.noise_cell_m,
+            t.noise_seed,
+        )),
         ..Default::default()
     };
     let placed: Vec<(&PlacedObject, &ObjectModel)> =

@@ -56,16 +56,16 @@ fn render_speed() {
                 })
                 .collect();
             let opts = RenderOptions { light: vs.light, ..Default::default() };
-            let gp = dks_synth::raster::GroundPlane {
-                world_to_cam: vs.world_to_cam,
-                max_depth: 3.0,
-                color_a: [200, 180, 160],
-                color_b: [90, 80, 70],
-                cell_m: 0.05,
-                noise_amp: 0.2,
-                noise_cell_m: 0.01,
-                noise_seed: 3,
-            };
+            let gp = dks_synth::raster::GroundPlane::checker(
+                vs.world_to_cam,
+                3.0,
+                [200, 180, 160],
+                [90, 80, 70],
+                0.05,
+                0.2,
+                0.01,
+                3,
+            );
             let t = Instant::now();
             let table = render(&k, &[], &RenderOptions { background: Some(gp), ..opts });
             t_table += t.elapsed().as_secs_f64();

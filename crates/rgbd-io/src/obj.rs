@@ -38,7 +38,6 @@ pub fn read_obj(path: &Path, scale: f64) -> Result<Mesh> {
         single_index: false,
         ignore_points: true,
         ignore_lines: true,
-        ..Default::default()
     };
     let (models, materials) = tobj::load_obj(path, &opts)
         .map_err(|e| IoError::parse(path, format!("OBJ syntax error: {e}")))?;
