@@ -1,4 +1,6 @@
-//! FFB6D keypoint text files (`<obj>_8_kps.txt`, `<obj>_corners.txt`).
+//! FFB6D / PVN3D per-object text files: `<obj>_8_kps.txt`, `<obj>_corners.txt`,
+//! `farthest*.txt` (rows of `x y z`, metres, model frame). `radius.txt` is read by
+//! [`crate::ycb::read_radius_txt`].
 
 use std::path::Path;
 
@@ -41,6 +43,43 @@ pub fn read_keypoints_txt(path: &Path) -> Result<Vec<[f64; 3]>> {
         return Err(IoError::invalid(path, "keypoint file holds no points (empty)"));
     }
     Ok(out)
+}
+
+fn read_exact(path: &Path, n: usize, what: &str) -> Result<Vec<[f64; 3]>> {
+    let p = read_keypoints_txt(path)?;
+    if p.len() != n {
+        return Err(IoError::invalid(
+            path,
+            format!("{what} file has {} points, expected {n}", p.len()),
+        ));
+    }
+    Ok(p)
+}
+
+/// Reads `<obj>_corners.txt`: exactly the 8 corners of the model bounding box.
+pub fn read_corners_txt(path: &Path) -> Result<Vec<[f64; 3]>> {
+    read_exact(path, 8, "corners")
+}
+
+/// Reads `<obj>_8_kps.txt`: exactly 8 keypoints.
+pub fn read_kps8_txt(path: &Path) -> Result<Vec<[f64; 3]>> {
+    read_exact(path, 8, "8-keypoint")
+}
+
+/// Reads PVN3D's `farthest.txt` (8 points) or `farthestN.txt` (N points, the number
+/// taken from the file name) of FPS keypoints.
+pub fn read_farthest_txt(path: &Path) -> Result<Vec<[f64; 3]>> {
+    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+    let digits: String = stem
+        .trim_start_matches(|c: char| !c.is_ascii_digit())
+        .chars()
+        .take_while(char::is_ascii_digit)
+        .collect();
+    match digits.parse::<usize>() {
+        Ok(n) if n > 0 => read_exact(path, n, "farthest-point"),
+        _ if stem == "farthest" => read_exact(path, 8, "farthest-point"),
+        _ => read_keypoints_txt(path),
+    }
 }
 
 /// Writes rows of `x y z` (metres) with full (round-trip) precision, atomically.

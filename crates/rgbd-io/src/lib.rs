@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 mod bop;
 pub mod bop_csv;
+pub mod check;
 pub mod dataset;
 mod images;
 mod json;
@@ -22,6 +23,7 @@ pub mod ycb;
 
 pub use bop::{BopDataset, BopSceneWriter, Frame, GtInstance, ObjectModel};
 pub use bop_csv::{read_results_csv, write_results_csv, BopResult};
+pub use check::{check_dataset, check_dataset_with, CheckOptions, CheckReport, Problem};
 pub use dataset::{open_dataset, FrameId, Layout, RgbdDataset};
 pub use images::{read_depth, read_mask, read_rgb, write_depth_png, write_mask_png, write_rgb_png};
 pub use json::{
@@ -30,7 +32,9 @@ pub use json::{
     write_scene_gt_info, CameraJson, ContinuousSym, GtEntry, GtInfo, ModelInfo, SceneCamera,
     TestTarget,
 };
-pub use keypoints::{read_keypoints_txt, write_keypoints_txt};
+pub use keypoints::{
+    read_corners_txt, read_farthest_txt, read_keypoints_txt, read_kps8_txt, write_keypoints_txt,
+};
 pub use linemod::LinemodDataset;
 pub use mat::{read_mat, MatArray, MatFile};
 pub use ply::{read_ply, write_ply, write_ply_with, LengthUnit, PlyFormat};

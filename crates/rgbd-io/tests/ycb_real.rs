@@ -126,3 +126,125 @@ fn synthetic_meta_with_float32_arrays() {
     let vm = m.numeric("vertmap").unwrap();
     assert_eq!(vm.dims, vec![480, 640, 3]);
 }
+
+/// Projects every `points.xyz` point of each object with its meta pose and counts the
+/// points landing on pixels whose label is the object's own class id, and those
+/// landing on an object nearer to the camera (an occluder). Measured (run with
+/// `--nocapture`), both frames: 009_gelatin_box 0.98, 061_foam_brick 0.99 on their
+/// own label; 025_mug 0.74 on its own and 0.25 on the foam brick in front of it.
+#[test]
+fn model_points_fall_on_their_own_label_pixels() {
+    use rgbd_io::{RgbdDataset, YcbDataset};
+    let ds = YcbDataset::open(&ycbv()).unwrap();
+    let ids = ds.frame_ids().unwrap();
+    let names: Vec<String> = ids.iter().map(|i| i.to_string()).collect();
+    assert_eq!(names, ["data/000000/000001", "data/000000/000002", "data_syn/000000/000000"]);
+    for id in &ids[..2] {
+        let f = ds.load_frame(id).unwrap();
+        assert_eq!(
+            (f.rgb.width, f.rgb.height, f.depth.width, f.depth.height),
+            (640, 480, 640, 480)
+        );
+        let label = rgbd_io::ycb::read_label_png(
+            &ycbv().join(format!("data/0000/{:06}-label.png", id.image)),
+        )
+        .unwrap()
+        .2;
+        assert_eq!(f.gt.len(), 3);
+        let mut unoccluded = 0;
+        for g in &f.gt {
+            let name = ds.class_name(g.obj_id).unwrap();
+            let pts = ds.model(g.obj_id).unwrap().vertices;
+            assert!(pts.len() > 2000, "{name}");
+            let nearer: Vec<u32> =
+                f.gt.iter()
+                    .filter(|o| o.obj_id != g.obj_id && o.pose.t.z < g.pose.t.z)
+                    .map(|o| o.obj_id)
+                    .collect();
+            let (mut own, mut behind) = (0usize, 0usize);
+            for p in &pts {
+                let c = g.pose.apply(&dks_geom::v3(p));
+                let [u, v] = f.intrinsics.project(&c).unwrap();
+                let (u, v) = (u.round() as i64, v.round() as i64);
+                if !((0..640).contains(&u) && (0..480).contains(&v)) {
+                    continue;
+                }
+                let l = u32::from(label[(v * 640 + u) as usize]);
+                if l == g.obj_id {
+                    own += 1;
+                } else if nearer.contains(&l) {
+                    behind += 1;
+                }
+            }
+            let n = pts.len() as f64;
+            let (fo, fb) = (own as f64 / n, behind as f64 / n);
+            println!(
+                "frame {id}: {name} (class {}): {fo:.4} of {} points on own label, {fb:.4} on a nearer object",
+                g.obj_id,
+                pts.len()
+            );
+            if fb < 0.01 {
+                // Unoccluded: ≥ 90 % on its own label.
+                assert!(fo >= 0.9, "frame {id}: {name}: only {fo:.3} of the points on its label");
+                unoccluded += 1;
+            } else {
+                // Occluded: its points fall on itself or on what hides it.
+                assert!(fo + fb >= 0.9, "frame {id}: {name}: {fo:.3} + {fb:.3}");
+            }
+            // The mask the loader derives from the label is that same set of pixels.
+            let m = g.mask_visib.as_ref().unwrap();
+            assert_eq!(m.count(), label.iter().filter(|&&l| u32::from(l) == g.obj_id).count());
+            assert!(m.count() > 500);
+        }
+        assert_eq!(unoccluded, 2, "gelatin box and foam brick are unoccluded");
+        // Depth in metres: the objects are ~0.55–0.62 m away.
+        let mut z: Vec<f32> = f.depth.data.iter().copied().filter(|z| *z > 0.0).collect();
+        z.sort_by(f32::total_cmp);
+        assert!((0.3..1.5).contains(&z[z.len() / 2]));
+    }
+}
+
+#[test]
+fn class_lists_radius_cameras_and_textured_obj_paths() {
+    use rgbd_io::ycb::{read_frame_list, read_radius_txt, ycb_camera, YcbFrameId};
+    use rgbd_io::YcbDataset;
+    let ds = YcbDataset::open(&ycbv()).unwrap();
+    assert_eq!(ds.classes().len(), 21);
+    assert_eq!(ds.class_name(1).unwrap(), "002_master_chef_can");
+    assert_eq!(ds.class_name(21).unwrap(), "061_foam_brick");
+    assert!(ds.class_name(22).is_err() && ds.class_name(0).is_err());
+    let kf = read_frame_list(&ycbv().join("image_sets/keyframe.txt")).unwrap();
+    assert_eq!(kf.len(), 2949);
+    assert_eq!(kf[0], YcbFrameId::Real { video: 48, frame: 1 });
+    let tl = read_frame_list(&ycbv().join("dataset_config/test_data_list.txt")).unwrap();
+    assert_eq!(tl[0], YcbFrameId::Real { video: 48, frame: 1 });
+    let r = read_radius_txt(&ycbv().join("dataset_config/radius.txt")).unwrap();
+    assert_eq!(r.len(), 21);
+    assert!((r[0] - 0.07005500048398972).abs() < 1e-15);
+    // Video < 60: first camera, as in the real metas; ≥ 60: the second.
+    let meta = rgbd_io::read_meta(&ycbv().join("data/0000/000001-meta.mat")).unwrap();
+    assert_eq!(ycb_camera(0), meta.intrinsics);
+    assert_eq!(ycb_camera(60).fx, 1077.836);
+    assert_eq!(ycb_camera(59).fx, 1066.778);
+    let p = ds.textured_obj_path(14).unwrap();
+    assert!(p.ends_with("models/025_mug/textured.obj") && p.is_file());
+}
+
+#[test]
+fn ycb_keypoint_and_corner_files() {
+    let dir = ycbv().join("keypoints");
+    let mut n = 0;
+    for name in rgbd_io::ycb::read_list_txt(&ycbv().join("image_sets/classes.txt")).unwrap() {
+        let kps = rgbd_io::read_kps8_txt(&dir.join(format!("{name}_8_kps.txt"))).unwrap();
+        let corners = rgbd_io::read_corners_txt(&dir.join(format!("{name}_corners.txt"))).unwrap();
+        // Keypoints lie inside the bounding box spanned by the corners (metres).
+        for k in 0..3 {
+            let lo = corners.iter().map(|c| c[k]).fold(f64::INFINITY, f64::min);
+            let hi = corners.iter().map(|c| c[k]).fold(f64::NEG_INFINITY, f64::max);
+            assert!(hi - lo > 0.005 && hi - lo < 0.5, "{name}");
+            assert!(kps.iter().all(|p| p[k] >= lo - 1e-3 && p[k] <= hi + 1e-3), "{name}");
+        }
+        n += 1;
+    }
+    assert_eq!(n, 21);
+}
