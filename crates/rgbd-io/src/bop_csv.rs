@@ -102,7 +102,13 @@ pub fn parse_results_csv(path: &Path, text: &str) -> Result<Vec<BopResult>> {
         let r = nums(path, ln, "R", f[4], 9)?;
         let t = nums(path, ln, "t", f[5], 3)?;
         let time_s = nums(path, ln, "time", f[6], 1)?[0];
+        let raw = Matrix3::from_row_slice(&r);
         let r = rotation(path, &r, &format!("line {ln}: "), "R")?;
+        // A rotation already exact to rounding is kept bit for bit, so that
+        // read → write → read is the identity on files this crate wrote.
+        let exact = (raw.transpose() * raw - Matrix3::identity()).abs().max() < 1e-12
+            && (raw.determinant() - 1.0).abs() < 1e-12;
+        let r = if exact { raw } else { r };
         let t = Vector3::new(t[0], t[1], t[2]) / 1000.0;
         out.push(BopResult { scene_id, im_id, obj_id, score, pose: Pose::new(r, t), time_s });
     }
