@@ -318,3 +318,256 @@ fn malformed_datasets() {
     assert_err(BopDataset::open(&root.join("nothing_here")), "nothing_here", &["not found"]);
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+// ---------------------------------------------------------------- .mat / YCB-Video
+
+/// A valid single-instance YCB-Video meta as (name, dims, column-major values).
+fn meta_arrays(pose: [f64; 12], cls: f64) -> Vec<(&'static str, Vec<usize>, Vec<f64>)> {
+    vec![
+        ("cls_indexes", vec![1, 1], vec![cls]),
+        ("factor_depth", vec![1, 1], vec![10000.0]),
+        (
+            "intrinsic_matrix",
+            vec![3, 3],
+            vec![1066.778, 0.0, 0.0, 0.0, 1067.487, 0.0, 312.9869, 241.3109, 1.0],
+        ),
+        ("poses", vec![3, 4], pose.to_vec()),
+    ]
+}
+
+/// Identity rotation, t = (0.01, 0.02, 0.6) m, column-major 3×4.
+const GOOD_POSE: [f64; 12] = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.01, 0.02, 0.6];
+
+fn mat_file(
+    dir: &Path,
+    name: &str,
+    arrays: &[(&'static str, Vec<usize>, Vec<f64>)],
+    z: bool,
+) -> PathBuf {
+    let a: Vec<(&str, &[usize], &[f64])> =
+        arrays.iter().map(|(n, d, v)| (*n, d.as_slice(), v.as_slice())).collect();
+    put(dir, name, &mat::mat_v5_bytes(&a, z))
+}
+
+#[test]
+fn malformed_mat_and_ycb_meta_files() {
+    let d = temp_dir("bad-mat");
+    let ok = mat_file(&d, "ok-meta.mat", &meta_arrays(GOOD_POSE, 3.0), true);
+    let m = read_meta(&ok).unwrap();
+    assert_eq!(m.poses[0].0, 3);
+    assert!((m.poses[0].1.t.z - 0.6).abs() < 1e-15);
+
+    let real = std::fs::read(common::shared().join("data/ycbv/data/0000/000001-meta.mat")).unwrap();
+    let p = put(&d, "trunc-meta.mat", &real[..real.len() / 3]);
+    assert_err(read_mat(&p), "trunc-meta.mat", &["truncated compressed element", "claims"]);
+    let p = put(&d, "header-only.mat", &real[..100]);
+    assert_err(read_mat(&p), "header-only.mat", &["truncated", "128"]);
+    let mut bad = real.clone();
+    bad[..6].copy_from_slice(b"NOTMAT");
+    let p = put(&d, "magic.mat", &bad);
+    assert_err(read_mat(&p), "magic.mat", &["wrong magic"]);
+    let mut bad = real.clone();
+    bad[126..128].copy_from_slice(b"XX");
+    let p = put(&d, "endian.mat", &bad);
+    assert_err(read_mat(&p), "endian.mat", &["endian indicator"]);
+    let mut bad = real.clone();
+    for b in bad.iter_mut().skip(200).take(64) {
+        *b ^= 0xa5;
+    }
+    let p = put(&d, "zlib.mat", &bad);
+    assert_err(read_mat(&p), "zlib.mat", &["compressed"]);
+    // An uncompressed element claiming more bytes than the file holds.
+    let mut bytes =
+        std::fs::read(mat_file(&d, "u.mat", &meta_arrays(GOOD_POSE, 3.0), false)).unwrap();
+    bytes[132..136].copy_from_slice(&0x7fff_fff0u32.to_le_bytes());
+    let p = put(&d, "claim.mat", &bytes);
+    assert_err(read_mat(&p), "claim.mat", &["truncated", "claims"]);
+    let mut hdf = vec![b' '; 200];
+    hdf[..11].copy_from_slice(b"MATLAB 7.3 ");
+    hdf[..4].copy_from_slice(b"\x89HDF");
+    let p = put(&d, "v73.mat", &hdf);
+    assert_err(read_mat(&p), "v73.mat", &["HDF5", "v5"]);
+
+    // Content errors of the meta.
+    let mut a = meta_arrays(GOOD_POSE, 3.0);
+    a.retain(|x| x.0 != "poses");
+    let p = mat_file(&d, "noposes-meta.mat", &a, true);
+    assert_err(read_meta(&p), "noposes-meta.mat", &["'poses' is missing", "cls_indexes"]);
+    let mut a = meta_arrays(GOOD_POSE, 3.0);
+    a[3] = ("poses", vec![4, 3], GOOD_POSE.to_vec());
+    let p = mat_file(&d, "dims-meta.mat", &a, false);
+    assert_err(read_meta(&p), "dims-meta.mat", &["'poses'", "[4, 3]", "3×4×n"]);
+    let mut a = meta_arrays(GOOD_POSE, 3.0);
+    a[2] = ("intrinsic_matrix", vec![2, 3], vec![1.0; 6]);
+    let p = mat_file(&d, "kdims-meta.mat", &a, false);
+    assert_err(read_meta(&p), "kdims-meta.mat", &["intrinsic_matrix", "3×3"]);
+    let mut nan = GOOD_POSE;
+    nan[4] = f64::NAN;
+    let p = mat_file(&d, "nan-meta.mat", &meta_arrays(nan, 3.0), true);
+    assert_err(read_meta(&p), "nan-meta.mat", &["poses(:, :, 1)", "NaN"]);
+    let mut scaled = GOOD_POSE;
+    scaled[0] = 2.0;
+    let p = mat_file(&d, "rot-meta.mat", &meta_arrays(scaled, 3.0), true);
+    assert_err(read_meta(&p), "rot-meta.mat", &["not a rotation"]);
+    let p = mat_file(&d, "cls0-meta.mat", &meta_arrays(GOOD_POSE, 0.0), true);
+    assert_err(read_meta(&p), "cls0-meta.mat", &["cls_indexes[0] is 0", "1-based"]);
+    let mut a = meta_arrays(GOOD_POSE, 3.0);
+    a[0] = ("cls_indexes", vec![2, 1], vec![3.0, 4.0]);
+    let p = mat_file(&d, "count-meta.mat", &a, true);
+    assert_err(read_meta(&p), "count-meta.mat", &["2 values", "1 poses", "count mismatch"]);
+    let mut a = meta_arrays(GOOD_POSE, 3.0);
+    a[1] = ("factor_depth", vec![1, 1], vec![0.0]);
+    let p = mat_file(&d, "fd-meta.mat", &a, true);
+    assert_err(read_meta(&p), "fd-meta.mat", &["factor_depth is 0"]);
+    let mut a = meta_arrays(GOOD_POSE, 3.0);
+    a[2].2[1] = 5.0;
+    let p = mat_file(&d, "skew-meta.mat", &a, true);
+    assert_err(read_meta(&p), "skew-meta.mat", &["intrinsic_matrix", "pinhole"]);
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// A one-frame YCB-Video root: classes.txt with 3 classes, frame 0000/000001.
+fn tiny_ycb(tag: &str, cls: f64) -> PathBuf {
+    let root = temp_dir(tag);
+    std::fs::create_dir_all(root.join("image_sets")).unwrap();
+    std::fs::write(root.join("image_sets/classes.txt"), "a\nb\nc\n").unwrap();
+    let dir = root.join("data/0000");
+    std::fs::create_dir_all(&dir).unwrap();
+    mat_file(&dir, "000001-meta.mat", &meta_arrays(GOOD_POSE, cls), true);
+    write_rgb_png(&dir.join("000001-color.png"), &Rgb8::new(8, 6)).unwrap();
+    let mut depth = DepthMap::new(8, 6);
+    depth.data.iter_mut().for_each(|z| *z = 0.6);
+    write_depth_png(&dir.join("000001-depth.png"), &depth, 0.1).unwrap();
+    let mut label = Mask::new(8, 6);
+    label.data[9] = true;
+    write_mask_png(&dir.join("000001-label.png"), &label).unwrap();
+    root
+}
+
+#[test]
+fn malformed_ycb_frames() {
+    let id = FrameId { split: "data".into(), scene: 0, image: 1 };
+    let root = tiny_ycb("ycb-unknown", 7.0);
+    let ds = YcbDataset::open(&root).unwrap();
+    assert_err(ds.load_frame(&id), "000001-meta.mat", &["unknown class id 7", "1..=3"]);
+    let root = tiny_ycb("ycb-size", 3.0);
+    write_mask_png(&root.join("data/0000/000001-label.png"), &Mask::new(8, 5)).unwrap();
+    let ds = YcbDataset::open(&root).unwrap();
+    assert_err(ds.load_frame(&id), "000001-label.png", &["size mismatch", "8×5", "8×6"]);
+    let root = tiny_ycb("ycb-nolabel", 3.0);
+    std::fs::remove_file(root.join("data/0000/000001-label.png")).unwrap();
+    let ds = YcbDataset::open(&root).unwrap();
+    assert_err(ds.load_frame(&id), "000001-label.png", &["not found"]);
+    let rep = check_dataset(&root).unwrap();
+    // The missing label and the three missing models/<class>/points.xyz.
+    assert_eq!(rep.problems.len(), 4, "{rep}");
+    assert_eq!(rep.problems.iter().filter(|p| p.path.ends_with("points.xyz")).count(), 3);
+    assert!(rep.problems[3].path.ends_with("000001-label.png"), "{rep}");
+    // Empty classes list, bad list lines, bad radius.
+    std::fs::write(root.join("image_sets/classes.txt"), "\n \n").unwrap();
+    assert_err(YcbDataset::open(&root).map(|_| ()), "classes.txt", &["empty"]);
+    let p = put(&root, "keyframe.txt", b"0048/000001\n48-000002\n");
+    assert_err(ycb::read_frame_list(&p), "keyframe.txt", &["line 2", "48-000002"]);
+    let p = put(&root, "radius.txt", b"0.07\n-0.1\n");
+    assert_err(ycb::read_radius_txt(&p), "radius.txt", &["line 2", "positive radius"]);
+    let p = put(&root, "x_corners.txt", b"0 0 0\n1 1 1\n");
+    assert_err(read_corners_txt(&p), "x_corners.txt", &["2 points", "expected 8"]);
+    let p = put(&root, "farthest12.txt", b"0 0 0\n");
+    assert_err(read_farthest_txt(&p), "farthest12.txt", &["1 points", "expected 12"]);
+    let p = put(&root, "points.xyz", b"0.1 0.2\n");
+    assert_err(ycb::read_points_xyz(&p), "points.xyz", &["line 1", "expected 3"]);
+}
+
+// ---------------------------------------------------------------- YAML (LineMOD)
+
+#[test]
+fn malformed_linemod_yaml() {
+    let d = temp_dir("bad-yml");
+    let good_r = "[1, 0, 0, 0, 1, 0, 0, 0, 1]";
+    let gt = |r: &str, t: &str, id: &str| {
+        format!("0:\n- cam_R_m2c: {r}\n  cam_t_m2c: {t}\n  obj_bb: [1, 2, 3, 4]\n  obj_id: {id}\n")
+    };
+    let p = put(&d, "syntax_gt.yml", b"0:\n- cam_R_m2c: [1, 0, 0\n  obj_id: 1\n");
+    assert_err(linemod::read_linemod_gt(&p), "syntax_gt.yml", &["YAML syntax error"]);
+    let p = put(&d, "r8_gt.yml", gt("[1, 0, 0, 0, 1, 0, 0, 0]", "[0, 0, 900]", "1").as_bytes());
+    assert_err(
+        linemod::read_linemod_gt(&p),
+        "r8_gt.yml",
+        &["image 0, gt 0, obj 1", "cam_R_m2c has 8 values"],
+    );
+    let p = put(&d, "tstr_gt.yml", gt(good_r, "[0, zero, 900]", "1").as_bytes());
+    assert_err(linemod::read_linemod_gt(&p), "tstr_gt.yml", &["cam_t_m2c[1] is a string"]);
+    let p = put(&d, "nan_gt.yml", gt(good_r, "[0, .nan, 900]", "1").as_bytes());
+    assert_err(linemod::read_linemod_gt(&p), "nan_gt.yml", &["cam_t_m2c[1]", "finite"]);
+    let p =
+        put(&d, "mirror_gt.yml", gt("[-1, 0, 0, 0, 1, 0, 0, 0, 1]", "[0, 0, 900]", "1").as_bytes());
+    assert_err(linemod::read_linemod_gt(&p), "mirror_gt.yml", &["not a rotation"]);
+    let p = put(&d, "id0_gt.yml", gt(good_r, "[0, 0, 900]", "0").as_bytes());
+    assert_err(linemod::read_linemod_gt(&p), "id0_gt.yml", &["obj_id", "≥ 1"]);
+    let p = put(&d, "nor_gt.yml", b"0:\n- cam_t_m2c: [0, 0, 900]\n  obj_id: 1\n");
+    assert_err(linemod::read_linemod_gt(&p), "nor_gt.yml", &["missing key \"cam_R_m2c\""]);
+    let p = put(&d, "list_gt.yml", b"- 1\n- 2\n");
+    assert_err(linemod::read_linemod_gt(&p), "list_gt.yml", &["top level is a list"]);
+    let p = put(&d, "key_gt.yml", b"first: []\n");
+    assert_err(linemod::read_linemod_gt(&p), "key_gt.yml", &["image key", "integer id"]);
+    let p = put(&d, "empty.yml", b"");
+    assert_err(linemod::read_linemod_gt(&p), "empty.yml", &["empty YAML"]);
+    let p = put(
+        &d,
+        "k_info.yml",
+        b"0:\n  cam_K: [500, 0, 320, 0, 500, 240, 0, 0, 2]\n  depth_scale: 1.0\n",
+    );
+    assert_err(linemod::read_linemod_info(&p), "k_info.yml", &["cam_K", "pinhole"]);
+    let p = put(
+        &d,
+        "ds_info.yml",
+        b"0:\n  cam_K: [500, 0, 320, 0, 500, 240, 0, 0, 1]\n  depth_scale: -1\n",
+    );
+    assert_err(linemod::read_linemod_info(&p), "ds_info.yml", &["depth_scale"]);
+    let p = put(&d, "models_info.yml", b"1: {diameter: 102.0, min_x: -37.9, min_y: -38.8, size_x: 75.9, size_y: 77.6, size_z: 91.8}\n");
+    assert_err(
+        linemod::read_linemod_models_info(&p),
+        "models_info.yml",
+        &["object 1", "missing key \"min_z\""],
+    );
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+// ---------------------------------------------------------------- BOP results CSV
+
+#[test]
+fn malformed_results_csv() {
+    let d = temp_dir("bad-csv");
+    let head = "scene_id,im_id,obj_id,score,R,t,time\n";
+    let row = |r: &str, t: &str| format!("{head}2,3,5,0.9,{r},{t},-1\n");
+    let eye = "1 0 0 0 1 0 0 0 1";
+    let p = put(&d, "header.csv", b"scene,im,obj,score,R,t,time\n");
+    assert_err(read_results_csv(&p), "header.csv", &["line 1", "header"]);
+    let p = put(&d, "empty.csv", b"");
+    assert_err(read_results_csv(&p), "empty.csv", &["empty"]);
+    let p = put(&d, "fields.csv", format!("{head}2,3,5,0.9,{eye},0 0 1\n").as_bytes());
+    assert_err(read_results_csv(&p), "fields.csv", &["line 2", "6 comma-separated fields"]);
+    let p = put(&d, "r8.csv", row("1 0 0 0 1 0 0 0", "0 0 900").as_bytes());
+    assert_err(read_results_csv(&p), "r8.csv", &["line 2", "R has 8 numbers"]);
+    let p = put(&d, "tnan.csv", row(eye, "0 NaN 900").as_bytes());
+    assert_err(read_results_csv(&p), "tnan.csv", &["line 2", "t value \"NaN\"", "finite"]);
+    let p = put(&d, "rot.csv", row("2 0 0 0 2 0 0 0 2", "0 0 900").as_bytes());
+    assert_err(read_results_csv(&p), "rot.csv", &["line 2", "not a rotation"]);
+    let p = put(&d, "id.csv", format!("{head}2,-3,5,0.9,{eye},0 0 1,-1\n").as_bytes());
+    assert_err(read_results_csv(&p), "id.csv", &["line 2", "im_id \"-3\""]);
+    let bad = BopResult {
+        scene_id: 1,
+        im_id: 1,
+        obj_id: 1,
+        score: f64::NAN,
+        pose: Pose::identity(),
+        time_s: -1.0,
+    };
+    assert_err(
+        write_results_csv(&d.join("out.csv"), &[bad]),
+        "out.csv",
+        &["result 0", "non-finite"],
+    );
+    assert!(!d.join("out.csv").exists(), "nothing written on error");
+    std::fs::remove_dir_all(&d).unwrap();
+}
