@@ -268,13 +268,16 @@ pub fn read_linemod_mask(path: &Path) -> Result<Mask> {
     Ok(Mask { width: w, height: h, data })
 }
 
+/// One object folder's `gt.yml` and optional `info.yml`, keyed by image index.
+type ObjectFolder = (BTreeMap<u32, Vec<LinemodGt>>, Option<BTreeMap<u32, LinemodInfo>>);
+
 /// A preprocessed LineMOD dataset. All `gt.yml` / `info.yml` files are read at
 /// [`open`](Self::open).
 #[derive(Debug, Clone)]
 pub struct LinemodDataset {
     root: PathBuf,
     /// Object number → (gt, info).
-    objects: BTreeMap<u32, (BTreeMap<u32, Vec<LinemodGt>>, Option<BTreeMap<u32, LinemodInfo>>)>,
+    objects: BTreeMap<u32, ObjectFolder>,
     split: Option<String>,
 }
 
