@@ -32,6 +32,7 @@ mod checkpoint;
 mod config;
 mod dks;
 mod error;
+pub mod ffb6d;
 mod fusion;
 mod heads;
 mod image;

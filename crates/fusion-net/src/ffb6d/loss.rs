@@ -1,0 +1,66 @@
+//! FFB6D's training loss, exactly as `train_ycb.py::model_fn` builds it:
+//! `2·FocalLoss(γ=2)(seg) + OFLoss(kp).sum() + OFLoss(ctr).sum()`.
+
+use candle_core::{DType, Result, Tensor};
+
+use super::ops;
+use super::Ffb6dOutputs;
+use crate::NetError;
+
+/// The loss terms (scalars in the network dtype; `all` is differentiable).
+#[derive(Debug, Clone)]
+pub struct Ffb6dLoss {
+    /// `2·seg + kp + ctr`.
+    pub all: Tensor,
+    /// Focal loss (γ = 2, mean over points); the `(1 − p_t)²` factor has no gradient.
+    pub seg: Tensor,
+    /// OFLoss of the keypoint offsets, summed over batch and keypoints.
+    pub kp: Tensor,
+    /// OFLoss of the centre offsets, summed over the batch.
+    pub ctr: Tensor,
+}
+
+/// Focal loss with γ = 2: logits `[B, C, N]`, labels `[B, N]` (integer) → scalar.
+fn focal(logits: &Tensor, labels: &Tensor) -> Result<Tensor> {
+    let (b, c, n) = logits.dims3()?;
+    let x = logits.transpose(1, 2)?.contiguous()?.reshape((b * n, c))?;
+    let lp = ops::log_softmax(&x, 1)?;
+    let t = labels.to_dtype(DType::U32)?.reshape((b * n, 1))?;
+    let logpt = lp.gather(&t, 1)?.reshape(b * n)?;
+    let pt = logpt.detach().exp()?;
+    let f = pt.affine(-1.0, 1.0)?.sqr()?; // (1 − pt)², no gradient
+    f.mul(&logpt)?.neg()?.mean_all()
+}
+
+/// OFLoss: `pred` `[B, K, N, 3]`, `targ` `[B, N, K, 3]`, labels `[B, N]` → per (b, k)
+/// `Σ_{n, xyz} w·|pred − targ| / (Σ_n w + 1e-3)` with w = (label > 0), summed. The
+/// denominator is evaluated in float32, as in PyTorch (its mask is float32).
+fn of_loss(pred: &Tensor, targ: &Tensor, labels: &Tensor) -> Result<Tensor> {
+    let (b, k, n, _) = pred.dims4()?;
+    let dt = pred.dtype();
+    let targ = targ.to_dtype(dt)?.reshape((b, n, k, 3))?.permute((0, 2, 1, 3))?;
+    let w = labels.to_dtype(DType::F64)?.gt(1e-8)?.to_dtype(dt)?.reshape((b, 1, n, 1))?;
+    let num = pred.sub(&targ)?.abs()?.broadcast_mul(&w)?.reshape((b, k, n * 3))?.sum(2)?; // [B, K]
+    let counts = labels.to_dtype(DType::F64)?.gt(1e-8)?.to_dtype(DType::F32)?.sum(1)?; // [B] f32
+    let den = (counts + 1e-3)?.to_dtype(dt)?.reshape((b, 1))?;
+    num.broadcast_div(&den)?.sum_all()
+}
+
+/// train_ycb.py's loss for FFB6D's outputs against `labels` `[B, N]`, `kp_targ_ofst`
+/// `[B, N, n_kps, 3]` and `ctr_targ_ofst` `[B, N, 3]` (metres).
+pub fn ffb6d_loss(
+    out: &Ffb6dOutputs,
+    labels: &Tensor,
+    kp_targ_ofst: &Tensor,
+    ctr_targ_ofst: &Tensor,
+) -> std::result::Result<Ffb6dLoss, NetError> {
+    let inner = || -> Result<Ffb6dLoss> {
+        let seg = focal(&out.pred_rgbd_segs, labels)?;
+        let kp = of_loss(&out.pred_kp_ofs, kp_targ_ofst, labels)?;
+        let (b, n, _) = ctr_targ_ofst.dims3()?;
+        let ctr = of_loss(&out.pred_ctr_ofs, &ctr_targ_ofst.reshape((b, n, 1, 3))?, labels)?;
+        let all = ((&seg * 2.0)?.add(&kp)?).add(&ctr)?;
+        Ok(Ffb6dLoss { all, seg, kp, ctr })
+    };
+    inner().map_err(|source| NetError::Candle { context: "computing the FFB6D loss", source })
+}

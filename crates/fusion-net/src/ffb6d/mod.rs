@@ -1,0 +1,256 @@
+//! The full FFB6D network (He et al., CVPR 2021; github.com/ethnhe/FFB6D) in candle,
+//! numerically matching PyTorch FFB6D on the parity fixture `../shared/parity`.
+//!
+//! * [`Ffb6d`]: the network, parameters named as FFB6D's `state_dict`, generic over
+//!   f32 / f64 (candle `DType` chosen at construction), weights from the fixture's
+//!   formula, a safetensors file or a PyTorch `.pth` checkpoint ([`WeightSource`]).
+//! * [`Ffb6dInputs`]: FFB6D's input dict (image, cloud, `choose` and the index pyramid).
+//! * [`ffb6d_loss`]: train_ycb.py's `model_fn` loss (focal γ = 2 + OFLoss).
+//!
+//! Units: point coordinates in metres (camera frame), RGB 0..255 in
+//! [`Ffb6dMode::Ffb6dCompatible`]; offsets predicted in metres.
+
+mod loss;
+mod net;
+pub mod ops;
+mod weights;
+
+use std::collections::{BTreeMap, HashMap};
+
+use candle_core::{DType, Tensor};
+
+pub use loss::{ffb6d_loss, Ffb6dLoss};
+pub use net::{Ffb6d, BN_EPS, RANDLA_BN_EPS, RANDLA_LEAKY};
+pub use weights::{
+    formula_state_dict, formula_values, sin_hash, ParamKind, ParamSpec, WeightSource,
+};
+
+use crate::NetError;
+
+/// Which behaviour the forward pass follows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ffb6dMode {
+    /// Reproduces FFB6D exactly, quirks included (raw 0..255 RGB into the CNN and the
+    /// point features; `PSPNet.final`'s LogSoftmax applied to the decoder features).
+    Ffb6dCompatible,
+    /// Quirks fixed (partially implemented): ImageNet-normalised CNN input, point colours
+    /// in 0..1, and no LogSoftmax on the final RGB features. Not checkpoint-compatible in
+    /// behaviour with FFB6D's released weights.
+    Clean,
+}
+
+/// FFB6D's constructor arguments. The CNN (ResNet34-PSPNet) has no options in FFB6D.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ffb6dConfig {
+    /// Number of segmentation classes (YCB-Video: 22 with background).
+    pub n_classes: usize,
+    /// Number of keypoints (FFB6D: 8).
+    pub n_kps: usize,
+    /// RandLA-Net output widths of the 4 encoder blocks (FFB6D: 32, 64, 128, 256).
+    pub d_out: [usize; 4],
+    /// Input channels of the point features (FFB6D: 9 = xyz, rgb, normal).
+    pub in_c: usize,
+    /// Neighbours per point in the index tensors (FFB6D: 16).
+    pub k_n: usize,
+    /// Compatible or clean forward.
+    pub mode: Ffb6dMode,
+}
+
+impl Ffb6dConfig {
+    /// FFB6D's paper configuration (`FFB6D(n_classes, n_pts, ConfigRandLA, n_kps=8)`),
+    /// FFB6D-compatible mode. The parity fixture uses it with 22 classes.
+    pub fn paper(n_classes: usize) -> Self {
+        Self {
+            n_classes,
+            n_kps: 8,
+            d_out: [32, 64, 128, 256],
+            in_c: 9,
+            k_n: 16,
+            mode: Ffb6dMode::Ffb6dCompatible,
+        }
+    }
+
+    /// Checks the config.
+    pub fn validate(&self) -> Result<(), NetError> {
+        if self.n_classes == 0 || self.n_kps == 0 || self.in_c < 6 || self.k_n == 0 {
+            return Err(NetError::Config(format!(
+                "FFB6D: n_classes {}, n_kps {}, in_c {} (needs ≥ 6), k_n {} must be positive",
+                self.n_classes, self.n_kps, self.in_c, self.k_n
+            )));
+        }
+        if self.d_out.iter().any(|&d| d < 2 || d % 2 != 0) {
+            return Err(NetError::Config(format!(
+                "FFB6D: d_out {:?} must be even and ≥ 2",
+                self.d_out
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// FFB6D's input dict for a batch of B frames of H×W pixels and N points.
+///
+/// Index tensors are I64 (or U32) with the layouts of FFB6D's dataset
+/// (`datasets/ycb/ycb_dataset.py`): level i has N_i points (N_0 = N, N_{i+1} = N_i / 4).
+#[derive(Debug, Clone)]
+pub struct Ffb6dInputs {
+    /// `[B, 3, H, W]` RGB (0..255 in compatible mode).
+    pub rgb: Tensor,
+    /// `[B, in_c, N]`: xyz (m), rgb (0..255), normal.
+    pub cld_rgb_nrm: Tensor,
+    /// `[B, 1, N]` flat full-resolution pixel index `v·W + u` of each point.
+    pub choose: Tensor,
+    /// `[B, N_i, 3]` points of level i (m), i = 0..3.
+    pub cld_xyz: Vec<Tensor>,
+    /// `[B, N_i, K]` neighbours within level i.
+    pub cld_nei_idx: Vec<Tensor>,
+    /// `[B, N_i/4, K]` pooling neighbourhoods (into level i).
+    pub cld_sub_idx: Vec<Tensor>,
+    /// `[B, N_i, 1]` nearest sub-sampled point (into level i+1).
+    pub cld_interp_idx: Vec<Tensor>,
+    /// `[B, N_i/4, K]` pixels of the stride-[4,8,8,8] grid near each sub-sampled point.
+    pub r2p_ds_nei_idx: Vec<Tensor>,
+    /// `[B, h·w, 1]` nearest sub-sampled point of each grid pixel.
+    pub p2r_ds_nei_idx: Vec<Tensor>,
+    /// `[B, N_{3−j}, K]` pixels of the stride-[4,2,2] grid near each level-(3−j) point.
+    pub r2p_up_nei_idx: Vec<Tensor>,
+    /// `[B, h·w, 1]` nearest level-(3−j) point of each grid pixel.
+    pub p2r_up_nei_idx: Vec<Tensor>,
+}
+
+impl Ffb6dInputs {
+    /// Takes the inputs from a map of tensors named as FFB6D's dict keys with `prefix`
+    /// (the parity fixture: `"input."`).
+    pub fn from_map(map: &HashMap<String, Tensor>, prefix: &str) -> Result<Self, NetError> {
+        let get = |k: &str| {
+            map.get(&format!("{prefix}{k}"))
+                .cloned()
+                .ok_or_else(|| NetError::Batch(format!("FFB6D input {prefix}{k} is missing")))
+        };
+        let many = |k: &str, n: usize| {
+            (0..n).map(|i| get(&format!("{k}{i}"))).collect::<Result<Vec<_>, _>>()
+        };
+        Ok(Self {
+            rgb: get("rgb")?,
+            cld_rgb_nrm: get("cld_rgb_nrm")?,
+            choose: get("choose")?,
+            cld_xyz: many("cld_xyz", 4)?,
+            cld_nei_idx: many("cld_nei_idx", 4)?,
+            cld_sub_idx: many("cld_sub_idx", 4)?,
+            cld_interp_idx: many("cld_interp_idx", 4)?,
+            r2p_ds_nei_idx: many("r2p_ds_nei_idx", 4)?,
+            p2r_ds_nei_idx: many("p2r_ds_nei_idx", 4)?,
+            r2p_up_nei_idx: many("r2p_up_nei_idx", 3)?,
+            p2r_up_nei_idx: many("p2r_up_nei_idx", 3)?,
+        })
+    }
+
+    /// Checks ranks, batch sizes, point counts and index ranges.
+    pub fn validate(&self, cfg: &Ffb6dConfig) -> Result<(), NetError> {
+        let bad = |s: String| Err(NetError::Batch(format!("FFB6D inputs: {s}")));
+        let d = |t: &Tensor| t.dims().to_vec();
+        let r = d(&self.rgb);
+        if r.len() != 4 || r[1] != 3 {
+            return bad(format!("rgb must be [B,3,H,W], got {r:?}"));
+        }
+        let (b, h, w) = (r[0], r[2], r[3]);
+        if h % 8 != 0 || w % 8 != 0 || h < 8 || w < 8 {
+            return bad(format!("image {h}x{w}: H and W must be positive multiples of 8"));
+        }
+        let c = d(&self.cld_rgb_nrm);
+        if c.len() != 3 || c[0] != b || c[1] != cfg.in_c {
+            return bad(format!("cld_rgb_nrm must be [{b},{},N], got {c:?}", cfg.in_c));
+        }
+        let n = c[2];
+        let lens = [
+            self.cld_xyz.len(),
+            self.cld_nei_idx.len(),
+            self.cld_sub_idx.len(),
+            self.cld_interp_idx.len(),
+            self.r2p_ds_nei_idx.len(),
+            self.p2r_ds_nei_idx.len(),
+        ];
+        if lens.iter().any(|&l| l != 4)
+            || self.r2p_up_nei_idx.len() != 3
+            || self.p2r_up_nei_idx.len() != 3
+        {
+            return bad("need 4 levels of cld_*/ds indices and 3 of up indices".into());
+        }
+        let mut ni = vec![n];
+        for i in 0..4 {
+            ni.push(ni[i] / 4);
+        }
+        let check =
+            |name: String, t: &Tensor, shape: &[usize], bound: usize| -> Result<(), NetError> {
+                if t.dims() != shape {
+                    return Err(NetError::Batch(format!(
+                        "FFB6D inputs: {name} must be {shape:?}, got {:?}",
+                        t.dims()
+                    )));
+                }
+                if t.dtype().is_int() {
+                    let v = t
+                        .flatten_all()
+                        .and_then(|x| x.to_dtype(DType::I64))
+                        .and_then(|x| x.to_vec1::<i64>())
+                        .map_err(|source| NetError::Candle {
+                            context: "reading an FFB6D index tensor",
+                            source,
+                        })?;
+                    if let Some(bad) = v.iter().find(|&&x| x < 0 || x as usize >= bound) {
+                        return Err(NetError::Batch(format!(
+                            "FFB6D inputs: {name} holds index {bad}, outside 0..{bound}"
+                        )));
+                    }
+                } else if bound > 0 {
+                    return Err(NetError::Batch(format!(
+                        "FFB6D inputs: {name} must be an integer tensor"
+                    )));
+                }
+                Ok(())
+            };
+        let k = cfg.k_n;
+        check("choose".into(), &self.choose, &[b, 1, n], h * w)?;
+        let ds = [4usize, 8, 8, 8];
+        for i in 0..4 {
+            check(format!("cld_xyz{i}"), &self.cld_xyz[i], &[b, ni[i], 3], 0)?;
+            check(format!("cld_nei_idx{i}"), &self.cld_nei_idx[i], &[b, ni[i], k], ni[i])?;
+            check(format!("cld_sub_idx{i}"), &self.cld_sub_idx[i], &[b, ni[i + 1], k], ni[i])?;
+            check(
+                format!("cld_interp_idx{i}"),
+                &self.cld_interp_idx[i],
+                &[b, ni[i], 1],
+                ni[i + 1],
+            )?;
+            let g = (h / ds[i]) * (w / ds[i]);
+            check(format!("r2p_ds_nei_idx{i}"), &self.r2p_ds_nei_idx[i], &[b, ni[i + 1], k], g)?;
+            check(format!("p2r_ds_nei_idx{i}"), &self.p2r_ds_nei_idx[i], &[b, g, 1], ni[i + 1])?;
+        }
+        let us = [4usize, 2, 2];
+        for j in 0..3 {
+            let g = (h / us[j]) * (w / us[j]);
+            check(format!("r2p_up_nei_idx{j}"), &self.r2p_up_nei_idx[j], &[b, ni[3 - j], k], g)?;
+            check(format!("p2r_up_nei_idx{j}"), &self.p2r_up_nei_idx[j], &[b, g, 1], ni[3 - j])?;
+        }
+        if ni[4] == 0 {
+            return bad(format!("N = {n} leaves no points at the last level (needs N ≥ 256)"));
+        }
+        Ok(())
+    }
+}
+
+/// FFB6D's outputs (`end_points`) plus the fused feature and, on request, activations.
+#[derive(Debug, Clone)]
+pub struct Ffb6dOutputs {
+    /// `[B, n_classes, N]` raw segmentation logits.
+    pub pred_rgbd_segs: Tensor,
+    /// `[B, n_kps, N, 3]` keypoint offsets (point − keypoint, m); channel = kp·3 + xyz.
+    pub pred_kp_ofs: Tensor,
+    /// `[B, 1, N, 3]` centre offsets (m).
+    pub pred_ctr_ofs: Tensor,
+    /// `[B, 128, N]` fused per-point feature (`rgbd_seg_layer` input).
+    pub feature: Tensor,
+    /// `<module>.in` / `<module>.out` activations in PyTorch layouts (trailing size-1
+    /// dimensions of point tensors dropped), when recorded.
+    pub activations: BTreeMap<String, Tensor>,
+}

@@ -1,0 +1,863 @@
+//! The FFB6D network (ResNet34-PSPNet + RandLA-Net + bidirectional fusion + heads), with
+//! FFB6D's module names, in float32 or float64.
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+
+use super::ops;
+use super::weights::{Builder, ParamKind, ParamSpec, WeightSource};
+use super::{Ffb6dConfig, Ffb6dInputs, Ffb6dMode, Ffb6dOutputs};
+use crate::NetError;
+
+/// BatchNorm eps of RandLA-Net's blocks (`models/RandLA/pytorch_utils.py`).
+pub const RANDLA_BN_EPS: f64 = 1e-6;
+/// BatchNorm eps of everything else (PyTorch default).
+pub const BN_EPS: f64 = 1e-5;
+/// LeakyReLU slope of RandLA-Net's blocks.
+pub const RANDLA_LEAKY: f64 = 0.2;
+
+type B<'a> = &'a mut Builder;
+
+/// Activation recorder (`<module>.in` / `<module>.out`), active only when asked for.
+pub(crate) struct Rec {
+    on: bool,
+    pub(crate) map: BTreeMap<String, Tensor>,
+}
+
+impl Rec {
+    fn put(&mut self, name: &str, t: &Tensor) {
+        if self.on {
+            self.map.insert(name.to_string(), t.clone());
+        }
+    }
+}
+
+#[derive(Debug)]
+struct Bn {
+    g: Var,
+    b: Var,
+    rm: Tensor,
+    rv: Tensor,
+    eps: f64,
+}
+
+impl Bn {
+    fn new(bld: B, prefix: &str, c: usize, eps: f64) -> std::result::Result<Self, NetError> {
+        let g = bld.param(&format!("{prefix}.weight"), &[c], ParamKind::AffineWeight)?;
+        let b = bld.param(&format!("{prefix}.bias"), &[c], ParamKind::Bias)?;
+        let rm = bld.buffer(&format!("{prefix}.running_mean"), &[c], ParamKind::RunningMean)?;
+        let rv = bld.buffer(&format!("{prefix}.running_var"), &[c], ParamKind::RunningVar)?;
+        bld.counter(&format!("{prefix}.num_batches_tracked"));
+        Ok(Self { g, b, rm, rv, eps })
+    }
+
+    /// `x` `[B, C, …]`; train: batch statistics over all but C (biased variance).
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let (bs, c) = (dims[0], dims[1]);
+        let l: usize = dims[2..].iter().product();
+        let x3 = x.reshape((bs, c, l))?;
+        let g = self.g.as_tensor().reshape((1, c, 1))?;
+        let b = self.b.as_tensor().reshape((1, c, 1))?;
+        let y = if train {
+            let n = (bs * l) as f64;
+            let mean = (x3.sum_keepdim((0, 2))? / n)?;
+            let xc = x3.broadcast_sub(&mean)?;
+            let var = (xc.sqr()?.sum_keepdim((0, 2))? / n)?;
+            let inv = (var + self.eps)?.sqrt()?.recip()?;
+            xc.broadcast_mul(&inv)?.broadcast_mul(&g)?.broadcast_add(&b)?
+        } else {
+            let inv = (self.rv.reshape((1, c, 1))? + self.eps)?.sqrt()?.recip()?;
+            let alpha = g.broadcast_mul(&inv)?;
+            let beta = b.sub(&self.rm.reshape((1, c, 1))?.broadcast_mul(&alpha)?)?;
+            x3.broadcast_mul(&alpha)?.broadcast_add(&beta)?
+        };
+        y.reshape(dims)
+    }
+}
+
+/// A 1×1 convolution (Conv1d or Conv2d with kernel 1) as a matmul over channels.
+#[derive(Debug)]
+struct Pw {
+    w: Var,
+    b: Option<Var>,
+    o: usize,
+    c: usize,
+}
+
+impl Pw {
+    fn new(
+        bld: B,
+        prefix: &str,
+        c: usize,
+        o: usize,
+        conv2d: bool,
+        bias: bool,
+    ) -> std::result::Result<Self, NetError> {
+        let shape: Vec<usize> = if conv2d { vec![o, c, 1, 1] } else { vec![o, c, 1] };
+        let w = bld.param(&format!("{prefix}.weight"), &shape, ParamKind::ConvWeight)?;
+        let b = if bias {
+            Some(bld.param(&format!("{prefix}.bias"), &[o], ParamKind::Bias)?)
+        } else {
+            None
+        };
+        Ok(Self { w, b, o, c })
+    }
+
+    fn alias(
+        bld: B,
+        prefix: &str,
+        of: &str,
+        c: usize,
+        o: usize,
+    ) -> std::result::Result<Self, NetError> {
+        let w = bld.alias(&format!("{prefix}.weight"), &format!("{of}.weight"))?;
+        let b = bld.alias(&format!("{prefix}.bias"), &format!("{of}.bias"))?;
+        Ok(Self { w, b: Some(b), o, c })
+    }
+
+    /// `x` `[B, C, …]` → `[B, O, …]`.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut dims = x.dims().to_vec();
+        let bs = dims[0];
+        let l: usize = dims[2..].iter().product();
+        let w = self.w.as_tensor().reshape((self.o, self.c))?;
+        let y = w
+            .broadcast_left(bs)?
+            .contiguous()?
+            .matmul(&x.reshape((bs, self.c, l))?.contiguous()?)?;
+        let y = match &self.b {
+            Some(b) => y.broadcast_add(&b.as_tensor().reshape((1, self.o, 1))?)?,
+            None => y,
+        };
+        dims[1] = self.o;
+        y.reshape(dims)
+    }
+}
+
+/// A k×k Conv2d (no bias unless given), stride 1 or 2.
+#[derive(Debug)]
+struct Conv {
+    w: Var,
+    b: Option<Var>,
+    stride: usize,
+    pad: usize,
+}
+
+impl Conv {
+    fn new(
+        bld: B,
+        name: &str,
+        c: usize,
+        o: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        bias: bool,
+    ) -> std::result::Result<Self, NetError> {
+        let w = bld.param(&format!("{name}.weight"), &[o, c, k, k], ParamKind::ConvWeight)?;
+        let b = if bias {
+            Some(bld.param(&format!("{name}.bias"), &[o], ParamKind::Bias)?)
+        } else {
+            None
+        };
+        Ok(Self { w, b, stride, pad })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (_, _, h, w) = x.dims4()?;
+        let (_, _, k, _) = self.w.as_tensor().dims4()?;
+        let y = if self.stride == 1 {
+            x.conv2d(self.w.as_tensor(), self.pad, 1, 1, 1)?
+        } else {
+            let ho = (h + 2 * self.pad - k) / self.stride + 1;
+            let wo = (w + 2 * self.pad - k) / self.stride + 1;
+            if ho % 2 == wo % 2 {
+                x.conv2d(self.w.as_tensor(), self.pad, self.stride, 1, 1)?
+            } else {
+                // candle's stride-2 backward is wrong when the output sizes differ in
+                // parity: stride-1 conv + selection (exact, more work).
+                let full = x.conv2d(self.w.as_tensor(), self.pad, 1, 1, 1)?;
+                let s = ops::subsample(&full, self.stride)?;
+                s.narrow(2, 0, ho)?.narrow(3, 0, wo)?
+            }
+        };
+        match &self.b {
+            Some(b) => y.broadcast_add(&b.as_tensor().reshape((1, (), 1, 1))?),
+            None => Ok(y),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Act {
+    None,
+    Relu,
+    Leaky,
+}
+
+/// conv 1×1 (no bias) → BN → activation. `randla`: names `conv`, `bn.bn`, eps 1e-6,
+/// LeakyReLU(0.2) by default; else FFB6D's `conv`, `normlayer.bn`, eps 1e-5, ReLU.
+#[derive(Debug)]
+struct ConvBnAct {
+    pw: Pw,
+    bn: Bn,
+    act: Act,
+}
+
+impl ConvBnAct {
+    fn new(
+        bld: B,
+        prefix: &str,
+        c: usize,
+        o: usize,
+        conv2d: bool,
+        randla: bool,
+        act: Act,
+    ) -> std::result::Result<Self, NetError> {
+        let pw = Pw::new(bld, &format!("{prefix}.conv"), c, o, conv2d, false)?;
+        let (bn_name, eps) = if randla {
+            (format!("{prefix}.bn.bn"), RANDLA_BN_EPS)
+        } else {
+            (format!("{prefix}.normlayer.bn"), BN_EPS)
+        };
+        let bn = Bn::new(bld, &bn_name, o, eps)?;
+        Ok(Self { pw, bn, act })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self.bn.forward(&self.pw.forward(x)?, train)?;
+        match self.act {
+            Act::None => Ok(y),
+            Act::Relu => ops::relu(&y),
+            Act::Leaky => ops::leaky_relu(&y, RANDLA_LEAKY),
+        }
+    }
+}
+
+#[derive(Debug)]
+struct BasicBlock {
+    conv1: Conv,
+    bn1: Bn,
+    conv2: Conv,
+    bn2: Bn,
+    down: Option<(Pw, Bn, usize)>,
+}
+
+impl BasicBlock {
+    fn new(
+        bld: B,
+        p: &str,
+        c: usize,
+        o: usize,
+        stride: usize,
+    ) -> std::result::Result<Self, NetError> {
+        let conv1 = Conv::new(bld, &format!("{p}.conv1"), c, o, 3, stride, 1, false)?;
+        let bn1 = Bn::new(bld, &format!("{p}.bn1"), o, BN_EPS)?;
+        let conv2 = Conv::new(bld, &format!("{p}.conv2"), o, o, 3, 1, 1, false)?;
+        let bn2 = Bn::new(bld, &format!("{p}.bn2"), o, BN_EPS)?;
+        let down = if stride != 1 || c != o {
+            let pw = Pw::new(bld, &format!("{p}.downsample.0"), c, o, true, false)?;
+            let bn = Bn::new(bld, &format!("{p}.downsample.1"), o, BN_EPS)?;
+            Some((pw, bn, stride))
+        } else {
+            None
+        };
+        Ok(Self { conv1, bn1, conv2, bn2, down })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = ops::relu(&self.bn1.forward(&self.conv1.forward(x)?, train)?)?;
+        let y = self.bn2.forward(&self.conv2.forward(&y)?, train)?;
+        let r = match &self.down {
+            Some((pw, bn, s)) => {
+                let xs = if *s == 1 { x.clone() } else { ops::subsample(x, *s)? };
+                bn.forward(&pw.forward(&xs)?, train)?
+            }
+            None => x.clone(),
+        };
+        ops::relu(&y.add(&r)?)
+    }
+}
+
+fn layer(
+    bld: B,
+    p: &str,
+    c: usize,
+    o: usize,
+    n: usize,
+    stride: usize,
+) -> std::result::Result<Vec<BasicBlock>, NetError> {
+    let mut v = vec![BasicBlock::new(bld, &format!("{p}.0"), c, o, stride)?];
+    for i in 1..n {
+        v.push(BasicBlock::new(bld, &format!("{p}.{i}"), o, o, 1)?);
+    }
+    Ok(v)
+}
+
+fn run_layer(l: &[BasicBlock], x: &Tensor, train: bool) -> Result<Tensor> {
+    let mut y = x.clone();
+    for b in l {
+        y = b.forward(&y, train)?;
+    }
+    Ok(y)
+}
+
+/// `PSPUpsample`: ×2 bilinear (align_corners) → conv3×3 + bias → BN → PReLU.
+#[derive(Debug)]
+struct PspUp {
+    conv: Conv,
+    bn: Bn,
+    a: Var,
+}
+
+impl PspUp {
+    fn new(bld: B, p: &str, c: usize, o: usize) -> std::result::Result<Self, NetError> {
+        let conv = Conv::new(bld, &format!("{p}.conv.1"), c, o, 3, 1, 1, true)?;
+        let bn = Bn::new(bld, &format!("{p}.conv.2"), o, BN_EPS)?;
+        let a = bld.param(&format!("{p}.conv.3.weight"), &[1], ParamKind::AffineWeight)?;
+        Ok(Self { conv, bn, a })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let (_, _, h, w) = x.dims4()?;
+        let u = ops::bilinear(x, 2 * h, 2 * w, true)?;
+        let y = self.bn.forward(&self.conv.forward(&u)?, train)?;
+        ops::prelu(&y, self.a.as_tensor())
+    }
+}
+
+#[derive(Debug)]
+struct Att {
+    fc: Pw,
+    mlp: ConvBnAct,
+}
+
+impl Att {
+    fn new(bld: B, p: &str, d_in: usize, d_out: usize) -> std::result::Result<Self, NetError> {
+        let fc = Pw::new(bld, &format!("{p}.fc"), d_in, d_in, true, false)?;
+        let mlp = ConvBnAct::new(bld, &format!("{p}.mlp"), d_in, d_out, true, true, Act::Leaky)?;
+        Ok(Self { fc, mlp })
+    }
+
+    /// `x` `[B, d, N, K]` → `[B, d_out, N]`.
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let att = ops::softmax_last(&self.fc.forward(x)?)?;
+        let agg = x.mul(&att)?.sum(3)?;
+        self.mlp.forward(&agg, train)
+    }
+}
+
+#[derive(Debug)]
+struct DilatedRes {
+    mlp1: ConvBnAct,
+    lfa_mlp1: ConvBnAct,
+    att1: Att,
+    lfa_mlp2: ConvBnAct,
+    att2: Att,
+    mlp2: ConvBnAct,
+    shortcut: ConvBnAct,
+}
+
+impl DilatedRes {
+    fn new(bld: B, p: &str, d_in: usize, d_out: usize) -> std::result::Result<Self, NetError> {
+        let h = d_out / 2;
+        Ok(Self {
+            mlp1: ConvBnAct::new(bld, &format!("{p}.mlp1"), d_in, h, true, true, Act::Leaky)?,
+            lfa_mlp1: ConvBnAct::new(bld, &format!("{p}.lfa.mlp1"), 10, h, true, true, Act::Leaky)?,
+            att1: Att::new(bld, &format!("{p}.lfa.att_pooling_1"), d_out, h)?,
+            lfa_mlp2: ConvBnAct::new(bld, &format!("{p}.lfa.mlp2"), h, h, true, true, Act::Leaky)?,
+            att2: Att::new(bld, &format!("{p}.lfa.att_pooling_2"), d_out, d_out)?,
+            mlp2: ConvBnAct::new(
+                bld,
+                &format!("{p}.mlp2"),
+                d_out,
+                2 * d_out,
+                true,
+                true,
+                Act::None,
+            )?,
+            shortcut: ConvBnAct::new(
+                bld,
+                &format!("{p}.shortcut"),
+                d_in,
+                2 * d_out,
+                true,
+                true,
+                Act::None,
+            )?,
+        })
+    }
+
+    /// `feat` `[B, d_in, N]`, `xyz` `[B, N, 3]`, `nei` `[B, N, K]` → (`lfa` out `[B, d_out, N]`,
+    /// block out `[B, 2·d_out, N]`).
+    fn forward(
+        &self,
+        feat: &Tensor,
+        xyz: &Tensor,
+        nei: &Tensor,
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let f_pc = self.mlp1.forward(feat, train)?;
+        // relative position encoding [B, 10, N, K]: dist, p_i − p_j, p_i, p_j
+        let (bs, n, _) = xyz.dims3()?;
+        let k = nei.dim(2)?;
+        let nb = ops::gather_points(&xyz.transpose(1, 2)?.contiguous()?, nei)?; // [B,N,K,3]
+        let tile = xyz.unsqueeze(2)?.broadcast_as((bs, n, k, 3))?;
+        let rel = tile.sub(&nb)?;
+        let dis = rel.sqr()?.sum_keepdim(3)?.sqrt()?;
+        let f_xyz = Tensor::cat(&[&dis, &rel, &tile.contiguous()?, &nb], 3)?
+            .permute((0, 3, 1, 2))?
+            .contiguous()?;
+        let f_xyz = self.lfa_mlp1.forward(&f_xyz, train)?;
+        let f_nb = ops::gather_points(&f_pc, nei)?.permute((0, 3, 1, 2))?; // [B,C,N,K]
+        let agg = self.att1.forward(&Tensor::cat(&[&f_nb, &f_xyz], 1)?, train)?;
+        let f_xyz = self.lfa_mlp2.forward(&f_xyz, train)?;
+        let f_nb = ops::gather_points(&agg, nei)?.permute((0, 3, 1, 2))?;
+        let lfa = self.att2.forward(&Tensor::cat(&[&f_nb, &f_xyz], 1)?, train)?;
+        let y = self.mlp2.forward(&lfa, train)?.add(&self.shortcut.forward(feat, train)?)?;
+        Ok((lfa.clone(), ops::leaky_relu(&y, RANDLA_LEAKY)?))
+    }
+}
+
+#[derive(Debug)]
+struct Head {
+    layers: Vec<ConvBnAct>,
+    out: Pw,
+}
+
+impl Head {
+    fn new(bld: B, p: &str, c: usize, o: usize) -> std::result::Result<Self, NetError> {
+        let mut layers = Vec::new();
+        let mut ci = c;
+        for i in 0..3 {
+            layers.push(ConvBnAct::new(
+                bld,
+                &format!("{p}.{i}"),
+                ci,
+                128,
+                false,
+                false,
+                Act::Relu,
+            )?);
+            ci = 128;
+        }
+        let out = Pw::new(bld, &format!("{p}.3.conv"), 128, o, false, true)?;
+        Ok(Self { layers, out })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool, name: &str, rec: &mut Rec) -> Result<Tensor> {
+        let mut y = x.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            y = l.forward(&y, train)?;
+            rec.put(&format!("{name}.{i}.out"), &y);
+        }
+        self.out.forward(&y)
+    }
+}
+
+/// A fusion stage's four 1×1 conv layers.
+#[derive(Debug)]
+struct Fuse {
+    r2p_pre: ConvBnAct,
+    r2p_fuse: ConvBnAct,
+    p2r_pre: ConvBnAct,
+    p2r_fuse: ConvBnAct,
+}
+
+/// FFB6D (`ffb6d/models/ffb6d.py::FFB6D`) at its only architecture: ResNet34 backbone
+/// (layer3/4 at stride 1, output stride 8), PSP module (pools 1/2/3/6), 3 PSP up
+/// stages, RandLA-Net (4 encoder blocks, d_out from the config), 4 + 3 fusion stages and
+/// the seg / ctr / kp heads on the 128-d per-point feature.
+///
+/// Parameters are candle [`Var`]s named exactly as FFB6D's `state_dict`
+/// ([`Ffb6d::named_vars`]); `PSPNet.final[0]` is one shared conv used in
+/// `cnn_up_stages.2` and `cnn_up_stages.3`.
+#[derive(Debug)]
+pub struct Ffb6d {
+    cfg: Ffb6dConfig,
+    dtype: DType,
+    device: Device,
+    specs: Vec<ParamSpec>,
+    vars: Vec<(String, Var)>,
+    stem: Conv,
+    stem_bn: Bn,
+    rndla_pre: ConvBnAct,
+    layers: [Vec<BasicBlock>; 4],
+    psp_stages: Vec<Pw>,
+    psp_bottleneck: Pw,
+    rndla_ds: Vec<DilatedRes>,
+    ds_fuse: Vec<Fuse>,
+    up1: PspUp,
+    up2: PspUp,
+    final_conv: Pw,
+    up3: PspUp,
+    final_conv_alias: Pw,
+    rndla_up: Vec<ConvBnAct>,
+    up_fuse: Vec<Fuse>,
+    seg: Head,
+    ctr: Head,
+    kp: Head,
+}
+
+const PSP_SIZES: [usize; 4] = [1, 2, 3, 6];
+
+impl Ffb6d {
+    /// Builds the network in `dtype` (F32 or F64) with weights from `src`.
+    pub fn new(
+        cfg: &Ffb6dConfig,
+        src: &WeightSource,
+        dtype: DType,
+        device: &Device,
+    ) -> std::result::Result<Self, NetError> {
+        cfg.validate()?;
+        let mut bld = Builder::new(src, dtype, device)?;
+        let b = &mut bld;
+        let stem = Conv::new(b, "cnn_pre_stages.0", 3, 64, 7, 2, 3, false)?;
+        let stem_bn = Bn::new(b, "cnn_pre_stages.1", 64, BN_EPS)?;
+        let rndla_pre =
+            ConvBnAct::new(b, "rndla_pre_stages", cfg.in_c, 8, false, true, Act::Leaky)?;
+        let l1 = layer(b, "cnn_ds_stages.0", 64, 64, 3, 1)?;
+        let l2 = layer(b, "cnn_ds_stages.1", 64, 128, 4, 2)?;
+        let l3 = layer(b, "cnn_ds_stages.2.0", 128, 256, 6, 1)?;
+        let l4 = layer(b, "cnn_ds_stages.2.1", 256, 512, 3, 1)?;
+        let mut psp_stages = Vec::new();
+        for i in 0..4 {
+            psp_stages.push(Pw::new(
+                b,
+                &format!("cnn_ds_stages.3.0.stages.{i}.1"),
+                512,
+                512,
+                true,
+                false,
+            )?);
+        }
+        let psp_bottleneck = Pw::new(b, "cnn_ds_stages.3.0.bottleneck", 512 * 5, 1024, true, true)?;
+        let mut rndla_ds = Vec::new();
+        let mut d_in = 8;
+        for (i, &d) in cfg.d_out.iter().enumerate() {
+            rndla_ds.push(DilatedRes::new(b, &format!("rndla_ds_stages.{i}"), d_in, d)?);
+            d_in = 2 * d;
+        }
+        let rgb_oc = [64usize, 128, 512, 1024];
+        let rnd_oc: Vec<usize> = cfg.d_out.iter().map(|d| 2 * d).collect();
+        let ds_fuse = fuse_layers(b, "ds", &rgb_oc, &rnd_oc)?;
+        let up1 = PspUp::new(b, "cnn_up_stages.0.0", 1024, 256)?;
+        let up2 = PspUp::new(b, "cnn_up_stages.1.0", 256, 64)?;
+        let final_conv = Pw::new(b, "cnn_up_stages.2.0.0", 64, 64, true, true)?;
+        let up3 = PspUp::new(b, "cnn_up_stages.3.0", 64, 64)?;
+        let final_conv_alias = Pw::alias(b, "cnn_up_stages.3.1.0", "cnn_up_stages.2.0.0", 64, 64)?;
+        // RandLA decoder blocks
+        let mut rndla_up = Vec::new();
+        let mut d = 2 * cfg.d_out[3];
+        for j in 0..4 {
+            let (di, dout) = if j < 3 {
+                (d + 2 * cfg.d_out[2 - j], 2 * cfg.d_out[2 - j])
+            } else {
+                (4 * cfg.d_out[0], 2 * cfg.d_out[0])
+            };
+            rndla_up.push(ConvBnAct::new(
+                b,
+                &format!("rndla_up_stages.{j}"),
+                di,
+                dout,
+                true,
+                true,
+                Act::Leaky,
+            )?);
+            d = dout;
+        }
+        let up_rgb = [256usize, 64, 64];
+        let up_rnd = [rnd_oc[2], rnd_oc[1], rnd_oc[0]];
+        let up_fuse = fuse_layers(b, "up", &up_rgb, &up_rnd)?;
+        let feat = rnd_oc[0] + 64;
+        let seg = Head::new(b, "rgbd_seg_layer", feat, cfg.n_classes)?;
+        let ctr = Head::new(b, "ctr_ofst_layer", feat, 3)?;
+        let kp = Head::new(b, "kp_ofst_layer", feat, cfg.n_kps * 3)?;
+        let Builder { specs, vars, .. } = bld;
+        Ok(Self {
+            cfg: cfg.clone(),
+            dtype,
+            device: device.clone(),
+            specs,
+            vars,
+            stem,
+            stem_bn,
+            rndla_pre,
+            layers: [l1, l2, l3, l4],
+            psp_stages,
+            psp_bottleneck,
+            rndla_ds,
+            ds_fuse,
+            up1,
+            up2,
+            final_conv,
+            up3,
+            final_conv_alias,
+            rndla_up,
+            up_fuse,
+            seg,
+            ctr,
+            kp,
+        })
+    }
+
+    /// FFB6D's `state_dict` entries in order (684 at the fixture / paper config).
+    pub fn state_dict_spec(&self) -> &[ParamSpec] {
+        &self.specs
+    }
+
+    /// The trainable parameters by FFB6D name (each shared tensor once).
+    pub fn named_vars(&self) -> &[(String, Var)] {
+        &self.vars
+    }
+
+    /// Number of trainable parameter elements (shared tensors counted once).
+    pub fn n_params(&self) -> usize {
+        self.vars.iter().map(|(_, v)| v.as_tensor().elem_count()).sum()
+    }
+
+    /// The dtype of all weights and activations.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    /// The config the network was built with.
+    pub fn config(&self) -> &Ffb6dConfig {
+        &self.cfg
+    }
+
+    /// Forward pass. `train_bn`: BatchNorm uses batch statistics (Dropout is identity
+    /// in both modes). `record`: keep the intermediate activations under FFB6D module
+    /// names (`<module>.in` / `.out`) in [`Ffb6dOutputs::activations`].
+    pub fn forward(
+        &self,
+        inp: &Ffb6dInputs,
+        train_bn: bool,
+        record: bool,
+    ) -> std::result::Result<Ffb6dOutputs, NetError> {
+        inp.validate(&self.cfg)?;
+        let mut rec = Rec { on: record, map: BTreeMap::new() };
+        let out = self.forward_inner(inp, train_bn, &mut rec).map_err(|source| {
+            NetError::Candle { context: "running the FFB6D forward pass", source }
+        })?;
+        Ok(Ffb6dOutputs { activations: rec.map, ..out })
+    }
+
+    fn forward_inner(&self, inp: &Ffb6dInputs, tr: bool, rec: &mut Rec) -> Result<Ffb6dOutputs> {
+        let dt = self.dtype;
+        let mut rgb = inp.rgb.to_dtype(dt)?.to_device(&self.device)?;
+        let mut cld = inp.cld_rgb_nrm.to_dtype(dt)?.to_device(&self.device)?;
+        if self.cfg.mode == Ffb6dMode::Clean {
+            // ImageNet normalisation of the CNN input; point colours in 0..1.
+            let mean = Tensor::from_vec(vec![0.485f64, 0.456, 0.406], (1, 3, 1, 1), &self.device)?
+                .to_dtype(dt)?;
+            let std = Tensor::from_vec(vec![0.229f64, 0.224, 0.225], (1, 3, 1, 1), &self.device)?
+                .to_dtype(dt)?;
+            rgb = (rgb / 255.0)?.broadcast_sub(&mean)?.broadcast_div(&std)?;
+            let xyz = cld.narrow(1, 0, 3)?;
+            let col = (cld.narrow(1, 3, 3)? / 255.0)?;
+            let rest = cld.narrow(1, 6, cld.dim(1)? - 6)?;
+            cld = Tensor::cat(&[&xyz, &col, &rest], 1)?;
+        }
+        let xyz: Vec<Tensor> = inp
+            .cld_xyz
+            .iter()
+            .map(|t| t.to_dtype(dt)?.to_device(&self.device))
+            .collect::<Result<_>>()?;
+        let idx = |t: &Tensor| t.to_device(&self.device);
+
+        // stem
+        let x = ops::relu(&self.stem_bn.forward(&self.stem.forward(&rgb)?, tr)?)?;
+        let mut rgb_emb = ops::maxpool3x3s2p1_nonneg(&x)?;
+        rec.put("cnn_pre_stages.out", &rgb_emb);
+        let mut p_emb = self.rndla_pre.forward(&cld, tr)?;
+        rec.put("rndla_pre_stages.out", &p_emb);
+
+        let mut ds_emb: Vec<Tensor> = Vec::new();
+        for i in 0..4 {
+            let rgb0 = match i {
+                0 | 1 => run_layer(&self.layers[i], &rgb_emb, tr)?,
+                2 => run_layer(&self.layers[3], &run_layer(&self.layers[2], &rgb_emb, tr)?, tr)?,
+                _ => self.psp(&rgb_emb, tr, rec)?,
+            };
+            rec.put(&format!("cnn_ds_stages.{i}.out"), &rgb0);
+            let (bs, c, hr, wr) = rgb0.dims4()?;
+            let (lfa, f_enc) =
+                self.rndla_ds[i].forward(&p_emb, &xyz[i], &idx(&inp.cld_nei_idx[i])?, tr)?;
+            rec.put(&format!("rndla_ds_stages.{i}.lfa.out"), &lfa);
+            rec.put(&format!("rndla_ds_stages.{i}.out"), &f_enc);
+            let f_s = ops::pool_max(&f_enc, &idx(&inp.cld_sub_idx[i])?)?;
+            if i == 0 {
+                ds_emb.push(f_enc.clone());
+            }
+            let f = &self.ds_fuse[i];
+            let (nrgb, np) = fuse(
+                f,
+                &format!("ds_fuse_{{}}_{{}}_layers.{i}"),
+                &rgb0,
+                (bs, c, hr, wr),
+                &f_s,
+                &idx(&inp.p2r_ds_nei_idx[i])?,
+                &idx(&inp.r2p_ds_nei_idx[i])?,
+                tr,
+                rec,
+            )?;
+            rgb_emb = nrgb;
+            p_emb = np;
+            ds_emb.push(p_emb.clone());
+        }
+
+        for j in 0..3 {
+            let rgb0 = match j {
+                0 => self.up1.forward(&rgb_emb, tr)?,
+                1 => self.up2.forward(&rgb_emb, tr)?,
+                _ => self.final_stage(&self.final_conv, &rgb_emb)?,
+            };
+            rec.put(&format!("cnn_up_stages.{j}.out"), &rgb0);
+            let (bs, c, hr, wr) = rgb0.dims4()?;
+            let interp = ops::gather_nearest(&p_emb, &idx(&inp.cld_interp_idx[3 - j])?)?;
+            let cat = Tensor::cat(&[&ds_emb[ds_emb.len() - j - 2], &interp], 1)?;
+            rec.put(&format!("rndla_up_stages.{j}.in"), &cat);
+            let f_dec = self.rndla_up[j].forward(&cat, tr)?;
+            rec.put(&format!("rndla_up_stages.{j}.out"), &f_dec);
+            let f = &self.up_fuse[j];
+            let (nrgb, np) = fuse(
+                f,
+                &format!("up_fuse_{{}}_{{}}_layers.{j}"),
+                &rgb0,
+                (bs, c, hr, wr),
+                &f_dec,
+                &idx(&inp.p2r_up_nei_idx[j])?,
+                &idx(&inp.r2p_up_nei_idx[j])?,
+                tr,
+                rec,
+            )?;
+            rgb_emb = nrgb;
+            p_emb = np;
+        }
+        let rgb_final =
+            self.final_stage(&self.final_conv_alias, &self.up3.forward(&rgb_emb, tr)?)?;
+        rec.put("cnn_up_stages.3.out", &rgb_final);
+        let interp = ops::gather_nearest(&p_emb, &idx(&inp.cld_interp_idx[0])?)?;
+        let cat = Tensor::cat(&[&ds_emb[0], &interp], 1)?;
+        rec.put("rndla_up_stages.3.in", &cat);
+        let p_final = self.rndla_up[3].forward(&cat, tr)?;
+        rec.put("rndla_up_stages.3.out", &p_final);
+
+        let (bs, di, h, w) = rgb_final.dims4()?;
+        let rgb_c = ops::gather_nearest(
+            &rgb_final.reshape((bs, di, h * w))?,
+            &idx(&inp.choose)?.transpose(1, 2)?.contiguous()?,
+        )?;
+        let feat = Tensor::cat(&[&rgb_c, &p_final], 1)?;
+        rec.put("rgbd_seg_layer.in", &feat);
+        let segs = self.seg.forward(&feat, tr, "rgbd_seg_layer", rec)?;
+        let kp = self.kp.forward(&feat, tr, "kp_ofst_layer", rec)?;
+        let ctr = self.ctr.forward(&feat, tr, "ctr_ofst_layer", rec)?;
+        let n = feat.dim(2)?;
+        let kp = kp.reshape((bs, self.cfg.n_kps, 3, n))?.permute((0, 1, 3, 2))?.contiguous()?;
+        let ctr = ctr.reshape((bs, 1, 3, n))?.permute((0, 1, 3, 2))?.contiguous()?;
+        Ok(Ffb6dOutputs {
+            pred_rgbd_segs: segs,
+            pred_kp_ofs: kp,
+            pred_ctr_ofs: ctr,
+            feature: feat,
+            activations: BTreeMap::new(),
+        })
+    }
+
+    fn final_stage(&self, conv: &Pw, x: &Tensor) -> Result<Tensor> {
+        let y = conv.forward(x)?;
+        match self.cfg.mode {
+            Ffb6dMode::Ffb6dCompatible => ops::log_softmax(&y, 1),
+            Ffb6dMode::Clean => Ok(y),
+        }
+    }
+
+    fn psp(&self, feats: &Tensor, tr: bool, rec: &mut Rec) -> Result<Tensor> {
+        let _ = tr; // the PSP module has no BatchNorm
+        let (_, _, h, w) = feats.dims4()?;
+        let mut priors = Vec::new();
+        for (i, (conv, &s)) in self.psp_stages.iter().zip(PSP_SIZES.iter()).enumerate() {
+            let p = conv.forward(&ops::adaptive_avg_pool(feats, s)?)?;
+            rec.put(&format!("cnn_ds_stages.3.0.stages.{i}.out"), &p);
+            priors.push(ops::bilinear(&p, h, w, false)?);
+        }
+        priors.push(feats.clone());
+        ops::relu(&self.psp_bottleneck.forward(&Tensor::cat(&priors, 1)?)?)
+    }
+}
+
+fn fuse_layers(
+    b: B,
+    tag: &str,
+    rgb_oc: &[usize],
+    rnd_oc: &[usize],
+) -> std::result::Result<Vec<Fuse>, NetError> {
+    let n = rgb_oc.len();
+    let mk = |b: B, kind: &str, i: usize, c: usize, o: usize| {
+        ConvBnAct::new(b, &format!("{tag}_fuse_{kind}_layers.{i}"), c, o, true, false, Act::Relu)
+    };
+    let mut r2p_pre = Vec::new();
+    let mut r2p_fuse = Vec::new();
+    let mut p2r_pre = Vec::new();
+    let mut p2r_fuse = Vec::new();
+    for i in 0..n {
+        r2p_pre.push(mk(b, "r2p_pre", i, rgb_oc[i], rnd_oc[i])?);
+    }
+    for i in 0..n {
+        r2p_fuse.push(mk(b, "r2p_fuse", i, 2 * rnd_oc[i], rnd_oc[i])?);
+    }
+    for i in 0..n {
+        p2r_pre.push(mk(b, "p2r_pre", i, rnd_oc[i], rgb_oc[i])?);
+    }
+    for i in 0..n {
+        p2r_fuse.push(mk(b, "p2r_fuse", i, 2 * rgb_oc[i], rgb_oc[i])?);
+    }
+    Ok(r2p_pre
+        .into_iter()
+        .zip(r2p_fuse)
+        .zip(p2r_pre.into_iter().zip(p2r_fuse))
+        .map(|((r2p_pre, r2p_fuse), (p2r_pre, p2r_fuse))| Fuse {
+            r2p_pre,
+            r2p_fuse,
+            p2r_pre,
+            p2r_fuse,
+        })
+        .collect())
+}
+
+/// One bidirectional fusion: returns (new rgb `[B, c, h, w]`, new points `[B, C_p, M]`).
+/// `pattern` has two `{}` for the direction and the kind (`ds_fuse_{}_{}_layers.i`).
+fn fuse(
+    f: &Fuse,
+    pattern: &str,
+    rgb0: &Tensor,
+    (bs, c, hr, wr): (usize, usize, usize, usize),
+    p0: &Tensor,
+    p2r_idx: &Tensor,
+    r2p_idx: &Tensor,
+    tr: bool,
+    rec: &mut Rec,
+) -> Result<(Tensor, Tensor)> {
+    let name = |dir: &str, kind: &str| pattern.replacen("{}", dir, 1).replacen("{}", kind, 1);
+    rec.put(&format!("{}.in", name("p2r", "pre")), p0);
+    let p2r = f.p2r_pre.forward(p0, tr)?;
+    rec.put(&format!("{}.out", name("p2r", "pre")), &p2r);
+    let p2r = ops::gather_nearest(&p2r, p2r_idx)?.reshape((bs, (), hr, wr))?;
+    let cat = Tensor::cat(&[rgb0, &p2r], 1)?;
+    rec.put(&format!("{}.in", name("p2r", "fuse")), &cat);
+    let rgb = f.p2r_fuse.forward(&cat, tr)?;
+    rec.put(&format!("{}.out", name("p2r", "fuse")), &rgb);
+    let r2p = ops::pool_max(&rgb0.reshape((bs, c, hr * wr))?, r2p_idx)?;
+    rec.put(&format!("{}.in", name("r2p", "pre")), &r2p);
+    let r2p = f.r2p_pre.forward(&r2p, tr)?;
+    rec.put(&format!("{}.out", name("r2p", "pre")), &r2p);
+    let cat = Tensor::cat(&[p0, &r2p], 1)?;
+    rec.put(&format!("{}.in", name("r2p", "fuse")), &cat);
+    let p = f.r2p_fuse.forward(&cat, tr)?;
+    rec.put(&format!("{}.out", name("r2p", "fuse")), &p);
+    Ok((rgb, p))
+}

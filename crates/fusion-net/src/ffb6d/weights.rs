@@ -1,0 +1,348 @@
+//! FFB6D parameter names, the deterministic `sin_hash` weight formula of the parity
+//! fixture (`../shared/parity/README.md`) and the parameter store used while building
+//! the network.
+//!
+//! The network is built by walking FFB6D's module tree in registration order; every
+//! `state_dict` entry is requested from a [`Builder`], which records its name, shape and
+//! kind ([`ParamSpec`]) in that order. The position in that list is the formula's `k`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor, Var};
+use rayon::prelude::*;
+
+use crate::NetError;
+
+/// What a `state_dict` entry is (the fixture JSON's `kind`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ParamKind {
+    /// Conv1d / Conv2d weight (ndim ≥ 2).
+    ConvWeight,
+    /// BatchNorm γ or PReLU slope (1-D `*.weight`).
+    AffineWeight,
+    /// BatchNorm β or a conv bias (1-D `*.bias`).
+    Bias,
+    /// BatchNorm running mean (buffer).
+    RunningMean,
+    /// BatchNorm running variance (buffer).
+    RunningVar,
+    /// BatchNorm `num_batches_tracked` (0-d int64 buffer, not stored by this crate).
+    NumBatchesTracked,
+}
+
+impl ParamKind {
+    /// The JSON's spelling of the kind.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ParamKind::ConvWeight => "conv_weight",
+            ParamKind::AffineWeight => "affine_weight",
+            ParamKind::Bias => "bias",
+            ParamKind::RunningMean => "running_mean",
+            ParamKind::RunningVar => "running_var",
+            ParamKind::NumBatchesTracked => "int_counter",
+        }
+    }
+
+    /// Whether the entry is a trainable parameter (not a buffer).
+    pub fn is_parameter(self) -> bool {
+        matches!(self, ParamKind::ConvWeight | ParamKind::AffineWeight | ParamKind::Bias)
+    }
+}
+
+/// One `state_dict` entry, in FFB6D's order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamSpec {
+    /// Position in FFB6D's `state_dict()` (the formula's `k`).
+    pub index: usize,
+    /// FFB6D's name, e.g. `cnn_ds_stages.0.0.conv1.weight`.
+    pub name: String,
+    /// Shape (empty for the 0-d counters).
+    pub shape: Vec<usize>,
+    /// What it is.
+    pub kind: ParamKind,
+    /// For the second name of a shared tensor (`PSPNet.final[0]`): the first name.
+    pub alias_of: Option<String>,
+}
+
+impl ParamSpec {
+    /// Number of elements.
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+/// The fixture's `sin_hash` phase: a value in [-1, 1] for entry `k`, flat element `j`.
+///
+/// SplitMix64's output function of `(k << 32) | j`, mapped to [0, 1) with 53 bits and
+/// then `sin(2π u)` in IEEE f64.
+pub fn sin_hash(k: u64, j: u64) -> f64 {
+    let x = (k << 32) | (j & 0xFFFF_FFFF);
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    let u = ((z >> 11) as f64) * (1.0 / 9_007_199_254_740_992.0);
+    (u * 6.283_185_307_179_586).sin()
+}
+
+/// The formula's values of one entry (computed in f64, rounded once to f32), using `k`
+/// for the hash. Empty for `num_batches_tracked`.
+pub fn formula_values(spec: &ParamSpec, k: usize) -> Vec<f32> {
+    let n = spec.numel();
+    let k = k as u64;
+    match spec.kind {
+        ParamKind::NumBatchesTracked => Vec::new(),
+        ParamKind::ConvWeight => {
+            let fan_in = (n / spec.shape.first().copied().unwrap_or(1).max(1)) as f64;
+            let scale = 2.0 / fan_in.sqrt();
+            (0..n).into_par_iter().map(|j| (scale * sin_hash(k, j as u64)) as f32).collect()
+        }
+        ParamKind::RunningVar => {
+            (0..n).map(|j| (1.0 + 0.5 * sin_hash(k, j as u64).abs()) as f32).collect()
+        }
+        ParamKind::RunningMean | ParamKind::Bias => {
+            (0..n).map(|j| (0.05 * sin_hash(k, j as u64)) as f32).collect()
+        }
+        ParamKind::AffineWeight => {
+            (0..n).map(|j| (1.0 + 0.1 * sin_hash(k, j as u64)) as f32).collect()
+        }
+    }
+}
+
+/// Where the weights of an [`crate::ffb6d::Ffb6d`] come from.
+#[derive(Debug, Clone)]
+pub enum WeightSource {
+    /// The parity fixture's `sin_hash` formula (no file needed).
+    Formula,
+    /// Zeros (running variances 1): only for building the structure, e.g. to list names.
+    Zeros,
+    /// Tensors by FFB6D name (any dtype; converted). Every entry must be present.
+    Tensors(HashMap<String, Tensor>),
+    /// A safetensors file holding FFB6D's `state_dict` (a `module.` prefix is accepted).
+    Safetensors(PathBuf),
+    /// A PyTorch zip checkpoint (`torch.save`, ≥ 1.6), e.g. FFB6D's released ones; the
+    /// weights are read from under `key` (FFB6D: `"model_state"`). Pickle is parsed, never
+    /// executed.
+    Pth {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// The dictionary key holding the state dict (`None`: the top level).
+        key: Option<String>,
+    },
+}
+
+/// Loaded tensors plus where they came from (for error messages).
+struct Loaded {
+    tensors: HashMap<String, Tensor>,
+    origin: PathBuf,
+}
+
+fn strip_module(map: HashMap<String, Tensor>) -> HashMap<String, Tensor> {
+    map.into_iter()
+        .map(|(k, v)| match k.strip_prefix("module.") {
+            Some(s) => (s.to_string(), v),
+            None => (k, v),
+        })
+        .collect()
+}
+
+fn load_source(src: &WeightSource) -> Result<Option<Loaded>, NetError> {
+    let ckpt =
+        |path: &Path, reason: String| NetError::Checkpoint { path: path.to_path_buf(), reason };
+    Ok(match src {
+        WeightSource::Formula | WeightSource::Zeros => None,
+        WeightSource::Tensors(m) => {
+            Some(Loaded { tensors: m.clone(), origin: PathBuf::from("<tensors>") })
+        }
+        WeightSource::Safetensors(path) => {
+            let m = candle_core::safetensors::load(path, &Device::Cpu)
+                .map_err(|e| ckpt(path, format!("cannot read safetensors: {e}")))?;
+            Some(Loaded { tensors: strip_module(m), origin: path.clone() })
+        }
+        WeightSource::Pth { path, key } => {
+            let pth = candle_core::pickle::PthTensors::new(path, key.as_deref())
+                .map_err(|e| ckpt(path, format!("cannot read PyTorch checkpoint: {e}")))?;
+            let mut m = HashMap::new();
+            let names: Vec<String> = pth.tensor_infos().keys().cloned().collect();
+            for name in names {
+                match pth.get(&name) {
+                    Ok(Some(t)) => {
+                        m.insert(name, t);
+                    }
+                    Ok(None) => {}
+                    Err(e) => return Err(ckpt(path, format!("tensor {name}: {e}"))),
+                }
+            }
+            Some(Loaded { tensors: strip_module(m), origin: path.clone() })
+        }
+    })
+}
+
+/// Collects FFB6D's `state_dict` entries while the network is built, and hands out
+/// their values in the network's dtype.
+pub(crate) struct Builder {
+    loaded: Option<Loaded>,
+    formula: bool,
+    pub(crate) dtype: DType,
+    pub(crate) device: Device,
+    pub(crate) specs: Vec<ParamSpec>,
+    /// Trainable parameters by name (aliases not repeated).
+    pub(crate) vars: Vec<(String, Var)>,
+}
+
+impl Builder {
+    pub(crate) fn new(src: &WeightSource, dtype: DType, device: &Device) -> Result<Self, NetError> {
+        if !matches!(dtype, DType::F32 | DType::F64) {
+            return Err(NetError::Config(format!("FFB6D supports F32 and F64, not {dtype:?}")));
+        }
+        Ok(Self {
+            loaded: load_source(src)?,
+            formula: matches!(src, WeightSource::Formula),
+            dtype,
+            device: device.clone(),
+            specs: Vec::new(),
+            vars: Vec::new(),
+        })
+    }
+
+    fn record(&mut self, name: &str, shape: &[usize], kind: ParamKind) -> ParamSpec {
+        let spec = ParamSpec {
+            index: self.specs.len(),
+            name: name.to_string(),
+            shape: shape.to_vec(),
+            kind,
+            alias_of: None,
+        };
+        self.specs.push(spec.clone());
+        spec
+    }
+
+    fn value(&self, spec: &ParamSpec) -> Result<Tensor, NetError> {
+        let cand = |source| NetError::Candle { context: "building an FFB6D weight", source };
+        if let Some(l) = &self.loaded {
+            let t = l.tensors.get(&spec.name).ok_or_else(|| NetError::Checkpoint {
+                path: l.origin.clone(),
+                reason: format!("missing tensor {} (shape {:?})", spec.name, spec.shape),
+            })?;
+            if t.dims() != spec.shape.as_slice() {
+                return Err(NetError::Checkpoint {
+                    path: l.origin.clone(),
+                    reason: format!(
+                        "tensor {} has shape {:?}, FFB6D expects {:?}",
+                        spec.name,
+                        t.dims(),
+                        spec.shape
+                    ),
+                });
+            }
+            return t.to_dtype(self.dtype).and_then(|t| t.to_device(&self.device)).map_err(cand);
+        }
+        let vals: Vec<f32> = if self.formula {
+            formula_values(spec, spec.index)
+        } else {
+            let v = if spec.kind == ParamKind::RunningVar { 1.0 } else { 0.0 };
+            vec![v; spec.numel()]
+        };
+        Tensor::from_vec(vals, spec.shape.as_slice(), &self.device)
+            .and_then(|t| t.to_dtype(self.dtype))
+            .map_err(cand)
+    }
+
+    /// A trainable parameter.
+    pub(crate) fn param(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        kind: ParamKind,
+    ) -> Result<Var, NetError> {
+        let spec = self.record(name, shape, kind);
+        let t = self.value(&spec)?;
+        let v = Var::from_tensor(&t)
+            .map_err(|source| NetError::Candle { context: "creating a Var", source })?;
+        self.vars.push((name.to_string(), v.clone()));
+        Ok(v)
+    }
+
+    /// A buffer (running statistic); `num_batches_tracked` is only recorded.
+    pub(crate) fn buffer(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        kind: ParamKind,
+    ) -> Result<Tensor, NetError> {
+        let spec = self.record(name, shape, kind);
+        self.value(&spec)
+    }
+
+    /// Records the counter `num_batches_tracked` (not used by the forward).
+    pub(crate) fn counter(&mut self, name: &str) {
+        self.record(name, &[], ParamKind::NumBatchesTracked);
+    }
+
+    /// A second name for an already created parameter (shared module).
+    pub(crate) fn alias(&mut self, name: &str, of: &str) -> Result<Var, NetError> {
+        let (spec, var) = {
+            let first = self.specs.iter().find(|s| s.name == of).cloned();
+            let var = self.vars.iter().find(|(n, _)| n == of).map(|(_, v)| v.clone());
+            match (first, var) {
+                (Some(s), Some(v)) => (s, v),
+                _ => return Err(NetError::Config(format!("alias {name}: no parameter {of}"))),
+            }
+        };
+        let mut s = self.record(name, &spec.shape, spec.kind);
+        s.alias_of = Some(of.to_string());
+        if let Some(last) = self.specs.last_mut() {
+            last.alias_of = Some(of.to_string());
+        }
+        Ok(var)
+    }
+}
+
+/// The formula's values of every entry in `specs` (aliases get the values of the entry
+/// they alias, i.e. computed with the first name's `k`). Counters give empty vectors.
+pub fn formula_state_dict(specs: &[ParamSpec]) -> Vec<Vec<f32>> {
+    specs
+        .iter()
+        .map(|s| {
+            let k = match &s.alias_of {
+                Some(of) => {
+                    specs.iter().find(|o| &o.name == of).map(|o| o.index).unwrap_or(s.index)
+                }
+                None => s.index,
+            };
+            formula_values(s, k)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sin_hash_is_in_range_and_varies() {
+        let a = sin_hash(0, 0);
+        let b = sin_hash(0, 1);
+        let c = sin_hash(1, 0);
+        assert!((-1.0..=1.0).contains(&a));
+        assert!(a != b && a != c && b != c);
+    }
+
+    #[test]
+    fn formula_kinds_follow_the_rules() {
+        let spec = |kind, shape: Vec<usize>| ParamSpec {
+            index: 3,
+            name: "x".into(),
+            shape,
+            kind,
+            alias_of: None,
+        };
+        let v = formula_values(&spec(ParamKind::RunningVar, vec![50]), 3);
+        assert!(v.iter().all(|x| (1.0..=1.5).contains(x)));
+        let w = formula_values(&spec(ParamKind::ConvWeight, vec![4, 9, 1, 1]), 3);
+        assert!(w.iter().all(|x| x.abs() <= 2.0 / 3.0 + 1e-6));
+        assert_eq!(w[1], ((2.0 / 3.0) * sin_hash(3, 1)) as f32);
+        assert!(formula_values(&spec(ParamKind::NumBatchesTracked, vec![]), 3).is_empty());
+    }
+}
