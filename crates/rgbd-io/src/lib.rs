@@ -5,6 +5,12 @@
 //! translations, `models_info.json`, BOP PLY models and depth PNGs (`value ·
 //! depth_scale = mm`). Every error names the offending file and the problem; no input
 //! bytes make these functions panic.
+//!
+//! Layouts: BOP ([`BopDataset`], results CSV in [`bop_csv`]), YCB-Video native
+//! ([`ycb`], with the MAT v5 reader [`mat`]), LineMOD as preprocessed for
+//! DenseFusion / PVN3D / FFB6D ([`linemod`]). Each implements [`RgbdDataset`], so
+//! code that takes a `&dyn RgbdDataset` (see [`open_dataset`]) gets the same
+//! [`Frame`]s whatever the format; [`check_dataset`] lists every problem of a root.
 
 use std::path::{Path, PathBuf};
 
