@@ -161,6 +161,28 @@ pub fn write_results_csv(path: &Path, results: &[BopResult]) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// Any rotation and translation survive format → parse (t through mm).
+        #[test]
+        fn random_poses_round_trip(
+            ax in -3.2f64..3.2, ay in -1.6f64..1.6, az in -3.2f64..3.2,
+            tx in -2.0f64..2.0, ty in -2.0f64..2.0, tz in 0.05f64..5.0,
+            score in -1e6f64..1e6, ids in (0u32..1000, 0u32..100_000, 1u32..100),
+        ) {
+            let q = nalgebra::UnitQuaternion::from_euler_angles(ax, ay, az);
+            let pose = Pose::from_quat(&q, Vector3::new(tx, ty, tz));
+            let r = BopResult { scene_id: ids.0, im_id: ids.1, obj_id: ids.2, score, pose, time_s: -1.0 };
+            let p = Path::new("p.csv");
+            let back = parse_results_csv(p, &format_results_csv(p, std::slice::from_ref(&r)).unwrap()).unwrap();
+            prop_assert_eq!(back.len(), 1);
+            let b = &back[0];
+            prop_assert_eq!((b.scene_id, b.im_id, b.obj_id, b.score), (r.scene_id, r.im_id, r.obj_id, r.score));
+            prop_assert!((b.pose.r - r.pose.r).abs().max() < 1e-14);
+            prop_assert!((b.pose.t - r.pose.t).abs().max() < 1e-15);
+        }
+    }
 
     #[test]
     fn header_and_units() {
