@@ -284,6 +284,21 @@ impl BopDataset {
         Ok(Frame { scene_id: scene, im_id, rgb, depth, intrinsics, gt })
     }
 
+    /// Reads one instance mask of a frame: `mask/IMID_GTID.png` (full silhouette,
+    /// `visible == false`) or `mask_visib/IMID_GTID.png` (`visible == true`), H×W.
+    pub fn load_mask(
+        &self,
+        split: &str,
+        scene: u32,
+        im_id: u32,
+        gt_index: usize,
+        visible: bool,
+    ) -> Result<Mask> {
+        let dir =
+            scene_dir(&self.root, split, scene).join(if visible { "mask_visib" } else { "mask" });
+        read_mask(&dir.join(format!("{im_id:06}_{gt_index:06}.png")))
+    }
+
     /// Loads every object listed in `root/models_dir/models_info.json` from
     /// `obj_OBJID.ply` (millimetres), returning meshes in metres.
     pub fn load_models(&self, models_dir: &str) -> Result<BTreeMap<u32, ObjectModel>> {

@@ -330,6 +330,9 @@ fn check_lists_every_problem_of_a_broken_bop_dataset() {
         .unwrap();
     }
     wr.finish().unwrap();
+    let ds = BopDataset::open(&root).unwrap();
+    assert_eq!(ds.load_mask("test", 1, 1, 0, false).unwrap().count(), w * h);
+    assert_eq!(ds.load_mask("test", 1, 1, 0, true).unwrap().count(), 0);
     let scene = root.join("test/000001");
     std::fs::remove_file(scene.join("rgb/000003.png")).unwrap();
     write_depth_png(&scene.join("depth/000004.png"), &DepthMap::new(w - 1, h), 1.0).unwrap();
