@@ -55,12 +55,17 @@ pub fn ffb6d_loss(
     ctr_targ_ofst: &Tensor,
 ) -> std::result::Result<Ffb6dLoss, NetError> {
     let inner = || -> Result<Ffb6dLoss> {
-        let seg = focal(&out.pred_rgbd_segs, labels)?;
-        let kp = of_loss(&out.pred_kp_ofs, kp_targ_ofst, labels)?;
+        // Evaluated in f64 (then cast back): long f32 sums in candle are sequential,
+        // PyTorch's are pairwise; f64 keeps the f32 loss within PyTorch's noise.
+        let dt = out.pred_rgbd_segs.dtype();
+        let f = |t: &Tensor| t.to_dtype(DType::F64);
+        let seg = focal(&f(&out.pred_rgbd_segs)?, labels)?;
+        let kp = of_loss(&f(&out.pred_kp_ofs)?, kp_targ_ofst, labels)?;
         let (b, n, _) = ctr_targ_ofst.dims3()?;
-        let ctr = of_loss(&out.pred_ctr_ofs, &ctr_targ_ofst.reshape((b, n, 1, 3))?, labels)?;
+        let ctr = of_loss(&f(&out.pred_ctr_ofs)?, &ctr_targ_ofst.reshape((b, n, 1, 3))?, labels)?;
         let all = ((&seg * 2.0)?.add(&kp)?).add(&ctr)?;
-        Ok(Ffb6dLoss { all, seg, kp, ctr })
+        let c = |t: Tensor| t.to_dtype(dt);
+        Ok(Ffb6dLoss { all: c(all)?, seg: c(seg)?, kp: c(kp)?, ctr: c(ctr)? })
     };
     inner().map_err(|source| NetError::Candle { context: "computing the FFB6D loss", source })
 }

@@ -83,7 +83,7 @@ pub fn sin_hash(k: u64, j: u64) -> f64 {
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^= z >> 31;
     let u = ((z >> 11) as f64) * (1.0 / 9_007_199_254_740_992.0);
-    (u * 6.283_185_307_179_586).sin()
+    (u * std::f64::consts::TAU).sin() // TAU = 6.283185307179586
 }
 
 /// The formula's values of one entry (computed in f64, rounded once to f32), using `k`
