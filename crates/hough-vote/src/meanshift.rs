@@ -25,9 +25,10 @@ pub enum MeanShiftMode {
     /// position lie within the bandwidth. O(S·M) per iteration.
     Seeded,
     /// Fast approximation (the default): one start from a voxel-grid density peak
-    /// (cells of `bandwidth / 2`, the densest 3×3×3 block of cells; its mean is the
-    /// start), then at most `fast_iters` exact non-blurring Gaussian updates over the
-    /// original points, stopping early on the `tol_factor · bandwidth` rule. The mode is
+    /// (cells of `bandwidth / 2`, the densest 3×3×3 block of cells, centred on a cell
+    /// holding at least a quarter of the fullest cell's count; the mean of its points
+    /// is the start), then at most `fast_iters` non-blurring Gaussian updates over the
+    /// original points (f32 kernel sums, vectorised), stopping early on the `tol_factor · bandwidth` rule. The mode is
     /// the final position; inliers and support are the points whose original position
     /// lies strictly within the bandwidth of the mode. O(M) per iteration.
     #[default]
@@ -215,7 +216,8 @@ fn nearest(pts: &[[f64; 3]], x: &[f64; 3]) -> usize {
     best.0
 }
 
-/// FFB6D's blurring iteration on `pts`; returns the converged positions.
+/// FFB6D's blurring iteration on `pts`; returns the converged positions. Kernel sums
+/// are computed in f32 like FFB6D's (torch, f32), positions are kept in f64.
 fn blurring(pts: &[[f64; 3]], cfg: &MeanShiftConfig) -> Vec<[f64; 3]> {
     let bw = cfg.bandwidth as f64;
     let inv_2bw2 = 1.0 / (2.0 * bw * bw);
@@ -224,8 +226,10 @@ fn blurring(pts: &[[f64; 3]], cfg: &MeanShiftConfig) -> Vec<[f64; 3]> {
     let mut it = 0usize;
     loop {
         it += 1;
+        // Kernel sums in f32 (as FFB6D's torch code), vectorised.
+        let soa = Soa::new(&c);
         let next: Vec<[f64; 3]> =
-            c.par_iter().map(|x| kernel_mean(&c, x, inv_2bw2).unwrap_or(*x)).collect();
+            c.par_iter().map(|x| soa.kernel_mean(x, inv_2bw2 as f32).unwrap_or(*x)).collect();
         let max_shift = c.iter().zip(&next).map(|(a, b)| dist2(a, b)).fold(0.0f64, f64::max).sqrt();
         c = next;
         if max_shift < tol || it > cfg.max_iter {
@@ -361,46 +365,54 @@ fn fast_mode(pts: &[[f64; 3]], cfg: &MeanShiftConfig) -> Option<[f64; 3]> {
     };
     let flat = |c: [usize; 3]| (c[2] * d[1] + c[1]) * d[0] + c[0];
     let mut count = vec![0u32; d[0] * d[1] * d[2]];
-    let mut sum = vec![[0.0f64; 3]; d[0] * d[1] * d[2]];
     let mut occupied = Vec::new();
-    for p in pts {
-        let f = flat(cell_of(p));
+    let cells: Vec<[usize; 3]> = pts.iter().map(cell_of).collect();
+    for c in &cells {
+        let f = flat(*c);
         if count[f] == 0 {
             occupied.push(f);
         }
         count[f] += 1;
-        for k in 0..3 {
-            sum[f][k] += p[k];
-        }
     }
-    // The occupied cell whose 3×3×3 block holds most points (ties → first occupied).
+    // The densest 3×3×3 block of cells, centred on an occupied cell (ties → first
+    // occupied); only cells holding at least a quarter of the fullest cell's count
+    // are tried as centres.
+    let max_count = occupied.iter().map(|&f| count[f]).max().unwrap_or(0);
     let unflat = |f: usize| [f % d[0], (f / d[0]) % d[1], f / (d[0] * d[1])];
-    let block = |f: usize| -> (u32, [f64; 3]) {
-        let c = unflat(f);
-        let (mut n, mut s) = (0u32, [0.0f64; 3]);
+    let block = |c: [usize; 3]| -> u32 {
+        let mut n = 0u32;
         for z in c[2].saturating_sub(1)..=(c[2] + 1).min(d[2] - 1) {
             for y in c[1].saturating_sub(1)..=(c[1] + 1).min(d[1] - 1) {
                 for x in c[0].saturating_sub(1)..=(c[0] + 1).min(d[0] - 1) {
-                    let g = flat([x, y, z]);
-                    n += count[g];
-                    for k in 0..3 {
-                        s[k] += sum[g][k];
-                    }
+                    n += count[flat([x, y, z])];
                 }
             }
         }
-        (n, s)
+        n
     };
-    let (mut best_n, mut best_s) = (0u32, [0.0f64; 3]);
-    for &f in &occupied {
-        let (n, s) = block(f);
+    let (mut best_n, mut best_c) = (0u32, [0usize; 3]);
+    for &f in occupied.iter().filter(|&&f| count[f] * 4 >= max_count) {
+        let c = unflat(f);
+        let n = block(c);
         if n > best_n {
-            (best_n, best_s) = (n, s);
+            (best_n, best_c) = (n, c);
         }
     }
+    // Start: the mean of the points in that block.
+    let (mut best_s, mut n_in) = ([0.0f64; 3], 0usize);
+    for (p, c) in pts.iter().zip(&cells) {
+        if (0..3).all(|k| c[k].abs_diff(best_c[k]) <= 1) {
+            n_in += 1;
+            for k in 0..3 {
+                best_s[k] += p[k];
+            }
+        }
+    }
+    let best_n = n_in;
     let mut x = best_s.map(|v| v / best_n.max(1) as f64);
+    let soa = Soa::new(pts);
     for _ in 0..cfg.fast_iters {
-        let Some(next) = kernel_mean(pts, &x, inv_2bw2) else { break };
+        let Some(next) = soa.kernel_mean(&x, inv_2bw2 as f32) else { break };
         let shift = dist2(&next, &x).sqrt();
         x = next;
         if shift < tol {
@@ -408,4 +420,116 @@ fn fast_mode(pts: &[[f64; 3]], cfg: &MeanShiftConfig) -> Option<[f64; 3]> {
         }
     }
     Some(x)
+}
+
+/// `exp(−e)` for `e ≥ 0` (larger arguments are clamped at 80, giving ≈ 2e-35), with a
+/// relative error below 1e-5 (mostly the f32 rounding of the argument): `2^t` split into an integer power (exponent bits) and a
+/// degree-7 Taylor polynomial of `2^f`, `f ∈ (−1, 0]`. Branch-free so that the kernel
+/// loop vectorises.
+#[inline(always)]
+fn exp_neg(e: f32) -> f32 {
+    const LN2: f32 = std::f32::consts::LN_2;
+    let t = (-e).max(-80.0) * std::f32::consts::LOG2_E;
+    let k = t as i32; // truncation towards zero: k ∈ [−115, 0]
+    let g = (t - k as f32) * LN2; // ∈ (−ln 2, 0]
+    let p = 1.0
+        + g * (1.0
+            + g * (0.5
+                + g * (1.0 / 6.0
+                    + g * (1.0 / 24.0
+                        + g * (1.0 / 120.0 + g * (1.0 / 720.0 + g * (1.0 / 5040.0)))))));
+    p * f32::from_bits(((k + 127) as u32) << 23)
+}
+
+/// Structure-of-arrays f32 copy of a point set for the vectorised kernel sums of
+/// [`MeanShiftMode::Fast`].
+struct Soa {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+}
+
+const LANES: usize = 8;
+
+impl Soa {
+    fn new(pts: &[[f64; 3]]) -> Self {
+        Soa {
+            x: pts.iter().map(|p| p[0] as f32).collect(),
+            y: pts.iter().map(|p| p[1] as f32).collect(),
+            z: pts.iter().map(|p| p[2] as f32).collect(),
+        }
+    }
+
+    /// Gaussian-kernel mean around `c` (differences to `c` are accumulated in f32, in
+    /// `LANES` independent partial sums, then combined in f64); `None` when every
+    /// weight underflows.
+    fn kernel_mean(&self, c: &[f64; 3], inv_2bw2: f32) -> Option<[f64; 3]> {
+        let cf = [c[0] as f32, c[1] as f32, c[2] as f32];
+        let (mut ws, mut ax, mut ay, mut az) =
+            ([0f32; LANES], [0f32; LANES], [0f32; LANES], [0f32; LANES]);
+        let n = self.x.len();
+        let full = n - n % LANES;
+        let step = |i: usize,
+                    l: usize,
+                    ws: &mut [f32; LANES],
+                    ax: &mut [f32; LANES],
+                    ay: &mut [f32; LANES],
+                    az: &mut [f32; LANES]| {
+            let dx = self.x[i] - cf[0];
+            let dy = self.y[i] - cf[1];
+            let dz = self.z[i] - cf[2];
+            let w = exp_neg((dx * dx + dy * dy + dz * dz) * inv_2bw2);
+            ws[l] += w;
+            ax[l] += w * dx;
+            ay[l] += w * dy;
+            az[l] += w * dz;
+        };
+        for base in (0..full).step_by(LANES) {
+            for l in 0..LANES {
+                step(base + l, l, &mut ws, &mut ax, &mut ay, &mut az);
+            }
+        }
+        for i in full..n {
+            step(i, 0, &mut ws, &mut ax, &mut ay, &mut az);
+        }
+        let sum = |a: &[f32; LANES]| a.iter().map(|v| *v as f64).sum::<f64>();
+        let w = sum(&ws);
+        // Differences were taken to the f32-rounded centre.
+        let cr = [cf[0] as f64, cf[1] as f64, cf[2] as f64];
+        (w > 0.0).then(|| [cr[0] + sum(&ax) / w, cr[1] + sum(&ay) / w, cr[2] + sum(&az) / w])
+    }
+}
+
+#[cfg(test)]
+mod fast_tests {
+    use super::*;
+
+    #[test]
+    fn exp_neg_is_accurate() {
+        let mut worst = 0.0f64;
+        for i in 0..=200_000 {
+            let e = i as f32 * 80.0 / 200_000.0;
+            let got = exp_neg(e) as f64;
+            let want = (-(e as f64)).exp();
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 1e-5, "worst relative error {worst}");
+        assert!(exp_neg(1e30) >= 0.0 && exp_neg(1e30) < 1e-34);
+        assert_eq!(exp_neg(0.0), 1.0);
+    }
+
+    #[test]
+    fn soa_kernel_mean_matches_f64() {
+        let pts: Vec<[f64; 3]> = (0..37)
+            .map(|i| {
+                let t = i as f64;
+                [0.3 + 0.01 * (t * 0.7).sin(), -0.1 + 0.02 * (t * 1.3).cos(), 0.9 + 0.001 * t]
+            })
+            .collect();
+        let c = [0.305, -0.09, 0.91];
+        let inv = 1.0 / (2.0 * 0.04f64 * 0.04);
+        let a = Soa::new(&pts).kernel_mean(&c, inv as f32).unwrap_or([0.0; 3]);
+        let b = kernel_mean(&pts, &c, inv).unwrap_or([1.0; 3]);
+        assert!(dist2(&a, &b).sqrt() < 1e-7, "{a:?} vs {b:?}");
+    }
 }

@@ -148,16 +148,20 @@ fn exact_offsets_recover_centres_and_keypoints() {
     let classes =
         vec![(7, c7, k7.clone(), 150), (2, c2, k2.clone(), 90), (4, c4, k4, 4 /* < min_points */)];
     let (xyz, labels, ctr, kp) = scene(&mut rng, &classes, 3);
-    let out = vote_objects(&xyz, &labels, &ctr, &kp, 3, &VoteConfig::default()).unwrap();
-    assert_eq!(out.iter().map(|o| o.class_id).collect::<Vec<_>>(), vec![2, 7]);
-    for (o, c, kps, n) in [(&out[0], c2, &k2, 90), (&out[1], c7, &k7, 150)] {
-        assert!(dist(&o.center, &c) < 1e-5, "{:?} vs {c:?}", o.center);
-        assert_eq!(o.keypoints.len(), 3);
-        for (got, want) in o.keypoints.iter().zip(kps) {
-            assert!(dist(got, want) < 1e-5, "{got:?} vs {want:?}");
+    for ms in all_modes() {
+        let cfg = VoteConfig { meanshift: ms, ..Default::default() };
+        let out = vote_objects(&xyz, &labels, &ctr, &kp, 3, &cfg).unwrap();
+        assert_eq!(out.iter().map(|o| o.class_id).collect::<Vec<_>>(), vec![2, 7]);
+        for (o, c, kps, n) in [(&out[0], c2, &k2, 90), (&out[1], c7, &k7, 150)] {
+            // Exact up to the f32 rounding of `p − (p − target)`.
+            assert!(dist(&o.center, &c) < 1e-6, "{ms:?}: {:?} vs {c:?}", o.center);
+            assert_eq!(o.keypoints.len(), 3);
+            for (got, want) in o.keypoints.iter().zip(kps) {
+                assert!(dist(got, want) < 1e-6, "{ms:?}: {got:?} vs {want:?}");
+            }
+            assert_eq!((o.n_points, o.n_inliers, o.n_votes), (n, n, 4 * n));
+            assert_eq!((o.inlier_ratio, o.score, o.instance), (1.0, 1.0, 0));
         }
-        assert_eq!((o.n_points, o.n_inliers), (n, n));
-        assert_eq!(o.inlier_ratio, 1.0);
     }
 }
 

@@ -209,7 +209,9 @@ mod tests {
             let o = Vector3::from(off);
             prop_assume!(o.norm() > 0.05);
             scene[bad] += o;
-            scene[bad2] -= o * 0.7;
+            if bad2 != bad {
+                scene[bad2] -= o * 0.7; // ≥ 3.5 cm off, above the 2 cm threshold
+            }
             let fit = fit_rigid_ransac(&model, &scene, None, &RansacConfig::default()).unwrap();
             prop_assert!(!fit.inliers.contains(&bad) && !fit.inliers.contains(&bad2));
             prop_assert_eq!(fit.inliers.len(), if bad == bad2 { 8 } else { 7 });
