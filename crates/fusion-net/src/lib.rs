@@ -1,5 +1,9 @@
 //! fusion-net: the FFB6D / DKS-Net per-point network in candle (CPU, f32).
 //!
+//! Two networks live here: the full-size FFB6D in [`ffb6d`] (FFB6D's `state_dict`
+//! names, f32/f64, numerically matching PyTorch FFB6D on `../shared/parity`), and the
+//! small FFB6D-shaped network below ([`Model`], [`Trainer`]) used by the `dkspose` facade.
+//!
 //! One RGB-D frame ([`Sample`]: image, point cloud, pixel and neighbour indices) goes
 //! through
 //!
