@@ -5,6 +5,11 @@
 //! - [`raster`]: an exact CPU z-buffer rasterizer (pixel centres at integer
 //!   coordinates, metric z-depth, perspective-correct interpolation) with an analytic
 //!   ground plane.
+//! - [`physics`]: rapier3d drop simulation for resting clutter.
+//! - [`sensor`]: switchable depth / RGB sensor effects.
+//! - [`models`]: BOP model directories and OBJ directories as generator inputs.
+//! - [`keypoints`]: surface FPS and texture-aware (corner-feature) keypoints and
+//!   FFB6D-format keypoint files for any mesh.
 //! - [`scene`]: random non-colliding table-top scenes, hemisphere cameras, GT
 //!   computation and the parallel, deterministic, resumable BOP writer
 //!   [`generate_dataset`].
@@ -12,13 +17,19 @@
 //! Conventions as in `dks-geom`: metres, OpenCV camera frame, model→camera poses,
 //! row-major H×W images.
 
+pub mod keypoints;
+pub mod models;
 pub mod objects;
+pub mod physics;
 pub mod raster;
 pub mod scene;
+pub mod sensor;
 
 pub use objects::{builtin_objects, fps_keypoints, write_builtin_objects, BuiltinObject};
+pub use physics::DropConfig;
 pub use raster::{render, render_full_masks, RenderInstance, RenderOptions, RenderOutput};
-pub use scene::{generate_dataset, write_dataset_root, GenStats, SynthConfig};
+pub use scene::{generate_dataset, write_dataset_root, GenStats, ImageList, SynthConfig};
+pub use sensor::SensorConfig;
 
 /// Errors of dks-synth.
 #[derive(Debug, thiserror::Error)]

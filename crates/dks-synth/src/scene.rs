@@ -1,8 +1,10 @@
 //! Random table-top scenes and the BOP dataset generator.
 //!
-//! A world frame has the table plane at `z = 0` (z up). Objects rest on one of their
-//! bbox faces at random non-colliding positions; cameras sit on a hemisphere looking
-//! at the clutter centre. Poses written are model→camera = world→camera ∘
+//! A world frame has the table plane at `z = 0` (z up). Objects either rest on one of
+//! their bbox faces at random non-colliding positions (default), or, with
+//! [`SynthConfig::physics`], are dropped with random orientations and simulated with
+//! rapier3d until they rest (see [`crate::physics`]). Cameras sit on a hemisphere
+//! looking at the clutter centre. Poses written are model→camera = world→camera ∘
 //! model→world (metres).
 //!
 //! Determinism: the placement of scene `s` depends only on `(seed, s)`, the camera,
@@ -17,12 +19,51 @@ use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use rgbd_io::{BopSceneWriter, CameraJson, GtEntry, GtInfo, ObjectModel};
 
-use crate::raster::{self, GroundPlane, Light, RenderInstance, RenderOptions};
+use crate::physics::{drop_objects, DropConfig, DropObject};
+use crate::raster::{
+    self, Backdrop, GroundPlane, Light, PlaneTexture, PointLight, RenderInstance, RenderOptions,
+};
+use crate::sensor::SensorConfig;
 use crate::SynthError;
+
+/// Images for the table texture (shared, cheap to clone; `Debug` prints sizes only).
+#[derive(Clone, Default, PartialEq)]
+pub struct ImageList(pub Vec<std::sync::Arc<Rgb8>>);
+
+impl std::fmt::Debug for ImageList {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_list().entries(self.0.iter().map(|i| (i.width, i.height))).finish()
+    }
+}
+
+impl ImageList {
+    /// Loads every `.png` / `.jpg` / `.jpeg` file of `dir` (sorted by name).
+    pub fn load_dir(dir: &Path) -> Result<Self, SynthError> {
+        let rd = std::fs::read_dir(dir).map_err(|e| {
+            SynthError::InvalidConfig(format!(
+                "{}: cannot list background images: {e}",
+                dir.display()
+            ))
+        })?;
+        let mut paths: Vec<std::path::PathBuf> = rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.extension().and_then(|x| x.to_str()).is_some_and(|x| {
+                    matches!(x.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")
+                })
+            })
+            .collect();
+        paths.sort();
+        let mut out = Vec::new();
+        for p in paths {
+            out.push(std::sync::Arc::new(rgbd_io::read_rgb(&p)?));
+        }
+        Ok(ImageList(out))
+    }
+}
 
 /// Parameters of a synthetic dataset. Lengths in metres, angles in degrees.
 #[derive(Debug, Clone, PartialEq)]
@@ -55,6 +96,22 @@ pub struct SynthConfig {
     pub look_at_jitter_m: f64,
     /// Table pixels farther than this z-depth (m) get depth 0.
     pub plane_max_depth_m: f64,
+    /// Maximum copies of one model in a scene (≥ 1). Default 1.
+    pub instances_per_object: usize,
+    /// Colour supersampling factor per axis (1 = no anti-aliasing); depth and masks
+    /// are always exact at pixel centres. Default 2.
+    pub supersample: u32,
+    /// Probability that a view gets a point light besides the directional one.
+    pub point_light_prob: f64,
+    /// Light colours are drawn per channel in `[1 − j, 1 + j]`.
+    pub light_color_jitter: f64,
+    /// User images for the table texture (tiled); empty → procedural checkers only.
+    pub table_images: ImageList,
+    /// Drop the objects with rapier3d (physically resting clutter) instead of the
+    /// non-colliding upright placement. Default `None`.
+    pub physics: Option<DropConfig>,
+    /// Sensor effects (all off by default); applied on top of `depth_noise_std_m`.
+    pub sensor: SensorConfig,
 }
 
 /// The YCB-Video camera at 640×480.
@@ -82,6 +139,13 @@ impl Default for SynthConfig {
             placement_gap_m: 0.005,
             look_at_jitter_m: 0.02,
             plane_max_depth_m: 3.0,
+            instances_per_object: 1,
+            supersample: 2,
+            point_light_prob: 0.5,
+            light_color_jitter: 0.15,
+            table_images: ImageList::default(),
+            physics: None,
+            sensor: SensorConfig::default(),
         }
     }
 }
@@ -122,6 +186,29 @@ impl SynthConfig {
         if nonneg.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
             return bad("placement_gap_m and look_at_jitter_m must be >= 0");
         }
+        if self.instances_per_object == 0 {
+            return bad("instances_per_object must be >= 1");
+        }
+        if !(1..=4).contains(&self.supersample) {
+            return bad("supersample must be 1..=4");
+        }
+        if !((0.0..=1.0).contains(&self.point_light_prob)
+            && (0.0..1.0).contains(&self.light_color_jitter))
+        {
+            return bad("point_light_prob must be in [0, 1], light_color_jitter in [0, 1)");
+        }
+        if self.table_images.0.iter().any(|i| i.width == 0 || i.height == 0) {
+            return bad("table_images contains an empty image");
+        }
+        if let Some(p) = &self.physics {
+            let pos = [p.half_extent_m, p.dt_s, p.drop_height_m];
+            if pos.iter().any(|v| !(v.is_finite() && *v > 0.0)) || p.max_steps == 0 {
+                return bad(
+                    "physics: half_extent_m, dt_s, drop_height_m and max_steps must be > 0",
+                );
+            }
+        }
+        self.sensor.validate().map_err(SynthError::InvalidConfig)?;
         Ok(())
     }
 }
@@ -139,6 +226,10 @@ pub struct PlacedObject {
 /// Per-scene table appearance.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TableLook {
+    /// Index into `SynthConfig::table_images` when the table shows a user image.
+    pub image: Option<usize>,
+    /// Tile size (m) of the image texture.
+    pub tile_m: f64,
     pub color_a: [u8; 3],
     pub color_b: [u8; 3],
     pub cell_m: f64,
@@ -162,6 +253,7 @@ pub struct ViewSample {
     /// World→camera pose (m).
     pub world_to_cam: Pose,
     pub light: Light,
+    pub point_light: Option<PointLight>,
 }
 
 /// One rendered frame with its ground truth `(entry, info, visible mask, full mask)`
@@ -223,43 +315,86 @@ fn up_rotation(up: usize) -> Matrix3<f64> {
 }
 
 /// Samples the objects and the table of scene `scene` (deterministic in
-/// `(cfg.seed, scene)`). Objects that find no free spot in 200 tries are left out.
+/// `(cfg.seed, scene)`). Each model may appear up to `cfg.instances_per_object`
+/// times. Without physics, objects that find no free spot in 200 tries are left out;
+/// with physics, objects that end off the table (or outside the bin) are left out.
 pub fn sample_layout(cfg: &SynthConfig, models: &[ObjectModel], scene: u32) -> SceneLayout {
     let mut rng = rng_for(cfg.seed, TAG_LAYOUT, scene as u64, 0);
     let (omin, omax) = cfg.objects_per_scene;
-    let n_max = omax.min(models.len());
+    let reps = cfg.instances_per_object.max(1);
+    let n_max = omax.min(models.len() * reps);
     let n = if omin >= n_max { n_max } else { rng.random_range(omin..=n_max) };
-    let mut order: Vec<usize> = (0..models.len()).collect();
+    let mut order: Vec<usize> = (0..models.len() * reps).map(|i| i % models.len()).collect();
     order.shuffle(&mut rng);
+    order.truncate(n);
     let h = cfg.placement_half_extent_m;
     let mut placed: Vec<(PlacedObject, [f64; 2], f64)> = Vec::new();
-    for &mi in order.iter().take(n) {
-        let m = &models[mi];
-        let up = rng.random_range(0..6usize);
-        let yaw = rng.random_range(0.0..std::f64::consts::TAU);
-        let r = *Rotation3::from_axis_angle(&Vector3::z_axis(), yaw).matrix() * up_rotation(up);
-        let (mut zmin, mut rad) = (f64::INFINITY, 0.0f64);
-        for v in &m.mesh.vertices {
-            let q = r * dks_geom::v3(v);
-            zmin = zmin.min(q.z);
-            rad = rad.max(q.x.hypot(q.y));
+    if let Some(pc) = &cfg.physics {
+        let meshes: Vec<&dks_geom::Mesh> = order.iter().map(|&mi| &models[mi].mesh).collect();
+        let zs = crate::physics::stacked_heights(&meshes, pc.drop_height_m, pc.drop_spacing_m);
+        let starts: Vec<DropObject> = order
+            .iter()
+            .enumerate()
+            .map(|(i, &mi)| {
+                let q: nalgebra::UnitQuaternion<f64> =
+                    nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                        rng.sample::<f64, _>(rand_distr::StandardNormal),
+                        rng.sample::<f64, _>(rand_distr::StandardNormal),
+                        rng.sample::<f64, _>(rand_distr::StandardNormal),
+                        rng.sample::<f64, _>(rand_distr::StandardNormal),
+                    ));
+                let e = 0.6 * pc.half_extent_m;
+                let t = Vector3::new(rng.random_range(-e..=e), rng.random_range(-e..=e), zs[i]);
+                DropObject {
+                    mesh: &models[mi].mesh,
+                    start: Pose::new(*q.to_rotation_matrix().matrix(), t),
+                }
+            })
+            .collect();
+        let res = drop_objects(&starts, pc);
+        let lim = if pc.bin_wall_height_m > 0.0 { pc.half_extent_m + 0.02 } else { 1.5 };
+        for (&mi, pose) in order.iter().zip(&res.poses) {
+            let m = &models[mi];
+            let zmin =
+                m.mesh.vertices.iter().map(|v| pose.apply_f32(v).z).fold(f64::INFINITY, f64::min);
+            if !(zmin.is_finite() && zmin > -0.02 && pose.t.x.abs() < lim && pose.t.y.abs() < lim) {
+                continue;
+            }
+            placed.push((
+                PlacedObject { model_index: mi, obj_id: m.obj_id, model_to_world: *pose },
+                [pose.t.x, pose.t.y],
+                0.0,
+            ));
         }
-        if !zmin.is_finite() {
-            continue;
-        }
-        for _ in 0..200 {
-            let xy = [rng.random_range(-h..=h), rng.random_range(-h..=h)];
-            let free = placed.iter().all(|(_, c, r2)| {
-                (xy[0] - c[0]).hypot(xy[1] - c[1]) > rad + r2 + cfg.placement_gap_m
-            });
-            if free {
-                let pose = Pose::new(r, Vector3::new(xy[0], xy[1], -zmin));
-                placed.push((
-                    PlacedObject { model_index: mi, obj_id: m.obj_id, model_to_world: pose },
-                    xy,
-                    rad,
-                ));
-                break;
+    } else {
+        for &mi in &order {
+            let m = &models[mi];
+            let up = rng.random_range(0..6usize);
+            let yaw = rng.random_range(0.0..std::f64::consts::TAU);
+            let r = *Rotation3::from_axis_angle(&Vector3::z_axis(), yaw).matrix() * up_rotation(up);
+            let (mut zmin, mut rad) = (f64::INFINITY, 0.0f64);
+            for v in &m.mesh.vertices {
+                let q = r * dks_geom::v3(v);
+                zmin = zmin.min(q.z);
+                rad = rad.max(q.x.hypot(q.y));
+            }
+            if !zmin.is_finite() {
+                continue;
+            }
+            for _ in 0..200 {
+                let xy = [rng.random_range(-h..=h), rng.random_range(-h..=h)];
+                let free = placed.iter().all(|(_, c, r2)| {
+                    (xy[0] - c[0]).hypot(xy[1] - c[1]) > rad + r2 + cfg.placement_gap_m
+                });
+                if free {
+                    let pose = Pose::new(r, Vector3::new(xy[0], xy[1], -zmin));
+                    placed.push((
+                        PlacedObject { model_index: mi, obj_id: m.obj_id, model_to_world: pose },
+                        xy,
+                        rad,
+                    ));
+                    break;
+                }
             }
         }
     }
@@ -275,7 +410,11 @@ pub fn sample_layout(cfg: &SynthConfig, models: &[ObjectModel], scene: u32) -> S
         rng.random_range(0.1..0.7),
         rng.random_range(0.2..0.6),
     );
+    let n_img = cfg.table_images.0.len();
+    let image = (n_img > 0 && rng.random::<f64>() < 0.8).then(|| rng.random_range(0..n_img));
     let table = TableLook {
+        image,
+        tile_m: rng.random_range(0.25..0.8),
         color_a,
         color_b,
         cell_m: rng.random_range(0.02..0.08),
@@ -320,7 +459,28 @@ pub fn sample_view(cfg: &SynthConfig, layout: &SceneLayout, scene: u32, view: u3
         diffuse: rng.random_range(0.45..0.75),
         ..Default::default()
     };
-    ViewSample { world_to_cam, light }
+    let jc = cfg.light_color_jitter;
+    let tint = |rng: &mut ChaCha8Rng| {
+        [0, 1, 2].map(|_| if jc > 0.0 { 1.0 + rng.random_range(-jc..=jc) } else { 1.0 })
+    };
+    let light = Light { color: tint(&mut rng), ..light };
+    let point_light = if rng.random::<f64>() < cfg.point_light_prob {
+        // Somewhere 0.3–0.9 m above the clutter, within 0.5 m sideways.
+        let p = layout.center
+            + Vector3::new(
+                rng.random_range(-0.5..0.5),
+                rng.random_range(-0.5..0.5),
+                rng.random_range(0.3..0.9),
+            );
+        Some(PointLight {
+            pos_cam: world_to_cam.apply(&p),
+            intensity: rng.random_range(0.05..0.3),
+            color: tint(&mut rng),
+        })
+    } else {
+        None
+    };
+    ViewSample { world_to_cam, light, point_light }
 }
 
 /// BOP-style box `[x, y, w, h]` with `w = x_max − x_min` (no +1, as bop_toolkit's
@@ -345,18 +505,31 @@ pub fn render_view(
 ) -> SynthFrame {
     let vs = sample_view(cfg, layout, scene, view);
     let t = &layout.table;
+    let texture = match t.image.and_then(|i| cfg.table_images.0.get(i)) {
+        Some(img) => PlaneTexture::Image { image: img, tile_m: t.tile_m },
+        None => PlaneTexture::Checker { color_a: t.color_a, color_b: t.color_b, cell_m: t.cell_m },
+    };
     let opts = RenderOptions {
+        // Arbitrary (scanned, possibly open) meshes: let the z-buffer resolve
+        // back faces instead of culling them.
+        cull_backfaces: false,
         light: vs.light,
-        background: Some(GroundPlane::checker(
-            vs.world_to_cam,
-            cfg.plane_max_depth_m,
-            t.color_a,
-            t.color_b,
-            t.cell_m,
-            t.noise_amp,
-            t.noise_cell_m,
-            t.noise_seed,
-        )),
+        point_light: vs.point_light,
+        supersample: cfg.supersample,
+        background: Some(GroundPlane {
+            world_to_cam: vs.world_to_cam,
+            max_depth: cfg.plane_max_depth_m,
+            texture,
+            noise_amp: t.noise_amp,
+            noise_cell_m: t.noise_cell_m,
+            noise_seed: t.noise_seed,
+        }),
+        backdrop: Backdrop::Noise {
+            color_a: t.color_a,
+            color_b: t.color_b,
+            cell_px: 40.0,
+            seed: t.noise_seed ^ 0xA5A5,
+        },
         ..Default::default()
     };
     let placed: Vec<(&PlacedObject, &ObjectModel)> =
@@ -372,6 +545,14 @@ pub fn render_view(
         .collect();
     let mut out = raster::render(&cfg.k, &instances, &opts);
     let full = raster::render_full_masks(&cfg.k, &instances, &opts);
+    // Sensor effects first, so px_count_valid sees the final depth.
+    let mut srng = rng_for(cfg.seed, TAG_VIEW, scene as u64, view as u64 ^ (1 << 62));
+    let sensor = SensorConfig {
+        depth_noise_std_m: cfg.sensor.depth_noise_std_m + cfg.depth_noise_std_m,
+        ..cfg.sensor
+    };
+    crate::sensor::apply_depth(&sensor, &mut out.depth, &mut srng);
+    crate::sensor::apply_rgb(&sensor, &mut out.rgb, &mut srng);
     let (w, h) = (cfg.k.width, cfg.k.height);
     let gt = instances
         .iter()
@@ -403,16 +584,6 @@ pub fn render_view(
             (GtEntry { obj_id: p.obj_id, pose: inst.pose }, info, visib, fm.mask.clone())
         })
         .collect();
-    if cfg.depth_noise_std_m > 0.0 {
-        let mut rng = rng_for(cfg.seed, TAG_VIEW, scene as u64, view as u64 ^ (1 << 63));
-        if let Ok(noise) = Normal::new(0.0f64, cfg.depth_noise_std_m) {
-            for z in out.depth.data.iter_mut().filter(|z| **z > 0.0) {
-                let zn = *z as f64 + noise.sample(&mut rng);
-                // Keep valid pixels valid.
-                *z = zn.max(1e-4) as f32;
-            }
-        }
-    }
     SynthFrame { rgb: out.rgb, depth: out.depth, gt }
 }
 
@@ -439,10 +610,15 @@ pub fn generate_dataset(
         .map(|s| {
             let scene = s as u32;
             let mut writer = BopSceneWriter::create(out_split_dir, scene, cfg.depth_scale)?;
+            let recorded = recorded_instances(writer.dir())?;
             let mut stats = GenStats::default();
             let mut layout = None;
             for view in 0..cfg.views_per_scene as u32 {
-                if writer.has_frame(view) {
+                let complete = writer.has_frame(view)
+                    && recorded
+                        .get(&view)
+                        .is_some_and(|&n| frame_files_exist(writer.dir(), view, n));
+                if complete {
                     stats.frames_skipped += 1;
                 } else {
                     let layout = layout.get_or_insert_with(|| sample_layout(cfg, models, scene));
@@ -465,6 +641,31 @@ pub fn generate_dataset(
         stats.instances_written += s.instances_written;
     }
     Ok(stats)
+}
+
+/// Number of GT instances per image recorded in `scene_dir/scene_gt.json` (empty
+/// when the file does not exist yet).
+fn recorded_instances(
+    scene_dir: &Path,
+) -> Result<std::collections::BTreeMap<u32, usize>, SynthError> {
+    let p = scene_dir.join("scene_gt.json");
+    if !p.is_file() {
+        return Ok(Default::default());
+    }
+    Ok(rgbd_io::read_scene_gt(&p)?.into_iter().map(|(k, v)| (k, v.len())).collect())
+}
+
+/// True when every image file of frame `im` with `n` instances is on disk (the writer
+/// writes each file atomically, so existing files are complete).
+fn frame_files_exist(scene_dir: &Path, im: u32, n: usize) -> bool {
+    let stem = format!("{im:06}");
+    scene_dir.join("rgb").join(format!("{stem}.png")).is_file()
+        && scene_dir.join("depth").join(format!("{stem}.png")).is_file()
+        && (0..n).all(|i| {
+            ["mask", "mask_visib"]
+                .iter()
+                .all(|d| scene_dir.join(d).join(format!("{stem}_{i:06}.png")).is_file())
+        })
 }
 
 /// Writes the dataset-level files: `root/camera.json` (intrinsics and depth_scale)
@@ -709,6 +910,186 @@ mod tests {
             .map(|(p, _, b)| (p.strip_prefix(&split1).unwrap().to_path_buf(), b))
             .collect();
         assert_eq!(a, b);
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn killed_generation_resumes_without_corrupt_or_duplicated_frames() {
+        let ms = models();
+        let cfg = SynthConfig {
+            n_scenes: 2,
+            views_per_scene: 3,
+            seed: 21,
+            objects_per_scene: (2, 3),
+            ..Default::default()
+        };
+        let root = unique_temp_dir("resume");
+        // Reference: a complete run.
+        let full = root.join("full");
+        generate_dataset(&cfg, &ms, &full, &|_, _| {}).unwrap();
+        // "Killed" run: only the first 2 views of each scene...
+        let part = root.join("part");
+        let first = SynthConfig { views_per_scene: 2, ..cfg.clone() };
+        generate_dataset(&first, &ms, &part, &|_, _| {}).unwrap();
+        // ...and frame 1 of scene 0 interrupted half-way: its RGB and one mask gone,
+        // plus a stray temporary file from the interrupted atomic write.
+        let s0 = part.join("000000");
+        std::fs::remove_file(s0.join("rgb/000001.png")).unwrap();
+        std::fs::remove_file(s0.join("mask_visib/000001_000000.png")).unwrap();
+        std::fs::write(s0.join("rgb/.000001.png.tmp1-0"), b"partial").unwrap();
+        let st = generate_dataset(&cfg, &ms, &part, &|_, _| {}).unwrap();
+        assert_eq!((st.frames_written, st.frames_skipped), (3, 3));
+        // Same JSON and images as the uninterrupted run (the stray temp file aside).
+        let strip = |root: &Path| -> Vec<(std::path::PathBuf, Vec<u8>)> {
+            files_with_mtimes(root)
+                .into_iter()
+                .filter(|(p, _, _)| !p.to_string_lossy().contains(".tmp"))
+                .map(|(p, _, b)| (p.strip_prefix(root).unwrap().to_path_buf(), b))
+                .collect()
+        };
+        let (a, b) = (strip(&full), strip(&part));
+        let names =
+            |v: &[(std::path::PathBuf, Vec<u8>)]| v.iter().map(|x| x.0.clone()).collect::<Vec<_>>();
+        assert_eq!(names(&a), names(&b));
+        for (x, y) in a.iter().zip(&b) {
+            if x.0.extension().is_some_and(|e| e == "png") || x.0.ends_with("scene_camera.json") {
+                assert!(x.1 == y.1, "{} differs after resuming", x.0.display());
+            }
+        }
+        // The JSON of frames re-read on resume goes through mm→m→mm, which may change
+        // the last printed digit: compare values, not bytes.
+        for scene in ["000000", "000001"] {
+            let ga = rgbd_io::read_scene_gt(&full.join(scene).join("scene_gt.json")).unwrap();
+            let gb = rgbd_io::read_scene_gt(&part.join(scene).join("scene_gt.json")).unwrap();
+            assert_eq!(ga.keys().collect::<Vec<_>>(), gb.keys().collect::<Vec<_>>());
+            for (im, ea) in &ga {
+                let eb = &gb[im];
+                assert_eq!(ea.len(), eb.len());
+                for (x, y) in ea.iter().zip(eb) {
+                    assert_eq!(x.obj_id, y.obj_id);
+                    assert!(
+                        (x.pose.t - y.pose.t).norm() < 1e-9 && (x.pose.r - y.pose.r).norm() < 1e-9
+                    );
+                }
+            }
+            let info = |r: &Path| {
+                rgbd_io::read_scene_gt_info(&r.join(scene).join("scene_gt_info.json")).unwrap()
+            };
+            assert_eq!(info(&full), info(&part));
+        }
+        let gt = rgbd_io::read_scene_gt(&s0.join("scene_gt.json")).unwrap();
+        assert_eq!(gt.keys().cloned().collect::<Vec<_>>(), vec![0, 1, 2]);
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn physics_layouts_rest_and_allow_repeated_objects() {
+        let ms = models();
+        let cfg = SynthConfig {
+            objects_per_scene: (6, 6),
+            instances_per_object: 3,
+            physics: Some(DropConfig { bin_wall_height_m: 0.08, ..Default::default() }),
+            seed: 4,
+            ..Default::default()
+        };
+        let mut repeated = false;
+        for scene in 0..2 {
+            let lay = sample_layout(&cfg, &ms[..2], scene);
+            assert_eq!(lay, sample_layout(&cfg, &ms[..2], scene));
+            assert!(lay.objects.len() >= 5, "{}", lay.objects.len());
+            let ids: std::collections::BTreeSet<u32> =
+                lay.objects.iter().map(|o| o.obj_id).collect();
+            repeated |= ids.len() < lay.objects.len();
+            for o in &lay.objects {
+                let zmin = ms[o.model_index]
+                    .mesh
+                    .vertices
+                    .iter()
+                    .map(|v| o.model_to_world.apply_f32(v).z)
+                    .fold(f64::INFINITY, f64::min);
+                assert!(zmin > -0.005 && zmin < 0.25, "zmin {zmin}");
+            }
+            let f = render_view(&cfg, &ms[..2], &lay, scene, 0);
+            assert_eq!(f.gt.len(), lay.objects.len());
+        }
+        assert!(repeated);
+    }
+
+    #[test]
+    fn projected_model_vertices_fall_inside_the_written_visible_masks() {
+        let ms = models();
+        let k = ycbv_intrinsics().scaled(0.5);
+        let cfg = SynthConfig {
+            width: k.width,
+            height: k.height,
+            k,
+            n_scenes: 2,
+            views_per_scene: 2,
+            seed: 77,
+            objects_per_scene: (4, 6),
+            ..Default::default()
+        };
+        let root = unique_temp_dir("vtx");
+        write_dataset_root(&root, &cfg, &ms).unwrap();
+        generate_dataset(&cfg, &ms, &root.join("train"), &|_, _| {}).unwrap();
+        let plys: std::collections::BTreeMap<u32, dks_geom::Mesh> = ms
+            .iter()
+            .map(|m| {
+                let p = root.join(format!("models/obj_{:06}.ply", m.obj_id));
+                (m.obj_id, rgbd_io::read_ply(&p, rgbd_io::LengthUnit::Millimetre).unwrap())
+            })
+            .collect();
+        let (w, h) = (cfg.k.width as i64, cfg.k.height as i64);
+        let (mut vis, mut inside, mut inside_dil) = (0usize, 0usize, 0usize);
+        for scene in 0..2 {
+            let d = root.join(format!("train/{scene:06}"));
+            let gt = rgbd_io::read_scene_gt(&d.join("scene_gt.json")).unwrap();
+            for (im, entries) in &gt {
+                let depth =
+                    rgbd_io::read_depth(&d.join(format!("depth/{im:06}.png")), cfg.depth_scale)
+                        .unwrap();
+                for (i, e) in entries.iter().enumerate() {
+                    let m = rgbd_io::read_mask(&d.join(format!("mask_visib/{im:06}_{i:06}.png")))
+                        .unwrap();
+                    for v in &plys[&e.obj_id].vertices {
+                        let p = e.pose.apply_f32(v);
+                        let Some([u, vv]) = cfg.k.project(&p) else { continue };
+                        let (x, y) = (u.round() as i64, vv.round() as i64);
+                        if x < 0 || y < 0 || x >= w || y >= h {
+                            continue;
+                        }
+                        let z = depth.data[(y * w + x) as usize] as f64;
+                        if z <= 0.0 || (z - p.z).abs() > 0.003 {
+                            continue; // occluded or self-occluded vertex
+                        }
+                        vis += 1;
+                        inside += usize::from(m.get(x as usize, y as usize));
+                        // 1-px dilation, as the reference measurement in
+                        // rendering-notes.md §4.
+                        let near = (-1i64..=1).any(|dy| {
+                            (-1i64..=1).any(|dx| {
+                                let (xx, yy) = (x + dx, y + dy);
+                                xx >= 0
+                                    && yy >= 0
+                                    && xx < w
+                                    && yy < h
+                                    && m.get(xx as usize, yy as usize)
+                            })
+                        });
+                        inside_dil += usize::from(near);
+                    }
+                }
+            }
+        }
+        let frac = inside as f64 / vis as f64;
+        let frac_dil = inside_dil as f64 / vis as f64;
+        println!("{vis} visible vertices: {frac:.4} inside mask_visib, {frac_dil:.4} inside it dilated by 1 px");
+        assert!(vis > 500, "{vis}");
+        // The reference renderers reach 99.6–99.8 % against the 1-px-dilated mask;
+        // undilated, vertices on the silhouette rim that round to a pixel centre just
+        // outside it (e.g. where an object touches the table) miss by construction.
+        assert!(frac_dil >= 0.99, "{frac_dil} of {vis} visible vertices inside dilated mask_visib");
+        assert!(frac >= 0.98, "{frac} of {vis} visible vertices inside mask_visib");
         let _ = std::fs::remove_dir_all(&root);
     }
 }
