@@ -16,7 +16,11 @@ use point_sampling::{backproject_depth, IndexPyramid};
 
 fn frame_dir() -> PathBuf {
     let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv/data/0000");
-    assert!(d.is_dir(), "YCB-Video frames missing at {} (../shared next to the workspace)", d.display());
+    assert!(
+        d.is_dir(),
+        "YCB-Video frames missing at {} (../shared next to the workspace)",
+        d.display()
+    );
     d
 }
 
@@ -53,7 +57,9 @@ fn bench(c: &mut Criterion) {
     });
     let inp = prepare_ffb6d(&depth, &rgb, &k, &cfg, 7).unwrap();
     let map = backproject_depth(&depth, &k).unwrap();
-    c.bench_function("stage_backproject_full", |b| b.iter(|| backproject_depth(&depth, &k).unwrap()));
+    c.bench_function("stage_backproject_full", |b| {
+        b.iter(|| backproject_depth(&depth, &k).unwrap())
+    });
     c.bench_function("stage_index_pyramid", |b| {
         b.iter(|| IndexPyramid::build(&inp.xyz, &map, 640, 480, &k, &cfg.pyramid).unwrap())
     });

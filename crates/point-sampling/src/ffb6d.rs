@@ -17,11 +17,10 @@ use dks_geom::{DepthMap, Intrinsics, Rgb8};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
 
-use crate::normalspeed::{depth_to_mm_ffb6d, median3x3_at, normalspeed_raw, NormalSpeedParams};
+use crate::normalspeed::{depth_to_mm_ffb6d, normals_at_mm, NormalSpeedParams};
 use crate::pyramid::{IndexPyramid, PyramidConfig};
-use crate::{backproject_depth, check_depth, check_rgb, valid_pixels, SampleError};
+use crate::{check_depth, check_rgb, valid_pixels, SampleError};
 
 /// FFB6D skips frames with fewer valid-depth pixels than this.
 pub const FFB6D_MIN_VALID_PIXELS: usize = 400;
@@ -172,17 +171,26 @@ pub fn prepare_ffb6d_from_choose(
             return Err(SampleError::NoValidDepth);
         }
     }
-    let (xyz_map, raw) = rayon::join(
-        || backproject_depth(depth, k),
+    // Back-projection exactly as `backproject_depth`, but only where needed (the
+    // sampled pixels and the fusion grids).
+    let pixel_xyz = |p: usize| {
+        let z = depth.data[p];
+        if DepthMap::is_valid_value(z) {
+            let q = k.backproject((p % w) as f64, (p / w) as f64, z as f64);
+            [q.x as f32, q.y as f32, q.z as f32]
+        } else {
+            [0.0; 3]
+        }
+    };
+    let xyz: Vec<[f32; 3]> = choose.iter().map(|&c| pixel_xyz(c as usize)).collect();
+    let (normals, pyramid) = rayon::join(
         || {
             let mm = depth_to_mm_ffb6d(depth);
-            normalspeed_raw(&mm, w, h, k.fx as f32, k.fy as f32, &cfg.normals)
+            normals_at_mm(&mm, w, h, k.fx as f32, k.fy as f32, &cfg.normals, &choose)
         },
+        || IndexPyramid::build_with(&xyz, w, h, k, &cfg.pyramid, pixel_xyz),
     );
-    let (xyz_map, raw) = (xyz_map?, raw?);
-    let xyz: Vec<[f32; 3]> = choose.iter().map(|&c| xyz_map[c as usize]).collect();
-    let normals: Vec<[f32; 3]> =
-        choose.par_iter().map(|&c| median3x3_at(&raw, w, h, c as usize)).collect();
+    let (normals, pyramid) = (normals?, pyramid?);
     let rgb_f: Vec<[f32; 3]> = choose
         .iter()
         .map(|&c| {
@@ -190,13 +198,13 @@ pub fn prepare_ffb6d_from_choose(
             [0, 1, 2].map(|ch| f32::from(rgb.data[i + ch]))
         })
         .collect();
-    let pyramid = IndexPyramid::build(&xyz, &xyz_map, w, h, k, &cfg.pyramid)?;
     Ok(Ffb6dInput { choose, xyz, rgb: rgb_f, normals, pyramid })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::backproject_depth;
 
     #[test]
     fn choose_subset_and_wrap_padding() {

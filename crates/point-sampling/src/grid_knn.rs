@@ -141,8 +141,8 @@ pub struct ProjectedIndex {
     ch: usize,
     /// CSR cell offsets, `cw·ch + 1` entries.
     start: Vec<u32>,
-    /// Binned points in cell order (within a cell by ascending index).
-    pts: Vec<[f32; 3]>,
+    /// Binned points in cell order (within a cell by ascending index), as f64.
+    pts64: Vec<[f64; 3]>,
     idx: Vec<u32>,
     /// Indices of the points exactly at the origin (hole pixels), ascending.
     holes: Vec<u32>,
@@ -233,12 +233,13 @@ impl ProjectedIndex {
         }
         let start = count.clone();
         let mut fill = count;
-        let mut pts = vec![[0f32; 3]; nb];
+        let mut pts64 = vec![[0f64; 3]; nb];
         let mut idx = vec![0u32; nb];
         for (&(_, _, i), &c) in uv.iter().zip(&cells) {
             let slot = fill[c] as usize;
             fill[c] += 1;
-            pts[slot] = points[i as usize];
+            let p = points[i as usize];
+            pts64[slot] = [p[0] as f64, p[1] as f64, p[2] as f64];
             idx[slot] = i;
         }
         Ok(ProjectedIndex {
@@ -250,7 +251,7 @@ impl ProjectedIndex {
             cw,
             ch,
             start,
-            pts,
+            pts64,
             idx,
             holes,
             other_pts,
@@ -311,14 +312,11 @@ impl ProjectedIndex {
 
     fn query(&self, q: &[f32; 3], self_idx: Option<u32>, top: &mut TopK) {
         top.clear();
-        if top.k == 0 || self.n == 0 {
-            return;
+        if !self.query_binned(q, self_idx, top) {
+            return; // answered by brute force over all points
         }
-        let finite = q.iter().all(|c| c.is_finite());
-        if !finite || q[2] <= 0.0 || self.pts.is_empty() {
-            self.brute(q, self_idx, top);
-            return;
-        }
+        // Holes and other unbinned points join at the end: the binned search above is
+        // exact for the binned points, and the union of exact lists is exact.
         for (p, &i) in self.other_pts.iter().zip(&self.other_idx) {
             top.push(dist2_f64(p, q), Self::rank(i, self_idx));
         }
@@ -327,13 +325,26 @@ impl ProjectedIndex {
         for &i in self.holes.iter().take(top.k) {
             top.push(dh, Self::rank(i, self_idx));
         }
+    }
+
+    /// k-NN among the binned points only (true), or, for a query that cannot use the
+    /// bins, brute force over all points (false).
+    fn query_binned(&self, q: &[f32; 3], self_idx: Option<u32>, top: &mut TopK) -> bool {
+        if top.k == 0 || self.n == 0 {
+            return false;
+        }
+        let finite = q.iter().all(|c| c.is_finite());
+        if !finite || q[2] <= 0.0 || self.pts64.is_empty() {
+            self.brute(q, self_idx, top);
+            return false;
+        }
         let (x, y, z) = (q[0] as f64, q[1] as f64, q[2] as f64);
         let uq = self.proj.fx * x / z + self.proj.cx;
         let vq = self.proj.fy * y / z + self.proj.cy;
         if !uq.is_finite() || !vq.is_finite() {
             top.clear();
             self.brute(q, self_idx, top);
-            return;
+            return false;
         }
         // Projection-bound factors: B_u = r·ku/(Z − r), B_v = r·kv/(Z − r).
         let ku = self.proj.fx * (x * x + z * z).sqrt() / z;
@@ -349,36 +360,81 @@ impl ProjectedIndex {
         let r_max = [qcu, cw - 1 - qcu, qcv, ch - 1 - qcv].into_iter().map(i64::abs).max();
         let r_max = r_max.unwrap_or(0) + 1;
         let margin = 1e-3 + 1e-9 * (uq.abs() + vq.abs() + cell);
+        // Phase 1: rings around the query cell until k candidates are known.
         let mut ring: i64 = 0;
         loop {
             self.visit_ring(q, qcu, qcv, ring, self_idx, top);
-            if ring >= r_max {
+            if top.full() || ring >= r_max {
                 break;
-            }
-            if top.full() {
-                let r = top.worst().sqrt();
-                if r < z {
-                    let bu = r * ku / (z - r) + margin;
-                    let bv = r * kv / (z - r) + margin;
-                    // Projected region fully covered after this ring.
-                    let lo_u = self.u0 + (qcu - ring) as f64 * cell;
-                    let hi_u = self.u0 + (qcu + ring + 1) as f64 * cell;
-                    let lo_v = self.v0 + (qcv - ring) as f64 * cell;
-                    let hi_v = self.v0 + (qcv + ring + 1) as f64 * cell;
-                    if uq - bu > lo_u && uq + bu < hi_u && vq - bv > lo_v && vq + bv < hi_v {
-                        break;
-                    }
-                }
             }
             ring += 1;
         }
+        if ring >= r_max {
+            return true;
+        }
+        // Phase 2: every point within the current k-th distance r lies in the
+        // projected window uq ± B_u, vq ± B_v. Visit further rings, clipped to the
+        // window (which shrinks as r does), until the window is covered.
+        let cell_u = |u: f64| (((u - self.u0) / cell).floor().clamp(-1.0, cw as f64)) as i64;
+        let cell_v = |v: f64| (((v - self.v0) / cell).floor().clamp(-1.0, ch as f64)) as i64;
+        loop {
+            let r = top.worst().sqrt();
+            let (cu_lo, cu_hi, cv_lo, cv_hi) = if r < z {
+                let bu = r * ku / (z - r) + margin;
+                let bv = r * kv / (z - r) + margin;
+                (
+                    cell_u(uq - bu).max(0),
+                    cell_u(uq + bu).min(cw - 1),
+                    cell_v(vq - bv).max(0),
+                    cell_v(vq + bv).min(ch - 1),
+                )
+            } else {
+                (0, cw - 1, 0, ch - 1)
+            };
+            // Covered: every window cell is within the rings visited so far.
+            if cu_lo >= qcu - ring
+                && cu_hi <= qcu + ring
+                && cv_lo >= qcv - ring
+                && cv_hi <= qcv + ring
+            {
+                break;
+            }
+            ring += 1;
+            if ring > r_max {
+                break;
+            }
+            let (rv_lo, rv_hi) = (qcv - ring, qcv + ring);
+            let (ru_lo, ru_hi) = (qcu - ring, qcu + ring);
+            // Top and bottom rows of the ring.
+            for v in [rv_lo, rv_hi] {
+                if v < cv_lo || v > cv_hi {
+                    continue;
+                }
+                for u in ru_lo.max(cu_lo)..=ru_hi.min(cu_hi) {
+                    self.visit_cell(q, (v * cw + u) as usize, self_idx, top);
+                }
+            }
+            // Left and right columns (without the corners).
+            for u in [ru_lo, ru_hi] {
+                if u < cu_lo || u > cu_hi {
+                    continue;
+                }
+                for v in (rv_lo + 1).max(cv_lo)..=(rv_hi - 1).min(cv_hi) {
+                    self.visit_cell(q, (v * cw + u) as usize, self_idx, top);
+                }
+            }
+        }
+        true
     }
 
     #[inline(always)]
     fn visit_cell(&self, q: &[f32; 3], c: usize, self_idx: Option<u32>, top: &mut TopK) {
+        let q64 = [q[0] as f64, q[1] as f64, q[2] as f64];
         let (a, b) = (self.start[c] as usize, self.start[c + 1] as usize);
         for s in a..b {
-            let d = dist2_f64(&self.pts[s], q);
+            let p = &self.pts64[s];
+            let (dx, dy, dz) = (p[0] - q64[0], p[1] - q64[1], p[2] - q64[2]);
+            let d = dx * dx + dy * dy + dz * dz;
             if d <= top.worst() {
                 top.push(d, Self::rank(self.idx[s], self_idx));
             }

@@ -243,8 +243,8 @@ pub fn normal_map_ffb6d(
 }
 
 /// FFB6D's normals at the given pixels only (`v·W + u`, each `< W·H`): the same values
-/// as indexing [`normal_map_ffb6d`], computed from the raw map without blurring the
-/// whole image. Errors as [`normal_map_ffb6d`], plus an out-of-range pixel.
+/// as indexing [`normal_map_ffb6d`], computed without the whole map. Errors as
+/// [`normal_map_ffb6d`], plus an out-of-range pixel.
 pub fn normals_at_ffb6d(
     depth: &DepthMap,
     k: &Intrinsics,
@@ -257,9 +257,47 @@ pub fn normals_at_ffb6d(
         return Err(SampleError::CandidateOutOfRange { index: bad, n_pixels });
     }
     let mm = depth_to_mm_ffb6d(depth);
-    let (w, h) = (depth.width, depth.height);
-    let raw = normalspeed_raw(&mm, w, h, k.fx as f32, k.fy as f32, params)?;
-    Ok(pixels.par_iter().map(|&p| median3x3_at(&raw, w, h, p as usize)).collect())
+    normals_at_mm(&mm, depth.width, depth.height, k.fx as f32, k.fy as f32, params, pixels)
+}
+
+/// As [`normals_at_ffb6d`] from integer-mm depth (row-major `height × width`): for
+/// each pixel, the 3×3 median of the raw normals of its (border-replicated)
+/// neighbourhood, each raw normal computed on demand.
+pub fn normals_at_mm(
+    depth_mm: &[u16],
+    width: usize,
+    height: usize,
+    fx: f32,
+    fy: f32,
+    params: &NormalSpeedParams,
+    pixels: &[u32],
+) -> Result<Vec<[f32; 3]>, SampleError> {
+    check_len(depth_mm.len(), width, height)?;
+    let n_pixels = width * height;
+    if let Some(&bad) = pixels.iter().find(|&&p| p as usize >= n_pixels) {
+        return Err(SampleError::CandidateOutOfRange { index: bad, n_pixels });
+    }
+    let r = params.kernel_size;
+    let processable =
+        |u: usize, v: usize| u >= r && v >= r && u + r + 1 < width && v + r + 1 < height;
+    Ok(pixels
+        .par_iter()
+        .with_min_len(256)
+        .map(|&pix| {
+            let (u, v) = (pix as usize % width, pix as usize / width);
+            let us = [u.saturating_sub(1), u, (u + 1).min(width - 1)];
+            let vs = [v.saturating_sub(1), v, (v + 1).min(height - 1)];
+            let mut raw = [[0f32; 3]; 9];
+            for (a, &vv) in vs.iter().enumerate() {
+                for (b, &uu) in us.iter().enumerate() {
+                    if processable(uu, vv) {
+                        raw[a * 3 + b] = raw_at(depth_mm, width, uu, vv, fx, fy, params);
+                    }
+                }
+            }
+            [0, 1, 2].map(|c| median9(raw.map(|n| n[c])))
+        })
+        .collect())
 }
 
 #[cfg(test)]

@@ -139,6 +139,22 @@ impl IndexPyramid {
                 got: xyz_map.len(),
             });
         }
+        Self::build_with(cloud, width, height, k, cfg, |p| xyz_map[p])
+    }
+
+    /// As [`IndexPyramid::build`], with the full-resolution xyz of pixel `v·W + u`
+    /// given by `pixel_xyz` (called only for the grid pixels, each `< W·H`).
+    pub fn build_with<F>(
+        cloud: &[[f32; 3]],
+        width: usize,
+        height: usize,
+        k: &Intrinsics,
+        cfg: &PyramidConfig,
+        pixel_xyz: F,
+    ) -> Result<Self, SampleError>
+    where
+        F: Fn(usize) -> [f32; 3] + Sync,
+    {
         if cfg.sub_ratio == 0 || cfg.ds_strides.contains(&0) || cfg.up_strides.contains(&0) {
             return Err(SampleError::InvalidPyramid("zero stride or sub-sampling ratio".into()));
         }
@@ -169,11 +185,14 @@ impl IndexPyramid {
         strides.sort_unstable();
         strides.dedup();
         let grids: Vec<(usize, Vec<[f32; 3]>)> = strides
-            .iter()
+            .par_iter()
             .map(|&s| {
                 let (gh, gw) = (height / s, width / s);
-                let g: Vec<[f32; 3]> =
-                    (0..gh * gw).map(|gi| xyz_map[(gi / gw) * s * width + (gi % gw) * s]).collect();
+                let g: Vec<[f32; 3]> = (0..gh * gw)
+                    .into_par_iter()
+                    .with_min_len(1024)
+                    .map(|gi| pixel_xyz((gi / gw) * s * width + (gi % gw) * s))
+                    .collect();
                 (s, g)
             })
             .collect();

@@ -34,14 +34,19 @@ impl Fixture<'_> {
     fn f32s(&self, key: &str) -> (Vec<f32>, Vec<usize>) {
         let t = self.0.tensor(key).unwrap_or_else(|e| panic!("fixture key {key}: {e}"));
         assert_eq!(t.dtype(), Dtype::F32, "{key}");
-        let v = t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let v = t
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
         (v, t.shape().to_vec())
     }
 
     fn i64s(&self, key: &str) -> (Vec<i64>, Vec<usize>) {
         let t = self.0.tensor(key).unwrap_or_else(|e| panic!("fixture key {key}: {e}"));
         assert_eq!(t.dtype(), Dtype::I64, "{key}");
-        let v = t.data().chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect();
+        let v =
+            t.data().chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect();
         (v, t.shape().to_vec())
     }
 }
@@ -59,7 +64,14 @@ struct Stats {
 /// Compares `ours` with `theirs` (both `[rows × k]`), where row `r` lists neighbours of
 /// `queries[r]` among `cands`. Panics on any difference that is not an equal-distance
 /// tie reordering.
-fn compare(key: &str, ours: &[u32], theirs: &[i64], k: usize, queries: &[[f32; 3]], cands: &[[f32; 3]]) -> Stats {
+fn compare(
+    key: &str,
+    ours: &[u32],
+    theirs: &[i64],
+    k: usize,
+    queries: &[[f32; 3]],
+    cands: &[[f32; 3]],
+) -> Stats {
     assert_eq!(ours.len(), theirs.len(), "{key}: length");
     assert_eq!(ours.len(), queries.len() * k, "{key}: rows");
     let mut s = Stats::default();
@@ -81,8 +93,11 @@ fn compare(key: &str, ours: &[u32], theirs: &[i64], k: usize, queries: &[[f32; 3
         }
         // Same set, except possibly among the points tied at the last distance.
         let last = dist2_f64(&cands[o[k - 1] as usize], q);
-        let mut a: Vec<i64> =
-            o.iter().filter(|&&i| dist2_f64(&cands[i as usize], q) < last).map(|&i| i as i64).collect();
+        let mut a: Vec<i64> = o
+            .iter()
+            .filter(|&&i| dist2_f64(&cands[i as usize], q) < last)
+            .map(|&i| i as i64)
+            .collect();
         let mut b: Vec<i64> =
             t.iter().copied().filter(|&i| dist2_f64(&cands[i as usize], q) < last).collect();
         a.sort_unstable();
@@ -137,7 +152,8 @@ fn ffb6d_preprocessing_matches_the_fixture() {
             let px = [0, 1, 2].map(|c| rgb[((b * 3 + c) * hw) + p] as u8);
             img.put(p % w, p / w, px);
         }
-        let ch: Vec<u32> = choose[b * n..(b + 1) * n].iter().map(|&c| u32::try_from(c).unwrap()).collect();
+        let ch: Vec<u32> =
+            choose[b * n..(b + 1) * n].iter().map(|&c| u32::try_from(c).unwrap()).collect();
         let inp = prepare_ffb6d_from_choose(&dm, &img, &k, &cfg, ch).unwrap();
         let feat = inp.cld_rgb_nrm();
         let (xyz0, _) = fx.f32s("input.cld_xyz0");
@@ -146,15 +162,11 @@ fn ffb6d_preprocessing_matches_the_fixture() {
                 assert_eq!(inp.xyz[i][c], xyz0[(b * n + i) * 3 + c], "frame {b} point {i} xyz");
             }
         }
-        // xyz and rgb rows exactly; normal rows to the normal-map tolerance below.
+        // All 9 rows bit-identical (xyz, raw rgb, normals).
         for row in 0..9 {
             for i in 0..n {
                 let (o, t) = (feat[row * n + i], cld[(b * 9 + row) * n + i]);
-                if row < 6 {
-                    assert_eq!(o, t, "frame {b} cld_rgb_nrm row {row} point {i}");
-                } else {
-                    assert!((o - t).abs() <= 1e-6, "frame {b} cld_rgb_nrm row {row} point {i}: {o} vs {t}");
-                }
+                assert_eq!(o, t, "frame {b} cld_rgb_nrm row {row} point {i}");
             }
         }
         let pyr = &inp.pyramid;
@@ -213,5 +225,6 @@ fn ffb6d_preprocessing_matches_the_fixture() {
     }
     println!("all {} index tensors: {ident}/{rows} rows identical, {ties} tie-reordered, {eq}/{elems} elements equal", totals.len());
     assert_eq!(totals.len(), 4 * 5 + 3 * 2);
-    assert!(nrm_max_diff <= 1e-6, "normal map differs by {nrm_max_diff}");
+    // normalSpeed's arithmetic is reproduced exactly: every component bit-identical.
+    assert_eq!(nrm_equal, nrm_total, "normal map differs by up to {nrm_max_diff}");
 }

@@ -1,0 +1,101 @@
+//! Per-stage timing of FFB6D's preprocessing on the real YCB-Video frame 0000/000001:
+//! wall time and process CPU time (user + system, from `/proc/self/stat`), which is
+//! less sensitive than wall time to other processes sharing the cores.
+//!
+//! Run: `cargo run --release -p point-sampling --example ffb6d_timing [iterations]`
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // timing tool on fixed files
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use dks_geom::{DepthMap, Intrinsics, Rgb8};
+use point_sampling::ffb6d::{prepare_ffb6d, Ffb6dConfig};
+use point_sampling::grid_knn::{knn_rows, knn_self_rows};
+use point_sampling::normalspeed::{depth_to_mm_ffb6d, normals_at_mm};
+use point_sampling::{valid_pixels, IndexPyramid, ProjectedIndex, Projection};
+
+/// Process CPU time (user + system) in seconds; Linux only (clock ticks of 1/100 s).
+fn cpu_s() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = s.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = after.split_whitespace().collect();
+    // Fields after the command: state is index 0, utime index 11, stime index 12.
+    let t = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (t(11) + t(12)) / 100.0
+}
+
+fn time<T>(name: &str, iters: usize, mut f: impl FnMut() -> T) {
+    let _ = f();
+    let (w0, c0) = (Instant::now(), cpu_s());
+    for _ in 0..iters {
+        std::hint::black_box(f());
+    }
+    let wall = w0.elapsed().as_secs_f64() * 1e3 / iters as f64;
+    let cpu = (cpu_s() - c0) * 1e3 / iters as f64;
+    println!("{name:<44} wall {wall:8.3} ms   cpu {cpu:8.3} ms");
+}
+
+fn main() {
+    let iters: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(100);
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv/data/0000");
+    assert!(dir.is_dir(), "YCB-Video frames missing at {}", dir.display());
+    let read = || {
+        let c = image::open(dir.join("000001-color.png")).unwrap().to_rgb8();
+        let rgb =
+            Rgb8 { width: c.width() as usize, height: c.height() as usize, data: c.into_raw() };
+        let d = image::open(dir.join("000001-depth.png")).unwrap().to_luma16();
+        let depth = DepthMap {
+            width: d.width() as usize,
+            height: d.height() as usize,
+            data: d.into_raw().into_iter().map(|v| v as f32 / 10000.0).collect(),
+        };
+        (rgb, depth)
+    };
+    let (rgb, depth) = read();
+    let k = Intrinsics {
+        fx: 1066.778,
+        fy: 1067.487,
+        cx: 312.9869,
+        cy: 241.3109,
+        width: 640,
+        height: 480,
+    };
+    let cfg = Ffb6dConfig::default();
+    println!("threads: {}, iterations: {iters}", rayon::current_num_threads());
+    time("read + decode color/depth PNG", iters.div_ceil(4), read);
+    time("prepare_ffb6d (whole, 12,800 pts)", iters, || {
+        prepare_ffb6d(&depth, &rgb, &k, &cfg, 7).unwrap()
+    });
+    let inp = prepare_ffb6d(&depth, &rgb, &k, &cfg, 7).unwrap();
+    time("  valid pixels", iters, || valid_pixels(&depth, f32::INFINITY));
+    time("  depth → mm", iters, || depth_to_mm_ffb6d(&depth));
+    let mm = depth_to_mm_ffb6d(&depth);
+    time("  normals at 12,800 pixels", iters, || {
+        normals_at_mm(&mm, 640, 480, k.fx as f32, k.fy as f32, &cfg.normals, &inp.choose).unwrap()
+    });
+    let map = point_sampling::backproject_depth(&depth, &k).unwrap();
+    time("  index pyramid", iters, || {
+        IndexPyramid::build(&inp.xyz, &map, 640, 480, &k, &cfg.pyramid).unwrap()
+    });
+    // Its main searches.
+    let proj = Projection::from_intrinsics(&k);
+    let grid = |s: usize| -> Vec<[f32; 3]> {
+        let (gh, gw) = (480 / s, 640 / s);
+        (0..gh * gw).map(|g| map[(g / gw) * s * 640 + (g % gw) * s]).collect()
+    };
+    let (g2, g4) = (grid(2), grid(4));
+    let lv = |n: usize| ProjectedIndex::new(&inp.xyz[..n], proj, 3.0).unwrap();
+    let (l0, l1, l2) = (lv(12_800), lv(3_200), lv(800));
+    let gi4 = ProjectedIndex::new(&g4, proj, 4.0).unwrap();
+    time("    bin 12,800 points", iters, || lv(12_800));
+    time("    bin stride-2 grid (76,800)", iters, || ProjectedIndex::new(&g2, proj, 4.0).unwrap());
+    time("    cld_nei_idx0: 12,800 × 16-NN self", iters, || knn_self_rows(&l0, 16));
+    time("    cld_interp_idx0: 12,800 × 1-NN in 3,200", iters, || knn_rows(&l1, &inp.xyz, 1));
+    time("    r2p_ds_nei_idx0: 3,200 × 16-NN in stride-4", iters, || {
+        knn_rows(&gi4, &inp.xyz[..3200], 16)
+    });
+    time("    p2r_ds_nei_idx0: 19,200 × 1-NN in 3,200", iters, || knn_rows(&l1, &g4, 1));
+    time("    p2r_up_nei_idx2: 76,800 × 1-NN in 3,200", iters, || knn_rows(&l1, &g2, 1));
+    time("    p2r_up_nei_idx1: 76,800 × 1-NN in 800", iters, || knn_rows(&l2, &g2, 1));
+}
