@@ -93,3 +93,64 @@ fn render_speed() {
         }
     }
 }
+
+/// Breakdown of the YCB throughput bench (ignored; `--ignored --nocapture`): physics
+/// per scene, render per view (supersample 1 and 2), BOP writing per frame.
+#[test]
+#[ignore]
+fn ycb_breakdown() {
+    use dks_synth::DropConfig;
+    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/ycbv/models");
+    let names = [
+        "003_cracker_box",
+        "004_sugar_box",
+        "005_tomato_soup_can",
+        "006_mustard_bottle",
+        "009_gelatin_box",
+        "010_potted_meat_can",
+    ];
+    let models: Vec<rgbd_io::ObjectModel> = names
+        .iter()
+        .enumerate()
+        .map(|(i, n)| {
+            let mesh = rgbd_io::obj::read_obj(&root.join(n).join("textured.obj"), 1.0).unwrap();
+            let info = dks_synth::models::model_info_of(&mesh);
+            rgbd_io::ObjectModel { obj_id: i as u32 + 1, mesh, info }
+        })
+        .collect();
+    let k = ycbv_intrinsics();
+    let cfg = SynthConfig {
+        width: k.width,
+        height: k.height,
+        k,
+        objects_per_scene: (6, 6),
+        cam_distance: (0.7, 1.0),
+        physics: Some(DropConfig {
+            bin_wall_height_m: 0.1,
+            half_extent_m: 0.15,
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let t = Instant::now();
+    let lay = sample_layout(&cfg, &models, 0);
+    println!(
+        "physics layout: {:.1} ms ({} objects)",
+        t.elapsed().as_secs_f64() * 1e3,
+        lay.objects.len()
+    );
+    for ss in [1, 2] {
+        let c = SynthConfig { supersample: ss, ..cfg.clone() };
+        let t = Instant::now();
+        let f = render_view(&c, &models, &lay, 0, 0);
+        println!("render_view ss={ss}: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        let dir = std::env::temp_dir().join(format!("dks-perf-{}-{ss}", std::process::id()));
+        let mut w = rgbd_io::BopSceneWriter::create(&dir, 0, c.depth_scale).unwrap();
+        let t = Instant::now();
+        w.write_frame(0, &f.rgb, &f.depth, &c.k, &f.gt).unwrap();
+        w.finish().unwrap();
+        println!("write frame: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
