@@ -349,7 +349,7 @@ mod tests {
                     assert!(dot > 0.995, "({u},{v}) {m:?}");
                     inside += 1;
                     sum_dot += dot;
-                } else if v < 4 || v >= 44 || u < 4 || u >= 60 {
+                } else if !(4..44).contains(&v) || !(4..60).contains(&u) {
                     assert_eq!(m, [0.0; 3], "({u},{v}) must be zero");
                 }
             }

@@ -8,6 +8,8 @@
 //! in the order of equal-distance ties: those must have the same distance at every
 //! position. Run with `--nocapture` for the match counts.
 
+#![allow(clippy::unwrap_used)] // test helpers on a fixed fixture
+
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
