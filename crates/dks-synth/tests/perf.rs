@@ -140,6 +140,31 @@ fn ycb_breakdown() {
         t.elapsed().as_secs_f64() * 1e3,
         lay.objects.len()
     );
+    {
+        let vs = sample_view(&cfg, &lay, 0, 0);
+        let insts: Vec<RenderInstance> = lay
+            .objects
+            .iter()
+            .enumerate()
+            .map(|(i, o)| RenderInstance {
+                mesh: &models[o.model_index].mesh,
+                pose: vs.world_to_cam.compose(&o.model_to_world),
+                instance_id: i as u16 + 1,
+            })
+            .collect();
+        let opts = RenderOptions { cull_backfaces: false, ..Default::default() };
+        let t = Instant::now();
+        let out = render(&k, &insts, &opts);
+        let t1 = t.elapsed().as_secs_f64() * 1e3;
+        let t = Instant::now();
+        let m = render_full_masks(&k, &insts, &opts);
+        assert_eq!(m.len(), insts.len());
+        let t2 = t.elapsed().as_secs_f64() * 1e3;
+        println!(
+            "objects-only render {t1:.1} ms, full masks {t2:.1} ms ({} px drawn)",
+            out.instance.iter().filter(|&&i| i > 0).count()
+        );
+    }
     for ss in [1, 2] {
         let c = SynthConfig { supersample: ss, ..cfg.clone() };
         let t = Instant::now();
