@@ -423,32 +423,43 @@ fn fast_mode(pts: &[[f64; 3]], cfg: &MeanShiftConfig) -> Option<[f64; 3]> {
 }
 
 /// `exp(−e)` for `e ≥ 0` (larger arguments are clamped at 80, giving ≈ 2e-35), with a
-/// relative error below 1e-5 (mostly the f32 rounding of the argument): `2^t` split into an integer power (exponent bits) and a
-/// degree-7 Taylor polynomial of `2^f`, `f ∈ (−1, 0]`. Branch-free so that the kernel
-/// loop vectorises.
+/// relative error below 1e-5 (mostly the f32 rounding of the argument): `2^t` split
+/// into an integer power `k = round(t)` (exponent bits) and a degree-7 Taylor
+/// polynomial of `2^f`, `f ∈ [−½, ½]`. The rounding uses the float "magic number"
+/// trick (adding 1.5·2²³ leaves `round(t)` in the low mantissa bits) instead of a
+/// float→int conversion, so the function is branch-free and uses only operations
+/// with packed SIMD forms on baseline x86-64 (SSE2): the kernel loop vectorises.
 #[inline(always)]
 fn exp_neg(e: f32) -> f32 {
     const LN2: f32 = std::f32::consts::LN_2;
-    let t = (-e).max(-80.0) * std::f32::consts::LOG2_E;
-    let k = t as i32; // truncation towards zero: k ∈ [−115, 0]
-    let g = (t - k as f32) * LN2; // ∈ (−ln 2, 0]
+    /// 1.5·2²³: for |t| < 2²², `t + MAGIC` has `round(t)` in its low mantissa bits.
+    const MAGIC: f32 = 12_582_912.0;
+    let t = (-e).max(-80.0) * std::f32::consts::LOG2_E; // ∈ [−115.5, 0]
+    let shifted = t + MAGIC;
+    let r = shifted - MAGIC; // round(t) as a float
+                             // round(t) as an integer, ∈ [−115, 0], from the low mantissa bits.
+    let k = (shifted.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+    let g = (t - r) * LN2; // ∈ [−ln2/2, ln2/2]
     let p = 1.0
         + g * (1.0
             + g * (0.5
                 + g * (1.0 / 6.0
                     + g * (1.0 / 24.0
                         + g * (1.0 / 120.0 + g * (1.0 / 720.0 + g * (1.0 / 5040.0)))))));
-    p * f32::from_bits(((k + 127) as u32) << 23)
+    // 2^k via the exponent bits: k + 127 ∈ [12, 127] is a normal exponent.
+    p * f32::from_bits((k.wrapping_add(127) as u32) << 23)
 }
 
 /// Structure-of-arrays f32 copy of a point set for the vectorised kernel sums of
-/// [`MeanShiftMode::Fast`].
+/// [`MeanShiftMode::Fast`] and the blurring update.
 struct Soa {
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
 }
 
+/// Independent partial sums of the kernel loop (one AVX register of f32, two SSE
+/// registers).
 const LANES: usize = 8;
 
 impl Soa {
@@ -462,35 +473,37 @@ impl Soa {
 
     /// Gaussian-kernel mean around `c` (differences to `c` are accumulated in f32, in
     /// `LANES` independent partial sums, then combined in f64); `None` when every
-    /// weight underflows.
+    /// weight underflows. The main loop runs over fixed-size chunks of `LANES` points
+    /// (no bounds checks, no cross-lane dependencies) so that it compiles to packed
+    /// SIMD instructions.
     fn kernel_mean(&self, c: &[f64; 3], inv_2bw2: f32) -> Option<[f64; 3]> {
         let cf = [c[0] as f32, c[1] as f32, c[2] as f32];
         let (mut ws, mut ax, mut ay, mut az) =
             ([0f32; LANES], [0f32; LANES], [0f32; LANES], [0f32; LANES]);
-        let n = self.x.len();
-        let full = n - n % LANES;
-        let step = |i: usize,
-                    l: usize,
-                    ws: &mut [f32; LANES],
-                    ax: &mut [f32; LANES],
-                    ay: &mut [f32; LANES],
-                    az: &mut [f32; LANES]| {
-            let dx = self.x[i] - cf[0];
-            let dy = self.y[i] - cf[1];
-            let dz = self.z[i] - cf[2];
-            let w = exp_neg((dx * dx + dy * dy + dz * dz) * inv_2bw2);
-            ws[l] += w;
-            ax[l] += w * dx;
-            ay[l] += w * dy;
-            az[l] += w * dz;
-        };
-        for base in (0..full).step_by(LANES) {
+        let (xs, xr) = self.x.as_chunks::<LANES>();
+        let (ys, yr) = self.y.as_chunks::<LANES>();
+        let (zs, zr) = self.z.as_chunks::<LANES>();
+        for ((xc, yc), zc) in xs.iter().zip(ys).zip(zs) {
             for l in 0..LANES {
-                step(base + l, l, &mut ws, &mut ax, &mut ay, &mut az);
+                let dx = xc[l] - cf[0];
+                let dy = yc[l] - cf[1];
+                let dz = zc[l] - cf[2];
+                let w = exp_neg((dx * dx + dy * dy + dz * dz) * inv_2bw2);
+                ws[l] += w;
+                ax[l] += w * dx;
+                ay[l] += w * dy;
+                az[l] += w * dz;
             }
         }
-        for i in full..n {
-            step(i, 0, &mut ws, &mut ax, &mut ay, &mut az);
+        for ((x, y), z) in xr.iter().zip(yr).zip(zr) {
+            let dx = x - cf[0];
+            let dy = y - cf[1];
+            let dz = z - cf[2];
+            let w = exp_neg((dx * dx + dy * dy + dz * dz) * inv_2bw2);
+            ws[0] += w;
+            ax[0] += w * dx;
+            ay[0] += w * dy;
+            az[0] += w * dz;
         }
         let sum = |a: &[f32; LANES]| a.iter().map(|v| *v as f64).sum::<f64>();
         let w = sum(&ws);
