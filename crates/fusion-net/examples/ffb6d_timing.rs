@@ -3,6 +3,10 @@
 //! 120×160, 1,536 points), float32, CPU.
 //!
 //! `cargo run --release -p fusion-net --example ffb6d_timing -- [runs] [--train]`
+//!
+//! The convolutions and train-mode BatchNorms run as custom ops (`ffb6d::conv`,
+//! `ffb6d::bn`); the numbers are wall-clock medians, so compare builds back to back on
+//! the same machine state.
 
 use std::time::Instant;
 
@@ -55,6 +59,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             tt.push(((t1 - t0).as_secs_f64() * 1e3, t1.elapsed().as_secs_f64() * 1e3));
         }
         println!("train_bn forward+loss / backward (ms): {tt:.0?}");
+        let mut f: Vec<f64> = tt.iter().map(|t| t.0).collect();
+        let mut b: Vec<f64> = tt.iter().map(|t| t.1).collect();
+        let mut s: Vec<f64> = tt.iter().map(|t| t.0 + t.1).collect();
+        for v in [&mut f, &mut b, &mut s] {
+            v.sort_by(f64::total_cmp);
+        }
+        println!(
+            "train_bn medians over {runs} runs: forward+loss {:.0} ms, backward {:.0} ms, \
+             total {:.0} ms",
+            f[runs / 2],
+            b[runs / 2],
+            s[runs / 2]
+        );
     }
     Ok(())
 }

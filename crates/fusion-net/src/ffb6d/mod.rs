@@ -10,6 +10,8 @@
 //! Units: point coordinates in metres (camera frame), RGB 0..255 in
 //! [`Ffb6dMode::Ffb6dCompatible`]; offsets predicted in metres.
 
+mod bn;
+pub mod conv;
 mod loss;
 mod net;
 pub mod ops;

@@ -5,8 +5,8 @@ use std::collections::BTreeMap;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 
-use super::ops;
 use super::weights::{Builder, ParamKind, ParamSpec, WeightSource};
+use super::{bn, conv, ops};
 use super::{Ffb6dConfig, Ffb6dInputs, Ffb6dMode, Ffb6dOutputs};
 use crate::NetError;
 
@@ -61,16 +61,9 @@ impl Bn {
         let g = self.g.as_tensor().reshape((1, c, 1))?;
         let b = self.b.as_tensor().reshape((1, c, 1))?;
         let y = if train {
-            // Statistics accumulated in f64 (PyTorch's CPU BatchNorm accumulates float32
-            // statistics in double), then used in the network dtype.
-            let dt = x3.dtype();
-            let x64 = x3.to_dtype(DType::F64)?;
-            let n = (bs * l) as f64;
-            let mean = (x64.sum_keepdim((0, 2))? / n)?;
-            let var = (x64.broadcast_sub(&mean)?.sqr()?.sum_keepdim((0, 2))? / n)?;
-            let inv = (var + self.eps)?.sqrt()?.recip()?.to_dtype(dt)?;
-            let xc = x3.broadcast_sub(&mean.to_dtype(dt)?)?;
-            xc.broadcast_mul(&inv)?.broadcast_mul(&g)?.broadcast_add(&b)?
+            // One custom op: statistics in f64 (PyTorch's CPU BatchNorm accumulates
+            // float32 statistics in double), analytic backward.
+            bn::batch_norm_train(&x3, self.g.as_tensor(), self.b.as_tensor(), self.eps)?
         } else {
             let inv = (self.rv.reshape((1, c, 1))? + self.eps)?.sqrt()?.recip()?;
             let alpha = g.broadcast_mul(&inv)?;
@@ -170,23 +163,10 @@ impl Conv {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (_, _, h, w) = x.dims4()?;
-        let (_, _, k, _) = self.w.as_tensor().dims4()?;
-        let y = if self.stride == 1 {
-            x.conv2d(self.w.as_tensor(), self.pad, 1, 1, 1)?
-        } else {
-            let ho = (h + 2 * self.pad - k) / self.stride + 1;
-            let wo = (w + 2 * self.pad - k) / self.stride + 1;
-            if ho % 2 == wo % 2 {
-                x.conv2d(self.w.as_tensor(), self.pad, self.stride, 1, 1)?
-            } else {
-                // candle's stride-2 backward is wrong when the output sizes differ in
-                // parity: stride-1 conv + selection (exact, more work).
-                let full = x.conv2d(self.w.as_tensor(), self.pad, 1, 1, 1)?;
-                let s = ops::subsample(&full, self.stride)?;
-                s.narrow(2, 0, ho)?.narrow(3, 0, wo)?
-            }
-        };
+        // Custom op (im2col + GEMM forward and backward): faster than candle's conv2d
+        // and its conv_transpose2d input gradient, and exact for stride 2 with output
+        // sizes of different parity, where candle's backward is wrong.
+        let y = conv::conv2d(x, self.w.as_tensor(), self.pad, self.stride)?;
         match &self.b {
             Some(b) => y.broadcast_add(&b.as_tensor().reshape((1, (), 1, 1))?),
             None => Ok(y),

@@ -1,0 +1,262 @@
+//! Train-mode BatchNorm as one custom op with an analytic backward.
+//!
+//! Composed from candle ops, a train-mode BatchNorm costs ~15 tensor ops forward and
+//! more backward, and candle reduces over the batch and spatial dims (0 and 2 of
+//! `[B, C, L]`) on a slow per-element path, for the statistics and for every
+//! broadcast's gradient. [`batch_norm_train`] computes the batch statistics in f64
+//! (as PyTorch's CPU BatchNorm does for float32), normalises in one pass, and its
+//! backward is the closed form
+//! `dx = γ·σ⁻¹·(dy − mean(dy) − x̂·mean(dy·x̂))`, `dγ = Σ dy·x̂`, `dβ = Σ dy`
+//! (sums over batch and positions, accumulated in f64).
+//!
+//! Shapes: `x` `[B, C, L]`, `γ`, `β` `[C]`; biased variance (normalisation), as
+//! PyTorch uses for the forward.
+
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
+use rayon::prelude::*;
+
+struct BnTrain {
+    eps: f64,
+}
+
+fn slice<'a, T: WithDType>(s: &'a [T], l: &Layout) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s[a..b]),
+        None => candle_core::bail!("batch_norm: non-contiguous operand"),
+    }
+}
+
+/// Per-channel (mean, 1/sqrt(var + eps)) of `x` `[B, C, L]`, in f64.
+fn stats<T: WithDType>(x: &[T], (b, c, l): (usize, usize, usize), eps: f64) -> Vec<(f64, f64)> {
+    let n = (b * l) as f64;
+    (0..c)
+        .into_par_iter()
+        .map(|ci| {
+            let plane = |bi: usize| &x[(bi * c + ci) * l..(bi * c + ci + 1) * l];
+            let s: f64 = (0..b).map(|bi| plane(bi).iter().map(|v| v.to_f64()).sum::<f64>()).sum();
+            let mean = s / n;
+            let ss: f64 = (0..b)
+                .map(|bi| plane(bi).iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>())
+                .sum();
+            (mean, 1.0 / (ss / n + eps).sqrt())
+        })
+        .collect()
+}
+
+fn forward<T: WithDType>(
+    x: &[T],
+    g: &[T],
+    bt: &[T],
+    dims: (usize, usize, usize),
+    eps: f64,
+) -> Vec<T> {
+    let (_, c, l) = dims;
+    let st = stats(x, dims, eps);
+    let mut y = vec![T::from_f64(0.0); x.len()];
+    y.par_chunks_mut(l).zip(x.par_chunks(l)).enumerate().for_each(|(p, (yp, xp))| {
+        let ci = p % c;
+        let (mean, inv) = st[ci];
+        let (gc, bc) = (g[ci].to_f64() * inv, bt[ci].to_f64());
+        for (yv, xv) in yp.iter_mut().zip(xp) {
+            *yv = T::from_f64((xv.to_f64() - mean) * gc + bc);
+        }
+    });
+    y
+}
+
+/// Returns (dx `[B, C, L]`, dγ `[C]`, dβ `[C]`).
+fn backward<T: WithDType>(
+    x: &[T],
+    g: &[T],
+    dy: &[T],
+    dims: (usize, usize, usize),
+    eps: f64,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let (b, c, l) = dims;
+    let n = (b * l) as f64;
+    let st = stats(x, dims, eps);
+    let sums: Vec<(f64, f64)> = (0..c)
+        .into_par_iter()
+        .map(|ci| {
+            let (mean, inv) = st[ci];
+            let (mut sdy, mut sdyx) = (0.0, 0.0);
+            for bi in 0..b {
+                let o = (bi * c + ci) * l;
+                for (xv, dv) in x[o..o + l].iter().zip(&dy[o..o + l]) {
+                    let d = dv.to_f64();
+                    sdy += d;
+                    sdyx += d * (xv.to_f64() - mean) * inv;
+                }
+            }
+            (sdy, sdyx)
+        })
+        .collect();
+    let mut dx = vec![T::from_f64(0.0); x.len()];
+    dx.par_chunks_mut(l).enumerate().for_each(|(p, dp)| {
+        let ci = p % c;
+        let (mean, inv) = st[ci];
+        let (sdy, sdyx) = sums[ci];
+        let k = g[ci].to_f64() * inv;
+        let o = p * l;
+        for (i, dv) in dp.iter_mut().enumerate() {
+            let xh = (x[o + i].to_f64() - mean) * inv;
+            *dv = T::from_f64(k * (dy[o + i].to_f64() - sdy / n - xh * sdyx / n));
+        }
+    });
+    let dg = sums.iter().map(|s| T::from_f64(s.1)).collect();
+    let db = sums.iter().map(|s| T::from_f64(s.0)).collect();
+    (dx, dg, db)
+}
+
+impl CustomOp3 for BnTrain {
+    fn name(&self) -> &'static str {
+        "ffb6d-batch-norm-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = l1.shape().dims3()?;
+        if l2.shape().elem_count() != dims.1 || l3.shape().elem_count() != dims.1 {
+            candle_core::bail!("batch_norm: {} channels vs γ/β of {:?}", dims.1, l2.shape());
+        }
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(g), CpuStorage::F32(b)) => CpuStorage::F32(
+                forward(slice(x, l1)?, slice(g, l2)?, slice(b, l3)?, dims, self.eps),
+            ),
+            (CpuStorage::F64(x), CpuStorage::F64(g), CpuStorage::F64(b)) => CpuStorage::F64(
+                forward(slice(x, l1)?, slice(g, l2)?, slice(b, l3)?, dims, self.eps),
+            ),
+            _ => candle_core::bail!("batch_norm: f32 / f64 operands of one dtype only"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        g: &Tensor,
+        _b: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dims = x.dims3()?;
+        let dev = x.device();
+        let flat = |t: &Tensor| t.detach().flatten_all();
+        let (dx, dg, db) = match x.dtype() {
+            DType::F32 => {
+                let (dx, dg, db) = backward(
+                    &flat(x)?.to_vec1::<f32>()?,
+                    &flat(g)?.to_vec1::<f32>()?,
+                    &flat(dy)?.to_vec1::<f32>()?,
+                    dims,
+                    self.eps,
+                );
+                (
+                    Tensor::from_vec(dx, dims, dev)?,
+                    Tensor::from_vec(dg, dims.1, dev)?,
+                    Tensor::from_vec(db, dims.1, dev)?,
+                )
+            }
+            DType::F64 => {
+                let (dx, dg, db) = backward(
+                    &flat(x)?.to_vec1::<f64>()?,
+                    &flat(g)?.to_vec1::<f64>()?,
+                    &flat(dy)?.to_vec1::<f64>()?,
+                    dims,
+                    self.eps,
+                );
+                (
+                    Tensor::from_vec(dx, dims, dev)?,
+                    Tensor::from_vec(dg, dims.1, dev)?,
+                    Tensor::from_vec(db, dims.1, dev)?,
+                )
+            }
+            d => candle_core::bail!("batch_norm: dtype {d:?} unsupported"),
+        };
+        Ok((Some(dx), Some(dg.reshape(g.shape())?), Some(db.reshape(g.shape())?)))
+    }
+}
+
+/// Train-mode BatchNorm of `x` `[B, C, L]` with batch statistics (biased variance,
+/// computed in f64), affine `γ`, `β` `[C]`; output `[B, C, L]` in `x`'s dtype (f32/f64).
+pub fn batch_norm_train(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, BnTrain { eps })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// Forward against the textbook formula; all three gradients against central
+    /// finite differences (f64).
+    #[test]
+    fn matches_formula_and_finite_differences() {
+        let dev = Device::Cpu;
+        let (b, c, l) = (2usize, 3usize, 5usize);
+        let xv: Vec<f64> = (0..b * c * l).map(|i| ((i as f64) * 0.37).sin() * 2.0 + 0.3).collect();
+        let gv = vec![0.7, -1.2, 1.5];
+        let bv = vec![0.1, 0.0, -0.4];
+        let wt = Tensor::from_vec(
+            (0..b * c * l).map(|i| ((i as f64) * 0.91).cos()).collect::<Vec<_>>(),
+            (b, c, l),
+            &dev,
+        )
+        .unwrap();
+        let eps = 1e-5;
+        let loss = |xs: &[f64], gs: &[f64], bs: &[f64]| -> f64 {
+            // composed reference: (x − mean)/sqrt(var + eps)·γ + β, biased var
+            let x = Tensor::from_slice(xs, (b, c, l), &dev).unwrap();
+            let g = Tensor::from_slice(gs, (1, c, 1), &dev).unwrap();
+            let bt = Tensor::from_slice(bs, (1, c, 1), &dev).unwrap();
+            let n = (b * l) as f64;
+            let mean = (x.sum_keepdim((0, 2)).unwrap() / n).unwrap();
+            let xc = x.broadcast_sub(&mean).unwrap();
+            let var = (xc.sqr().unwrap().sum_keepdim((0, 2)).unwrap() / n).unwrap();
+            let y = xc
+                .broadcast_div(&(var + eps).unwrap().sqrt().unwrap())
+                .unwrap()
+                .broadcast_mul(&g)
+                .unwrap()
+                .broadcast_add(&bt)
+                .unwrap();
+            y.mul(&wt).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+        };
+        let x = Var::from_vec(xv.clone(), (b, c, l), &dev).unwrap();
+        let g = Var::from_vec(gv.clone(), c, &dev).unwrap();
+        let bt = Var::from_vec(bv.clone(), c, &dev).unwrap();
+        let y = batch_norm_train(x.as_tensor(), g.as_tensor(), bt.as_tensor(), eps).unwrap();
+        let l0 = y.mul(&wt).unwrap().sum_all().unwrap();
+        assert!((l0.to_scalar::<f64>().unwrap() - loss(&xv, &gv, &bv)).abs() < 1e-12);
+        let grads = l0.backward().unwrap();
+        let get = |v: &Var| grads.get(v).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let (gx, gg, gb) = (get(&x), get(&g), get(&bt));
+        let h = 1e-6;
+        for i in 0..xv.len() {
+            let (mut p, mut m) = (xv.clone(), xv.clone());
+            p[i] += h;
+            m[i] -= h;
+            let fd = (loss(&p, &gv, &bv) - loss(&m, &gv, &bv)) / (2.0 * h);
+            assert!((fd - gx[i]).abs() < 1e-7, "dx[{i}] fd {fd} vs {}", gx[i]);
+        }
+        for i in 0..c {
+            let (mut p, mut m) = (gv.clone(), gv.clone());
+            p[i] += h;
+            m[i] -= h;
+            let fd = (loss(&xv, &p, &bv) - loss(&xv, &m, &bv)) / (2.0 * h);
+            assert!((fd - gg[i]).abs() < 1e-7, "dγ[{i}] fd {fd} vs {}", gg[i]);
+            let (mut p, mut m) = (bv.clone(), bv.clone());
+            p[i] += h;
+            m[i] -= h;
+            let fd = (loss(&xv, &gv, &p) - loss(&xv, &gv, &m)) / (2.0 * h);
+            assert!((fd - gb[i]).abs() < 1e-7, "dβ[{i}] fd {fd} vs {}", gb[i]);
+        }
+    }
+}

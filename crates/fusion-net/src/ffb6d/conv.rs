@@ -1,0 +1,324 @@
+//! A 2-D convolution as im2col + GEMM with a fast, exact backward (candle CPU backend).
+//!
+//! candle 0.11 computes the input gradient of `conv2d` with `conv_transpose2d`, a direct
+//! (non-GEMM) loop several times slower than the forward, gets its output padding wrong
+//! for stride 2 when the output height and width differ in parity
+//! (`../shared/docs/candle-notes.md`, gap 4), and builds its tiled im2col column-wise.
+//! [`conv2d`] is one custom op:
+//!
+//! * forward: row-wise im2col `X` `[C·k·k, B·Ho·Wo]` (contiguous row copies for
+//!   stride 1), then one GEMM `W` `[O, C·k·k]` · `X`;
+//! * backward: `dW = dY · Xᵀ` (im2col recomputed, not stored) and
+//!   `dX = col2im(Wᵀ · dY)`, two GEMMs plus the exact adjoint scatter; any stride, any
+//!   output parity.
+//!
+//! Shapes: `x` `[B, C, H, W]`, `w` `[O, C, k, k]` (square kernel, `p ≤ k − 1`),
+//! output `[B, O, (H + 2p − k)/s + 1, (W + 2p − k)/s + 1]`; f32 or f64, CPU.
+
+use candle_core::{
+    CpuStorage, CustomOp2, DType, Layout, Result, Shape, Storage, Tensor, WithDType,
+};
+use rayon::prelude::*;
+
+struct Conv2dOp {
+    pad: usize,
+    stride: usize,
+}
+
+/// Geometry of one convolution: input `[B, C, H, W]`, square kernel `k`, output `Ho × Wo`.
+#[derive(Clone, Copy)]
+struct Geo {
+    b: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    pad: usize,
+    stride: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl Geo {
+    fn new(x: &[usize], k: usize, pad: usize, stride: usize) -> Result<Self> {
+        let [b, c, h, w] = x else { candle_core::bail!("conv2d: input must be [B, C, H, W]") };
+        let (b, c, h, w) = (*b, *c, *h, *w);
+        if h + 2 * pad < k || w + 2 * pad < k {
+            candle_core::bail!("conv2d: input {h}x{w} smaller than the {k}x{k} kernel");
+        }
+        let ho = (h + 2 * pad - k) / stride + 1;
+        let wo = (w + 2 * pad - k) / stride + 1;
+        Ok(Self { b, c, h, w, k, pad, stride, ho, wo })
+    }
+
+    /// For kernel offset `d` along an axis of input length `n` and output length `no`:
+    /// the output range whose input index `o·s + d − p` lies inside `0..n`.
+    fn valid(&self, d: usize, n: usize, no: usize) -> (usize, usize) {
+        let (s, p) = (self.stride, self.pad);
+        let lo = if d >= p { 0 } else { (p - d).div_ceil(s) };
+        // o·s + d − p ≤ n − 1  ⇔  o ≤ (n − 1 + p − d) / s
+        let hi = if n + p > d { ((n - 1 + p - d) / s + 1).min(no) } else { 0 };
+        (lo, hi.max(lo))
+    }
+}
+
+/// im2col: `x` `[B, C, H, W]` (contiguous) → columns `[C·k·k, B·Ho·Wo]`, row
+/// `(c·k + ky)·k + kx`, column `(b·Ho + oy)·Wo + ox`, zero where the window leaves the
+/// (zero-padded) image.
+fn im2col<T: WithDType>(x: &[T], g: Geo) -> Vec<T> {
+    let (kk, n_out) = (g.k * g.k, g.b * g.ho * g.wo);
+    let mut col = vec![T::zero(); g.c * kk * n_out];
+    col.par_chunks_mut(n_out).enumerate().for_each(|(r, row)| {
+        let (c, ky, kx) = (r / kk, (r % kk) / g.k, r % g.k);
+        let (y0, y1) = g.valid(ky, g.h, g.ho);
+        let (x0, x1) = g.valid(kx, g.w, g.wo);
+        for b in 0..g.b {
+            let src = &x[(b * g.c + c) * g.h * g.w..(b * g.c + c + 1) * g.h * g.w];
+            for oy in y0..y1 {
+                let iy = oy * g.stride + ky - g.pad;
+                let dst = &mut row[(b * g.ho + oy) * g.wo..(b * g.ho + oy + 1) * g.wo];
+                let srow = &src[iy * g.w..(iy + 1) * g.w];
+                if g.stride == 1 {
+                    let ix0 = x0 + kx - g.pad;
+                    dst[x0..x1].copy_from_slice(&srow[ix0..ix0 + (x1 - x0)]);
+                } else {
+                    for ox in x0..x1 {
+                        dst[ox] = srow[ox * g.stride + kx - g.pad];
+                    }
+                }
+            }
+        }
+    });
+    col
+}
+
+/// col2im (adjoint of [`im2col`]): columns `[C·k·k, B·Ho·Wo]` → `[B, C, H, W]`, summing
+/// the contributions of overlapping windows (in kernel-offset order per element).
+fn col2im<T: WithDType>(col: &[T], g: Geo) -> Vec<T> {
+    let n_out = g.b * g.ho * g.wo;
+    let mut x = vec![T::zero(); g.b * g.c * g.h * g.w];
+    // parallel over (b, c) planes; each plane gathers its k·k column rows
+    x.par_chunks_mut(g.h * g.w).enumerate().for_each(|(bc, plane)| {
+        let (b, c) = (bc / g.c, bc % g.c);
+        for ky in 0..g.k {
+            let (y0, y1) = g.valid(ky, g.h, g.ho);
+            for kx in 0..g.k {
+                let (x0, x1) = g.valid(kx, g.w, g.wo);
+                let r = (c * g.k + ky) * g.k + kx;
+                let row = &col[r * n_out..(r + 1) * n_out];
+                for oy in y0..y1 {
+                    let iy = oy * g.stride + ky - g.pad;
+                    let src = &row[(b * g.ho + oy) * g.wo..(b * g.ho + oy + 1) * g.wo];
+                    let prow = &mut plane[iy * g.w..(iy + 1) * g.w];
+                    for ox in x0..x1 {
+                        let ix = ox * g.stride + kx - g.pad;
+                        prow[ix] += src[ox];
+                    }
+                }
+            }
+        }
+    });
+    x
+}
+
+/// im2col of a CPU tensor `[B, C, H, W]` as a `[C·k·k, B·Ho·Wo]` tensor.
+fn im2col_t(x: &Tensor, g: Geo) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let shape = (g.c * g.k * g.k, g.b * g.ho * g.wo);
+    let dev = x.device().clone();
+    match x.dtype() {
+        DType::F32 => Tensor::from_vec(im2col(&x.flatten_all()?.to_vec1::<f32>()?, g), shape, &dev),
+        DType::F64 => Tensor::from_vec(im2col(&x.flatten_all()?.to_vec1::<f64>()?, g), shape, &dev),
+        d => candle_core::bail!("conv2d: dtype {d:?} unsupported (f32 / f64 only)"),
+    }
+}
+
+fn col2im_t(col: &Tensor, g: Geo) -> Result<Tensor> {
+    let col = col.contiguous()?;
+    let shape = (g.b, g.c, g.h, g.w);
+    let dev = col.device().clone();
+    match col.dtype() {
+        DType::F32 => {
+            Tensor::from_vec(col2im(&col.flatten_all()?.to_vec1::<f32>()?, g), shape, &dev)
+        }
+        DType::F64 => {
+            Tensor::from_vec(col2im(&col.flatten_all()?.to_vec1::<f64>()?, g), shape, &dev)
+        }
+        d => candle_core::bail!("conv2d: dtype {d:?} unsupported (f32 / f64 only)"),
+    }
+}
+
+/// `[O, B·Ho·Wo]` → `[B, O, Ho, Wo]`.
+fn from_obp(y: &Tensor, g: Geo, o: usize) -> Result<Tensor> {
+    y.reshape((o, g.b, g.ho * g.wo))?.transpose(0, 1)?.contiguous()?.reshape((g.b, o, g.ho, g.wo))
+}
+
+/// `[B, O, Ho, Wo]` → `[O, B·Ho·Wo]`.
+fn to_obp(y: &Tensor, g: Geo, o: usize) -> Result<Tensor> {
+    y.reshape((g.b, o, g.ho * g.wo))?.transpose(0, 1)?.contiguous()?.reshape((o, g.b * g.ho * g.wo))
+}
+
+/// Copies a CPU storage viewed through a contiguous layout into a tensor.
+fn to_tensor(s: &CpuStorage, l: &Layout) -> Result<Tensor> {
+    let (start, end) = match l.contiguous_offsets() {
+        Some(o) => o,
+        None => candle_core::bail!("conv2d: non-contiguous operand"),
+    };
+    let dims = l.shape().dims();
+    let dev = candle_core::Device::Cpu;
+    match s {
+        CpuStorage::F32(v) => Tensor::from_slice(&v[start..end], dims, &dev),
+        CpuStorage::F64(v) => Tensor::from_slice(&v[start..end], dims, &dev),
+        _ => candle_core::bail!("conv2d: only f32 / f64 are supported"),
+    }
+}
+
+impl CustomOp2 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        "ffb6d-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = to_tensor(s1, l1)?;
+        let w = to_tensor(s2, l2)?;
+        let (o, _, k, _) = w.dims4()?;
+        let g = Geo::new(x.dims(), k, self.pad, self.stride)?;
+        let col = im2col_t(&x, g)?;
+        let y = from_obp(&w.reshape((o, ()))?.matmul(&col)?, g, o)?;
+        let shape = y.shape().clone();
+        let (st, l) = y.storage_and_layout();
+        match &*st {
+            Storage::Cpu(c) if l.is_contiguous() && l.start_offset() == 0 => Ok((c.clone(), shape)),
+            _ => candle_core::bail!("conv2d: unexpected output storage"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (o, _, k, _) = w.dims4()?;
+        let g = Geo::new(x.dims(), k, self.pad, self.stride)?;
+        let gy = to_obp(gy, g, o)?; // [O, B·Ho·Wo]
+        let col = im2col_t(&x.detach(), g)?; // [C·k·k, B·Ho·Wo]
+        let gw = gy.matmul(&col.t()?)?.reshape(w.dims())?;
+        let gcol = w.detach().reshape((o, ()))?.t()?.matmul(&gy)?; // [C·k·k, B·Ho·Wo]
+        let gx = col2im_t(&gcol, g)?;
+        Ok((Some(gx), Some(gw)))
+    }
+}
+
+/// `conv2d` of `x` `[B, C, H, W]` with a square kernel `w` `[O, C, k, k]`, zero padding
+/// `pad ≤ k − 1`, stride `stride`, no bias (PyTorch's `F.conv2d`); forward and both
+/// gradients as im2col + GEMM (see the module docs). Any stride and any output parity.
+pub fn conv2d(x: &Tensor, w: &Tensor, pad: usize, stride: usize) -> Result<Tensor> {
+    let (_, _, k, k2) = w.dims4()?;
+    if k != k2 || pad >= k || stride == 0 {
+        candle_core::bail!("conv2d: kernel {k}x{k2}, padding {pad}, stride {stride} unsupported");
+    }
+    x.contiguous()?.apply_op2(&w.contiguous()?, Conv2dOp { pad, stride })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+
+    fn seq(n: usize, a: f64) -> Vec<f64> {
+        (0..n).map(|i| ((i as f64) * a).sin()).collect()
+    }
+
+    /// Forward equals candle's conv2d; gradients equal candle's native backward where
+    /// that is right (same output parity) and central finite differences everywhere.
+    fn check(h: usize, w: usize, k: usize, pad: usize, stride: usize, native_ok: bool) {
+        let dev = Device::Cpu;
+        let (b, c, o) = (2usize, 3usize, 4usize);
+        let xv = seq(b * c * h * w, 0.37);
+        let kv = seq(o * c * k * k, 0.71);
+        let x = Var::from_vec(xv.clone(), (b, c, h, w), &dev).unwrap();
+        let kw = Var::from_vec(kv.clone(), (o, c, k, k), &dev).unwrap();
+        let y = conv2d(x.as_tensor(), kw.as_tensor(), pad, stride).unwrap();
+        let yn = x.as_tensor().conv2d(kw.as_tensor(), pad, stride, 1, 1).unwrap();
+        assert_eq!(y.dims(), yn.dims());
+        let d = y.sub(&yn).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        assert!(d < 1e-13, "forward differs by {d}");
+        let wt = Tensor::from_vec(seq(y.elem_count(), 0.13), y.dims(), &dev).unwrap();
+        let g = y.mul(&wt).unwrap().sum_all().unwrap().backward().unwrap();
+        let gx = g.get(&x).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let gk = g.get(&kw).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        if native_ok {
+            let gn = yn.mul(&wt).unwrap().sum_all().unwrap().backward().unwrap();
+            let nx = gn.get(&x).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let nk = gn.get(&kw).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            for (a, b) in gx.iter().zip(&nx).chain(gk.iter().zip(&nk)) {
+                assert!((a - b).abs() < 1e-12, "{a} vs native {b}");
+            }
+        }
+        let loss = |xs: &[f64], ks: &[f64]| -> f64 {
+            let xt = Tensor::from_slice(xs, (b, c, h, w), &dev).unwrap();
+            let kt = Tensor::from_slice(ks, (o, c, k, k), &dev).unwrap();
+            xt.conv2d(&kt, pad, stride, 1, 1)
+                .unwrap()
+                .mul(&wt)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        let eps = 1e-6;
+        for i in (0..xv.len()).step_by(7) {
+            let (mut p, mut m) = (xv.clone(), xv.clone());
+            p[i] += eps;
+            m[i] -= eps;
+            let fd = (loss(&p, &kv) - loss(&m, &kv)) / (2.0 * eps);
+            assert!((fd - gx[i]).abs() < 1e-7, "dx[{i}]: fd {fd} vs {}", gx[i]);
+        }
+        for i in (0..kv.len()).step_by(5) {
+            let (mut p, mut m) = (kv.clone(), kv.clone());
+            p[i] += eps;
+            m[i] -= eps;
+            let fd = (loss(&xv, &p) - loss(&xv, &m)) / (2.0 * eps);
+            assert!((fd - gk[i]).abs() < 1e-7, "dk[{i}]: fd {fd} vs {}", gk[i]);
+        }
+    }
+
+    #[test]
+    fn stride1_3x3_matches_native_and_finite_differences() {
+        check(5, 7, 3, 1, 1, true);
+    }
+
+    #[test]
+    fn stride2_7x7_stem_like_matches_native_and_finite_differences() {
+        check(10, 14, 7, 3, 2, true); // output 5×7: both odd
+    }
+
+    #[test]
+    fn stride2_mixed_parity_matches_finite_differences() {
+        check(6, 8, 3, 1, 2, false); // output 3×4 (candle's native backward is wrong)
+        check(7, 9, 3, 1, 2, false); // output 4×5, odd input sizes
+    }
+
+    #[test]
+    fn f32_runs_and_rejects_bad_kernels() {
+        let dev = Device::Cpu;
+        let x = Tensor::ones((1, 2, 4, 4), DType::F32, &dev).unwrap();
+        let w = Tensor::ones((3, 2, 3, 3), DType::F32, &dev).unwrap();
+        let y = conv2d(&x, &w, 1, 1).unwrap();
+        assert_eq!(y.dims(), &[1, 3, 4, 4]);
+        assert_eq!(
+            y.to_dtype(DType::F64).unwrap().max_all().unwrap().to_scalar::<f64>().unwrap(),
+            18.0
+        );
+        assert!(conv2d(&x, &w, 3, 1).is_err());
+    }
+}
