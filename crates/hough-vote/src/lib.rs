@@ -301,19 +301,43 @@ pub fn vote_instances(
         .collect();
     let bw2 = (cfg.meanshift.bandwidth as f64).powi(2);
     let kp_cfg = cfg.meanshift;
-    let keypoints: Vec<Option<([f32; 3], usize)>> = (0..inst_list.len() * n_kps)
-        .into_par_iter()
-        .map(|job| {
-            let (_, _, _, pts) = inst_list[job / n_kps.max(1)];
-            let j = job % n_kps.max(1);
-            let v: Vec<[f32; 3]> =
-                pts.iter().map(|&i| sub(&xyz[i], &kp_offsets[i * n_kps + j])).collect();
-            let m = meanshift(&v, &kp_cfg)?;
-            let pos = to_f64(&m.position);
-            let within = v.iter().filter(|p| dist2(&to_f64(p), &pos) < bw2).count();
-            Some((m.position, within))
-        })
-        .collect();
+    let keypoints: Vec<Option<([f32; 3], usize)>> = if kp_cfg.mode == MeanShiftMode::Fast {
+        // One cache-friendly pass per instance over its points' contiguous keypoint
+        // offsets builds the finite votes of all keypoints (structure of arrays), then
+        // every (instance, keypoint) MeanShift runs as its own rayon job.
+        let votes: Vec<Vec<meanshift::Soa>> = inst_list
+            .par_iter()
+            .map(|(_, _, _, pts)| {
+                let mut soas: Vec<meanshift::Soa> =
+                    (0..n_kps).map(|_| meanshift::Soa::with_capacity(pts.len())).collect();
+                for &i in pts.iter() {
+                    let offs = &kp_offsets[i * n_kps..(i + 1) * n_kps];
+                    for (soa, o) in soas.iter_mut().zip(offs) {
+                        soa.push_finite(sub(&xyz[i], o));
+                    }
+                }
+                soas
+            })
+            .collect();
+        (0..inst_list.len() * n_kps)
+            .into_par_iter()
+            .map(|job| meanshift::fast_position(&votes[job / n_kps][job % n_kps], &kp_cfg))
+            .collect()
+    } else {
+        (0..inst_list.len() * n_kps)
+            .into_par_iter()
+            .map(|job| {
+                let (_, _, _, pts) = inst_list[job / n_kps.max(1)];
+                let j = job % n_kps.max(1);
+                let v: Vec<[f32; 3]> =
+                    pts.iter().map(|&i| sub(&xyz[i], &kp_offsets[i * n_kps + j])).collect();
+                let m = meanshift(&v, &kp_cfg)?;
+                let pos = to_f64(&m.position);
+                let within = v.iter().filter(|p| dist2(&to_f64(p), &pos) < bw2).count();
+                Some((m.position, within))
+            })
+            .collect()
+    };
 
     let mut out = Vec::new();
     for (k, &(class_id, instance, ctr, pts)) in inst_list.iter().enumerate() {

@@ -175,25 +175,33 @@ pub fn meanshift_modes(
         MeanShiftMode::Fast => {
             let mut remaining = finite;
             let mut out = Vec::new();
+            let bw2 = bw * bw;
+            let mut cells = Vec::new();
             while out.len() < max_modes && !remaining.is_empty() {
-                let pts: Vec<[f64; 3]> = remaining.iter().map(|&i| to_f64(&points[i])).collect();
-                let Some(pos) = fast_mode(&pts, cfg) else { break };
-                let bw2 = bw * bw;
-                let (inl, rest): (Vec<usize>, Vec<usize>) =
-                    (0..pts.len()).partition(|&k| dist2(&pts[k], &pos) < bw2);
-                let n_support = inl.len();
+                let soa = Soa::gather(points, &remaining);
+                let Some(pos) = fast_mode(&soa, cfg, &mut cells) else { break };
+                let inside = |k: usize| dist2(&soa.get(k), &pos) < bw2;
+                let n_support = (0..remaining.len()).filter(|&k| inside(k)).count();
                 if n_support < min_support && !out.is_empty() {
                     break;
                 }
-                let inliers: Vec<usize> = if inl.is_empty() {
+                let inliers: Vec<usize> = if n_support == 0 {
                     // The mean of a spread-out set can be far from every point: the
                     // nearest point is forced in (as FFB6D forces one inlier).
-                    let k = nearest(&pts, &pos);
+                    let k = nearest(&soa, &pos);
                     vec![remaining.remove(k)]
                 } else {
-                    let v: Vec<usize> = inl.iter().map(|&k| remaining[k]).collect();
-                    remaining = rest.iter().map(|&k| remaining[k]).collect();
-                    v
+                    let mut inl = Vec::with_capacity(n_support);
+                    let mut k = 0usize;
+                    remaining.retain(|&i| {
+                        let keep = !inside(k);
+                        if !keep {
+                            inl.push(i);
+                        }
+                        k += 1;
+                        keep
+                    });
+                    inl
                 };
                 out.push(Mode { position: to_f32(&pos), n_support, inliers });
                 if n_support < min_support {
@@ -205,10 +213,27 @@ pub fn meanshift_modes(
     }
 }
 
-fn nearest(pts: &[[f64; 3]], x: &[f64; 3]) -> usize {
+/// [`meanshift`] with [`MeanShiftMode::Fast`] on the finite points collected in `soa`
+/// (see [`Soa::push_finite`]), without computing inliers: the mode position (as
+/// [`Mode::position`], f32 m) and the number of points of `soa` strictly within the
+/// bandwidth of that f32 position. `None` when `soa` is empty or the bandwidth is
+/// invalid. Equal to `meanshift` on the same points (the keypoint votes of
+/// [`crate::vote_instances`] use it to skip the inlier lists).
+pub(crate) fn fast_position(soa: &Soa, cfg: &MeanShiftConfig) -> Option<([f32; 3], usize)> {
+    if !cfg.bandwidth_ok() {
+        return None;
+    }
+    let pos = to_f32(&fast_mode(soa, cfg, &mut Vec::new())?);
+    let (p64, bw2) = (to_f64(&pos), (cfg.bandwidth as f64).powi(2));
+    let within = (0..soa.len()).filter(|&k| dist2(&soa.get(k), &p64) < bw2).count();
+    Some((pos, within))
+}
+
+/// Index of the point of `soa` nearest to `x` (ties → lowest index; 0 when empty).
+fn nearest(soa: &Soa, x: &[f64; 3]) -> usize {
     let mut best = (0usize, f64::INFINITY);
-    for (k, p) in pts.iter().enumerate() {
-        let d = dist2(p, x);
+    for k in 0..soa.len() {
+        let d = dist2(&soa.get(k), x);
         if d < best.1 {
             best = (k, d);
         }
@@ -340,19 +365,26 @@ fn seeded_modes(
 /// wider point sets get coarser cells.
 const MAX_GRID_CELLS: f64 = 32_768.0;
 
-/// The fast single mode: voxel-grid start, then exact non-blurring updates.
-fn fast_mode(pts: &[[f64; 3]], cfg: &MeanShiftConfig) -> Option<[f64; 3]> {
-    let first = pts.first()?;
+/// The fast single mode of the points in `soa`: voxel-grid start, then exact
+/// non-blurring updates. `cells` is scratch space (per-point cell coordinates),
+/// reused across calls.
+fn fast_mode(soa: &Soa, cfg: &MeanShiftConfig, cells: &mut Vec<[u32; 3]>) -> Option<[f64; 3]> {
+    if soa.len() == 0 {
+        return None;
+    }
     let bw = cfg.bandwidth as f64;
     let inv_2bw2 = 1.0 / (2.0 * bw * bw);
     let tol = cfg.tol_factor as f64 * bw;
-    let (mut lo, mut hi) = (*first, *first);
-    for p in pts {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-        }
-    }
+    // Bounding box in f32 (the points are finite f32; plain comparisons vectorise),
+    // then widened exactly to f64.
+    let bounds = |v: &[f32]| {
+        v.iter().fold((v[0], v[0]), |(lo, hi), &a| {
+            (if a < lo { a } else { lo }, if a > hi { a } else { hi })
+        })
+    };
+    let (bx, by, bz) = (bounds(&soa.x), bounds(&soa.y), bounds(&soa.z));
+    let lo = [bx.0 as f64, by.0 as f64, bz.0 as f64];
+    let hi = [bx.1 as f64, by.1 as f64, bz.1 as f64];
     let mut cell = bw / 2.0;
     let dims =
         |cell: f64| -> [f64; 3] { [0, 1, 2].map(|k| ((hi[k] - lo[k]) / cell).floor() + 1.0) };
@@ -360,15 +392,17 @@ fn fast_mode(pts: &[[f64; 3]], cfg: &MeanShiftConfig) -> Option<[f64; 3]> {
         cell *= 2.0;
     }
     let d = dims(cell).map(|v| v as usize);
-    let cell_of = |p: &[f64; 3]| -> [usize; 3] {
-        [0, 1, 2].map(|k| (((p[k] - lo[k]) / cell) as usize).min(d[k] - 1))
+    // Cell coordinates fit u32: the grid has at most MAX_GRID_CELLS cells.
+    let cell_of = |p: &[f64; 3]| -> [u32; 3] {
+        [0, 1, 2].map(|k| (((p[k] - lo[k]) / cell) as usize).min(d[k] - 1) as u32)
     };
     let flat = |c: [usize; 3]| (c[2] * d[1] + c[1]) * d[0] + c[0];
     let mut count = vec![0u32; d[0] * d[1] * d[2]];
     let mut occupied = Vec::new();
-    let cells: Vec<[usize; 3]> = pts.iter().map(cell_of).collect();
-    for c in &cells {
-        let f = flat(*c);
+    cells.clear();
+    cells.extend((0..soa.len()).map(|k| cell_of(&soa.get(k))));
+    for c in cells.iter() {
+        let f = flat(c.map(|v| v as usize));
         if count[f] == 0 {
             occupied.push(f);
         }
@@ -400,17 +434,18 @@ fn fast_mode(pts: &[[f64; 3]], cfg: &MeanShiftConfig) -> Option<[f64; 3]> {
     }
     // Start: the mean of the points in that block.
     let (mut best_s, mut n_in) = ([0.0f64; 3], 0usize);
-    for (p, c) in pts.iter().zip(&cells) {
-        if (0..3).all(|k| c[k].abs_diff(best_c[k]) <= 1) {
+    let bc = best_c.map(|v| v as u32);
+    for (k, c) in cells.iter().enumerate() {
+        if (0..3).all(|a| c[a].abs_diff(bc[a]) <= 1) {
             n_in += 1;
-            for k in 0..3 {
-                best_s[k] += p[k];
+            let p = soa.get(k);
+            for a in 0..3 {
+                best_s[a] += p[a];
             }
         }
     }
     let best_n = n_in;
     let mut x = best_s.map(|v| v / best_n.max(1) as f64);
-    let soa = Soa::new(pts);
     for _ in 0..cfg.fast_iters {
         let Some(next) = soa.kernel_mean(&x, inv_2bw2 as f32) else { break };
         let shift = dist2(&next, &x).sqrt();
@@ -452,7 +487,7 @@ fn exp_neg(e: f32) -> f32 {
 
 /// Structure-of-arrays f32 copy of a point set for the vectorised kernel sums of
 /// [`MeanShiftMode::Fast`] and the blurring update.
-struct Soa {
+pub(crate) struct Soa {
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
@@ -469,6 +504,39 @@ impl Soa {
             y: pts.iter().map(|p| p[1] as f32).collect(),
             z: pts.iter().map(|p| p[2] as f32).collect(),
         }
+    }
+
+    /// The points `points[idx[k]]`, k = 0..idx.len().
+    fn gather(points: &[[f32; 3]], idx: &[usize]) -> Self {
+        Soa {
+            x: idx.iter().map(|&i| points[i][0]).collect(),
+            y: idx.iter().map(|&i| points[i][1]).collect(),
+            z: idx.iter().map(|&i| points[i][2]).collect(),
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    /// An empty set with room for `n` points.
+    pub(crate) fn with_capacity(n: usize) -> Self {
+        Soa { x: Vec::with_capacity(n), y: Vec::with_capacity(n), z: Vec::with_capacity(n) }
+    }
+
+    /// Appends `p` when all its coordinates are finite (non-finite points are dropped,
+    /// as [`meanshift_modes`] drops them).
+    pub(crate) fn push_finite(&mut self, p: [f32; 3]) {
+        if p.iter().all(|v| v.is_finite()) {
+            self.x.push(p[0]);
+            self.y.push(p[1]);
+            self.z.push(p[2]);
+        }
+    }
+
+    /// Point `k` widened to f64.
+    fn get(&self, k: usize) -> [f64; 3] {
+        [self.x[k] as f64, self.y[k] as f64, self.z[k] as f64]
     }
 
     /// Gaussian-kernel mean around `c` (differences to `c` are accumulated in f32, in
@@ -529,6 +597,34 @@ mod fast_tests {
         assert!(worst < 1e-5, "worst relative error {worst}");
         assert!(exp_neg(1e30) >= 0.0 && exp_neg(1e30) < 1e-34);
         assert_eq!(exp_neg(0.0), 1.0);
+    }
+
+    #[test]
+    fn fast_position_equals_meanshift() {
+        let mut pts: Vec<[f32; 3]> = (0..301)
+            .map(|i| {
+                let t = i as f32;
+                [
+                    0.1 + 0.03 * (t * 0.37).sin(),
+                    0.02 * (t * 1.1).cos(),
+                    0.8 + 0.05 * (t * 0.13).sin(),
+                ]
+            })
+            .collect();
+        pts[7] = [f32::NAN, 0.0, 0.8];
+        pts[99] = [0.0, f32::INFINITY, 0.8];
+        let cfg = MeanShiftConfig::default();
+        let m = meanshift(&pts, &cfg).unwrap();
+        let mut soa = Soa::with_capacity(pts.len());
+        pts.iter().for_each(|p| soa.push_finite(*p));
+        assert_eq!(soa.len(), 299);
+        let (pos, within) = fast_position(&soa, &cfg).unwrap();
+        assert_eq!(pos, m.position);
+        let p64 = to_f64(&pos);
+        let want = pts.iter().filter(|p| dist2(&to_f64(p), &p64) < 0.04f64 * 0.04).count();
+        assert_eq!(within, want);
+        assert!(within > 10);
+        assert!(fast_position(&Soa::with_capacity(0), &cfg).is_none());
     }
 
     #[test]
