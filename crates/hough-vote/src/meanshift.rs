@@ -176,7 +176,7 @@ pub fn meanshift_modes(
             let mut remaining = finite;
             let mut out = Vec::new();
             let bw2 = bw * bw;
-            let mut cells = Vec::new();
+            let mut cells = Default::default();
             while out.len() < max_modes && !remaining.is_empty() {
                 let soa = Soa::gather(points, &remaining);
                 let Some(pos) = fast_mode(&soa, cfg, &mut cells) else { break };
@@ -223,7 +223,7 @@ pub(crate) fn fast_position(soa: &Soa, cfg: &MeanShiftConfig) -> Option<([f32; 3
     if !cfg.bandwidth_ok() {
         return None;
     }
-    let pos = to_f32(&fast_mode(soa, cfg, &mut Vec::new())?);
+    let pos = to_f32(&fast_mode(soa, cfg, &mut Default::default())?);
     let (p64, bw2) = (to_f64(&pos), (cfg.bandwidth as f64).powi(2));
     let within = (0..soa.len()).filter(|&k| dist2(&soa.get(k), &p64) < bw2).count();
     Some((pos, within))
@@ -366,9 +366,9 @@ fn seeded_modes(
 const MAX_GRID_CELLS: f64 = 32_768.0;
 
 /// The fast single mode of the points in `soa`: voxel-grid start, then exact
-/// non-blurring updates. `cells` is scratch space (per-point cell coordinates),
-/// reused across calls.
-fn fast_mode(soa: &Soa, cfg: &MeanShiftConfig, cells: &mut Vec<[u32; 3]>) -> Option<[f64; 3]> {
+/// non-blurring updates. `cells` is scratch space (per-point cell coordinates, one
+/// array per axis), reused across calls.
+fn fast_mode(soa: &Soa, cfg: &MeanShiftConfig, cells: &mut [Vec<u32>; 3]) -> Option<[f64; 3]> {
     if soa.len() == 0 {
         return None;
     }
@@ -392,17 +392,19 @@ fn fast_mode(soa: &Soa, cfg: &MeanShiftConfig, cells: &mut Vec<[u32; 3]>) -> Opt
         cell *= 2.0;
     }
     let d = dims(cell).map(|v| v as usize);
-    // Cell coordinates fit u32: the grid has at most MAX_GRID_CELLS cells.
-    let cell_of = |p: &[f64; 3]| -> [u32; 3] {
-        [0, 1, 2].map(|k| (((p[k] - lo[k]) / cell) as usize).min(d[k] - 1) as u32)
-    };
+    // Cell coordinates, one array per axis (a contiguous loop that vectorises). They
+    // fit i32/u32: `0 ≤ (p − lo) / cell < d ≤ MAX_GRID_CELLS`.
+    for (a, (v, out)) in [&soa.x, &soa.y, &soa.z].into_iter().zip(cells.iter_mut()).enumerate() {
+        let (l, top) = (lo[a], (d[a] - 1) as u32);
+        out.clear();
+        out.extend(v.iter().map(|&p| (((p as f64 - l) / cell) as i32 as u32).min(top)));
+    }
     let flat = |c: [usize; 3]| (c[2] * d[1] + c[1]) * d[0] + c[0];
     let mut count = vec![0u32; d[0] * d[1] * d[2]];
     let mut occupied = Vec::new();
-    cells.clear();
-    cells.extend((0..soa.len()).map(|k| cell_of(&soa.get(k))));
-    for c in cells.iter() {
-        let f = flat(c.map(|v| v as usize));
+    let [cx, cy, cz] = &*cells;
+    for ((&x, &y), &z) in cx.iter().zip(cy).zip(cz) {
+        let f = flat([x as usize, y as usize, z as usize]);
         if count[f] == 0 {
             occupied.push(f);
         }
@@ -435,8 +437,8 @@ fn fast_mode(soa: &Soa, cfg: &MeanShiftConfig, cells: &mut Vec<[u32; 3]>) -> Opt
     // Start: the mean of the points in that block.
     let (mut best_s, mut n_in) = ([0.0f64; 3], 0usize);
     let bc = best_c.map(|v| v as u32);
-    for (k, c) in cells.iter().enumerate() {
-        if (0..3).all(|a| c[a].abs_diff(bc[a]) <= 1) {
+    for (k, ((&x, &y), &z)) in cx.iter().zip(cy).zip(cz).enumerate() {
+        if x.abs_diff(bc[0]) <= 1 && y.abs_diff(bc[1]) <= 1 && z.abs_diff(bc[2]) <= 1 {
             n_in += 1;
             let p = soa.get(k);
             for a in 0..3 {
