@@ -1,9 +1,20 @@
-//! Evaluation over a BOP split: ADD-S AUC and ADD(S) AUC per object, pooled and class
-//! mean (YCB-Video VOCap, max 0.1 m), with a ground-truth sanity mode.
+//! Evaluation over a dataset split with every protocol at once:
+//!
+//! - YCB-Video: ADD-S AUC and ADD(S) AUC (VOCap, max 0.1 m) per object, pooled "ALL"
+//!   and class "MEAN", missed objects counted as failures;
+//! - LineMOD / Occlusion-LineMOD: ADD(S) < 0.1 · diameter;
+//! - BOP19: AR of MSSD and MSPD with the models' symmetries (sphere-gated MSSD).
+//!
+//! Estimates come from the network, from ground-truth segmentation and offsets
+//! (`GtSanity`, checks everything but the network) or from a BOP results CSV of any
+//! method. MSSD/MSPD are computed on the object's metric points (at most
+//! [`crate::objects::MAX_METRIC_POINTS`] model vertices), not all vertices.
 
+use std::collections::HashMap;
 use std::time::Instant;
 
-use metrics::{AucTable, InstanceResult};
+use dks_geom::Pose;
+use metrics::{AucTable, InstanceResult, RecallTable, TargetErrors};
 use rgbd_io::{BopDataset, Frame};
 use serde::Serialize;
 
@@ -32,6 +43,9 @@ pub struct InstanceRecord {
     /// ADD and ADD-S in metres; `None` when no pose was estimated (a failure).
     pub add: Option<f64>,
     pub adds: Option<f64>,
+    /// BOP MSSD (m, sphere-gated) and MSPD (px × 640 / image width).
+    pub mssd: Option<f64>,
+    pub mspd: Option<f64>,
     pub score: Option<f32>,
 }
 
@@ -51,7 +65,10 @@ pub struct EvalReport {
     pub split: String,
     pub n_frames: usize,
     pub n_instances: usize,
+    /// YCB-Video AUC table.
     pub table: AucTable,
+    /// LineMOD ADD(S)-0.1d and BOP AR table.
+    pub recall: RecallTable,
     pub timings: Timings,
     pub instances: Vec<InstanceRecord>,
 }
@@ -72,11 +89,34 @@ impl Default for EvalConfig {
     }
 }
 
+/// The symmetry transforms (model frame, metres, identity first) of every object, as
+/// bop_toolkit expands them (continuous symmetries at 0.01 rad).
+pub fn symmetry_sets(objects: &ObjectSet) -> HashMap<u32, Vec<Pose>> {
+    objects
+        .entries
+        .iter()
+        .map(|o| {
+            let cont: Vec<metrics::ContinuousSymmetry> = o
+                .info
+                .symmetries_continuous
+                .iter()
+                .map(|c| metrics::ContinuousSymmetry {
+                    axis: c.axis.into(),
+                    offset: c.offset.into(),
+                })
+                .collect();
+            (o.obj_id, metrics::expand_symmetries(&o.info.symmetries_discrete, &cont, 0.01))
+        })
+        .collect()
+}
+
 /// Matches estimates to GT instances one-to-one per object id, greedily by centre
-/// distance, and computes ADD / ADD-S for each GT instance.
+/// distance, and computes ADD, ADD-S, MSSD and MSPD for each GT instance.
+/// `syms` comes from [`symmetry_sets`].
 pub fn score_frame(
     frame: &Frame,
     objects: &ObjectSet,
+    syms: &HashMap<u32, Vec<Pose>>,
     estimates: &[PoseEstimate],
     min_visib_fract: f64,
 ) -> Vec<InstanceRecord> {
@@ -104,16 +144,26 @@ pub fn score_frame(
     gts.iter()
         .map(|&gi| {
             let g = &frame.gt[gi];
-            let (add, adds, score) = match (gt_used[gi], objects.by_id(g.obj_id)) {
+            let none = (None, None, None, None, None);
+            let (add, adds, mssd, mspd, score) = match (gt_used[gi], objects.by_id(g.obj_id)) {
                 (Some(ei), Some(obj)) => {
                     let e = &estimates[ei];
+                    let pts = &obj.metric_points;
+                    let sy = syms.get(&g.obj_id).map(Vec::as_slice).unwrap_or(&[]);
+                    let k = &frame.intrinsics;
+                    let mssd = metrics::mssd(pts, &g.pose, &e.pose, sy);
+                    let mssd = metrics::sphere_gate(mssd, &g.pose, &e.pose, obj.info.diameter);
+                    let mspd =
+                        metrics::mspd(pts, k, &g.pose, &e.pose, sy) * 640.0 / k.width.max(1) as f64;
                     (
-                        Some(metrics::add(&obj.metric_points, &g.pose, &e.pose)),
-                        Some(metrics::adds(&obj.metric_points, &g.pose, &e.pose)),
+                        Some(metrics::add(pts, &g.pose, &e.pose)),
+                        Some(metrics::adds(pts, &g.pose, &e.pose)),
+                        Some(mssd),
+                        Some(mspd),
                         Some(e.score),
                     )
                 }
-                _ => (None, None, None),
+                _ => none,
             };
             InstanceRecord {
                 scene_id: frame.scene_id,
@@ -122,6 +172,8 @@ pub fn score_frame(
                 gt_index: g.gt_index,
                 add,
                 adds,
+                mssd,
+                mspd,
                 score,
             }
         })
@@ -186,6 +238,7 @@ pub fn evaluate(
             cfg.split
         )));
     }
+    let syms = symmetry_sets(objects);
     let mut t = Timings::default();
     let mut records = Vec::new();
     for (i, &(scene, im)) in ids.iter().enumerate() {
@@ -193,7 +246,7 @@ pub fn evaluate(
         let frame = ds.load_frame(&cfg.split, scene, im)?;
         t.load_ms += t0.elapsed().as_secs_f64() * 1e3;
         let est = estimate_frame(&frame, objects, source, &mut t)?;
-        records.extend(score_frame(&frame, objects, &est, cfg.min_visib_fract));
+        records.extend(score_frame(&frame, objects, &syms, &est, cfg.min_visib_fract));
         on_frame(i + 1, ids.len(), &frame, &est);
     }
     let n = ids.len() as f64;
@@ -215,6 +268,7 @@ pub fn evaluate(
         })
         .collect();
     let table = AucTable::from_results(&results, 0.1);
+    let recall = recall_table(objects, &records);
     Ok(EvalReport {
         mode: match source {
             Source::Network(_) => "network".into(),
@@ -224,7 +278,89 @@ pub fn evaluate(
         n_frames: ids.len(),
         n_instances: records.len(),
         table,
+        recall,
         timings: t,
         instances: records,
     })
+}
+
+/// The LineMOD / BOP recall table of evaluated instances (objects not in `objects`
+/// are skipped).
+pub fn recall_table(objects: &ObjectSet, records: &[InstanceRecord]) -> RecallTable {
+    let targets: Vec<TargetErrors> = records
+        .iter()
+        .filter_map(|r| {
+            let obj = objects.by_id(r.obj_id)?;
+            Some(TargetErrors {
+                obj_id: r.obj_id,
+                name: obj.name.clone(),
+                symmetric: obj.symmetric,
+                diameter: obj.info.diameter,
+                add: r.add,
+                adds: r.adds,
+                mssd: r.mssd,
+                mspd: r.mspd,
+            })
+        })
+        .collect();
+    RecallTable::from_targets(&targets)
+}
+
+/// Writes the accuracy-vs-threshold curves of an evaluation (ADD-S and ADD(S) of all
+/// instances pooled, plus ADD-S per object) as a PNG: the YCB-Video AUC is the area
+/// under these curves up to 0.1 m.
+pub fn write_curves_png(
+    report: &EvalReport,
+    objects: &ObjectSet,
+    path: &std::path::Path,
+) -> Result<()> {
+    use crate::plot::{accuracy_curve, LineChart, Series, PALETTE};
+    let max = 0.1;
+    let n = 200;
+    let adds: Vec<f64> = report.instances.iter().map(|r| r.adds.unwrap_or(f64::INFINITY)).collect();
+    let add_s: Vec<f64> = report
+        .instances
+        .iter()
+        .map(|r| {
+            let sym = objects.by_id(r.obj_id).map(|o| o.symmetric).unwrap_or(false);
+            if sym { r.adds } else { r.add }.unwrap_or(f64::INFINITY)
+        })
+        .collect();
+    let cm = |c: Vec<(f64, f64)>| c.into_iter().map(|(x, y)| (x * 100.0, y)).collect();
+    let mut series = vec![
+        Series {
+            name: format!("ADD-S ALL (AUC {:.1})", report.table.all().adds_auc),
+            color: [0, 0, 0],
+            points: cm(accuracy_curve(&adds, max, n)),
+        },
+        Series {
+            name: format!("ADD(S) ALL (AUC {:.1})", report.table.all().add_s_auc),
+            color: [120, 120, 120],
+            points: cm(accuracy_curve(&add_s, max, n)),
+        },
+    ];
+    for (i, row) in report.table.rows().iter().enumerate() {
+        let Some(id) = row.obj_id else { continue };
+        let e: Vec<f64> = report
+            .instances
+            .iter()
+            .filter(|r| r.obj_id == id)
+            .map(|r| r.adds.unwrap_or(f64::INFINITY))
+            .collect();
+        series.push(Series {
+            name: format!("{} ADD-S ({:.1})", row.name, row.adds_auc),
+            color: PALETTE[i % PALETTE.len()],
+            points: cm(accuracy_curve(&e, max, n)),
+        });
+    }
+    let chart = LineChart {
+        title: format!("ACCURACY VS THRESHOLD ({} INSTANCES)", report.n_instances),
+        x_label: "THRESHOLD (CM)".into(),
+        y_label: "ACCURACY (%)".into(),
+        x_range: Some((0.0, 10.0)),
+        y_range: Some((0.0, 100.0)),
+        log_y: false,
+        series,
+    };
+    chart.write_png(path, 900, 600)
 }

@@ -27,6 +27,7 @@ pub use rgbd_io;
 pub mod eval;
 pub mod objects;
 pub mod overlay;
+pub mod plot;
 pub mod predictor;
 pub mod prep;
 pub mod train;

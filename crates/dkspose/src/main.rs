@@ -268,7 +268,7 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         return Err(e.context("writing an overlay picture"));
     }
     let md = format!(
-        "# Evaluation: {} ({}), split '{}'\n\n{} frames, {} instances. Mean time per frame: load {:.1} ms, preprocessing {:.1} ms, network {:.1} ms, pose {:.1} ms.\n\n{}\n",
+        "# Evaluation: {} ({}), split '{}'\n\n{} frames, {} instances. Mean time per frame: load {:.1} ms, preprocessing {:.1} ms, network {:.1} ms, pose {:.1} ms.\n\n## YCB-Video protocol\n\n{}\n## LineMOD and BOP protocols\n\n{}\n![accuracy vs threshold](curves.png)\n",
         a.dataset.display(),
         report.mode,
         report.split,
@@ -278,8 +278,11 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         report.timings.prep_ms,
         report.timings.network_ms,
         report.timings.pose_ms,
-        report.table.to_markdown()
+        report.table.to_markdown(),
+        report.recall.to_markdown()
     );
+    dkspose::eval::write_curves_png(&report, &objects, &a.out.join("curves.png"))
+        .context("writing curves.png")?;
     println!("{md}");
     let json = serde_json::to_vec_pretty(&report).context("serialising the report")?;
     rgbd_io::atomic_write(&a.out.join("eval.json"), &json)?;
