@@ -34,6 +34,71 @@ enum Cmd {
     Train(TrainArgs),
     /// Evaluate a checkpoint (or ground-truth offsets) on a BOP split.
     Eval(EvalArgs),
+    /// Estimate poses in one RGB-D frame (files) or in the frames of a BOP scene, and
+    /// write them as a BOP results CSV.
+    Predict(PredictArgs),
+    /// Dataset tools.
+    Dataset {
+        #[command(subcommand)]
+        cmd: DatasetCmd,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum DatasetCmd {
+    /// Validate a dataset (BOP, YCB-Video or LineMOD layout, detected) and list every
+    /// problem found; exits with 1 when there is any.
+    Check {
+        root: PathBuf,
+        /// Check at most this many frames (all when absent).
+        #[arg(long)]
+        max_frames: Option<usize>,
+    },
+}
+
+#[derive(Args, Debug)]
+struct PredictArgs {
+    /// Checkpoint written by `dkspose train` (model.safetensors).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    objects: PathBuf,
+    /// RGB image (PNG/JPEG); with --depth and --camera.
+    #[arg(long, requires_all = ["depth", "camera"], conflicts_with = "dataset")]
+    rgb: Option<PathBuf>,
+    /// Depth PNG (uint16); value × depth_scale of --camera = millimetres.
+    #[arg(long)]
+    depth: Option<PathBuf>,
+    /// BOP camera JSON (fx, fy, cx, cy, width, height, depth_scale).
+    #[arg(long)]
+    camera: Option<PathBuf>,
+    /// A BOP dataset root instead of single files; with --scene.
+    #[arg(long, requires = "scene")]
+    dataset: Option<PathBuf>,
+    #[arg(long, default_value = "test")]
+    split: String,
+    #[arg(long)]
+    scene: Option<u32>,
+    /// One image of the scene (all when absent).
+    #[arg(long)]
+    image: Option<u32>,
+    /// BOP results CSV to write (scene_id,im_id,obj_id,score,R,t,time; t in mm).
+    #[arg(long)]
+    out: PathBuf,
+    /// Overlay picture of the (first) frame's estimates.
+    #[arg(long)]
+    overlay: Option<PathBuf>,
+    /// Several instances per class (up to this many).
+    #[arg(long, default_value_t = 1)]
+    max_instances: usize,
+    /// Fit with RANSAC over the keypoint correspondences instead of least squares.
+    #[arg(long)]
+    ransac: bool,
+    /// Vote with every point, not only predicted foreground (FBP off).
+    #[arg(long)]
+    no_fbp: bool,
+    #[arg(long, default_value_t = 1024)]
+    points: usize,
 }
 
 #[derive(Args, Debug)]
@@ -298,8 +363,145 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
+fn cmd_predict(a: &PredictArgs) -> Result<()> {
+    let objects = ObjectSet::load(&a.objects)
+        .with_context(|| format!("loading objects from {}", a.objects.display()))?;
+    let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
+    let vote = VoteConfig {
+        max_instances: a.max_instances.max(1),
+        fbp: !a.no_fbp,
+        ..VoteConfig::default()
+    };
+    let predictor = Predictor::new(
+        &a.checkpoint,
+        objects.clone(),
+        PredictorConfig { prep, vote, ..Default::default() },
+    )
+    .with_context(|| format!("loading checkpoint {}", a.checkpoint.display()))?;
+    let ransac = a.ransac.then(dkspose::pose_fit::RansacConfig::default);
+    let mut frames: Vec<Box<dyn Fn() -> Result<rgbd_io::Frame>>> = Vec::new();
+    if let (Some(rgb), Some(depth), Some(cam)) = (&a.rgb, &a.depth, &a.camera) {
+        let (rgb, depth, cam) = (rgb.clone(), depth.clone(), cam.clone());
+        frames.push(Box::new(move || {
+            let camera = rgbd_io::read_camera_json(&cam)?;
+            let rgb_img = rgbd_io::read_rgb(&rgb)?;
+            // depth_scale gives millimetres; inside everything is metres.
+            let depth_map = rgbd_io::read_depth(&depth, camera.depth_scale * 1e-3)?;
+            let k = camera.intrinsics();
+            for (what, w, h) in [
+                ("RGB", rgb_img.width, rgb_img.height),
+                ("depth", depth_map.width, depth_map.height),
+            ] {
+                if (w, h) != (k.width, k.height) {
+                    bail!(
+                        "{what} image is {w}×{h} but {} says {}×{}",
+                        cam.display(),
+                        k.width,
+                        k.height
+                    );
+                }
+            }
+            Ok(rgbd_io::Frame {
+                scene_id: 0,
+                im_id: 0,
+                rgb: rgb_img,
+                depth: depth_map,
+                intrinsics: k,
+                gt: Vec::new(),
+            })
+        }));
+    } else if let (Some(root), Some(scene)) = (&a.dataset, a.scene) {
+        let ds = std::rc::Rc::new(
+            BopDataset::open(root)
+                .with_context(|| format!("opening dataset {}", root.display()))?,
+        );
+        let ims = match a.image {
+            Some(i) => vec![i],
+            None => ds.image_ids(&a.split, scene)?,
+        };
+        for im in ims {
+            let ds = ds.clone();
+            let split = a.split.clone();
+            frames.push(Box::new(move || Ok(ds.load_frame(&split, scene, im)?)));
+        }
+    } else {
+        bail!("give either --rgb/--depth/--camera or --dataset/--scene");
+    }
+    let mut rows = Vec::new();
+    for (i, load) in frames.iter().enumerate() {
+        let frame = load()?;
+        let t0 = std::time::Instant::now();
+        let p = dkspose::prep::prepare(&frame, &objects, &predictor.cfg.prep, false, 0)?;
+        let net = predictor.network(&p)?;
+        let mut est = if ransac.is_some() {
+            let votes = dkspose::hough_vote::vote_objects(
+                &p.xyz,
+                &net.labels,
+                &net.ctr_of,
+                &net.kp_of,
+                objects.n_kps(),
+                &predictor.cfg.vote,
+            )
+            .map_err(|e| anyhow::anyhow!("voting: {e}"))?;
+            dkspose::predictor::fit_votes(&objects, &votes, ransac.as_ref())
+        } else {
+            predictor.poses(&p, &net)?
+        };
+        dkspose::predictor::flag_estimates(&objects, &frame.intrinsics, &mut est);
+        let dt = t0.elapsed().as_secs_f64();
+        println!(
+            "frame {}/{}: {} poses in {:.1} ms",
+            frame.scene_id,
+            frame.im_id,
+            est.len(),
+            dt * 1e3
+        );
+        for e in &est {
+            let name = objects.by_id(e.obj_id).map(|o| o.name.as_str()).unwrap_or("?");
+            println!(
+                "  obj {:>3} {:<14} inst {} score {:.3} votes {:>6} t = ({:+.4}, {:+.4}, {:+.4}) m  flags {}",
+                e.obj_id, name, e.instance, e.score, e.n_votes, e.pose.t.x, e.pose.t.y, e.pose.t.z, e.flags
+            );
+            rows.push(rgbd_io::BopResult {
+                scene_id: frame.scene_id,
+                im_id: frame.im_id,
+                obj_id: e.obj_id,
+                score: f64::from(e.score),
+                pose: e.pose,
+                time_s: dt,
+            });
+        }
+        if i == 0 {
+            if let Some(path) = &a.overlay {
+                let img =
+                    overlay::draw_overlay(&frame.rgb, &frame.intrinsics, &objects, &est, &[], 4);
+                rgbd_io::write_rgb_png(path, &img)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+        }
+    }
+    rgbd_io::write_results_csv(&a.out, &rows)?;
+    println!("predict: {} poses from {} frames → {}", rows.len(), frames.len(), a.out.display());
+    Ok(())
+}
+
+fn cmd_dataset_check(root: &Path, max_frames: Option<usize>) -> Result<()> {
+    let opts = rgbd_io::CheckOptions { max_frames, ..Default::default() };
+    let report = rgbd_io::check_dataset_with(root, &opts)
+        .with_context(|| format!("checking dataset {}", root.display()))?;
+    println!("{report}");
+    if !report.is_ok() {
+        bail!("{}: {} problem(s) found", root.display(), report.problems.len());
+    }
+    Ok(())
+}
+
 fn run(cli: &Cli) -> Result<()> {
     match &cli.cmd {
+        Cmd::Predict(a) => cmd_predict(a),
+        Cmd::Dataset { cmd: DatasetCmd::Check { root, max_frames } } => {
+            cmd_dataset_check(root, *max_frames)
+        }
         Cmd::Objects { out } => cmd_objects(out),
         Cmd::Synth(a) => cmd_synth(a),
         Cmd::Train(a) => cmd_train(a),

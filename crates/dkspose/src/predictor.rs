@@ -19,11 +19,30 @@ pub struct PoseEstimate {
     pub obj_id: u32,
     /// Model → camera, metres.
     pub pose: Pose,
-    /// Confidence in [0, 1]: the fraction of the object's points whose centre vote
-    /// converged to the chosen mode.
+    /// Confidence in [0, 1]: the fraction of the instance's keypoint votes within the
+    /// MeanShift bandwidth of their keypoint's mode (the BOP CSV `score`).
     pub score: f32,
-    /// Points predicted for this object.
+    /// Points predicted for this object instance.
     pub n_points: usize,
+    /// Votes that supported the pose (inlier points × (keypoints + centre)).
+    pub n_votes: usize,
+    /// Instance number within its class in this frame (0 = strongest).
+    pub instance: usize,
+    /// Basic checks that failed (behind the camera, centre outside the image, too few
+    /// votes); empty when the pose looks plausible. Set by [`flag_estimates`].
+    pub flags: pose_fit::PoseFlags,
+}
+
+/// Minimum number of supporting votes below which a pose is flagged.
+pub const MIN_VOTES: usize = 45;
+
+/// Sets [`PoseEstimate::flags`] from the pose, the object's centre and the camera.
+pub fn flag_estimates(objects: &ObjectSet, k: &dks_geom::Intrinsics, est: &mut [PoseEstimate]) {
+    for e in est {
+        if let Some(obj) = objects.by_id(e.obj_id) {
+            e.flags = pose_fit::check_pose(&e.pose, &obj.center, k, e.n_votes, MIN_VOTES);
+        }
+    }
 }
 
 /// Inference settings.
@@ -41,10 +60,15 @@ impl Default for PredictorConfig {
     }
 }
 
-/// Fits one pose per voted object: the model's keypoints and centre against the voted
-/// ones (9 correspondences with 8 keypoints). Objects whose fit is degenerate are
+/// Fits one pose per voted object instance: the model's keypoints and centre against
+/// the voted ones (9 correspondences with 8 keypoints), by least squares or, with
+/// `ransac`, by RANSAC over the correspondences. Instances whose fit is degenerate are
 /// dropped (reported as missing downstream).
-pub fn fit_votes(objects: &ObjectSet, votes: &[ObjectVote]) -> Vec<PoseEstimate> {
+pub fn fit_votes(
+    objects: &ObjectSet,
+    votes: &[ObjectVote],
+    ransac: Option<&pose_fit::RansacConfig>,
+) -> Vec<PoseEstimate> {
     let mut out = Vec::new();
     for v in votes {
         let Some(obj) = objects.by_class(v.class_id) else { continue };
@@ -55,12 +79,19 @@ pub fn fit_votes(objects: &ObjectSet, votes: &[ObjectVote]) -> Vec<PoseEstimate>
         model.push(obj.center);
         let mut scene: Vec<Vector3<f64>> = v.keypoints.iter().map(dks_geom::v3).collect();
         scene.push(dks_geom::v3(&v.center));
-        if let Ok(pose) = pose_fit::fit_rigid(&model, &scene, None) {
+        let fit = match ransac {
+            None => pose_fit::fit_rigid(&model, &scene, None),
+            Some(cfg) => pose_fit::fit_rigid_ransac(&model, &scene, None, cfg).map(|f| f.pose),
+        };
+        if let Ok(pose) = fit {
             out.push(PoseEstimate {
                 obj_id: obj.obj_id,
                 pose,
-                score: v.inlier_ratio,
+                score: v.score,
                 n_points: v.n_points,
+                n_votes: v.n_votes,
+                instance: v.instance,
+                flags: pose_fit::PoseFlags::empty(),
             });
         }
     }
@@ -78,7 +109,7 @@ pub fn poses_from_offsets(
 ) -> Result<Vec<PoseEstimate>> {
     let votes = hough_vote::vote_objects(xyz, labels, ctr_of, kp_of, objects.n_kps(), vote)
         .map_err(|e| crate::Error::Data(format!("voting: {e}")))?;
-    Ok(fit_votes(objects, &votes))
+    Ok(fit_votes(objects, &votes, None))
 }
 
 /// Ground-truth labels and offsets of a prepared frame as `(labels, ctr_of, kp_of)`.
