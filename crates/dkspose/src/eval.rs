@@ -31,6 +31,25 @@ pub enum Source<'a> {
     /// Ground-truth segmentation and offsets fed into voting and fitting: checks
     /// everything but the network (should give ≈ 100 AUC).
     GtSanity { prep: PrepConfig, vote: hough_vote::VoteConfig, seed: u64 },
+    /// Estimates read from a BOP results CSV of any method, keyed by (scene, image).
+    Results(&'a HashMap<(u32, u32), Vec<PoseEstimate>>),
+}
+
+/// Groups BOP results rows by (scene_id, im_id) as estimates for [`Source::Results`].
+pub fn results_by_frame(rows: &[rgbd_io::BopResult]) -> HashMap<(u32, u32), Vec<PoseEstimate>> {
+    let mut map: HashMap<(u32, u32), Vec<PoseEstimate>> = HashMap::new();
+    for r in rows {
+        map.entry((r.scene_id, r.im_id)).or_default().push(PoseEstimate {
+            obj_id: r.obj_id,
+            pose: r.pose,
+            score: r.score as f32,
+            n_points: 0,
+            n_votes: 0,
+            instance: 0,
+            flags: pose_fit::PoseFlags::empty(),
+        });
+    }
+    map
 }
 
 /// One evaluated ground-truth instance.
@@ -200,6 +219,9 @@ pub fn estimate_frame(
             t.pose_ms += t2.elapsed().as_secs_f64() * 1e3;
             Ok(est)
         }
+        Source::Results(map) => {
+            Ok(map.get(&(frame.scene_id, frame.im_id)).cloned().unwrap_or_default())
+        }
         Source::GtSanity { prep, vote, seed } => {
             let t0 = Instant::now();
             let p = prepare(frame, objects, prep, true, *seed)?;
@@ -273,6 +295,7 @@ pub fn evaluate(
         mode: match source {
             Source::Network(_) => "network".into(),
             Source::GtSanity { .. } => "gt-sanity".into(),
+            Source::Results(_) => "results-csv".into(),
         },
         split: cfg.split.clone(),
         n_frames: ids.len(),

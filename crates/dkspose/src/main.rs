@@ -180,8 +180,14 @@ struct EvalArgs {
     #[arg(long, default_value = "test")]
     split: String,
     /// Checkpoint written by `dkspose train` (model.safetensors).
-    #[arg(long, required_unless_present = "gt_sanity")]
+    #[arg(long, required_unless_present_any = ["gt_sanity", "results"])]
     checkpoint: Option<PathBuf>,
+    /// Evaluate a BOP results CSV (scene_id,im_id,obj_id,score,R,t,time) of any method.
+    #[arg(long, conflicts_with_all = ["gt_sanity", "checkpoint"])]
+    results: Option<PathBuf>,
+    /// Several instances per class (up to this many) when evaluating a checkpoint.
+    #[arg(long, default_value_t = 1)]
+    max_instances: usize,
     /// Feed ground-truth segmentation and offsets into voting + fitting instead of the network.
     #[arg(long)]
     gt_sanity: bool,
@@ -293,14 +299,22 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
     let ds = BopDataset::open(&a.dataset)
         .with_context(|| format!("opening dataset {}", a.dataset.display()))?;
     let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
+    let vote = VoteConfig { max_instances: a.max_instances.max(1), ..VoteConfig::default() };
     let predictor;
-    let source = if a.gt_sanity {
-        Source::GtSanity { prep, vote: VoteConfig::default(), seed: 0 }
+    let results;
+    let source = if let Some(csv) = &a.results {
+        results = dkspose::eval::results_by_frame(&rgbd_io::read_results_csv(csv)?);
+        Source::Results(&results)
+    } else if a.gt_sanity {
+        Source::GtSanity { prep, vote, seed: 0 }
     } else {
         let Some(ck) = &a.checkpoint else { bail!("--checkpoint is required without --gt-sanity") };
-        predictor =
-            Predictor::new(ck, objects.clone(), PredictorConfig { prep, ..Default::default() })
-                .with_context(|| format!("loading checkpoint {}", ck.display()))?;
+        predictor = Predictor::new(
+            ck,
+            objects.clone(),
+            PredictorConfig { prep, vote, ..Default::default() },
+        )
+        .with_context(|| format!("loading checkpoint {}", ck.display()))?;
         Source::Network(&predictor)
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
