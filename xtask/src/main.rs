@@ -46,6 +46,21 @@ enum Cmd {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// `dkspose dataset check ...` from the release build: validate a dataset root.
+    Prepare {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+    /// `dkspose keypoints ...` from the release build: FFB6D keypoint files for meshes.
+    Keypoints {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+    /// `dkspose predict ...` from the release build.
+    Predict {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Run the criterion benchmarks (release).
     Bench {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -218,6 +233,13 @@ fn main() -> Result<()> {
         Cmd::Synth { args } => run(&build_release()?, &[vec!["synth".into()], args].concat()),
         Cmd::Train { args } => run(&build_release()?, &[vec!["train".into()], args].concat()),
         Cmd::Eval { args } => run(&build_release()?, &[vec!["eval".into()], args].concat()),
+        Cmd::Prepare { args } => {
+            run(&build_release()?, &[vec!["dataset".into(), "check".into()], args].concat())
+        }
+        Cmd::Keypoints { args } => {
+            run(&build_release()?, &[vec!["keypoints".into()], args].concat())
+        }
+        Cmd::Predict { args } => run(&build_release()?, &[vec!["predict".into()], args].concat()),
         Cmd::Bench { args } => {
             let st = Command::new(cargo())
                 .current_dir(root())

@@ -37,6 +37,9 @@ enum Cmd {
     /// Estimate poses in one RGB-D frame (files) or in the frames of a BOP scene, and
     /// write them as a BOP results CSV.
     Predict(PredictArgs),
+    /// Write FFB6D-format keypoint files (<name>_8_kps.txt, _corners, _center, _radius)
+    /// for every mesh of a BOP models directory or a directory of OBJ files.
+    Keypoints(KeypointsArgs),
     /// Dataset tools.
     Dataset {
         #[command(subcommand)]
@@ -54,6 +57,31 @@ enum DatasetCmd {
         #[arg(long)]
         max_frames: Option<usize>,
     },
+}
+
+#[derive(Args, Debug)]
+struct KeypointsArgs {
+    /// BOP models directory (models_info.json + obj_XXXXXX.ply in mm).
+    #[arg(long, conflicts_with = "obj_models", required_unless_present = "obj_models")]
+    bop_models: Option<PathBuf>,
+    /// Directory of <name>.obj or <name>/textured.obj meshes.
+    #[arg(long)]
+    obj_models: Option<PathBuf>,
+    /// Metres per OBJ unit (1 for metre meshes, 0.001 for mm).
+    #[arg(long, default_value_t = 1.0)]
+    obj_scale: f64,
+    #[arg(long)]
+    out: PathBuf,
+    /// `fps` (farthest points over the surface) or `texture` (FFB6D's texture-aware
+    /// variant: corners detected in rendered views, back-projected, then FPS; on
+    /// meshes whose corners concentrate in one area it gives clustered points — check
+    /// the output).
+    #[arg(long, default_value = "fps")]
+    method: String,
+    #[arg(long, default_value_t = 8)]
+    n: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(Args, Debug)]
@@ -104,8 +132,17 @@ struct PredictArgs {
 #[derive(Args, Debug)]
 struct SynthArgs {
     /// Objects directory (models/, keypoints/), e.g. data/objects.
+    #[arg(long, required_unless_present = "bop_models", conflicts_with = "bop_models")]
+    objects: Option<PathBuf>,
+    /// A BOP models directory (models_info.json + obj_XXXXXX.ply, mm) instead.
     #[arg(long)]
-    objects: PathBuf,
+    bop_models: Option<PathBuf>,
+    /// Drop the objects with rigid-body physics (rapier3d) instead of upright placement.
+    #[arg(long)]
+    physics: bool,
+    /// Maximum copies of one model per scene.
+    #[arg(long, default_value_t = 1)]
+    instances: usize,
     /// Dataset root to write (camera.json, models/, <split>/).
     #[arg(long)]
     out: PathBuf,
@@ -230,9 +267,14 @@ fn cmd_objects(out: &Path) -> Result<()> {
 }
 
 fn cmd_synth(a: &SynthArgs) -> Result<()> {
-    let objects = ObjectSet::load(&a.objects)
-        .with_context(|| format!("loading objects from {}", a.objects.display()))?;
-    let models = objects.models();
+    let models = match (&a.objects, &a.bop_models) {
+        (Some(dir), _) => ObjectSet::load(dir)
+            .with_context(|| format!("loading objects from {}", dir.display()))?
+            .models(),
+        (None, Some(dir)) => dks_synth::models::load_bop_models(dir)
+            .with_context(|| format!("loading BOP models from {}", dir.display()))?,
+        (None, None) => bail!("give --objects or --bop-models"),
+    };
     let base = dks_synth::scene::SynthConfig::default();
     let k = base.k.scaled(a.width as f64 / base.width as f64);
     let cfg = dks_synth::scene::SynthConfig {
@@ -243,6 +285,8 @@ fn cmd_synth(a: &SynthArgs) -> Result<()> {
         views_per_scene: a.views,
         objects_per_scene: (a.min_objects, a.max_objects.max(a.min_objects)),
         seed: a.seed,
+        instances_per_object: a.instances.max(1),
+        physics: a.physics.then(dks_synth::physics::DropConfig::default),
         ..base
     };
     dks_synth::scene::write_dataset_root(&a.out, &cfg, &models)
@@ -499,6 +543,36 @@ fn cmd_predict(a: &PredictArgs) -> Result<()> {
     Ok(())
 }
 
+fn cmd_keypoints(a: &KeypointsArgs) -> Result<()> {
+    let models: Vec<(String, dkspose::rgbd_io::ObjectModel)> = if let Some(dir) = &a.bop_models {
+        dks_synth::models::load_bop_models(dir)
+            .with_context(|| format!("loading BOP models from {}", dir.display()))?
+            .into_iter()
+            .map(|m| (format!("obj_{:06}", m.obj_id), m))
+            .collect()
+    } else if let Some(dir) = &a.obj_models {
+        dks_synth::models::load_obj_models(dir, a.obj_scale)
+            .with_context(|| format!("loading OBJ models from {}", dir.display()))?
+    } else {
+        bail!("give --bop-models or --obj-models");
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let b = bar(models.len(), "keypoints", false);
+    for (name, m) in &models {
+        let kps = match a.method.as_str() {
+            "fps" => dks_synth::keypoints::surface_fps_keypoints(&m.mesh, a.n, a.seed),
+            "texture" => dks_synth::keypoints::texture_keypoints(&m.mesh, a.n, a.seed),
+            other => bail!("unknown --method {other:?} (fps or texture)"),
+        };
+        dks_synth::keypoints::write_ffb6d_keypoint_files(&a.out, name, &m.mesh, &kps)
+            .with_context(|| format!("writing keypoint files of {name}"))?;
+        b.inc(1);
+    }
+    b.finish_and_clear();
+    println!("keypoints: {} objects ({}) → {}", models.len(), a.method, a.out.display());
+    Ok(())
+}
+
 fn cmd_dataset_check(root: &Path, max_frames: Option<usize>) -> Result<()> {
     let opts = rgbd_io::CheckOptions { max_frames, ..Default::default() };
     let report = rgbd_io::check_dataset_with(root, &opts)
@@ -513,6 +587,7 @@ fn cmd_dataset_check(root: &Path, max_frames: Option<usize>) -> Result<()> {
 fn run(cli: &Cli) -> Result<()> {
     match &cli.cmd {
         Cmd::Predict(a) => cmd_predict(a),
+        Cmd::Keypoints(a) => cmd_keypoints(a),
         Cmd::Dataset { cmd: DatasetCmd::Check { root, max_frames } } => {
             cmd_dataset_check(root, *max_frames)
         }
