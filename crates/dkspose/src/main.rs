@@ -574,7 +574,7 @@ fn cmd_keypoints(a: &KeypointsArgs) -> Result<()> {
 }
 
 fn cmd_dataset_check(root: &Path, max_frames: Option<usize>) -> Result<()> {
-    let opts = rgbd_io::CheckOptions { max_frames, ..Default::default() };
+    let opts = rgbd_io::CheckOptions { max_frames };
     let report = rgbd_io::check_dataset_with(root, &opts)
         .with_context(|| format!("checking dataset {}", root.display()))?;
     println!("{report}");
