@@ -34,13 +34,115 @@ enum Cmd {
     Train(TrainArgs),
     /// Evaluate a checkpoint (or ground-truth offsets) on a BOP split.
     Eval(EvalArgs),
+    /// Estimate poses in one RGB-D frame (files) or in the frames of a BOP scene, and
+    /// write them as a BOP results CSV.
+    Predict(PredictArgs),
+    /// Write FFB6D-format keypoint files (<name>_8_kps.txt, _corners, _center, _radius)
+    /// for every mesh of a BOP models directory or a directory of OBJ files.
+    Keypoints(KeypointsArgs),
+    /// Dataset tools.
+    Dataset {
+        #[command(subcommand)]
+        cmd: DatasetCmd,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum DatasetCmd {
+    /// Validate a dataset (BOP, YCB-Video or LineMOD layout, detected) and list every
+    /// problem found; exits with 1 when there is any.
+    Check {
+        root: PathBuf,
+        /// Check at most this many frames (all when absent).
+        #[arg(long)]
+        max_frames: Option<usize>,
+    },
+}
+
+#[derive(Args, Debug)]
+struct KeypointsArgs {
+    /// BOP models directory (models_info.json + obj_XXXXXX.ply in mm).
+    #[arg(long, conflicts_with = "obj_models", required_unless_present = "obj_models")]
+    bop_models: Option<PathBuf>,
+    /// Directory of <name>.obj or <name>/textured.obj meshes.
+    #[arg(long)]
+    obj_models: Option<PathBuf>,
+    /// Metres per OBJ unit (1 for metre meshes, 0.001 for mm).
+    #[arg(long, default_value_t = 1.0)]
+    obj_scale: f64,
+    #[arg(long)]
+    out: PathBuf,
+    /// `fps` (farthest points over the surface) or `texture` (FFB6D's texture-aware
+    /// variant: corners detected in rendered views, back-projected, then FPS; on
+    /// meshes whose corners concentrate in one area it gives clustered points — check
+    /// the output).
+    #[arg(long, default_value = "fps")]
+    method: String,
+    #[arg(long, default_value_t = 8)]
+    n: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args, Debug)]
+struct PredictArgs {
+    /// Checkpoint written by `dkspose train` (model.safetensors).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    objects: PathBuf,
+    /// RGB image (PNG/JPEG); with --depth and --camera.
+    #[arg(long, requires_all = ["depth", "camera"], conflicts_with = "dataset")]
+    rgb: Option<PathBuf>,
+    /// Depth PNG (uint16); value × depth_scale of --camera = millimetres.
+    #[arg(long)]
+    depth: Option<PathBuf>,
+    /// BOP camera JSON (fx, fy, cx, cy, width, height, depth_scale).
+    #[arg(long)]
+    camera: Option<PathBuf>,
+    /// A BOP dataset root instead of single files; with --scene.
+    #[arg(long, requires = "scene")]
+    dataset: Option<PathBuf>,
+    #[arg(long, default_value = "test")]
+    split: String,
+    #[arg(long)]
+    scene: Option<u32>,
+    /// One image of the scene (all when absent).
+    #[arg(long)]
+    image: Option<u32>,
+    /// BOP results CSV to write (scene_id,im_id,obj_id,score,R,t,time; t in mm).
+    #[arg(long)]
+    out: PathBuf,
+    /// Overlay picture of the (first) frame's estimates.
+    #[arg(long)]
+    overlay: Option<PathBuf>,
+    /// Several instances per class (up to this many).
+    #[arg(long, default_value_t = 1)]
+    max_instances: usize,
+    /// Fit with RANSAC over the keypoint correspondences instead of least squares.
+    #[arg(long)]
+    ransac: bool,
+    /// Vote with every point, not only predicted foreground (FBP off).
+    #[arg(long)]
+    no_fbp: bool,
+    #[arg(long, default_value_t = 1024)]
+    points: usize,
 }
 
 #[derive(Args, Debug)]
 struct SynthArgs {
     /// Objects directory (models/, keypoints/), e.g. data/objects.
+    #[arg(long, required_unless_present = "bop_models", conflicts_with = "bop_models")]
+    objects: Option<PathBuf>,
+    /// A BOP models directory (models_info.json + obj_XXXXXX.ply, mm) instead.
     #[arg(long)]
-    objects: PathBuf,
+    bop_models: Option<PathBuf>,
+    /// Drop the objects with rigid-body physics (rapier3d) instead of upright placement.
+    #[arg(long)]
+    physics: bool,
+    /// Maximum copies of one model per scene.
+    #[arg(long, default_value_t = 1)]
+    instances: usize,
     /// Dataset root to write (camera.json, models/, <split>/).
     #[arg(long)]
     out: PathBuf,
@@ -115,8 +217,14 @@ struct EvalArgs {
     #[arg(long, default_value = "test")]
     split: String,
     /// Checkpoint written by `dkspose train` (model.safetensors).
-    #[arg(long, required_unless_present = "gt_sanity")]
+    #[arg(long, required_unless_present_any = ["gt_sanity", "results"])]
     checkpoint: Option<PathBuf>,
+    /// Evaluate a BOP results CSV (scene_id,im_id,obj_id,score,R,t,time) of any method.
+    #[arg(long, conflicts_with_all = ["gt_sanity", "checkpoint"])]
+    results: Option<PathBuf>,
+    /// Several instances per class (up to this many) when evaluating a checkpoint.
+    #[arg(long, default_value_t = 1)]
+    max_instances: usize,
     /// Feed ground-truth segmentation and offsets into voting + fitting instead of the network.
     #[arg(long)]
     gt_sanity: bool,
@@ -159,9 +267,14 @@ fn cmd_objects(out: &Path) -> Result<()> {
 }
 
 fn cmd_synth(a: &SynthArgs) -> Result<()> {
-    let objects = ObjectSet::load(&a.objects)
-        .with_context(|| format!("loading objects from {}", a.objects.display()))?;
-    let models = objects.models();
+    let models = match (&a.objects, &a.bop_models) {
+        (Some(dir), _) => ObjectSet::load(dir)
+            .with_context(|| format!("loading objects from {}", dir.display()))?
+            .models(),
+        (None, Some(dir)) => dks_synth::models::load_bop_models(dir)
+            .with_context(|| format!("loading BOP models from {}", dir.display()))?,
+        (None, None) => bail!("give --objects or --bop-models"),
+    };
     let base = dks_synth::scene::SynthConfig::default();
     let k = base.k.scaled(a.width as f64 / base.width as f64);
     let cfg = dks_synth::scene::SynthConfig {
@@ -172,6 +285,8 @@ fn cmd_synth(a: &SynthArgs) -> Result<()> {
         views_per_scene: a.views,
         objects_per_scene: (a.min_objects, a.max_objects.max(a.min_objects)),
         seed: a.seed,
+        instances_per_object: a.instances.max(1),
+        physics: a.physics.then(dks_synth::physics::DropConfig::default),
         ..base
     };
     dks_synth::scene::write_dataset_root(&a.out, &cfg, &models)
@@ -228,14 +343,22 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
     let ds = BopDataset::open(&a.dataset)
         .with_context(|| format!("opening dataset {}", a.dataset.display()))?;
     let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
+    let vote = VoteConfig { max_instances: a.max_instances.max(1), ..VoteConfig::default() };
     let predictor;
-    let source = if a.gt_sanity {
-        Source::GtSanity { prep, vote: VoteConfig::default(), seed: 0 }
+    let results;
+    let source = if let Some(csv) = &a.results {
+        results = dkspose::eval::results_by_frame(&rgbd_io::read_results_csv(csv)?);
+        Source::Results(&results)
+    } else if a.gt_sanity {
+        Source::GtSanity { prep, vote, seed: 0 }
     } else {
         let Some(ck) = &a.checkpoint else { bail!("--checkpoint is required without --gt-sanity") };
-        predictor =
-            Predictor::new(ck, objects.clone(), PredictorConfig { prep, ..Default::default() })
-                .with_context(|| format!("loading checkpoint {}", ck.display()))?;
+        predictor = Predictor::new(
+            ck,
+            objects.clone(),
+            PredictorConfig { prep, vote, ..Default::default() },
+        )
+        .with_context(|| format!("loading checkpoint {}", ck.display()))?;
         Source::Network(&predictor)
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -268,7 +391,7 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         return Err(e.context("writing an overlay picture"));
     }
     let md = format!(
-        "# Evaluation: {} ({}), split '{}'\n\n{} frames, {} instances. Mean time per frame: load {:.1} ms, preprocessing {:.1} ms, network {:.1} ms, pose {:.1} ms.\n\n{}\n",
+        "# Evaluation: {} ({}), split '{}'\n\n{} frames, {} instances. Mean time per frame: load {:.1} ms, preprocessing {:.1} ms, network {:.1} ms, pose {:.1} ms.\n\n## YCB-Video protocol\n\n{}\n## LineMOD and BOP protocols\n\n{}\n![accuracy vs threshold](curves.png)\n",
         a.dataset.display(),
         report.mode,
         report.split,
@@ -278,8 +401,11 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         report.timings.prep_ms,
         report.timings.network_ms,
         report.timings.pose_ms,
-        report.table.to_markdown()
+        report.table.to_markdown(),
+        report.recall.to_markdown()
     );
+    dkspose::eval::write_curves_png(&report, &objects, &a.out.join("curves.png"))
+        .context("writing curves.png")?;
     println!("{md}");
     let json = serde_json::to_vec_pretty(&report).context("serialising the report")?;
     rgbd_io::atomic_write(&a.out.join("eval.json"), &json)?;
@@ -295,8 +421,176 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
+fn cmd_predict(a: &PredictArgs) -> Result<()> {
+    let objects = ObjectSet::load(&a.objects)
+        .with_context(|| format!("loading objects from {}", a.objects.display()))?;
+    let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
+    let vote = VoteConfig {
+        max_instances: a.max_instances.max(1),
+        fbp: !a.no_fbp,
+        ..VoteConfig::default()
+    };
+    let predictor = Predictor::new(
+        &a.checkpoint,
+        objects.clone(),
+        PredictorConfig { prep, vote, ..Default::default() },
+    )
+    .with_context(|| format!("loading checkpoint {}", a.checkpoint.display()))?;
+    let ransac = a.ransac.then(dkspose::pose_fit::RansacConfig::default);
+    let mut frames: Vec<Box<dyn Fn() -> Result<rgbd_io::Frame>>> = Vec::new();
+    if let (Some(rgb), Some(depth), Some(cam)) = (&a.rgb, &a.depth, &a.camera) {
+        let (rgb, depth, cam) = (rgb.clone(), depth.clone(), cam.clone());
+        frames.push(Box::new(move || {
+            let camera = rgbd_io::read_camera_json(&cam)?;
+            let rgb_img = rgbd_io::read_rgb(&rgb)?;
+            // depth_scale gives millimetres; inside everything is metres.
+            let depth_map = rgbd_io::read_depth(&depth, camera.depth_scale * 1e-3)?;
+            let k = camera.intrinsics();
+            for (what, w, h) in [
+                ("RGB", rgb_img.width, rgb_img.height),
+                ("depth", depth_map.width, depth_map.height),
+            ] {
+                if (w, h) != (k.width, k.height) {
+                    bail!(
+                        "{what} image is {w}×{h} but {} says {}×{}",
+                        cam.display(),
+                        k.width,
+                        k.height
+                    );
+                }
+            }
+            Ok(rgbd_io::Frame {
+                scene_id: 0,
+                im_id: 0,
+                rgb: rgb_img,
+                depth: depth_map,
+                intrinsics: k,
+                gt: Vec::new(),
+            })
+        }));
+    } else if let (Some(root), Some(scene)) = (&a.dataset, a.scene) {
+        let ds = std::rc::Rc::new(
+            BopDataset::open(root)
+                .with_context(|| format!("opening dataset {}", root.display()))?,
+        );
+        let ims = match a.image {
+            Some(i) => vec![i],
+            None => ds.image_ids(&a.split, scene)?,
+        };
+        for im in ims {
+            let ds = ds.clone();
+            let split = a.split.clone();
+            frames.push(Box::new(move || Ok(ds.load_frame(&split, scene, im)?)));
+        }
+    } else {
+        bail!("give either --rgb/--depth/--camera or --dataset/--scene");
+    }
+    let mut rows = Vec::new();
+    for (i, load) in frames.iter().enumerate() {
+        let frame = load()?;
+        let t0 = std::time::Instant::now();
+        let p = dkspose::prep::prepare(&frame, &objects, &predictor.cfg.prep, false, 0)?;
+        let net = predictor.network(&p)?;
+        let mut est = if ransac.is_some() {
+            let votes = dkspose::hough_vote::vote_objects(
+                &p.xyz,
+                &net.labels,
+                &net.ctr_of,
+                &net.kp_of,
+                objects.n_kps(),
+                &predictor.cfg.vote,
+            )
+            .map_err(|e| anyhow::anyhow!("voting: {e}"))?;
+            dkspose::predictor::fit_votes(&objects, &votes, ransac.as_ref())
+        } else {
+            predictor.poses(&p, &net)?
+        };
+        dkspose::predictor::flag_estimates(&objects, &frame.intrinsics, &mut est);
+        let dt = t0.elapsed().as_secs_f64();
+        println!(
+            "frame {}/{}: {} poses in {:.1} ms",
+            frame.scene_id,
+            frame.im_id,
+            est.len(),
+            dt * 1e3
+        );
+        for e in &est {
+            let name = objects.by_id(e.obj_id).map(|o| o.name.as_str()).unwrap_or("?");
+            println!(
+                "  obj {:>3} {:<14} inst {} score {:.3} votes {:>6} t = ({:+.4}, {:+.4}, {:+.4}) m  flags {}",
+                e.obj_id, name, e.instance, e.score, e.n_votes, e.pose.t.x, e.pose.t.y, e.pose.t.z, e.flags
+            );
+            rows.push(rgbd_io::BopResult {
+                scene_id: frame.scene_id,
+                im_id: frame.im_id,
+                obj_id: e.obj_id,
+                score: f64::from(e.score),
+                pose: e.pose,
+                time_s: dt,
+            });
+        }
+        if i == 0 {
+            if let Some(path) = &a.overlay {
+                let img =
+                    overlay::draw_overlay(&frame.rgb, &frame.intrinsics, &objects, &est, &[], 4);
+                rgbd_io::write_rgb_png(path, &img)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+        }
+    }
+    rgbd_io::write_results_csv(&a.out, &rows)?;
+    println!("predict: {} poses from {} frames → {}", rows.len(), frames.len(), a.out.display());
+    Ok(())
+}
+
+fn cmd_keypoints(a: &KeypointsArgs) -> Result<()> {
+    let models: Vec<(String, dkspose::rgbd_io::ObjectModel)> = if let Some(dir) = &a.bop_models {
+        dks_synth::models::load_bop_models(dir)
+            .with_context(|| format!("loading BOP models from {}", dir.display()))?
+            .into_iter()
+            .map(|m| (format!("obj_{:06}", m.obj_id), m))
+            .collect()
+    } else if let Some(dir) = &a.obj_models {
+        dks_synth::models::load_obj_models(dir, a.obj_scale)
+            .with_context(|| format!("loading OBJ models from {}", dir.display()))?
+    } else {
+        bail!("give --bop-models or --obj-models");
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let b = bar(models.len(), "keypoints", false);
+    for (name, m) in &models {
+        let kps = match a.method.as_str() {
+            "fps" => dks_synth::keypoints::surface_fps_keypoints(&m.mesh, a.n, a.seed),
+            "texture" => dks_synth::keypoints::texture_keypoints(&m.mesh, a.n, a.seed),
+            other => bail!("unknown --method {other:?} (fps or texture)"),
+        };
+        dks_synth::keypoints::write_ffb6d_keypoint_files(&a.out, name, &m.mesh, &kps)
+            .with_context(|| format!("writing keypoint files of {name}"))?;
+        b.inc(1);
+    }
+    b.finish_and_clear();
+    println!("keypoints: {} objects ({}) → {}", models.len(), a.method, a.out.display());
+    Ok(())
+}
+
+fn cmd_dataset_check(root: &Path, max_frames: Option<usize>) -> Result<()> {
+    let opts = rgbd_io::CheckOptions { max_frames };
+    let report = rgbd_io::check_dataset_with(root, &opts)
+        .with_context(|| format!("checking dataset {}", root.display()))?;
+    println!("{report}");
+    if !report.is_ok() {
+        bail!("{}: {} problem(s) found", root.display(), report.problems.len());
+    }
+    Ok(())
+}
+
 fn run(cli: &Cli) -> Result<()> {
     match &cli.cmd {
+        Cmd::Predict(a) => cmd_predict(a),
+        Cmd::Keypoints(a) => cmd_keypoints(a),
+        Cmd::Dataset { cmd: DatasetCmd::Check { root, max_frames } } => {
+            cmd_dataset_check(root, *max_frames)
+        }
         Cmd::Objects { out } => cmd_objects(out),
         Cmd::Synth(a) => cmd_synth(a),
         Cmd::Train(a) => cmd_train(a),
