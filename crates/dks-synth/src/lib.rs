@@ -10,6 +10,7 @@
 //! - [`models`]: BOP model directories and OBJ directories as generator inputs.
 //! - [`keypoints`]: surface FPS and texture-aware (corner-feature) keypoints and
 //!   FFB6D-format keypoint files for any mesh.
+//! - [`fastwrite`]: the fast (fast-deflate, rename-without-fsync) BOP scene writer.
 //! - [`scene`]: random non-colliding table-top scenes, hemisphere cameras, GT
 //!   computation and the parallel, deterministic, resumable BOP writer
 //!   [`generate_dataset`].
@@ -17,6 +18,7 @@
 //! Conventions as in `dks-geom`: metres, OpenCV camera frame, model→camera poses,
 //! row-major H×W images.
 
+pub mod fastwrite;
 pub mod keypoints;
 pub mod models;
 pub mod objects;
@@ -43,6 +45,9 @@ pub enum SynthError {
     /// The configuration is inconsistent (the message says what).
     #[error("invalid synthesis config: {0}")]
     InvalidConfig(String),
+    /// Writing an output file failed (the message says why).
+    #[error("cannot write {}: {msg}", path.display())]
+    Write { path: std::path::PathBuf, msg: String },
     /// `generate_dataset` was given no object models.
     #[error("no object models given")]
     NoModels,

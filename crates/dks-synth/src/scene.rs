@@ -14,13 +14,14 @@
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use crate::fastwrite::FastSceneWriter;
 use dks_geom::{DepthMap, Intrinsics, Mask, Pose, Rgb8};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use rgbd_io::{BopSceneWriter, CameraJson, GtEntry, GtInfo, ObjectModel};
+use rgbd_io::{CameraJson, GtEntry, GtInfo, ObjectModel};
 
 use crate::physics::{drop_objects, DropConfig, DropObject};
 use crate::raster::{
@@ -587,12 +588,18 @@ pub fn render_view(
     SynthFrame { rgb: out.rgb, depth: out.depth, gt }
 }
 
+/// Frames of one scene written between two rewrites of its JSON files.
+pub const JSON_FLUSH_EVERY: usize = 4;
+
 /// Generates `cfg.n_scenes × cfg.views_per_scene` frames into
 /// `out_split_dir/{scene:06}` (BOP layout, scene ids 0.., image ids 0..), rayon-parallel
 /// over scenes. Deterministic for a seed; resumable: frames the scene writer already
-/// has are skipped, and the scene JSON files are rewritten after every written frame,
-/// so an interrupted run loses at most the frames in flight. `progress(done, total)`
-/// is called after each frame (from worker threads).
+/// has are skipped. Images go through [`FastSceneWriter`] (fast PNG deflate, rename
+/// without fsync: complete-or-absent when the process dies); the scene JSON files are
+/// rewritten (fsynced) after every [`JSON_FLUSH_EVERY`] written frames of a scene and
+/// at its end, so an interrupted run loses at most that many frames per scene in
+/// flight (they are rendered again on resume). `progress(done, total)` is called after
+/// each frame (from worker threads).
 pub fn generate_dataset(
     cfg: &SynthConfig,
     models: &[ObjectModel],
@@ -609,10 +616,11 @@ pub fn generate_dataset(
         .into_par_iter()
         .map(|s| {
             let scene = s as u32;
-            let mut writer = BopSceneWriter::create(out_split_dir, scene, cfg.depth_scale)?;
+            let mut writer = FastSceneWriter::create(out_split_dir, scene, cfg.depth_scale)?;
             let recorded = recorded_instances(writer.dir())?;
             let mut stats = GenStats::default();
             let mut layout = None;
+            let mut unflushed = 0usize;
             for view in 0..cfg.views_per_scene as u32 {
                 let complete = writer.has_frame(view)
                     && recorded
@@ -624,11 +632,18 @@ pub fn generate_dataset(
                     let layout = layout.get_or_insert_with(|| sample_layout(cfg, models, scene));
                     let frame = render_view(cfg, models, layout, scene, view);
                     writer.write_frame(view, &frame.rgb, &frame.depth, &cfg.k, &frame.gt)?;
-                    writer.finish()?;
+                    unflushed += 1;
+                    if unflushed >= JSON_FLUSH_EVERY {
+                        writer.finish()?;
+                        unflushed = 0;
+                    }
                     stats.frames_written += 1;
                     stats.instances_written += frame.gt.len();
                 }
                 progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+            }
+            if unflushed > 0 {
+                writer.finish()?;
             }
             Ok(stats)
         })

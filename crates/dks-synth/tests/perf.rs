@@ -171,11 +171,22 @@ fn ycb_breakdown() {
         let f = render_view(&c, &models, &lay, 0, 0);
         println!("render_view ss={ss}: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
         let dir = std::env::temp_dir().join(format!("dks-perf-{}-{ss}", std::process::id()));
-        let mut w = rgbd_io::BopSceneWriter::create(&dir, 0, c.depth_scale).unwrap();
+        let mut w = rgbd_io::BopSceneWriter::create(&dir.join("io"), 0, c.depth_scale).unwrap();
         let t = Instant::now();
         w.write_frame(0, &f.rgb, &f.depth, &c.k, &f.gt).unwrap();
         w.finish().unwrap();
-        println!("write frame: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        println!("write frame (rgbd-io, fsync): {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        let mut w =
+            dks_synth::fastwrite::FastSceneWriter::create(&dir.join("fast"), 0, c.depth_scale)
+                .unwrap();
+        let t = Instant::now();
+        w.write_frame(0, &f.rgb, &f.depth, &c.k, &f.gt).unwrap();
+        let t_img = t.elapsed().as_secs_f64() * 1e3;
+        w.finish().unwrap();
+        println!(
+            "write frame (fastwrite): images {t_img:.1} ms, + JSON {:.1} ms",
+            t.elapsed().as_secs_f64() * 1e3
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
