@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use dks_geom::Pose;
 use metrics::{AucTable, InstanceResult, RecallTable, TargetErrors};
-use rgbd_io::{BopDataset, Frame};
+use rgbd_io::{Frame, RgbdDataset};
 use serde::Serialize;
 
 use crate::objects::ObjectSet;
@@ -235,21 +235,19 @@ pub fn estimate_frame(
     }
 }
 
-/// Evaluates a split of a BOP dataset. `on_frame(done, total, frame, estimates)` is
+/// Evaluates the frames of split `cfg.split` of any dataset (BOP split name; YCB-Video
+/// `data` or `data_syn`, optionally restricted by a frame list such as the keyframes;
+/// LineMOD `data`). `on_frame(done, total, frame, estimates)` is
 /// called after each frame (progress bars, overlays).
 pub fn evaluate(
-    ds: &BopDataset,
+    ds: &dyn RgbdDataset,
     objects: &ObjectSet,
     source: &Source<'_>,
     cfg: &EvalConfig,
     mut on_frame: impl FnMut(usize, usize, &Frame, &[PoseEstimate]),
 ) -> Result<EvalReport> {
-    let mut ids = Vec::new();
-    for scene in ds.scenes(&cfg.split)? {
-        for im in ds.image_ids(&cfg.split, scene)? {
-            ids.push((scene, im));
-        }
-    }
+    let mut ids: Vec<rgbd_io::FrameId> =
+        ds.frame_ids()?.into_iter().filter(|f| f.split == cfg.split).collect();
     if let Some(m) = cfg.max_frames {
         ids.truncate(m);
     }
@@ -263,9 +261,9 @@ pub fn evaluate(
     let syms = symmetry_sets(objects);
     let mut t = Timings::default();
     let mut records = Vec::new();
-    for (i, &(scene, im)) in ids.iter().enumerate() {
+    for (i, id) in ids.iter().enumerate() {
         let t0 = Instant::now();
-        let frame = ds.load_frame(&cfg.split, scene, im)?;
+        let frame = ds.load_frame(id)?;
         t.load_ms += t0.elapsed().as_secs_f64() * 1e3;
         let est = estimate_frame(&frame, objects, source, &mut t)?;
         records.extend(score_frame(&frame, objects, &syms, &est, cfg.min_visib_fract));

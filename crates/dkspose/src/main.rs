@@ -210,10 +210,21 @@ struct TrainArgs {
 
 #[derive(Args, Debug)]
 struct EvalArgs {
+    /// Dataset root: BOP, YCB-Video (native) or LineMOD (preprocessed) layout.
     #[arg(long)]
     dataset: PathBuf,
+    /// Objects directory (models/, keypoints/, objects.json), e.g. data/objects.
+    #[arg(long, required_unless_present = "ycb_keypoints", conflicts_with = "ycb_keypoints")]
+    objects: Option<PathBuf>,
+    /// YCB-Video: build the object set from the dataset's points.xyz and FFB6D's
+    /// keypoint files (<class>_8_kps.txt, <class>_corners.txt) in this directory.
     #[arg(long)]
-    objects: PathBuf,
+    ycb_keypoints: Option<PathBuf>,
+    /// YCB-Video: evaluate only the frames of this list (relative to the dataset
+    /// root), e.g. image_sets/keyframe.txt (the 2,949 test keyframes).
+    #[arg(long)]
+    list: Option<String>,
+    /// BOP split (test, train_pbr, …); YCB-Video `data` or `data_syn`; LineMOD `data`.
     #[arg(long, default_value = "test")]
     split: String,
     /// Checkpoint written by `dkspose train` (model.safetensors).
@@ -338,10 +349,28 @@ fn cmd_train(a: &TrainArgs) -> Result<()> {
 }
 
 fn cmd_eval(a: &EvalArgs) -> Result<()> {
-    let objects = ObjectSet::load(&a.objects)
-        .with_context(|| format!("loading objects from {}", a.objects.display()))?;
-    let ds = BopDataset::open(&a.dataset)
-        .with_context(|| format!("opening dataset {}", a.dataset.display()))?;
+    let open_ycb = || -> Result<rgbd_io::YcbDataset> {
+        let ds = rgbd_io::YcbDataset::open(&a.dataset)
+            .with_context(|| format!("opening YCB-Video dataset {}", a.dataset.display()))?;
+        Ok(match &a.list {
+            Some(l) => ds.with_list(l).with_context(|| format!("reading frame list {l}"))?,
+            None => ds,
+        })
+    };
+    let objects = match (&a.objects, &a.ycb_keypoints) {
+        (Some(dir), _) => ObjectSet::load(dir)
+            .with_context(|| format!("loading objects from {}", dir.display()))?,
+        (None, Some(kp)) => ObjectSet::from_ycb(&open_ycb()?, kp).with_context(|| {
+            format!("building YCB-Video objects with keypoints from {}", kp.display())
+        })?,
+        (None, None) => bail!("give --objects or --ycb-keypoints"),
+    };
+    let ds: Box<dyn rgbd_io::RgbdDataset> = if a.list.is_some() || a.ycb_keypoints.is_some() {
+        Box::new(open_ycb()?)
+    } else {
+        rgbd_io::open_dataset(&a.dataset)
+            .with_context(|| format!("opening dataset {}", a.dataset.display()))?
+    };
     let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
     let vote = VoteConfig { max_instances: a.max_instances.max(1), ..VoteConfig::default() };
     let predictor;
@@ -370,7 +399,7 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
     let mut b: Option<indicatif::ProgressBar> = None;
     let mut written = 0usize;
     let mut overlay_err: Option<anyhow::Error> = None;
-    let report = evaluate(&ds, &objects, &source, &cfg, |done, total, frame, est| {
+    let report = evaluate(ds.as_ref(), &objects, &source, &cfg, |done, total, frame, est| {
         let bb = b.get_or_insert_with(|| bar(total, "eval", a.quiet));
         bb.set_position(done as u64);
         if written < a.overlays {

@@ -179,4 +179,53 @@ impl ObjectSet {
     pub fn by_id(&self, obj_id: u32) -> Option<&ObjectEntry> {
         self.entries.iter().find(|e| e.obj_id == obj_id)
     }
+
+    /// The YCB-Video classes as an object set: `models/<name>/points.xyz` of the
+    /// dataset for the metrics and the boxes, FFB6D's `<name>_8_kps.txt` keypoints from
+    /// `keypoints_dir`, and the centre as the mean of `<name>_corners.txt`. Object id =
+    /// 1-based class id of `classes.txt`; classes 13, 16, 19, 20, 21 are symmetric
+    /// (FFB6D's `ycb_sym_cls_ids`). Errors name the missing or bad file.
+    pub fn from_ycb(ds: &rgbd_io::YcbDataset, keypoints_dir: &Path) -> Result<Self> {
+        use rgbd_io::RgbdDataset;
+        const SYMMETRIC: [u32; 5] = [13, 16, 19, 20, 21];
+        let mut entries = Vec::new();
+        for (i, name) in ds.classes().iter().enumerate() {
+            let id = i as u32 + 1;
+            let pts_path = ds.root().join("models").join(name).join("points.xyz");
+            let pts = rgbd_io::ycb::read_points_xyz(&pts_path)?;
+            let kps =
+                rgbd_io::read_keypoints_txt(&keypoints_dir.join(format!("{name}_8_kps.txt")))?;
+            let corners_path = keypoints_dir.join(format!("{name}_corners.txt"));
+            let corners = rgbd_io::read_corners_txt(&corners_path)?;
+            if corners.is_empty() || pts.is_empty() {
+                return Err(crate::Error::Data(format!(
+                    "{}: no points for class {name}",
+                    if pts.is_empty() { &pts_path } else { &corners_path }.display()
+                )));
+            }
+            let center = corners.iter().map(|c| Vector3::from(*c)).sum::<Vector3<f64>>()
+                / corners.len() as f64;
+            let verts: Vec<[f32; 3]> = pts.iter().map(|p| p.map(|v| v as f32)).collect();
+            let mesh = Mesh { vertices: verts.clone(), ..Default::default() };
+            let (lo, hi) = mesh.bbox();
+            let step = pts.len().div_ceil(MAX_METRIC_POINTS).max(1);
+            entries.push(ObjectEntry {
+                obj_id: id,
+                name: name.clone(),
+                symmetric: SYMMETRIC.contains(&id),
+                keypoints: kps.iter().map(|k| Vector3::from(*k)).collect(),
+                center,
+                metric_points: pts.iter().step_by(step).map(|p| Vector3::from(*p)).collect(),
+                info: ModelInfo {
+                    diameter: dks_geom::points_diameter(&verts),
+                    min: lo.map(f64::from),
+                    size: [0, 1, 2].map(|k| f64::from(hi[k] - lo[k])),
+                    symmetries_discrete: Vec::new(),
+                    symmetries_continuous: Vec::new(),
+                },
+                mesh,
+            });
+        }
+        Ok(ObjectSet { dir: keypoints_dir.to_path_buf(), entries })
+    }
 }

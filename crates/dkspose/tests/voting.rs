@@ -7,15 +7,12 @@
 
 use std::path::{Path, PathBuf};
 
-use dkspose::dks_geom::{Mesh, Pose};
 use dkspose::dks_synth;
 use dkspose::eval::{estimate_frame, score_frame, symmetry_sets, Source, Timings};
 use dkspose::hough_vote::VoteConfig;
-use dkspose::objects::ObjectEntry;
 use dkspose::prep::PrepConfig;
-use dkspose::rgbd_io::{self, BopDataset, ModelInfo, RgbdDataset};
+use dkspose::rgbd_io::{self, BopDataset, RgbdDataset};
 use dkspose::ObjectSet;
-use nalgebra::Vector3;
 
 fn shared() -> PathBuf {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared");
@@ -84,50 +81,6 @@ fn three_copies_of_one_object_give_three_poses() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
-/// FFB6D's symmetric YCB-Video classes (`ycb_sym_cls_ids`): bowl, wood block, large
-/// and extra-large clamps, foam brick.
-const YCB_SYMMETRIC: [u32; 5] = [13, 16, 19, 20, 21];
-
-/// An object set for YCB-Video classes from the real files: `points.xyz` for the
-/// metrics, FFB6D's 8 keypoints, and the centre as the mean of its bbox corners.
-fn ycb_objects(ycb: &Path, ds: &rgbd_io::YcbDataset, ids: &[u32]) -> ObjectSet {
-    let entries = ids
-        .iter()
-        .map(|&id| {
-            let name = ds.class_name(id).unwrap().to_string();
-            let pts = rgbd_io::ycb::read_points_xyz(&ycb.join(format!("models/{name}/points.xyz")))
-                .unwrap();
-            let kps = rgbd_io::read_keypoints_txt(&ycb.join(format!("keypoints/{name}_8_kps.txt")))
-                .unwrap();
-            let corners =
-                rgbd_io::read_corners_txt(&ycb.join(format!("keypoints/{name}_corners.txt")))
-                    .unwrap();
-            let center = corners.iter().map(|c| Vector3::from(*c)).sum::<Vector3<f64>>()
-                / corners.len() as f64;
-            let verts: Vec<[f32; 3]> = pts.iter().map(|p| p.map(|v| v as f32)).collect();
-            let mesh = Mesh { vertices: verts.clone(), ..Default::default() };
-            let (lo, hi) = mesh.bbox();
-            ObjectEntry {
-                obj_id: id,
-                name,
-                symmetric: YCB_SYMMETRIC.contains(&id),
-                keypoints: kps.iter().map(|k| Vector3::from(*k)).collect(),
-                center,
-                metric_points: pts.iter().map(|p| Vector3::from(*p)).collect(),
-                info: ModelInfo {
-                    diameter: dkspose::dks_geom::points_diameter(&verts),
-                    min: lo.map(f64::from),
-                    size: [0, 1, 2].map(|k| f64::from(hi[k] - lo[k])),
-                    symmetries_discrete: Vec::<Pose>::new(),
-                    symmetries_continuous: Vec::new(),
-                },
-                mesh,
-            }
-        })
-        .collect();
-    ObjectSet { dir: ycb.to_path_buf(), entries }
-}
-
 #[test]
 fn real_ycb_frames_give_every_object_back_from_gt_offsets() {
     let ycb = shared().join("data/ycbv");
@@ -140,7 +93,7 @@ fn real_ycb_frames_give_every_object_back_from_gt_offsets() {
         let frame = ds.load_frame(id).unwrap();
         let classes: Vec<u32> = frame.gt.iter().map(|g| g.obj_id).collect();
         assert_eq!(classes.len(), 3, "{id}: {classes:?}");
-        let objects = ycb_objects(&ycb, &ds, &classes);
+        let objects = ObjectSet::from_ycb(&ds, &ycb.join("keypoints")).unwrap();
         let syms = symmetry_sets(&objects);
         let prep = PrepConfig { n_points: 4096, ..PrepConfig::tiny() };
         let source = Source::GtSanity { prep, vote: VoteConfig::default(), seed: 0 };
