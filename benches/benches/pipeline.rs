@@ -1,5 +1,7 @@
-//! Per-frame run time of the stages that do not need a trained model: point
-//! preprocessing, voting + fitting on noisy votes, and the network forward at `tiny`.
+//! Per-frame run time at the `tiny` (160×120, 1,024 points) and `paper` (640×480,
+//! 12,800 points) input sizes: point preprocessing, the pose stage (voting + fitting on
+//! noisy votes with 20 % background points, FBP on and off), the forward of the `tiny`
+//! network, and the total per frame.
 //!
 //! Run: `cargo bench -p dkspose-benches` (or `cargo xtask bench`).
 
@@ -32,15 +34,37 @@ fn scene_depth(w: usize, h: usize) -> (DepthMap, Rgb8) {
     (d, rgb)
 }
 
+/// A network input size: `tiny` (160×120, 1,024 points) or `paper` (640×480, 12,800).
+#[derive(Clone, Copy)]
+struct Preset {
+    name: &'static str,
+    w: usize,
+    h: usize,
+    n: usize,
+}
+
+const PRESETS: [Preset; 2] = [
+    Preset { name: "tiny", w: 160, h: 120, n: 1024 },
+    Preset { name: "paper", w: 640, h: 480, n: 12_800 },
+];
+
+fn prep(p: Preset, d: &DepthMap, rgb: &Rgb8, k: &Intrinsics) -> (Vec<[f32; 3]>, Vec<u32>) {
+    let cloud = point_sampling::sample_points(d, rgb, k, p.n, 7).unwrap();
+    let knn = point_sampling::knn_self(&cloud.xyz, 16);
+    (cloud.xyz, knn)
+}
+
 fn bench_prep(c: &mut Criterion) {
-    let (d, rgb) = scene_depth(160, 120);
-    let k = intrinsics(160);
-    c.bench_function("prep_tiny_160x120_1024pts_knn16", |b| {
-        b.iter(|| {
-            let cloud = point_sampling::sample_points(&d, &rgb, &k, 1024, 7).unwrap();
-            point_sampling::knn_self(&cloud.xyz, 16)
-        })
-    });
+    let mut g = c.benchmark_group("prep");
+    g.sample_size(10);
+    for p in PRESETS {
+        let (d, rgb) = scene_depth(p.w, p.h);
+        let k = intrinsics(p.w);
+        g.bench_function(format!("{}_{}x{}_{}pts_knn16", p.name, p.w, p.h, p.n), |b| {
+            b.iter(|| prep(p, &d, &rgb, &k))
+        });
+    }
+    g.finish();
 }
 
 /// Votes of `n_obj` objects with `per_obj` points each: Gaussian noise σ = 1 cm around
@@ -54,7 +78,9 @@ struct Votes {
     model: Vec<Vec<[f32; 3]>>,
 }
 
-fn noisy_votes(n_obj: usize, per_obj: usize, n_kps: usize) -> Votes {
+/// `n_obj` objects × `per_obj` points (see [`Votes`]) plus `n_bg` background points
+/// (label 0) whose offsets point anywhere within ±20 cm.
+fn noisy_votes(n_obj: usize, per_obj: usize, n_kps: usize, n_bg: usize) -> Votes {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut xyz = Vec::new();
     let mut labels = Vec::new();
@@ -91,40 +117,55 @@ fn noisy_votes(n_obj: usize, per_obj: usize, n_kps: usize) -> Votes {
             }
         }
     }
+    for _ in 0..n_bg {
+        let p: [f32; 3] = [rng.random_range(-0.4..0.4), rng.random_range(-0.3..0.3), 0.9];
+        xyz.push(p);
+        labels.push(0);
+        ctr.push(std::array::from_fn(|_| rng.random_range(-0.2..0.2)));
+        for _ in 0..n_kps {
+            kp.push(std::array::from_fn(|_| rng.random_range(-0.2..0.2)));
+        }
+    }
     Votes { xyz, labels, ctr, kp, model }
+}
+
+/// Voting + fitting of every object (the pose stage); returns the number of poses.
+fn pose_stage(v: &Votes, cfg: &VoteConfig) -> usize {
+    let votes = hough_vote::vote_objects(&v.xyz, &v.labels, &v.ctr, &v.kp, 8, cfg).unwrap();
+    votes
+        .iter()
+        .filter_map(|o| {
+            let mut scene = o.keypoints.clone();
+            scene.push(o.center);
+            pose_fit::fit_rigid_f32(&v.model[o.class_id as usize - 1], &scene, None).ok()
+        })
+        .count()
+}
+
+/// Pose-stage votes for a preset: 5 objects sharing 80 % of the points, 20 % background.
+fn preset_votes(p: Preset) -> Votes {
+    let bg = p.n / 5;
+    noisy_votes(5, (p.n - bg) / 5, 8, bg)
 }
 
 fn bench_vote(c: &mut Criterion) {
     let mut g = c.benchmark_group("pose_stage");
     g.sample_size(10);
-    let v = noisy_votes(5, 200, 8);
-    let cfg = VoteConfig::default();
-    g.bench_function("vote_fit_5obj_200pts", |b| {
-        b.iter(|| {
-            let votes =
-                hough_vote::vote_objects(&v.xyz, &v.labels, &v.ctr, &v.kp, 8, &cfg).unwrap();
-            votes
-                .iter()
-                .map(|o| {
-                    let mut scene = o.keypoints.clone();
-                    scene.push(o.center);
-                    pose_fit::fit_rigid_f32(&v.model[o.class_id as usize - 1], &scene, None)
-                        .unwrap()
-                })
-                .count()
-        })
-    });
+    for p in PRESETS {
+        let v = preset_votes(p);
+        for fbp in [true, false] {
+            let cfg = VoteConfig { fbp, ..VoteConfig::default() };
+            let name = format!("{}_{}pts_5obj_{}", p.name, p.n, if fbp { "fbp" } else { "nofbp" });
+            g.bench_function(name, |b| b.iter(|| pose_stage(&v, &cfg)));
+        }
+    }
     g.finish();
 }
 
-fn bench_network(c: &mut Criterion) {
-    let n = 1024;
-    let cfg = fusion_net::NetConfig::tiny(7);
-    let k = cfg.knn_k;
-    let model = fusion_net::Model::new(cfg.clone(), 0).unwrap();
-    let (h, w) = (120, 160);
+fn random_sample(p: Preset, k: usize) -> fusion_net::Sample {
+    let (h, w, n) = (p.h, p.w, p.n);
     let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let sample = fusion_net::Sample {
+    fusion_net::Sample {
         height: h,
         width: w,
         rgb: (0..3 * h * w).map(|_| rng.random_range(-1.0..1.0)).collect(),
@@ -134,12 +175,46 @@ fn bench_network(c: &mut Criterion) {
         labels: Vec::new(),
         ctr_of: Vec::new(),
         kp_of: Vec::new(),
-    };
+        loss_weights: Vec::new(),
+    }
+}
+
+/// The network forward of the `tiny` network (the one `dkspose train` trains) at both
+/// input sizes; and the total per frame = preprocessing + forward + pose stage (the pose
+/// stage on realistic noisy votes of the same size, since an untrained network's votes
+/// are not realistic), FBP on and off.
+fn bench_network(c: &mut Criterion) {
+    let cfg = fusion_net::NetConfig::tiny(7);
+    let k = cfg.knn_k;
+    let model = fusion_net::Model::new(cfg.clone(), 0).unwrap();
     let mut g = c.benchmark_group("network");
     g.sample_size(10);
-    g.bench_function("forward_tiny_120x160_1024pts", |b| {
-        b.iter(|| model.predict(std::slice::from_ref(&sample)).unwrap())
-    });
+    for p in PRESETS {
+        let sample = random_sample(p, k);
+        g.bench_function(format!("forward_{}_{}x{}_{}pts", p.name, p.h, p.w, p.n), |b| {
+            b.iter(|| model.predict(std::slice::from_ref(&sample)).unwrap())
+        });
+    }
+    g.finish();
+    let mut g = c.benchmark_group("total");
+    g.sample_size(10);
+    for p in PRESETS {
+        let (d, rgb) = scene_depth(p.w, p.h);
+        let kk = intrinsics(p.w);
+        let sample = random_sample(p, k);
+        let v = preset_votes(p);
+        for fbp in [true, false] {
+            let vcfg = VoteConfig { fbp, ..VoteConfig::default() };
+            let name = format!("{}_{}pts_{}", p.name, p.n, if fbp { "fbp" } else { "nofbp" });
+            g.bench_function(name, |b| {
+                b.iter(|| {
+                    let (xyz, _) = prep(p, &d, &rgb, &kk);
+                    let out = model.predict(std::slice::from_ref(&sample)).unwrap();
+                    (xyz.len(), out.len(), pose_stage(&v, &vcfg))
+                })
+            });
+        }
+    }
     g.finish();
 }
 

@@ -8,6 +8,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
+mod ablate;
+
 #[derive(Parser, Debug)]
 #[command(name = "xtask", about = "dkspose project tasks")]
 struct Cli {
@@ -61,6 +63,38 @@ enum Cmd {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// The paper's ablations (Tables 3, 4, 6): trains every configuration a table needs
+    /// (resumable, finished runs skipped), evaluates each on the test split and writes
+    /// docs/results/<dataset>-<preset>-table{3,4,6}.md and .json.
+    Ablate {
+        /// 3, 4, 6 or all.
+        #[arg(long, default_value = "all")]
+        table: String,
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// BOP dataset root with train and test splits (default: the synthetic dataset
+        /// of the built-in objects, generated when absent).
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+        /// Objects directory of the dataset's objects.
+        #[arg(long, default_value = "data/objects")]
+        objects: PathBuf,
+        /// Comma-separated training seeds.
+        #[arg(long, default_value = "1,2")]
+        seeds: String,
+        /// Optimiser steps per training run (the default fits `--table all`, 10 runs,
+        /// in about 3 hours on 2 idle cores).
+        #[arg(long, default_value_t = 2500)]
+        steps: usize,
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        /// Work directory (datasets, runs).
+        #[arg(long, default_value = "runs/ablate")]
+        out: PathBuf,
+        /// Directory of the result tables.
+        #[arg(long, default_value = "docs/results")]
+        results: PathBuf,
+    },
     /// Run the criterion benchmarks (release).
     Bench {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -68,7 +102,7 @@ enum Cmd {
     },
 }
 
-fn root() -> PathBuf {
+pub(crate) fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_default()
 }
 
@@ -77,7 +111,7 @@ fn cargo() -> String {
 }
 
 /// Builds the release binary and returns its path.
-fn build_release() -> Result<PathBuf> {
+pub(crate) fn build_release() -> Result<PathBuf> {
     let t = Instant::now();
     eprintln!("xtask: building the release dkspose binary (first build takes a few minutes)");
     let st = Command::new(cargo())
@@ -95,7 +129,7 @@ fn build_release() -> Result<PathBuf> {
     Ok(target.join("release").join("dkspose"))
 }
 
-fn run(bin: &Path, args: &[String]) -> Result<()> {
+pub(crate) fn run(bin: &Path, args: &[String]) -> Result<()> {
     eprintln!("xtask: {} {}", bin.display(), args.join(" "));
     let st = Command::new(bin)
         .current_dir(root())
@@ -108,8 +142,43 @@ fn run(bin: &Path, args: &[String]) -> Result<()> {
     Ok(())
 }
 
-fn s(v: &[&str]) -> Vec<String> {
+pub(crate) fn s(v: &[&str]) -> Vec<String> {
     v.iter().map(|x| x.to_string()).collect()
+}
+
+/// The default synthetic dataset of the built-in objects (train: 80 scenes × 5 views,
+/// test: 12 × 2), generated under `data` (resumable); returns the commands it ran.
+pub(crate) fn synth_default(
+    bin: &Path,
+    objects: &Path,
+    data: &Path,
+    seed: u64,
+) -> Result<Vec<String>> {
+    let (o, d) = (objects.to_string_lossy().to_string(), data.to_string_lossy().to_string());
+    let mut cmds = Vec::new();
+    for (split, scenes, views, sd) in
+        [("train", "80", "5", seed), ("test", "12", "2", seed + 1_000_000)]
+    {
+        let sd = sd.to_string();
+        let args = s(&[
+            "synth",
+            "--objects",
+            &o,
+            "--out",
+            &d,
+            "--split",
+            split,
+            "--scenes",
+            scenes,
+            "--views",
+            views,
+            "--seed",
+            &sd,
+        ]);
+        cmds.push(format!("{} {}", bin.display(), args.join(" ")));
+        run(bin, &args)?;
+    }
+    Ok(cmds)
 }
 
 fn demo(minutes: f64, out: &Path, seed: u64) -> Result<()> {
@@ -123,43 +192,7 @@ fn demo(minutes: f64, out: &Path, seed: u64) -> Result<()> {
     let data = out.join("dataset");
     let (o, d) = (objects.to_string_lossy().to_string(), data.to_string_lossy().to_string());
     let seed_s = seed.to_string();
-    let test_seed = (seed + 1_000_000).to_string();
-    run(
-        &bin,
-        &s(&[
-            "synth",
-            "--objects",
-            &o,
-            "--out",
-            &d,
-            "--split",
-            "train",
-            "--scenes",
-            "80",
-            "--views",
-            "5",
-            "--seed",
-            &seed_s,
-        ]),
-    )?;
-    run(
-        &bin,
-        &s(&[
-            "synth",
-            "--objects",
-            &o,
-            "--out",
-            &d,
-            "--split",
-            "test",
-            "--scenes",
-            "12",
-            "--views",
-            "2",
-            "--seed",
-            &test_seed,
-        ]),
-    )?;
+    synth_default(&bin, &objects, &data, seed)?;
     let run_dir = out.join("run").to_string_lossy().to_string();
     let mins = minutes.to_string();
     run(
@@ -240,6 +273,33 @@ fn main() -> Result<()> {
             run(&build_release()?, &[vec!["keypoints".into()], args].concat())
         }
         Cmd::Predict { args } => run(&build_release()?, &[vec!["predict".into()], args].concat()),
+        Cmd::Ablate { table, preset, dataset, objects, seeds, steps, batch, out, results } => {
+            let tables = match table.as_str() {
+                "all" => vec![3, 4, 6],
+                t => vec![t
+                    .parse::<u32>()
+                    .ok()
+                    .filter(|x| [3, 4, 6].contains(x))
+                    .with_context(|| format!("--table {t}: expected 3, 4, 6 or all"))?],
+            };
+            let seeds = seeds
+                .split(',')
+                .map(|x| {
+                    x.trim().parse::<u64>().with_context(|| format!("--seeds: '{x}' is not a seed"))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            ablate::ablate(&ablate::AblateOptions {
+                tables,
+                preset,
+                dataset,
+                objects,
+                seeds,
+                steps,
+                batch,
+                out,
+                results,
+            })
+        }
         Cmd::Bench { args } => {
             let st = Command::new(cargo())
                 .current_dir(root())

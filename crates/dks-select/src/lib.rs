@@ -148,10 +148,60 @@ pub fn loss_weights(
     w
 }
 
+/// The FPS8 baseline of the paper's Table 4: for each target keypoint (camera frame, m)
+/// of a group (an object instance), the point of that group nearest to it.
+///
+/// `points` are the N sampled points (camera frame, m), `group[p]` the instance of point
+/// `p` (`None` = background), `targets` pairs of (instance, keypoint position). A target
+/// whose instance owns no point selects nothing. Ties go to the lower point index. The
+/// result holds each selected point once, in target order; use it with
+/// [`loss_weights`] like DKS's selection.
+pub fn nearest_points(
+    points: &[[f32; 3]],
+    group: &[Option<usize>],
+    targets: &[(usize, [f32; 3])],
+) -> Vec<usize> {
+    let mut out: Vec<usize> = Vec::with_capacity(targets.len());
+    for &(g, t) in targets {
+        let mut best: Option<(f32, usize)> = None;
+        for (p, (x, gp)) in points.iter().zip(group).enumerate() {
+            if *gp != Some(g) {
+                continue;
+            }
+            let d = (0..3).map(|i| (x[i] - t[i]) * (x[i] - t[i])).sum::<f32>();
+            if best.is_none_or(|(bd, _)| d < bd) {
+                best = Some((d, p));
+            }
+        }
+        if let Some((_, p)) = best {
+            if !out.contains(&p) {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn nearest_points_per_instance() {
+        let pts = [[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.2, 0.0, 1.0], [0.3, 0.0, 1.0]];
+        let group = [Some(0), Some(0), Some(1), None];
+        // Keypoint of instance 0 near point 2 (instance 1) must pick point 1, not 2;
+        // the instance-1 keypoint near background point 3 picks point 2; a keypoint
+        // of instance 5 (no points) picks nothing; duplicates are kept once.
+        let targets =
+            [(0, [0.19, 0.0, 1.0]), (1, [0.31, 0.0, 1.0]), (5, [0.0; 3]), (0, [0.12, 0.0, 1.0])];
+        assert_eq!(nearest_points(&pts, &group, &targets), vec![1, 2]);
+        let fg = [true, true, true, false];
+        let w =
+            loss_weights(4, &nearest_points(&pts, &group, &targets), &fg, &DksConfig::default());
+        assert_eq!(w, vec![1.0, 2.0, 2.0, 0.0]);
+    }
 
     #[test]
     fn hand_made_winners() {

@@ -16,7 +16,7 @@ use std::time::Instant;
 use dks_geom::Pose;
 use metrics::{AucTable, InstanceResult, RecallTable, TargetErrors};
 use rgbd_io::{Frame, RgbdDataset};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::objects::ObjectSet;
 use crate::predictor::{gt_offsets, poses_from_offsets, PoseEstimate, Predictor};
@@ -47,6 +47,7 @@ pub fn results_by_frame(rows: &[rgbd_io::BopResult]) -> HashMap<(u32, u32), Vec<
             n_votes: 0,
             instance: 0,
             flags: pose_fit::PoseFlags::empty(),
+            keypoints: Vec::new(),
         });
     }
     map
@@ -66,15 +67,43 @@ pub struct InstanceRecord {
     pub mssd: Option<f64>,
     pub mspd: Option<f64>,
     pub score: Option<f32>,
+    /// Keypoint error (m): mean distance between the voted keypoints and the GT ones
+    /// (the model keypoints at the GT pose), the smallest over the object's symmetries;
+    /// `None` without a voted estimate (failures, results CSVs).
+    pub kp_err: Option<f64>,
 }
 
-/// Mean per-frame timings (ms).
-#[derive(Debug, Clone, Copy, Default, Serialize)]
+/// Per-frame timings (ms): means over all frames, and medians over the frames after
+/// the first (warm-up). `total` = preprocessing + network + pose (file loading apart).
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
 pub struct Timings {
     pub load_ms: f64,
     pub prep_ms: f64,
     pub network_ms: f64,
     pub pose_ms: f64,
+    #[serde(default)]
+    pub median_load_ms: f64,
+    #[serde(default)]
+    pub median_prep_ms: f64,
+    #[serde(default)]
+    pub median_network_ms: f64,
+    #[serde(default)]
+    pub median_pose_ms: f64,
+    #[serde(default)]
+    pub median_total_ms: f64,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    }
 }
 
 /// The result of an evaluation.
@@ -89,6 +118,10 @@ pub struct EvalReport {
     /// LineMOD ADD(S)-0.1d and BOP AR table.
     pub recall: RecallTable,
     pub timings: Timings,
+    /// Network parameters (evaluations of a checkpoint only).
+    pub n_params: Option<usize>,
+    /// Mean keypoint error (m) over the instances with a voted estimate.
+    pub mean_kp_err: Option<f64>,
     pub instances: Vec<InstanceRecord>,
 }
 
@@ -163,27 +196,29 @@ pub fn score_frame(
     gts.iter()
         .map(|&gi| {
             let g = &frame.gt[gi];
-            let none = (None, None, None, None, None);
-            let (add, adds, mssd, mspd, score) = match (gt_used[gi], objects.by_id(g.obj_id)) {
-                (Some(ei), Some(obj)) => {
-                    let e = &estimates[ei];
-                    let pts = &obj.metric_points;
-                    let sy = syms.get(&g.obj_id).map(Vec::as_slice).unwrap_or(&[]);
-                    let k = &frame.intrinsics;
-                    let mssd = metrics::mssd(pts, &g.pose, &e.pose, sy);
-                    let mssd = metrics::sphere_gate(mssd, &g.pose, &e.pose, obj.info.diameter);
-                    let mspd =
-                        metrics::mspd(pts, k, &g.pose, &e.pose, sy) * 640.0 / k.width.max(1) as f64;
-                    (
-                        Some(metrics::add(pts, &g.pose, &e.pose)),
-                        Some(metrics::adds(pts, &g.pose, &e.pose)),
-                        Some(mssd),
-                        Some(mspd),
-                        Some(e.score),
-                    )
-                }
-                _ => none,
-            };
+            let none = (None, None, None, None, None, None);
+            let (add, adds, mssd, mspd, score, kp_err) =
+                match (gt_used[gi], objects.by_id(g.obj_id)) {
+                    (Some(ei), Some(obj)) => {
+                        let e = &estimates[ei];
+                        let pts = &obj.metric_points;
+                        let sy = syms.get(&g.obj_id).map(Vec::as_slice).unwrap_or(&[]);
+                        let k = &frame.intrinsics;
+                        let mssd = metrics::mssd(pts, &g.pose, &e.pose, sy);
+                        let mssd = metrics::sphere_gate(mssd, &g.pose, &e.pose, obj.info.diameter);
+                        let mspd = metrics::mspd(pts, k, &g.pose, &e.pose, sy) * 640.0
+                            / k.width.max(1) as f64;
+                        (
+                            Some(metrics::add(pts, &g.pose, &e.pose)),
+                            Some(metrics::adds(pts, &g.pose, &e.pose)),
+                            Some(mssd),
+                            Some(mspd),
+                            Some(e.score),
+                            keypoint_error(&e.keypoints, &obj.keypoints, &g.pose, sy),
+                        )
+                    }
+                    _ => none,
+                };
             InstanceRecord {
                 scene_id: frame.scene_id,
                 im_id: frame.im_id,
@@ -194,9 +229,36 @@ pub fn score_frame(
                 mssd,
                 mspd,
                 score,
+                kp_err,
             }
         })
         .collect()
+}
+
+/// Mean distance (m) between voted keypoints (camera frame) and the model keypoints at
+/// the GT pose, minimised over the symmetry transforms `syms` (identity when empty).
+/// `None` when the counts differ or nothing was voted.
+pub fn keypoint_error(
+    voted: &[nalgebra::Vector3<f64>],
+    model_kps: &[nalgebra::Vector3<f64>],
+    gt: &Pose,
+    syms: &[Pose],
+) -> Option<f64> {
+    if voted.is_empty() || voted.len() != model_kps.len() {
+        return None;
+    }
+    let identity = [Pose::identity()];
+    let syms = if syms.is_empty() { &identity[..] } else { syms };
+    syms.iter()
+        .map(|s| {
+            voted
+                .iter()
+                .zip(model_kps)
+                .map(|(v, k)| (v - gt.apply(&s.apply(k))).norm())
+                .sum::<f64>()
+                / voted.len() as f64
+        })
+        .min_by(f64::total_cmp)
 }
 
 /// Estimates for one frame from the chosen source, with timings added to `t`.
@@ -261,14 +323,35 @@ pub fn evaluate(
     let syms = symmetry_sets(objects);
     let mut t = Timings::default();
     let mut records = Vec::new();
+    // Per-frame [load, prep, network, pose, total] after the warm-up frame.
+    let mut per_frame: [Vec<f64>; 5] = Default::default();
     for (i, id) in ids.iter().enumerate() {
+        let before = t;
         let t0 = Instant::now();
         let frame = ds.load_frame(id)?;
         t.load_ms += t0.elapsed().as_secs_f64() * 1e3;
         let est = estimate_frame(&frame, objects, source, &mut t)?;
+        if i > 0 || ids.len() == 1 {
+            let d = [
+                t.load_ms - before.load_ms,
+                t.prep_ms - before.prep_ms,
+                t.network_ms - before.network_ms,
+                t.pose_ms - before.pose_ms,
+            ];
+            for (k, x) in d.iter().enumerate() {
+                per_frame[k].push(*x);
+            }
+            per_frame[4].push(d[1] + d[2] + d[3]);
+        }
         records.extend(score_frame(&frame, objects, &syms, &est, cfg.min_visib_fract));
         on_frame(i + 1, ids.len(), &frame, &est);
     }
+    let [ml, mp, mn, mo, mt] = per_frame.each_mut().map(|v| median(v));
+    t.median_load_ms = ml;
+    t.median_prep_ms = mp;
+    t.median_network_ms = mn;
+    t.median_pose_ms = mo;
+    t.median_total_ms = mt;
     let n = ids.len() as f64;
     t.load_ms /= n;
     t.prep_ms /= n;
@@ -301,6 +384,14 @@ pub fn evaluate(
         table,
         recall,
         timings: t,
+        n_params: match source {
+            Source::Network(p) => Some(p.model.n_params()),
+            _ => None,
+        },
+        mean_kp_err: {
+            let e: Vec<f64> = records.iter().filter_map(|r| r.kp_err).collect();
+            (!e.is_empty()).then(|| e.iter().sum::<f64>() / e.len() as f64)
+        },
         instances: records,
     })
 }

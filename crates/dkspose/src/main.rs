@@ -194,6 +194,10 @@ struct TrainArgs {
     /// Train without DKS weights (FFB6D-style: 1 on foreground, 0 on background).
     #[arg(long)]
     no_dks: bool,
+    /// The paper's FPS8 baseline (Table 4) instead of DKS: the point nearest each mesh
+    /// keypoint weighs 2, other foreground 1, background 0.
+    #[arg(long, conflicts_with = "no_dks")]
+    fps8: bool,
     /// Points sampled per frame.
     #[arg(long, default_value_t = 1024)]
     points: usize,
@@ -239,6 +243,10 @@ struct EvalArgs {
     /// Feed ground-truth segmentation and offsets into voting + fitting instead of the network.
     #[arg(long)]
     gt_sanity: bool,
+    /// Vote without FBP: predicted-background points join every class's voting set
+    /// (the paper's Table 3 "w/o FBP").
+    #[arg(long)]
+    no_fbp: bool,
     /// Directory for eval.json, eval.md and overlay PNGs.
     #[arg(long)]
     out: PathBuf,
@@ -327,7 +335,8 @@ fn cmd_train(a: &TrainArgs) -> Result<()> {
         lr: a.lr,
         weight_decay: a.weight_decay,
         seed: a.seed,
-        dks: (!a.no_dks).then_some(DksConfig { k: a.dks_k, ..DksConfig::default() }),
+        dks: (!a.no_dks && !a.fps8).then_some(DksConfig { k: a.dks_k, ..DksConfig::default() }),
+        fps8: a.fps8,
         ckpt_every: a.ckpt_every,
         prep,
         net: None,
@@ -372,7 +381,11 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
             .with_context(|| format!("opening dataset {}", a.dataset.display()))?
     };
     let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
-    let vote = VoteConfig { max_instances: a.max_instances.max(1), ..VoteConfig::default() };
+    let vote = VoteConfig {
+        max_instances: a.max_instances.max(1),
+        fbp: !a.no_fbp,
+        ..VoteConfig::default()
+    };
     let predictor;
     let results;
     let source = if let Some(csv) = &a.results {
@@ -420,7 +433,7 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         return Err(e.context("writing an overlay picture"));
     }
     let md = format!(
-        "# Evaluation: {} ({}), split '{}'\n\n{} frames, {} instances. Mean time per frame: load {:.1} ms, preprocessing {:.1} ms, network {:.1} ms, pose {:.1} ms.\n\n## YCB-Video protocol\n\n{}\n## LineMOD and BOP protocols\n\n{}\n![accuracy vs threshold](curves.png)\n",
+        "# Evaluation: {} ({}), split '{}'\n\n{} frames, {} instances. Mean time per frame: load {:.1} ms, preprocessing {:.1} ms, network {:.1} ms, pose {:.1} ms (median after the first frame: {:.1} ms in all).\n\n## YCB-Video protocol\n\n{}\n## LineMOD and BOP protocols\n\n{}\n![accuracy vs threshold](curves.png)\n",
         a.dataset.display(),
         report.mode,
         report.split,
@@ -430,6 +443,7 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         report.timings.prep_ms,
         report.timings.network_ms,
         report.timings.pose_ms,
+        report.timings.median_total_ms,
         report.table.to_markdown(),
         report.recall.to_markdown()
     );

@@ -31,6 +31,9 @@ pub struct PoseEstimate {
     /// Basic checks that failed (behind the camera, centre outside the image, too few
     /// votes); empty when the pose looks plausible. Set by [`flag_estimates`].
     pub flags: pose_fit::PoseFlags,
+    /// The voted keypoints (camera frame, m; the object set's keypoint order) the pose
+    /// was fitted to; empty when the estimate did not come from voting (results CSV).
+    pub keypoints: Vec<Vector3<f64>>,
 }
 
 /// Minimum number of supporting votes below which a pose is flagged.
@@ -78,6 +81,7 @@ pub fn fit_votes(
         let mut model: Vec<Vector3<f64>> = obj.keypoints.clone();
         model.push(obj.center);
         let mut scene: Vec<Vector3<f64>> = v.keypoints.iter().map(dks_geom::v3).collect();
+        let voted = scene.clone();
         scene.push(dks_geom::v3(&v.center));
         let fit = match ransac {
             None => pose_fit::fit_rigid(&model, &scene, None),
@@ -92,6 +96,7 @@ pub fn fit_votes(
                 n_votes: v.n_votes,
                 instance: v.instance,
                 flags: pose_fit::PoseFlags::empty(),
+                keypoints: voted,
             });
         }
     }

@@ -180,6 +180,7 @@ pub fn prepare(
         labels: Vec::new(),
         ctr_of: Vec::new(),
         kp_of: Vec::new(),
+        loss_weights: Vec::new(),
     };
     let mut targets = None;
     if with_targets {
@@ -216,4 +217,36 @@ pub fn prepare(
         targets = Some(t);
     }
     Ok(Prepared { sample, xyz: cloud.xyz, pixel: cloud.pixel, targets })
+}
+
+/// Offset-loss weights of the paper's FPS8 baseline (Table 4): the sampled point of each
+/// GT instance nearest to each of its object's mesh keypoints (at the GT pose) weighs
+/// `cfg.w_selected`, the other foreground points `cfg.w_foreground`, background
+/// `cfg.w_background`. `p` must have been prepared with targets; N weights.
+pub fn fps8_weights(
+    p: &Prepared,
+    frame: &Frame,
+    objects: &ObjectSet,
+    cfg: &fusion_net::DksConfig,
+) -> Result<Vec<f32>> {
+    let t = p.targets.as_ref().ok_or_else(|| {
+        Error::Data(format!(
+            "scene {} image {}: FPS8 weights need a frame prepared with targets",
+            frame.scene_id, frame.im_id
+        ))
+    })?;
+    let group: Vec<Option<usize>> =
+        t.instance.iter().map(|&g| (g != usize::MAX).then_some(g)).collect();
+    let mut targets = Vec::new();
+    for (gi, g) in frame.gt.iter().enumerate() {
+        if let Some(obj) = objects.by_id(g.obj_id) {
+            for kp in &obj.keypoints {
+                let c = g.pose.apply(kp);
+                targets.push((gi, [c[0] as f32, c[1] as f32, c[2] as f32]));
+            }
+        }
+    }
+    let selected = dks_select::nearest_points(&p.xyz, &group, &targets);
+    let fg: Vec<bool> = t.labels.iter().map(|&l| l > 0).collect();
+    Ok(dks_select::loss_weights(p.xyz.len(), &selected, &fg, cfg))
 }

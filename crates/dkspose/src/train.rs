@@ -16,7 +16,7 @@ use rgbd_io::{BopDataset, Frame};
 use serde::{Deserialize, Serialize};
 
 use crate::objects::ObjectSet;
-use crate::prep::{prepare, PrepConfig};
+use crate::prep::{fps8_weights, prepare, PrepConfig};
 use crate::{Error, Result};
 
 /// Everything a training run needs; saved as `train_config.json` beside the checkpoint.
@@ -45,10 +45,14 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Maximum frames used (all when `None`).
     pub max_frames: Option<usize>,
+    /// FPS8 baseline weights (paper Table 4) instead of DKS: the point nearest each mesh
+    /// keypoint weighs 2 (used only when `dks` is `None`).
+    #[serde(default)]
+    pub fps8: bool,
 }
 
 /// What a finished run reports.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainSummary {
     pub steps: usize,
     pub final_loss: f32,
@@ -107,6 +111,7 @@ fn make_batch(
     objects: &ObjectSet,
     prep: &PrepConfig,
     seed: u64,
+    fps8: bool,
 ) -> Result<Vec<Sample>> {
     idx.par_iter()
         .enumerate()
@@ -114,9 +119,20 @@ fn make_batch(
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((j as u64 + 1) << 40));
             let mut f = frames[fi].clone();
             jitter(&mut f.rgb, &mut rng);
-            prepare(&f, objects, prep, true, rng.random()).map(|p| p.sample)
+            let p = prepare(&f, objects, prep, true, rng.random())?;
+            let mut sample = p.sample.clone();
+            if fps8 {
+                sample.loss_weights =
+                    fps8_weights(&p, &f, objects, &fusion_net::DksConfig::default())?;
+            }
+            Ok(sample)
         })
         .collect()
+}
+
+/// Path of the summary a finished run writes (its presence marks the run as done).
+pub fn summary_path(out_dir: &Path) -> PathBuf {
+    out_dir.join("summary.json")
 }
 
 /// Learning rate at progress `p` ∈ [0, 1]: linear warm-up over the first 3 %, then
@@ -238,6 +254,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             &objects,
             &opts.prep,
             opts.seed.wrapping_mul(0x9E37_79B9).wrapping_add(step as u64),
+            opts.fps8 && opts.dks.is_none(),
         )?;
         let l = trainer.step(&batch)?;
         if !l.total.is_finite() {
@@ -270,12 +287,17 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     }
     save(&trainer, step)?;
     bar.finish_and_clear();
-    Ok(TrainSummary {
+    let summary = TrainSummary {
         steps: step,
         final_loss: last_loss,
         elapsed_s: t_start.elapsed().as_secs_f64(),
         checkpoint: ckpt,
         n_frames: frames.len(),
         n_params,
-    })
+    };
+    let sp = summary_path(&opts.out_dir);
+    let json = serde_json::to_vec_pretty(&summary)
+        .map_err(|e| Error::Data(format!("{}: {e}", sp.display())))?;
+    rgbd_io::atomic_write(&sp, &json)?;
+    Ok(summary)
 }

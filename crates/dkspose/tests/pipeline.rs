@@ -90,11 +90,13 @@ fn smoke_train_few_steps_then_evaluate() {
         resume: false,
         progress: false,
         max_frames: None,
+        fps8: false,
     };
     let s = train(&opts).unwrap();
     assert_eq!(s.steps, 6);
     assert!(s.final_loss.is_finite());
     assert!(s.checkpoint.exists());
+    assert!(dkspose::train::summary_path(&out).exists());
     let log = std::fs::read_to_string(out.join("log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 6);
 
@@ -124,6 +126,45 @@ fn smoke_train_few_steps_then_evaluate() {
     let m = r.table.mean();
     assert!((0.0..=100.0).contains(&m.adds_auc));
     assert!(r.timings.network_ms > 0.0);
+}
+
+#[test]
+fn fps8_weights_mark_the_points_nearest_the_mesh_keypoints() {
+    let (objects_dir, ds_root) = fixture();
+    let objects = ObjectSet::load(objects_dir).unwrap();
+    let ds = BopDataset::open(ds_root).unwrap();
+    let frame = ds.load_frame("train", 0, 0).unwrap();
+    let p = dkspose::prep::prepare(&frame, &objects, &PrepConfig::tiny(), true, 7).unwrap();
+    let w = dkspose::prep::fps8_weights(&p, &frame, &objects, &Default::default()).unwrap();
+    let t = p.targets.as_ref().unwrap();
+    assert_eq!(w.len(), p.xyz.len());
+    let mut n_sel = 0;
+    for (i, &wi) in w.iter().enumerate() {
+        let fg = t.labels[i] > 0;
+        match (fg, wi) {
+            (false, x) => assert_eq!(x, 0.0, "background point {i}"),
+            (true, x) if x == 2.0 => {
+                n_sel += 1;
+                // It is, for some keypoint of its instance, the nearest point of that instance.
+                let g = &frame.gt[t.instance[i]];
+                let obj = objects.by_id(g.obj_id).unwrap();
+                let d2 = |j: usize, c: &nalgebra::Vector3<f64>| {
+                    (0..3).map(|a| (p.xyz[j][a] as f64 - c[a]).powi(2)).sum::<f64>()
+                };
+                let nearest_for_some = obj.keypoints.iter().any(|kp| {
+                    let c = g.pose.apply(kp);
+                    (0..p.xyz.len())
+                        .filter(|&j| t.instance[j] == t.instance[i])
+                        .all(|j| d2(i, &c) <= d2(j, &c) + 1e-9)
+                });
+                assert!(nearest_for_some, "point {i} is not nearest to any keypoint");
+            }
+            (true, x) => assert_eq!(x, 1.0, "foreground point {i}"),
+        }
+    }
+    let n_inst = (0..frame.gt.len()).filter(|gi| t.instance.contains(gi)).count();
+    assert!(n_inst > 0);
+    assert!(n_sel >= n_inst && n_sel <= 8 * n_inst, "{n_sel} selected for {n_inst} instances");
 }
 
 fn copy_dir(src: &Path, dst: &Path) {

@@ -32,6 +32,11 @@ pub struct Sample {
     pub ctr_of: Vec<f32>,
     /// N×n_kps×3 point − keypoint_k (m), 0 on background; training target, empty for inference.
     pub kp_of: Vec<f32>,
+    /// N per-point offset-loss weights chosen by the caller (e.g. the FPS8 baseline of the
+    /// paper's Table 4: 2 on the points nearest each mesh keypoint, 1 on the other
+    /// foreground points, 0 on background). Empty = the trainer's rule (DKS weights, or
+    /// 1 on foreground / 0 on background). Used only when the trainer runs without DKS.
+    pub loss_weights: Vec<f32>,
 }
 
 impl Sample {
@@ -82,6 +87,17 @@ impl Sample {
             check_finite("ctr_of", &self.ctr_of)?;
             check_len("kp_of", self.kp_of.len(), n * cfg.n_kps * 3)?;
             check_finite("kp_of", &self.kp_of)?;
+            if !self.loss_weights.is_empty() {
+                check_len("loss_weights", self.loss_weights.len(), n)?;
+                if let Some((i, &w)) = self
+                    .loss_weights
+                    .iter()
+                    .enumerate()
+                    .find(|(_, &w)| !(w.is_finite() && w >= 0.0))
+                {
+                    return Err(format!("loss_weights[{i}] = {w} is not a finite weight ≥ 0"));
+                }
+            }
         }
         Ok(())
     }

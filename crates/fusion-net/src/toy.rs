@@ -119,7 +119,18 @@ pub fn scene(
         }
     }
     let knn = brute_force_knn(&points, n_points, cfg.knn_k);
-    Ok(Sample { height, width, rgb, points, pix, knn, labels, ctr_of, kp_of })
+    Ok(Sample {
+        height,
+        width,
+        rgb,
+        points,
+        pix,
+        knn,
+        labels,
+        ctr_of,
+        kp_of,
+        loss_weights: Vec::new(),
+    })
 }
 
 /// k nearest neighbours of every point (itself first, then by distance, ties by index);

@@ -96,7 +96,12 @@ impl Trainer {
         match &self.cfg.dks {
             None => {
                 for s in batch {
-                    weights.extend(s.labels.iter().map(|&l| if l > 0 { 1f32 } else { 0.0 }));
+                    if s.loss_weights.is_empty() {
+                        weights.extend(s.labels.iter().map(|&l| if l > 0 { 1f32 } else { 0.0 }));
+                    } else {
+                        n_selected += s.loss_weights.iter().filter(|&&w| w > 1.0).count();
+                        weights.extend_from_slice(&s.loss_weights);
+                    }
                 }
             }
             Some(dcfg) => {
