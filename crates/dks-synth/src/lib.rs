@@ -10,7 +10,6 @@
 //! - [`models`]: BOP model directories and OBJ directories as generator inputs.
 //! - [`keypoints`]: surface FPS and texture-aware (corner-feature) keypoints and
 //!   FFB6D-format keypoint files for any mesh.
-//! - [`fastwrite`]: the fast (fast-deflate, rename-without-fsync) BOP scene writer.
 //! - [`scene`]: random non-colliding table-top scenes, hemisphere cameras, GT
 //!   computation and the parallel, deterministic, resumable BOP writer
 //!   [`generate_dataset`].
@@ -18,7 +17,6 @@
 //! Conventions as in `dks-geom`: metres, OpenCV camera frame, model→camera poses,
 //! row-major H×W images.
 
-pub mod fastwrite;
 pub mod keypoints;
 pub mod models;
 pub mod objects;
@@ -29,7 +27,9 @@ pub mod sensor;
 
 pub use objects::{builtin_objects, fps_keypoints, write_builtin_objects, BuiltinObject};
 pub use physics::DropConfig;
-pub use raster::{render, render_full_masks, RenderInstance, RenderOptions, RenderOutput};
+pub use raster::{
+    render, render_full_masks, render_with_full_masks, RenderInstance, RenderOptions, RenderOutput,
+};
 pub use scene::{generate_dataset, write_dataset_root, GenStats, ImageList, SynthConfig};
 pub use sensor::SensorConfig;
 

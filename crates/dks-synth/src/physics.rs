@@ -31,6 +31,10 @@ pub struct DropConfig {
     /// Friction and restitution of every collider.
     pub friction: f64,
     pub restitution: f64,
+    /// Time (s) a body must stay below rapier's sleep velocity thresholds before it
+    /// is put to sleep (rapier's own default is 2 s, which simulates resting clutter
+    /// for 2 s more than needed). Default 0.4 s.
+    pub sleep_after_s: f64,
 }
 
 impl Default for DropConfig {
@@ -44,6 +48,7 @@ impl Default for DropConfig {
             max_steps: 480,
             friction: 0.8,
             restitution: 0.05,
+            sleep_after_s: 0.4,
         }
     }
 }
@@ -146,13 +151,14 @@ pub fn drop_objects(objects: &[DropObject], cfg: &DropConfig) -> DropResult {
         let q = UnitQuaternion::from_matrix(&o.start.r);
         let axis = q.scaled_axis();
         let t = o.start.t;
-        let rb = RigidBodyBuilder::dynamic()
+        let mut rb = RigidBodyBuilder::dynamic()
             .translation(vector![t.x as Real, t.y as Real, t.z as Real])
             .rotation(vector![axis.x as Real, axis.y as Real, axis.z as Real])
             .linear_damping(0.2)
             .angular_damping(0.8)
             .ccd_enabled(true)
             .build();
+        rb.activation_mut().time_until_sleep = cfg.sleep_after_s.max(0.0) as Real;
         let h = bodies.insert(rb);
         let col = collider_for(o.mesh).density(400.0).friction(fr).restitution(re).build();
         colliders.insert_with_parent(col, h, &mut bodies);

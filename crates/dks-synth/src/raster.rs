@@ -24,10 +24,13 @@
 //!   [`RenderOptions::smooth_shading`] is on, else the face normal; normals are turned
 //!   towards the camera. Lights: one directional light plus an optional point light
 //!   (inverse-square fall-off, distance in m).
-//! - **Anti-aliasing**: with [`RenderOptions::supersample`] `s > 1` the colour is
-//!   rendered at `s×` resolution (intrinsics scaled with `(c + 0.5)·s − 0.5`, so
-//!   sub-pixel centres are uniformly spread over each pixel) and box-filtered; depth and
-//!   ids come from a separate exact pass at the pixel centres.
+//! - **Anti-aliasing**: with [`RenderOptions::supersample`] `s > 1` the colour of
+//!   *edge pixels* (an id or depth discontinuity in their 8-neighbourhood) is the box
+//!   filter of `s × s` sub-samples rendered at `s×` resolution (intrinsics scaled with
+//!   `(c + 0.5)·s − 0.5`, so sub-pixel centres are uniformly spread over each pixel);
+//!   triangles away from every edge pixel are skipped in that pass. Other pixels keep
+//!   the colour shaded at their centre, as with MSAA. Depth and ids always come from
+//!   the exact pass at the pixel centres.
 //! - **Background**: an optional ground plane (checker + noise, or a tiled image),
 //!   intersected analytically per pixel (exact depth); rays that miss it or hit it
 //!   beyond `max_depth` get depth 0 and the [`Backdrop`] colour.
@@ -156,7 +159,7 @@ pub struct RenderOptions<'a> {
     pub point_light: Option<PointLight>,
     /// Interpolate vertex normals when the mesh has them. Default true.
     pub smooth_shading: bool,
-    /// Colour supersampling factor per axis (1 = off). Default 1.
+    /// Colour supersampling factor per axis for edge pixels (1 = off). Default 1.
     pub supersample: u32,
     /// Optional ground plane drawn behind everything (its own depth test applies).
     pub background: Option<GroundPlane<'a>>,
@@ -220,6 +223,56 @@ struct Target {
     color: Option<Vec<[f32; 3]>>,
     /// Where the plane or an object was drawn (for the backdrop).
     drawn: Vec<bool>,
+    /// Supersampled colour pass restricted to some output pixels: only samples of
+    /// active pixels are needed (others may be skipped or left unshaded).
+    active: Option<ActivePixels>,
+}
+
+/// The output pixels of a supersampled pass that need their sub-samples (the edge
+/// pixels), with a summed-area table for "any active pixel in this box" queries.
+struct ActivePixels {
+    /// Supersampling factor: sample `(x, y)` belongs to pixel `(x / ss, y / ss)`.
+    ss: usize,
+    /// Output image size.
+    w: usize,
+    h: usize,
+    /// `w × h` flags, row-major.
+    on: Vec<bool>,
+    /// `(w + 1) × (h + 1)` prefix counts of `on`.
+    sat: Vec<u32>,
+}
+
+impl ActivePixels {
+    fn new(w: usize, h: usize, ss: usize, on: Vec<bool>) -> Self {
+        let mut sat = vec![0u32; (w + 1) * (h + 1)];
+        for y in 0..h {
+            let mut run = 0u32;
+            for x in 0..w {
+                run += u32::from(on[y * w + x]);
+                sat[(y + 1) * (w + 1) + x + 1] = sat[y * (w + 1) + x + 1] + run;
+            }
+        }
+        ActivePixels { ss, w, h, on, sat }
+    }
+
+    /// Is the pixel of sample `(x, y)` (≥ 0) active?
+    #[inline]
+    fn sample_on(&self, x: usize, y: usize) -> bool {
+        let (px, py) = (x / self.ss, y / self.ss);
+        px < self.w && py < self.h && self.on[py * self.w + px]
+    }
+
+    /// Any active pixel among those of the samples `[x0, x1] × [y0, y1]` (≥ 0)?
+    fn any(&self, x0: usize, y0: usize, x1: usize, y1: usize) -> bool {
+        let (px0, py0) = (x0 / self.ss, y0 / self.ss);
+        let (px1, py1) = ((x1 / self.ss).min(self.w - 1), (y1 / self.ss).min(self.h - 1));
+        if px0 > px1 || py0 > py1 {
+            return false;
+        }
+        let w1 = self.w + 1;
+        let s = |x: usize, y: usize| self.sat[y * w1 + x] as i64;
+        s(px1 + 1, py1 + 1) - s(px0, py1 + 1) - s(px1 + 1, py0) + s(px0, py0) > 0
+    }
 }
 
 impl Target {
@@ -234,6 +287,7 @@ impl Target {
             id: vec![0; n],
             color: with_color.then(|| vec![empty.map(f32::from); n]),
             drawn: if with_color { vec![false; n] } else { Vec::new() },
+            active: None,
         }
     }
 }
@@ -311,11 +365,13 @@ fn sample_bilinear(tex: &Rgb8, u: f64, v: f64) -> [f64; 3] {
     if w == 0 || h == 0 || tex.data.len() < (w * h * 3) as usize {
         return [255.0; 3];
     }
-    let x = u * w as f64 - 0.5;
-    let y = (1.0 - v) * h as f64 - 0.5;
-    if !(x.is_finite() && y.is_finite()) {
+    if !(u.is_finite() && v.is_finite()) {
         return [255.0; 3];
     }
+    // Wrap first (exact for any finite value), so that the texel index below stays
+    // in range even for UVs far outside [0, 1] (|u·W| ≥ 2⁶³ would overflow it).
+    let x = u.rem_euclid(1.0) * w as f64 - 0.5;
+    let y = (1.0 - v.rem_euclid(1.0)) * h as f64 - 0.5;
     let (xf, yf) = (floor_i64(x), floor_i64(y));
     let (fx, fy) = (x - xf as f64, y - yf as f64);
     let x0 = xf.rem_euclid(w) as usize;
@@ -357,8 +413,16 @@ fn shade(
     s
 }
 
-/// Rasterizes one instance into `t` (depth test against what is there).
-fn draw_instance(k: &Intrinsics, inst: &RenderInstance, opts: &RenderOptions, t: &mut Target) {
+/// Rasterizes one instance into `t` (depth test against what is there). When `cover`
+/// is given (one flag per target pixel), every pixel centre the instance covers is
+/// flagged whatever the depth test says: the instance's silhouette as if drawn alone.
+fn draw_instance(
+    k: &Intrinsics,
+    inst: &RenderInstance,
+    opts: &RenderOptions,
+    t: &mut Target,
+    mut cover: Option<&mut [bool]>,
+) {
     let mesh = inst.mesh;
     let cam: Vec<Vector3<f64>> = mesh.vertices.iter().map(|p| inst.pose.apply_f32(p)).collect();
     let proj: Vec<PVert> = cam
@@ -422,6 +486,13 @@ fn draw_instance(k: &Intrinsics, inst: &RenderInstance, opts: &RenderOptions, t:
         if umin > umax || vmin > vmax {
             continue;
         }
+        if let Some(act) = &t.active {
+            let (x0, y0) = ((umin as i64 - t.ou) as usize, (vmin as i64 - t.ov) as usize);
+            let (x1, y1) = ((umax as i64 - t.ou) as usize, (vmax as i64 - t.ov) as usize);
+            if !act.any(x0, y0, x1, y1) {
+                continue;
+            }
+        }
         let eq = [EdgeEq::new(b, c), EdgeEq::new(c, a), EdgeEq::new(a, b)];
         let inv_area = 1.0 / area;
         let iz = [1.0 / a.z, 1.0 / b.z, 1.0 / c.z];
@@ -468,6 +539,12 @@ fn draw_instance(k: &Intrinsics, inst: &RenderInstance, opts: &RenderOptions, t:
                 let inv_z = b0 * iz[0] + b1 * iz[1] + b2 * iz[2];
                 let z = 1.0 / inv_z;
                 let idx = row + (u - t.ou) as usize;
+                if let Some(c) = cover.as_deref_mut() {
+                    // Exactly the pixels that would be drawn into an empty target.
+                    if z < f64::INFINITY {
+                        c[idx] = true;
+                    }
+                }
                 if z.is_nan() || z >= t.depth[idx] {
                     continue;
                 }
@@ -561,6 +638,9 @@ fn draw_plane(k: &Intrinsics, gp: &GroundPlane, light: &Light, t: &mut Target) {
         let v = (t.ov + j as i64) as f64;
         let row_dir = e0 + ey * v;
         for i in 0..t.w {
+            if t.active.as_ref().is_some_and(|a| !a.sample_on(i, j)) {
+                continue;
+            }
             let u = (t.ou + i as i64) as f64;
             let dz = row_dir.z + ex.z * u;
             let z = -cw.z / dz;
@@ -600,7 +680,7 @@ fn fill_backdrop(bd: &Backdrop, empty: [u8; 3], scale: f64, t: &mut Target) {
     for j in 0..t.h {
         for i in 0..t.w {
             let idx = j * t.w + i;
-            if t.drawn[idx] {
+            if t.drawn[idx] || t.active.as_ref().is_some_and(|a| !a.sample_on(i, j)) {
                 continue;
             }
             let (x, y) = ((t.ou + i as i64) as f64 / scale, (t.ov + j as i64) as f64 / scale);
@@ -649,49 +729,222 @@ fn to_rgb8(w: usize, h: usize, buf: &[[f32; 3]]) -> Rgb8 {
 /// images. Instances with `instance_id == 0` are drawn but indistinguishable from the
 /// background in [`RenderOutput::instance`].
 pub fn render(k: &Intrinsics, instances: &[RenderInstance], opts: &RenderOptions) -> RenderOutput {
+    render_impl(k, instances, opts, false).0
+}
+
+/// [`render`] and [`render_full_masks`] in one go, with identical results: the full
+/// silhouettes of instances whose projection lies inside the image are taken from the
+/// coverage of the main pass (no extra rasterization); only truncated instances are
+/// rendered again on the 3W × 3H canvas.
+pub fn render_with_full_masks(
+    k: &Intrinsics,
+    instances: &[RenderInstance],
+    opts: &RenderOptions,
+) -> (RenderOutput, Vec<FullMask>) {
+    let (out, masks) = render_impl(k, instances, opts, true);
+    (out, masks.unwrap_or_default())
+}
+
+fn render_impl(
+    k: &Intrinsics,
+    instances: &[RenderInstance],
+    opts: &RenderOptions,
+    want_masks: bool,
+) -> (RenderOutput, Option<Vec<FullMask>>) {
     let (w, h) = (k.width, k.height);
     let ss = opts.supersample.max(1) as usize;
-    let mut t = Target::new(0, 0, w, h, ss == 1, opts.empty_rgb);
+    let mut t = Target::new(0, 0, w, h, true, opts.empty_rgb);
     if let Some(gp) = &opts.background {
         draw_plane(k, gp, &opts.light, &mut t);
     }
+    let mut masks = want_masks.then(|| Vec::with_capacity(instances.len()));
     for inst in instances {
-        draw_instance(k, inst, opts, &mut t);
+        match &mut masks {
+            Some(ms) => match projected_window(k, inst, opts) {
+                Window::Inside => {
+                    let mut cover = vec![false; w * h];
+                    draw_instance(k, inst, opts, &mut t, Some(&mut cover));
+                    let mask = Mask { width: w, height: h, data: cover };
+                    let count = mask.count() as u64;
+                    let bbox = mask.bbox().map(|[x, y, bw, bh]| [x, y, bw - 1, bh - 1]);
+                    ms.push(FullMask { mask, px_count_all: count, bbox });
+                }
+                win => {
+                    draw_instance(k, inst, opts, &mut t, None);
+                    ms.push(full_mask_in(k, inst, opts, win));
+                }
+            },
+            None => draw_instance(k, inst, opts, &mut t, None),
+        }
     }
+    fill_backdrop(&opts.backdrop, opts.empty_rgb, 1.0, &mut t);
     let depth = DepthMap {
         width: w,
         height: h,
         data: t.depth.iter().map(|&z| if z.is_finite() { z as f32 } else { 0.0 }).collect(),
     };
-    let rgb = if ss == 1 {
-        fill_backdrop(&opts.backdrop, opts.empty_rgb, 1.0, &mut t);
-        to_rgb8(w, h, t.color.as_deref().unwrap_or(&[]))
-    } else {
-        // Colour pass at ss× resolution, then a box filter.
+    let mut color = t.color.take().unwrap_or_default();
+    if ss > 1 {
+        // Edge pixels only: a colour pass at ss× resolution for the pixels next to an
+        // id or depth discontinuity, box-filtered into them; elsewhere the colour
+        // shaded at the pixel centre stays (as MSAA: coverage supersampled, interior
+        // shading once per pixel).
+        let edges = edge_pixels(w, h, &t.id, &depth.data);
         let ks = k.scaled(ss as f64);
         let mut ts = Target::new(0, 0, ks.width, ks.height, true, opts.empty_rgb);
+        ts.active = Some(ActivePixels::new(w, h, ss, edges));
         if let Some(gp) = &opts.background {
             draw_plane(&ks, gp, &opts.light, &mut ts);
         }
         for inst in instances {
-            draw_instance(&ks, inst, opts, &mut ts);
+            draw_instance(&ks, inst, opts, &mut ts, None);
         }
         fill_backdrop(&opts.backdrop, opts.empty_rgb, ss as f64, &mut ts);
-        let src = ts.color.unwrap_or_default();
-        let mut acc = vec![[0f32; 3]; w * h];
+        let src = ts.color.as_deref().unwrap_or(&[]);
         let norm = 1.0 / (ss * ss) as f32;
-        for (y, row) in src.chunks_exact(ks.width).enumerate().take(h * ss) {
-            let out_row = &mut acc[(y / ss) * w..(y / ss + 1) * w];
-            for (x, c) in row.iter().enumerate().take(w * ss) {
-                let o = &mut out_row[x / ss];
-                for ch in 0..3 {
-                    o[ch] += c[ch] * norm;
+        if let Some(act) = &ts.active {
+            for (p, c) in color.iter_mut().enumerate() {
+                if !act.on[p] {
+                    continue;
+                }
+                let (x, y) = (p % w, p / w);
+                let mut acc = [0f32; 3];
+                for sy in y * ss..(y + 1) * ss {
+                    for sx in x * ss..(x + 1) * ss {
+                        let sc = src[sy * ks.width + sx];
+                        for ch in 0..3 {
+                            acc[ch] += sc[ch] * norm;
+                        }
+                    }
+                }
+                *c = acc;
+            }
+        }
+    }
+    let rgb = to_rgb8(w, h, &color);
+    (RenderOutput { rgb, depth, instance: t.id }, masks)
+}
+
+/// Pixels whose 8-neighbourhood holds another id, or a depth jump (one side empty,
+/// or a relative difference above 1 %): where the supersampled colour pass is needed.
+fn edge_pixels(w: usize, h: usize, id: &[u16], depth: &[f32]) -> Vec<bool> {
+    let mut on = vec![false; w * h];
+    let differ = |a: usize, b: usize| {
+        let (za, zb) = (depth[a], depth[b]);
+        id[a] != id[b] || (za > 0.0) != (zb > 0.0) || (za - zb).abs() > 0.01 * za.max(zb)
+    };
+    for y in 0..h {
+        for x in 0..w {
+            let a = y * w + x;
+            // Right, down-left, down, down-right neighbours: each pair once.
+            let mut mark = |b: usize| {
+                if differ(a, b) {
+                    on[a] = true;
+                    on[b] = true;
+                }
+            };
+            if x + 1 < w {
+                mark(a + 1);
+            }
+            if y + 1 < h {
+                if x > 0 {
+                    mark(a + w - 1);
+                }
+                mark(a + w);
+                if x + 1 < w {
+                    mark(a + w + 1);
                 }
             }
         }
-        to_rgb8(w, h, &acc)
+    }
+    on
+}
+
+/// Where an instance's projection can cover pixel centres.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Window {
+    /// Nothing in front of the near plane (or nothing within the 3W × 3H canvas).
+    Empty,
+    /// Every pixel centre it can cover lies inside the image.
+    Inside,
+    /// Pixel window `[ou, ou1] × [ov, ov1]` of the 3W × 3H canvas (image coordinates).
+    Canvas { ou: i64, ov: i64, ou1: i64, ov1: i64 },
+}
+
+/// The pixel window covering the projections of the instance's vertices in front of
+/// the near plane (triangles with a vertex behind it are skipped by the rasterizer,
+/// so no covered pixel centre lies outside this window).
+fn projected_window(k: &Intrinsics, inst: &RenderInstance, opts: &RenderOptions) -> Window {
+    let (w, h) = (k.width as i64, k.height as i64);
+    let (mut u0, mut v0, mut u1, mut v1) =
+        (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+    for p in &inst.mesh.vertices {
+        let q = inst.pose.apply_f32(p);
+        if q.z > opts.near {
+            let (u, v) = (k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy);
+            u0 = u0.min(u);
+            v0 = v0.min(v);
+            u1 = u1.max(u);
+            v1 = v1.max(v);
+        }
+    }
+    if !(u0.is_finite() && v0.is_finite() && u1.is_finite() && v1.is_finite()) {
+        return Window::Empty;
+    }
+    let (cu0, cv0, fu1, fv1) =
+        (u0.ceil() as i64, v0.ceil() as i64, u1.floor() as i64, v1.floor() as i64);
+    if cu0 >= 0 && cv0 >= 0 && fu1 < w && fv1 < h {
+        return Window::Inside;
+    }
+    let (ou, ov) = (cu0.max(-w), cv0.max(-h));
+    let (ou1, ov1) = (fu1.min(2 * w - 1), fv1.min(2 * h - 1));
+    if ou > ou1 || ov > ov1 {
+        return Window::Empty;
+    }
+    Window::Canvas { ou, ov, ou1, ov1 }
+}
+
+/// The full silhouette of one instance rendered alone into `win`.
+fn full_mask_in(
+    k: &Intrinsics,
+    inst: &RenderInstance,
+    opts: &RenderOptions,
+    win: Window,
+) -> FullMask {
+    let (w, h) = (k.width as i64, k.height as i64);
+    let (ou, ov, ou1, ov1) = match win {
+        Window::Empty => {
+            return FullMask { mask: Mask::new(k.width, k.height), px_count_all: 0, bbox: None }
+        }
+        Window::Inside => (0, 0, w - 1, h - 1),
+        Window::Canvas { ou, ov, ou1, ov1 } => (ou, ov, ou1, ov1),
     };
-    RenderOutput { rgb, depth, instance: t.id }
+    let (tw, th) = ((ou1 - ou + 1) as usize, (ov1 - ov + 1) as usize);
+    let mut t = Target::new(ou, ov, tw, th, false, [0; 3]);
+    let mut one = *inst;
+    one.instance_id = 1;
+    draw_instance(k, &one, opts, &mut t, None);
+    let mut mask = Mask::new(k.width, k.height);
+    let mut count = 0u64;
+    let (mut x0, mut y0, mut x1, mut y1) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
+    for j in 0..th {
+        for i in 0..tw {
+            if t.id[j * tw + i] == 0 {
+                continue;
+            }
+            count += 1;
+            let (x, y) = (ou + i as i64, ov + j as i64);
+            x0 = x0.min(x);
+            y0 = y0.min(y);
+            x1 = x1.max(x);
+            y1 = y1.max(y);
+            if (0..w).contains(&x) && (0..h).contains(&y) {
+                mask.data[y as usize * k.width + x as usize] = true;
+            }
+        }
+    }
+    let bbox = (count > 0).then(|| [x0 as i32, y0 as i32, (x1 - x0) as i32, (y1 - y0) as i32]);
+    FullMask { mask, px_count_all: count, bbox }
 }
 
 /// Full (unoccluded) silhouettes: each instance rendered alone, without the ground
@@ -702,63 +955,9 @@ pub fn render_full_masks(
     instances: &[RenderInstance],
     opts: &RenderOptions,
 ) -> Vec<FullMask> {
-    let (w, h) = (k.width as i64, k.height as i64);
     instances
         .iter()
-        .map(|inst| {
-            let empty =
-                FullMask { mask: Mask::new(k.width, k.height), px_count_all: 0, bbox: None };
-            // Projected bounding box of the vertices in front of the near plane.
-            let (mut u0, mut v0, mut u1, mut v1) =
-                (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
-            for p in &inst.mesh.vertices {
-                let q = inst.pose.apply_f32(p);
-                if q.z > opts.near {
-                    let (u, v) = (k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy);
-                    u0 = u0.min(u);
-                    v0 = v0.min(v);
-                    u1 = u1.max(u);
-                    v1 = v1.max(v);
-                }
-            }
-            if !(u0.is_finite() && v0.is_finite() && u1.is_finite() && v1.is_finite()) {
-                return empty;
-            }
-            let ou = (u0.ceil() as i64).max(-w);
-            let ov = (v0.ceil() as i64).max(-h);
-            let ou1 = (u1.floor() as i64).min(2 * w - 1);
-            let ov1 = (v1.floor() as i64).min(2 * h - 1);
-            if ou > ou1 || ov > ov1 {
-                return empty;
-            }
-            let (tw, th) = ((ou1 - ou + 1) as usize, (ov1 - ov + 1) as usize);
-            let mut t = Target::new(ou, ov, tw, th, false, [0; 3]);
-            let mut one = *inst;
-            one.instance_id = 1;
-            draw_instance(k, &one, opts, &mut t);
-            let mut mask = Mask::new(k.width, k.height);
-            let mut count = 0u64;
-            let (mut x0, mut y0, mut x1, mut y1) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
-            for j in 0..th {
-                for i in 0..tw {
-                    if t.id[j * tw + i] == 0 {
-                        continue;
-                    }
-                    count += 1;
-                    let (x, y) = (ou + i as i64, ov + j as i64);
-                    x0 = x0.min(x);
-                    y0 = y0.min(y);
-                    x1 = x1.max(x);
-                    y1 = y1.max(y);
-                    if (0..w).contains(&x) && (0..h).contains(&y) {
-                        mask.data[y as usize * k.width + x as usize] = true;
-                    }
-                }
-            }
-            let bbox =
-                (count > 0).then(|| [x0 as i32, y0 as i32, (x1 - x0) as i32, (y1 - y0) as i32]);
-            FullMask { mask, px_count_all: count, bbox }
-        })
+        .map(|inst| full_mask_in(k, inst, opts, projected_window(k, inst, opts)))
         .collect()
 }
 
@@ -933,6 +1132,60 @@ mod tests {
             assert_eq!(m, full[j].mask.data);
             assert_eq!(full[j].px_count_all, full[j].mask.count() as u64);
         }
+    }
+
+    #[test]
+    fn combined_render_equals_separate_render_and_full_masks() {
+        let k = k160();
+        let sphere = cube_sphere(0.06, 12);
+        let near = quad(-0.05, -0.05, 0.03, 0.03);
+        let insts = [
+            // Inside the image, partly behind the quad.
+            RenderInstance { mesh: &sphere, pose: translate([0.02, 0.0, 0.7]), instance_id: 1 },
+            RenderInstance { mesh: &near, pose: translate([0.0, 0.0, 0.5]), instance_id: 2 },
+            // Truncated by the left image border.
+            RenderInstance { mesh: &sphere, pose: translate([-0.25, 0.01, 0.6]), instance_id: 3 },
+            // Entirely outside the 3W × 3H canvas.
+            RenderInstance { mesh: &sphere, pose: translate([3.0, 0.0, 0.6]), instance_id: 4 },
+        ];
+        for ss in [1, 2] {
+            let opts =
+                RenderOptions { cull_backfaces: false, supersample: ss, ..Default::default() };
+            let (out, masks) = render_with_full_masks(&k, &insts, &opts);
+            assert_eq!(out, render(&k, &insts, &opts));
+            let sep = render_full_masks(&k, &insts, &opts);
+            assert_eq!(masks, sep);
+            assert!(masks[2].px_count_all > masks[2].mask.count() as u64, "truncated");
+            assert!(masks[2].bbox.unwrap()[0] < 0);
+            assert_eq!(masks[3].px_count_all, 0);
+            assert!(masks[0].mask.count() > out.instance.iter().filter(|&&i| i == 1).count());
+        }
+    }
+
+    #[test]
+    fn texture_lookup_stays_in_range_for_far_out_uvs() {
+        let tex = Rgb8 {
+            width: 3,
+            height: 2,
+            data: vec![10, 20, 30, 200, 100, 50, 0, 255, 0, 90, 90, 90, 250, 5, 128, 60, 70, 80],
+        };
+        let (lo, hi) = (0.0, 255.0);
+        for &(u, v) in &[
+            (0.3, 0.6),
+            (1.3, -0.4),
+            (-7.25, 3.5),
+            (1e20, 0.5),
+            (-1e20, 0.5),
+            (0.5, 3e19),
+            (-9.3e18, -9.3e18),
+        ] {
+            let c = sample_bilinear(&tex, u, v);
+            assert!(c.iter().all(|x| x.is_finite() && *x >= lo && *x <= hi), "({u}, {v}) → {c:?}");
+        }
+        // Wrapping: whole-number shifts of the UVs give the same texel mix.
+        let a = sample_bilinear(&tex, 0.3, 0.6);
+        let b = sample_bilinear(&tex, 4.3, -2.4);
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-9), "{a:?} {b:?}");
     }
 
     #[test]

@@ -14,14 +14,13 @@
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use crate::fastwrite::FastSceneWriter;
 use dks_geom::{DepthMap, Intrinsics, Mask, Pose, Rgb8};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use rgbd_io::{CameraJson, GtEntry, GtInfo, ObjectModel};
+use rgbd_io::{BopSceneWriter, CameraJson, GtEntry, GtInfo, ObjectModel, WritePolicy};
 
 use crate::physics::{drop_objects, DropConfig, DropObject};
 use crate::raster::{
@@ -99,8 +98,9 @@ pub struct SynthConfig {
     pub plane_max_depth_m: f64,
     /// Maximum copies of one model in a scene (≥ 1). Default 1.
     pub instances_per_object: usize,
-    /// Colour supersampling factor per axis (1 = no anti-aliasing); depth and masks
-    /// are always exact at pixel centres. Default 2.
+    /// Colour supersampling factor per axis of edge pixels (1 = no anti-aliasing;
+    /// see [`RenderOptions::supersample`]); depth and masks are always exact at pixel
+    /// centres. Default 2.
     pub supersample: u32,
     /// Probability that a view gets a point light besides the directional one.
     pub point_light_prob: f64,
@@ -113,6 +113,10 @@ pub struct SynthConfig {
     pub physics: Option<DropConfig>,
     /// Sensor effects (all off by default); applied on top of `depth_noise_std_m`.
     pub sensor: SensorConfig,
+    /// How [`generate_dataset`] writes files. Default [`WritePolicy::fast`] (fast
+    /// PNGs, images renamed into place without fsync, scene JSON every 4 frames);
+    /// [`WritePolicy::default`] is the fully fsynced one.
+    pub write_policy: WritePolicy,
 }
 
 /// The YCB-Video camera at 640×480.
@@ -147,6 +151,7 @@ impl Default for SynthConfig {
             table_images: ImageList::default(),
             physics: None,
             sensor: SensorConfig::default(),
+            write_policy: WritePolicy::fast(),
         }
     }
 }
@@ -203,9 +208,12 @@ impl SynthConfig {
         }
         if let Some(p) = &self.physics {
             let pos = [p.half_extent_m, p.dt_s, p.drop_height_m];
-            if pos.iter().any(|v| !(v.is_finite() && *v > 0.0)) || p.max_steps == 0 {
+            if pos.iter().any(|v| !(v.is_finite() && *v > 0.0))
+                || p.max_steps == 0
+                || !(p.sleep_after_s.is_finite() && p.sleep_after_s >= 0.0)
+            {
                 return bad(
-                    "physics: half_extent_m, dt_s, drop_height_m and max_steps must be > 0",
+                    "physics: half_extent_m, dt_s, drop_height_m and max_steps must be > 0, sleep_after_s >= 0",
                 );
             }
         }
@@ -544,8 +552,7 @@ pub fn render_view(
             instance_id: (i + 1) as u16,
         })
         .collect();
-    let mut out = raster::render(&cfg.k, &instances, &opts);
-    let full = raster::render_full_masks(&cfg.k, &instances, &opts);
+    let (mut out, full) = raster::render_with_full_masks(&cfg.k, &instances, &opts);
     // Sensor effects first, so px_count_valid sees the final depth.
     let mut srng = rng_for(cfg.seed, TAG_VIEW, scene as u64, view as u64 ^ (1 << 62));
     let sensor = SensorConfig {
@@ -588,18 +595,16 @@ pub fn render_view(
     SynthFrame { rgb: out.rgb, depth: out.depth, gt }
 }
 
-/// Frames of one scene written between two rewrites of its JSON files.
-pub const JSON_FLUSH_EVERY: usize = 4;
-
 /// Generates `cfg.n_scenes × cfg.views_per_scene` frames into
 /// `out_split_dir/{scene:06}` (BOP layout, scene ids 0.., image ids 0..), rayon-parallel
 /// over scenes. Deterministic for a seed; resumable: frames the scene writer already
-/// has are skipped. Images go through [`FastSceneWriter`] (fast PNG deflate, rename
-/// without fsync: complete-or-absent when the process dies); the scene JSON files are
-/// rewritten (fsynced) after every [`JSON_FLUSH_EVERY`] written frames of a scene and
-/// at its end, so an interrupted run loses at most that many frames per scene in
-/// flight (they are rendered again on resume). `progress(done, total)` is called after
-/// each frame (from worker threads).
+/// has are skipped. Files go through [`BopSceneWriter`] with `cfg.write_policy`:
+/// every image is complete or absent when the process dies (temporary file +
+/// rename); the scene JSON files are rewritten (fsynced) every
+/// [`WritePolicy::json_flush_every`] frames and at the end of each scene, so an
+/// interrupted run loses at most that many frames per scene in flight (they are
+/// rendered again on resume). `progress(done, total)` is called after each frame
+/// (from worker threads).
 pub fn generate_dataset(
     cfg: &SynthConfig,
     models: &[ObjectModel],
@@ -616,11 +621,15 @@ pub fn generate_dataset(
         .into_par_iter()
         .map(|s| {
             let scene = s as u32;
-            let mut writer = FastSceneWriter::create(out_split_dir, scene, cfg.depth_scale)?;
+            let mut writer = BopSceneWriter::create_with(
+                out_split_dir,
+                scene,
+                cfg.depth_scale,
+                cfg.write_policy,
+            )?;
             let recorded = recorded_instances(writer.dir())?;
             let mut stats = GenStats::default();
             let mut layout = None;
-            let mut unflushed = 0usize;
             for view in 0..cfg.views_per_scene as u32 {
                 let complete = writer.has_frame(view)
                     && recorded
@@ -632,17 +641,12 @@ pub fn generate_dataset(
                     let layout = layout.get_or_insert_with(|| sample_layout(cfg, models, scene));
                     let frame = render_view(cfg, models, layout, scene, view);
                     writer.write_frame(view, &frame.rgb, &frame.depth, &cfg.k, &frame.gt)?;
-                    unflushed += 1;
-                    if unflushed >= JSON_FLUSH_EVERY {
-                        writer.finish()?;
-                        unflushed = 0;
-                    }
                     stats.frames_written += 1;
                     stats.instances_written += frame.gt.len();
                 }
                 progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
             }
-            if unflushed > 0 {
+            if writer.pending_frames() > 0 {
                 writer.finish()?;
             }
             Ok(stats)
@@ -1056,6 +1060,9 @@ mod tests {
             .collect();
         let (w, h) = (cfg.k.width as i64, cfg.k.height as i64);
         let (mut vis, mut inside, mut inside_dil) = (0usize, 0usize, 0usize);
+        // Visible vertices whose nearest pixel centre the object's own (written, full)
+        // silhouette covers, and how many of those are in mask_visib.
+        let (mut in_sil, mut in_sil_visib) = (0usize, 0usize);
         for scene in 0..2 {
             let d = root.join(format!("train/{scene:06}"));
             let gt = rgbd_io::read_scene_gt(&d.join("scene_gt.json")).unwrap();
@@ -1066,6 +1073,8 @@ mod tests {
                 for (i, e) in entries.iter().enumerate() {
                     let m = rgbd_io::read_mask(&d.join(format!("mask_visib/{im:06}_{i:06}.png")))
                         .unwrap();
+                    let full =
+                        rgbd_io::read_mask(&d.join(format!("mask/{im:06}_{i:06}.png"))).unwrap();
                     for v in &plys[&e.obj_id].vertices {
                         let p = e.pose.apply_f32(v);
                         let Some([u, vv]) = cfg.k.project(&p) else { continue };
@@ -1078,7 +1087,12 @@ mod tests {
                             continue; // occluded or self-occluded vertex
                         }
                         vis += 1;
-                        inside += usize::from(m.get(x as usize, y as usize));
+                        let hit = m.get(x as usize, y as usize);
+                        inside += usize::from(hit);
+                        if full.get(x as usize, y as usize) {
+                            in_sil += 1;
+                            in_sil_visib += usize::from(hit);
+                        }
                         // 1-px dilation, as the reference measurement in
                         // rendering-notes.md §4.
                         let near = (-1i64..=1).any(|dy| {
@@ -1098,13 +1112,30 @@ mod tests {
         }
         let frac = inside as f64 / vis as f64;
         let frac_dil = inside_dil as f64 / vis as f64;
-        println!("{vis} visible vertices: {frac:.4} inside mask_visib, {frac_dil:.4} inside it dilated by 1 px");
+        let frac_sil = in_sil as f64 / vis as f64;
+        let frac_sil_visib = in_sil_visib as f64 / in_sil as f64;
+        println!(
+            "{vis} visible vertices: {frac:.4} inside mask_visib, {frac_dil:.4} inside it \
+             dilated by 1 px; {frac_sil:.4} land on a pixel of their own full mask, and of \
+             those {frac_sil_visib:.4} are inside mask_visib"
+        );
         assert!(vis > 500, "{vis}");
-        // The reference renderers reach 99.6–99.8 % against the 1-px-dilated mask;
-        // undilated, vertices on the silhouette rim that round to a pixel centre just
-        // outside it (e.g. where an object touches the table) miss by construction.
+        // The misses of the undilated check are rim vertices whose nearest pixel centre
+        // lies just outside the object's own rasterized silhouette (on the table, at
+        // the same depth within 3 mm, where the object touches it): no mask that
+        // samples pixel centres can hold them. The reference renderers reach
+        // 99.6–99.8 % against the 1-px-dilated mask (rendering-notes.md §4).
         assert!(frac_dil >= 0.99, "{frac_dil} of {vis} visible vertices inside dilated mask_visib");
         assert!(frac >= 0.98, "{frac} of {vis} visible vertices inside mask_visib");
+        // Poses, full masks and depth agree: almost every depth-consistent vertex
+        // projects into its object's written full silhouette (a pose or half-pixel
+        // error would move many of them off it)...
+        assert!(frac_sil >= 0.98, "{frac_sil} of {vis} visible vertices inside their full mask");
+        // ...and visibility is right: those are in mask_visib unless occluded.
+        assert!(
+            frac_sil_visib >= 0.99,
+            "{frac_sil_visib} of {in_sil} silhouette vertices inside mask_visib"
+        );
         let _ = std::fs::remove_dir_all(&root);
     }
 }

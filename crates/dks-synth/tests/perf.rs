@@ -175,16 +175,23 @@ fn ycb_breakdown() {
         let t = Instant::now();
         w.write_frame(0, &f.rgb, &f.depth, &c.k, &f.gt).unwrap();
         w.finish().unwrap();
-        println!("write frame (rgbd-io, fsync): {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
-        let mut w =
-            dks_synth::fastwrite::FastSceneWriter::create(&dir.join("fast"), 0, c.depth_scale)
-                .unwrap();
+        println!(
+            "write frame (WritePolicy::default, fsync): {:.1} ms",
+            t.elapsed().as_secs_f64() * 1e3
+        );
+        let mut w = rgbd_io::BopSceneWriter::create_with(
+            &dir.join("fast"),
+            0,
+            c.depth_scale,
+            rgbd_io::WritePolicy::fast(),
+        )
+        .unwrap();
         let t = Instant::now();
         w.write_frame(0, &f.rgb, &f.depth, &c.k, &f.gt).unwrap();
         let t_img = t.elapsed().as_secs_f64() * 1e3;
         w.finish().unwrap();
         println!(
-            "write frame (fastwrite): images {t_img:.1} ms, + JSON {:.1} ms",
+            "write frame (WritePolicy::fast): images {t_img:.1} ms, + JSON {:.1} ms",
             t.elapsed().as_secs_f64() * 1e3
         );
         let _ = std::fs::remove_dir_all(&dir);

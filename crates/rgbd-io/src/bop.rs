@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use dks_geom::{DepthMap, Intrinsics, Mask, Mesh, Pose, Rgb8};
 
 use crate::images::{
-    read_depth, read_mask, read_rgb, write_depth_png, write_mask_png, write_rgb_png,
+    depth_png_bytes, mask_png_bytes, read_depth, read_mask, read_rgb, rgb_png_bytes,
 };
 use crate::json::{
     read_camera_json, read_models_info, read_scene_camera, read_scene_gt, read_scene_gt_info,
@@ -360,25 +360,104 @@ impl crate::dataset::RgbdDataset for BopDataset {
     }
 }
 
+/// How the PNGs of a [`BopSceneWriter`] are encoded. All settings are lossless and
+/// give the same pixel values; they trade file size for encoding time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PngEncoding {
+    /// The `image` crate's default encoder (adaptive per-row filter choice), byte for
+    /// byte what [`crate::write_rgb_png`], [`crate::write_depth_png`] and
+    /// [`crate::write_mask_png`] write.
+    #[default]
+    Standard,
+    /// Fast deflate with fixed row filters (`Sub` for RGB and depth, none for the 0/255
+    /// masks): several times quicker to encode, files somewhat larger.
+    Fast,
+    /// Strongest deflate, adaptive filters: smallest files, slowest.
+    Small,
+}
+
+impl PngEncoding {
+    /// Encoder settings for an image kind (`mask` = 0/255 masks).
+    fn settings(self, mask: bool) -> crate::images::PngSettings {
+        use image::codecs::png::{CompressionType, FilterType};
+        match self {
+            PngEncoding::Standard => None,
+            PngEncoding::Fast => Some((
+                CompressionType::Fast,
+                if mask { FilterType::NoFilter } else { FilterType::Sub },
+            )),
+            PngEncoding::Small => Some((CompressionType::Best, FilterType::Adaptive)),
+        }
+    }
+}
+
+/// Durability and speed settings of a [`BopSceneWriter`]. [`Default`] is the safe
+/// behaviour (fsynced images, JSON only when [`BopSceneWriter::finish`] is called);
+/// [`WritePolicy::fast`] is the generator's throughput setting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WritePolicy {
+    /// PNG encoder settings.
+    pub png: PngEncoding,
+    /// fsync every image file before renaming it into place. Without it every file is
+    /// still complete or absent when the *process* dies (temporary file + rename),
+    /// which is what resuming relies on, but recently written images may be lost or
+    /// empty after an OS crash or power loss. The scene JSON files are always fsynced.
+    pub fsync_images: bool,
+    /// Rewrite the three scene JSON files automatically after this many
+    /// [`write_frame`](BopSceneWriter::write_frame) calls since the last write
+    /// (0 = only in [`finish`](BopSceneWriter::finish)). A frame whose images are on
+    /// disk but whose JSON record is not is unknown to a resuming writer
+    /// ([`has_frame`](BopSceneWriter::has_frame) is false) and is written again.
+    pub json_flush_every: usize,
+}
+
+impl Default for WritePolicy {
+    fn default() -> Self {
+        WritePolicy { png: PngEncoding::Standard, fsync_images: true, json_flush_every: 0 }
+    }
+}
+
+impl WritePolicy {
+    /// Fast PNGs, no image fsync, JSON every 4 frames: for bulk generation, where a
+    /// frame lost to an OS crash is simply rendered again.
+    pub fn fast() -> Self {
+        WritePolicy { png: PngEncoding::Fast, fsync_images: false, json_flush_every: 4 }
+    }
+}
+
 /// Writes one BOP scene directory `split_dir/{scene_id:06}/` with `rgb/`, `depth/`,
 /// `mask/`, `mask_visib/` and the three scene JSONs. Images are written atomically
-/// by [`write_frame`](Self::write_frame); the JSONs only by
-/// [`finish`](Self::finish), which may be called after every frame (dropping the
-/// writer does not write them).
+/// (temporary file + rename) by [`write_frame`](Self::write_frame); the JSONs by
+/// [`finish`](Self::finish), which may be called after every frame, and, with
+/// [`WritePolicy::json_flush_every`] > 0, automatically every that many frames
+/// (dropping the writer does not write them).
 #[derive(Debug)]
 pub struct BopSceneWriter {
     dir: PathBuf,
     depth_scale: f64,
+    policy: WritePolicy,
+    /// Frames recorded since the JSON files were last written.
+    unflushed: usize,
     cameras: BTreeMap<u32, SceneCamera>,
     gt: BTreeMap<u32, Vec<GtEntry>>,
     gt_info: BTreeMap<u32, Vec<GtInfo>>,
 }
 
 impl BopSceneWriter {
-    /// Creates `split_dir/{scene_id:06}` (and parents). If its JSONs exist they are
-    /// loaded so that writing resumes; their `depth_scale` must equal `depth_scale`
-    /// (PNG value × `depth_scale` = mm).
+    /// Creates `split_dir/{scene_id:06}` (and parents) with the default (safe)
+    /// [`WritePolicy`]. If its JSONs exist they are loaded so that writing resumes;
+    /// their `depth_scale` must equal `depth_scale` (PNG value × `depth_scale` = mm).
     pub fn create(split_dir: &Path, scene_id: u32, depth_scale: f64) -> Result<Self> {
+        Self::create_with(split_dir, scene_id, depth_scale, WritePolicy::default())
+    }
+
+    /// [`create`](Self::create) with an explicit write policy.
+    pub fn create_with(
+        split_dir: &Path,
+        scene_id: u32,
+        depth_scale: f64,
+        policy: WritePolicy,
+    ) -> Result<Self> {
         let dir = split_dir.join(format!("{scene_id:06}"));
         if !(depth_scale.is_finite() && depth_scale > 0.0) {
             return Err(IoError::invalid(
@@ -405,7 +484,7 @@ impl BopSceneWriter {
         let info_path = load("scene_gt_info.json");
         let gt_info =
             if info_path.is_file() { read_scene_gt_info(&info_path)? } else { BTreeMap::new() };
-        Ok(BopSceneWriter { dir, depth_scale, cameras, gt, gt_info })
+        Ok(BopSceneWriter { dir, depth_scale, policy, unflushed: 0, cameras, gt, gt_info })
     }
 
     /// The scene directory.
@@ -413,11 +492,22 @@ impl BopSceneWriter {
         &self.dir
     }
 
+    /// The write policy in use.
+    pub fn policy(&self) -> WritePolicy {
+        self.policy
+    }
+
+    /// Writes one image file under the policy (`bytes` = a complete PNG).
+    fn put(&self, path: &Path, bytes: &[u8]) -> Result<()> {
+        crate::atomic_write_with(path, bytes, self.policy.fsync_images)
+    }
+
     /// Writes `rgb/IMID.png`, `depth/IMID.png` (depth in metres), and per instance
     /// `i` the masks `mask_visib/IMID_i.png` (third tuple field, visible part) and
     /// `mask/IMID_i.png` (fourth, full silhouette), then records K and the GT in
-    /// memory (replacing any earlier record of `im_id`). All images and `k` must have
-    /// the same size.
+    /// memory (replacing any earlier record of `im_id`), and writes the JSON files
+    /// when [`WritePolicy::json_flush_every`] frames are pending. All images and `k`
+    /// must have the same size.
     pub fn write_frame(
         &mut self,
         im_id: u32,
@@ -462,15 +552,24 @@ impl BopSceneWriter {
                 ));
             }
         }
-        write_rgb_png(&rgb_path, rgb)?;
-        write_depth_png(&depth_path, depth, self.depth_scale)?;
+        let png = self.policy.png;
+        self.put(&rgb_path, &rgb_png_bytes(&rgb_path, rgb, png.settings(false))?)?;
+        let d = depth_png_bytes(&depth_path, depth, self.depth_scale, png.settings(false))?;
+        self.put(&depth_path, &d)?;
         for (i, (_, _, mv, mf)) in gt.iter().enumerate() {
-            write_mask_png(&self.dir.join("mask_visib").join(format!("{stem}_{i:06}.png")), mv)?;
-            write_mask_png(&self.dir.join("mask").join(format!("{stem}_{i:06}.png")), mf)?;
+            let name = format!("{stem}_{i:06}.png");
+            for (sub, m) in [("mask_visib", mv), ("mask", mf)] {
+                let p = self.dir.join(sub).join(&name);
+                self.put(&p, &mask_png_bytes(&p, m, png.settings(true))?)?;
+            }
         }
         self.cameras.insert(im_id, SceneCamera::from_intrinsics(k, self.depth_scale));
         self.gt.insert(im_id, gt.iter().map(|g| g.0.clone()).collect());
         self.gt_info.insert(im_id, gt.iter().map(|g| g.1.clone()).collect());
+        self.unflushed += 1;
+        if self.policy.json_flush_every > 0 && self.unflushed >= self.policy.json_flush_every {
+            self.finish()?;
+        }
         Ok(())
     }
 
@@ -481,11 +580,197 @@ impl BopSceneWriter {
             && self.gt_info.contains_key(&im_id)
     }
 
+    /// Frames recorded in memory but not yet in the JSON files.
+    pub fn pending_frames(&self) -> usize {
+        self.unflushed
+    }
+
     /// Writes `scene_camera.json`, `scene_gt.json` and `scene_gt_info.json`
-    /// atomically from everything recorded so far.
+    /// atomically (fsynced) from everything recorded so far.
     pub fn finish(&mut self) -> Result<()> {
         write_scene_camera(&self.dir.join("scene_camera.json"), &self.cameras)?;
         write_scene_gt(&self.dir.join("scene_gt.json"), &self.gt)?;
-        write_scene_gt_info(&self.dir.join("scene_gt_info.json"), &self.gt_info)
+        write_scene_gt_info(&self.dir.join("scene_gt_info.json"), &self.gt_info)?;
+        self.unflushed = 0;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dks_geom::Pose;
+    use nalgebra::{Matrix3, Vector3};
+
+    fn tmp(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("rgbd-io-bop-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    type TestFrame = (Rgb8, DepthMap, Vec<(GtEntry, GtInfo, Mask, Mask)>);
+
+    fn frame(w: usize, h: usize, seed: usize) -> TestFrame {
+        let rgb = Rgb8 {
+            width: w,
+            height: h,
+            data: (0..w * h * 3).map(|i| ((i * 7 + seed * 13) % 251) as u8).collect(),
+        };
+        let depth = DepthMap {
+            width: w,
+            height: h,
+            data: (0..w * h)
+                .map(|i| if i % 5 == 0 { 0.0 } else { 0.3 + (i + seed) as f32 * 1e-3 })
+                .collect(),
+        };
+        let mv = Mask { width: w, height: h, data: (0..w * h).map(|i| i % 3 == 0).collect() };
+        let mf = Mask { width: w, height: h, data: (0..w * h).map(|i| i % 3 != 2).collect() };
+        let e = GtEntry {
+            obj_id: 3,
+            pose: Pose::new(Matrix3::identity(), Vector3::new(0.01, -0.02, 0.5 + seed as f64)),
+        };
+        let info = GtInfo {
+            bbox_obj: [0, 0, w as i32 - 1, h as i32 - 1],
+            bbox_visib: [0, 0, w as i32 - 1, h as i32 - 1],
+            px_count_all: mf.count() as u64,
+            px_count_valid: mf.count() as u64,
+            px_count_visib: mv.count() as u64,
+            visib_fract: mv.count() as f64 / mf.count() as f64,
+        };
+        (rgb, depth, vec![(e, info, mv, mf)])
+    }
+
+    fn k(w: usize, h: usize) -> Intrinsics {
+        Intrinsics { fx: 50.0, fy: 51.0, cx: 10.3, cy: 8.7, width: w, height: h }
+    }
+
+    fn files(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+        let mut out = Vec::new();
+        let mut stack = vec![dir.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap() {
+                let p = e.unwrap().path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else {
+                    out.push((
+                        p.strip_prefix(dir).unwrap().to_path_buf(),
+                        std::fs::read(&p).unwrap(),
+                    ));
+                }
+            }
+        }
+        out.sort();
+        out
+    }
+
+    #[test]
+    fn every_policy_writes_the_same_pixels_and_json() {
+        let (w, h) = (23, 17);
+        let frames: Vec<_> = (0..3).map(|s| frame(w, h, s)).collect();
+        let root = tmp("policy");
+        let policies = [
+            WritePolicy::default(),
+            WritePolicy::fast(),
+            WritePolicy { png: PngEncoding::Small, fsync_images: true, json_flush_every: 1 },
+        ];
+        let mut listings = Vec::new();
+        for (pi, pol) in policies.iter().enumerate() {
+            let split = root.join(format!("p{pi}"));
+            let mut wr = BopSceneWriter::create_with(&split, 2, 0.1, *pol).unwrap();
+            assert_eq!(wr.policy(), *pol);
+            for (im, (rgb, d, gt)) in frames.iter().enumerate() {
+                wr.write_frame(im as u32, rgb, d, &k(w, h), gt).unwrap();
+            }
+            wr.finish().unwrap();
+            let dir = split.join("000002");
+            for (im, (rgb, d, gt)) in frames.iter().enumerate() {
+                let stem = format!("{im:06}");
+                assert_eq!(&read_rgb(&dir.join(format!("rgb/{stem}.png"))).unwrap(), rgb);
+                let back = read_depth(&dir.join(format!("depth/{stem}.png")), 0.1).unwrap();
+                for (a, b) in back.data.iter().zip(&d.data) {
+                    assert!((a - b).abs() <= 0.5e-4 + 1e-6, "{a} vs {b}");
+                }
+                let mv = read_mask(&dir.join(format!("mask_visib/{stem}_000000.png"))).unwrap();
+                let mf = read_mask(&dir.join(format!("mask/{stem}_000000.png"))).unwrap();
+                assert_eq!((&mv, &mf), (&gt[0].2, &gt[0].3));
+            }
+            let listing = files(&split);
+            assert!(listing.iter().all(|(p, _)| !p.to_string_lossy().contains(".tmp")));
+            listings.push(listing);
+        }
+        // Same files; identical JSON; decoded images equal (checked above).
+        let names = |l: &[(PathBuf, Vec<u8>)]| l.iter().map(|x| x.0.clone()).collect::<Vec<_>>();
+        for l in &listings[1..] {
+            assert_eq!(names(l), names(&listings[0]));
+            for (a, b) in l.iter().zip(&listings[0]) {
+                if a.0.extension().is_some_and(|e| e == "json") {
+                    assert_eq!(a.1, b.1, "{}", a.0.display());
+                }
+            }
+        }
+        // The default policy writes exactly the bytes of the standalone writers.
+        let d0 = root.join("p0/000002");
+        let (rgb, d, gt) = &frames[0];
+        let solo = root.join("solo");
+        crate::write_rgb_png(&solo.join("rgb.png"), rgb).unwrap();
+        crate::write_depth_png(&solo.join("depth.png"), d, 0.1).unwrap();
+        crate::write_mask_png(&solo.join("mask.png"), &gt[0].2).unwrap();
+        let rd = |p: PathBuf| std::fs::read(p).unwrap();
+        assert_eq!(rd(d0.join("rgb/000000.png")), rd(solo.join("rgb.png")));
+        assert_eq!(rd(d0.join("depth/000000.png")), rd(solo.join("depth.png")));
+        assert_eq!(rd(d0.join("mask_visib/000000_000000.png")), rd(solo.join("mask.png")));
+        // Fast encoding really differs (otherwise the policy would do nothing).
+        let d1 = root.join("p1/000002");
+        assert_ne!(rd(d1.join("rgb/000000.png")), rd(d0.join("rgb/000000.png")));
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn json_is_flushed_every_n_frames_and_resume_sees_only_flushed_frames() {
+        let (w, h) = (9, 7);
+        let root = tmp("flush");
+        let pol = WritePolicy { json_flush_every: 2, ..WritePolicy::fast() };
+        let mut wr = BopSceneWriter::create_with(&root, 0, 1.0, pol).unwrap();
+        let gt_path = wr.dir().join("scene_gt.json");
+        let (rgb, d, gt) = frame(w, h, 0);
+        wr.write_frame(0, &rgb, &d, &k(w, h), &gt).unwrap();
+        assert_eq!(wr.pending_frames(), 1);
+        assert!(!gt_path.exists(), "JSON written before the flush interval");
+        wr.write_frame(1, &rgb, &d, &k(w, h), &gt).unwrap();
+        assert_eq!(wr.pending_frames(), 0);
+        wr.write_frame(2, &rgb, &d, &k(w, h), &gt).unwrap();
+        // "Killed" here: frame 2's images exist but its JSON record does not.
+        drop(wr);
+        assert!(root.join("000000/rgb/000002.png").is_file());
+        let wr = BopSceneWriter::create_with(&root, 0, 1.0, pol).unwrap();
+        assert!(wr.has_frame(0) && wr.has_frame(1) && !wr.has_frame(2));
+        let gt = read_scene_gt(&gt_path).unwrap();
+        assert_eq!(gt.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
+        // The default policy never writes JSON by itself.
+        let mut wr = BopSceneWriter::create(&root, 1, 1.0).unwrap();
+        for im in 0..5 {
+            wr.write_frame(im, &rgb, &d, &k(w, h), &frame(w, h, 0).2).unwrap();
+        }
+        assert!(!wr.dir().join("scene_gt.json").exists());
+        assert_eq!(wr.pending_frames(), 5);
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn bad_inputs_name_the_file() {
+        let root = tmp("bad");
+        let mut wr = BopSceneWriter::create_with(&root, 0, 1.0, WritePolicy::fast()).unwrap();
+        let (rgb, mut d, gt) = frame(4, 3, 0);
+        d.data[5] = 1e6;
+        let e = wr.write_frame(0, &rgb, &d, &k(4, 3), &gt).unwrap_err().to_string();
+        assert!(e.contains("depth/000000.png") && e.contains("16-bit"), "{e}");
+        let bad_mask = Mask { width: 4, height: 2, data: vec![false; 8] };
+        let gt2 = vec![(gt[0].0.clone(), gt[0].1.clone(), bad_mask, gt[0].3.clone())];
+        let (_, d, _) = frame(4, 3, 0);
+        let e = wr.write_frame(0, &rgb, &d, &k(4, 3), &gt2).unwrap_err().to_string();
+        assert!(e.contains("mask_visib/000000_000000.png") && e.contains("size mismatch"), "{e}");
+        assert!(BopSceneWriter::create_with(&root, 0, 0.0, WritePolicy::fast()).is_err());
+        let _ = std::fs::remove_dir_all(&root);
     }
 }

@@ -4,7 +4,8 @@ use std::io::Cursor;
 use std::path::Path;
 
 use dks_geom::{DepthMap, Mask, Rgb8};
-use image::{DynamicImage, ImageBuffer, ImageFormat, Luma, Rgb};
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{DynamicImage, ExtendedColorType, ImageEncoder};
 
 use crate::{atomic_write, read_bytes, IoError, Result};
 
@@ -42,16 +43,26 @@ fn dims(path: &Path, w: usize, h: usize, len: usize, channels: usize) -> Result<
     Ok((wu, hu))
 }
 
-fn encode_png<P, C>(path: &Path, buf: &ImageBuffer<P, C>) -> Result<Vec<u8>>
-where
-    P: image::Pixel + image::PixelWithColorType,
-    [P::Subpixel]: image::EncodableLayout,
-    C: std::ops::Deref<Target = [P::Subpixel]>,
-{
-    let mut out = Cursor::new(Vec::new());
-    buf.write_to(&mut out, ImageFormat::Png)
+/// PNG encoder settings: deflate level and row filter (`None` = the `image` crate's
+/// defaults, which [`write_rgb_png`], [`write_depth_png`] and [`write_mask_png`] use).
+pub(crate) type PngSettings = Option<(CompressionType, FilterType)>;
+
+/// Encodes `bytes` (row-major, 16-bit samples in native byte order) as a `w × h` PNG.
+fn encode_png(
+    path: &Path,
+    bytes: &[u8],
+    (w, h): (u32, u32),
+    ct: ExtendedColorType,
+    settings: PngSettings,
+) -> Result<Vec<u8>> {
+    let mut out = Vec::with_capacity(bytes.len() / 2 + 1024);
+    let enc = match settings {
+        None => PngEncoder::new(&mut out),
+        Some((c, f)) => PngEncoder::new_with_quality(&mut out, c, f),
+    };
+    enc.write_image(bytes, w, h, ct)
         .map_err(|e| IoError::invalid(path, format!("cannot encode PNG: {e}")))?;
-    Ok(out.into_inner())
+    Ok(out)
 }
 
 /// Reads an 8-bit colour image (PNG or JPEG, detected from the content) as RGB,
@@ -76,10 +87,14 @@ pub fn read_rgb(path: &Path) -> Result<Rgb8> {
 
 /// Writes an RGB image (row-major H×W×3) as an 8-bit PNG, atomically.
 pub fn write_rgb_png(path: &Path, img: &Rgb8) -> Result<()> {
-    let (w, h) = dims(path, img.width, img.height, img.data.len(), 3)?;
-    let buf: ImageBuffer<Rgb<u8>, &[u8]> = ImageBuffer::from_raw(w, h, img.data.as_slice())
-        .ok_or_else(|| IoError::invalid(path, "image size mismatch"))?;
-    atomic_write(path, &encode_png(path, &buf)?)
+    atomic_write(path, &rgb_png_bytes(path, img, None)?)
+}
+
+/// The PNG file bytes of [`write_rgb_png`] with encoder `settings` (`path` only
+/// names the file in errors).
+pub(crate) fn rgb_png_bytes(path: &Path, img: &Rgb8, settings: PngSettings) -> Result<Vec<u8>> {
+    let wh = dims(path, img.width, img.height, img.data.len(), 3)?;
+    encode_png(path, &img.data, wh, ExtendedColorType::Rgb8, settings)
 }
 
 /// Reads a 16-bit single-channel depth PNG where `value · depth_scale` is
@@ -105,14 +120,24 @@ pub fn read_depth(path: &Path, depth_scale: f64) -> Result<DepthMap> {
 /// `round(1000 · z / depth_scale)`, atomically. NaN, zero and negative values become
 /// 0 (missing); a value that does not fit in 16 bits (including +∞) is an error.
 pub fn write_depth_png(path: &Path, depth: &DepthMap, depth_scale: f64) -> Result<()> {
+    atomic_write(path, &depth_png_bytes(path, depth, depth_scale, None)?)
+}
+
+/// The PNG file bytes of [`write_depth_png`] with encoder `settings`.
+pub(crate) fn depth_png_bytes(
+    path: &Path,
+    depth: &DepthMap,
+    depth_scale: f64,
+    settings: PngSettings,
+) -> Result<Vec<u8>> {
     if !(depth_scale.is_finite() && depth_scale > 0.0) {
         return Err(IoError::invalid(path, format!("depth_scale is {depth_scale}, expected > 0")));
     }
-    let (w, h) = dims(path, depth.width, depth.height, depth.data.len(), 1)?;
-    let mut out = Vec::with_capacity(depth.data.len());
+    let wh = dims(path, depth.width, depth.height, depth.data.len(), 1)?;
+    let mut out = Vec::with_capacity(depth.data.len() * 2);
     for (i, &z) in depth.data.iter().enumerate() {
         if z.is_nan() || z <= 0.0 {
-            out.push(0u16);
+            out.extend_from_slice(&0u16.to_ne_bytes());
             continue;
         }
         let q = (z as f64 * MM_PER_M / depth_scale).round();
@@ -126,11 +151,9 @@ pub fn write_depth_png(path: &Path, depth: &DepthMap, depth_scale: f64) -> Resul
                 ),
             ));
         }
-        out.push(q as u16);
+        out.extend_from_slice(&(q as u16).to_ne_bytes());
     }
-    let buf: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(w, h, out)
-        .ok_or_else(|| IoError::invalid(path, "image size mismatch"))?;
-    atomic_write(path, &encode_png(path, &buf)?)
+    encode_png(path, &out, wh, ExtendedColorType::L16, settings)
 }
 
 /// Reads an 8-bit single-channel mask PNG; values > 127 are object (`true`).
@@ -148,16 +171,20 @@ pub fn read_mask(path: &Path) -> Result<Mask> {
 
 /// Writes a mask (row-major H×W) as an 8-bit gray PNG, 255 = object, 0 = background.
 pub fn write_mask_png(path: &Path, mask: &Mask) -> Result<()> {
-    let (w, h) = dims(path, mask.width, mask.height, mask.data.len(), 1)?;
+    atomic_write(path, &mask_png_bytes(path, mask, None)?)
+}
+
+/// The PNG file bytes of [`write_mask_png`] with encoder `settings`.
+pub(crate) fn mask_png_bytes(path: &Path, mask: &Mask, settings: PngSettings) -> Result<Vec<u8>> {
+    let wh = dims(path, mask.width, mask.height, mask.data.len(), 1)?;
     let px: Vec<u8> = mask.data.iter().map(|&b| if b { 255 } else { 0 }).collect();
-    let buf: ImageBuffer<Luma<u8>, Vec<u8>> = ImageBuffer::from_raw(w, h, px)
-        .ok_or_else(|| IoError::invalid(path, "image size mismatch"))?;
-    atomic_write(path, &encode_png(path, &buf)?)
+    encode_png(path, &px, wh, ExtendedColorType::L8, settings)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use image::{ImageBuffer, ImageFormat, Luma, Rgb};
 
     fn tmp(name: &str) -> std::path::PathBuf {
         let d = std::env::temp_dir().join(format!("rgbd-io-img-unit-{}", std::process::id()));

@@ -27,7 +27,9 @@ pub mod obj;
 mod ply;
 pub mod ycb;
 
-pub use bop::{BopDataset, BopSceneWriter, Frame, GtInstance, ObjectModel};
+pub use bop::{
+    BopDataset, BopSceneWriter, Frame, GtInstance, ObjectModel, PngEncoding, WritePolicy,
+};
 pub use bop_csv::{read_results_csv, write_results_csv, BopResult};
 pub use check::{check_dataset, check_dataset_with, CheckOptions, CheckReport, Problem};
 pub use dataset::{open_dataset, FrameId, Layout, RgbdDataset};
@@ -103,8 +105,15 @@ pub(crate) fn read_bytes(path: &Path) -> Result<Vec<u8>> {
 }
 
 /// Writes `bytes` to `path` atomically: first to a temporary file in the same
-/// directory, then renamed over `path`. Creates missing parent directories.
+/// directory, fsynced, then renamed over `path`. Creates missing parent directories.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
+    atomic_write_with(path, bytes, true)
+}
+
+/// [`atomic_write`] with the fsync of the temporary file optional: without it the
+/// file is still complete or absent when the process dies, but may be lost or empty
+/// after an OS crash or power loss.
+pub(crate) fn atomic_write_with(path: &Path, bytes: &[u8], sync: bool) -> Result<()> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
@@ -122,7 +131,9 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
         use std::io::Write;
         let mut f = std::fs::File::create(&tmp).map_err(|e| IoError::io(&tmp, e))?;
         f.write_all(bytes).map_err(|e| IoError::io(&tmp, e))?;
-        f.sync_all().map_err(|e| IoError::io(&tmp, e))?;
+        if sync {
+            f.sync_all().map_err(|e| IoError::io(&tmp, e))?;
+        }
         drop(f);
         std::fs::rename(&tmp, path).map_err(|e| IoError::io(path, e))
     })();
