@@ -11,7 +11,9 @@ use std::time::Instant;
 
 use dks_geom::{DepthMap, Intrinsics, Rgb8};
 use point_sampling::ffb6d::{prepare_ffb6d, Ffb6dConfig};
-use point_sampling::grid_knn::{knn_rows, knn_self_rows};
+use point_sampling::grid_knn::{
+    knn_rows, knn_rows_ring, knn_rows_tiled, knn_self_rows, knn_self_rows_ring,
+};
 use point_sampling::normalspeed::{depth_to_mm_ffb6d, normals_at_mm};
 use point_sampling::{valid_pixels, IndexPyramid, ProjectedIndex, Projection};
 
@@ -28,12 +30,15 @@ fn cpu_s() -> f64 {
 fn time<T>(name: &str, iters: usize, mut f: impl FnMut() -> T) {
     let _ = f();
     let (w0, c0) = (Instant::now(), cpu_s());
+    let mut best = f64::INFINITY;
     for _ in 0..iters {
+        let t = Instant::now();
         std::hint::black_box(f());
+        best = best.min(t.elapsed().as_secs_f64() * 1e3);
     }
     let wall = w0.elapsed().as_secs_f64() * 1e3 / iters as f64;
     let cpu = (cpu_s() - c0) * 1e3 / iters as f64;
-    println!("{name:<44} wall {wall:8.3} ms   cpu {cpu:8.3} ms");
+    println!("{name:<44} wall {wall:8.3} ms (min {best:7.3})   cpu {cpu:8.3} ms");
 }
 
 fn main() {
@@ -98,4 +103,43 @@ fn main() {
     time("    p2r_ds_nei_idx0: 19,200 × 1-NN in 3,200", iters, || knn_rows(&l1, &g4, 1));
     time("    p2r_up_nei_idx2: 76,800 × 1-NN in 3,200", iters, || knn_rows(&l1, &g2, 1));
     time("    p2r_up_nei_idx1: 76,800 × 1-NN in 800", iters, || knn_rows(&l2, &g2, 1));
+    // Tiling sweep (`TILING=1`): the result does not depend on it, the speed does.
+    if std::env::var_os("TILING").is_some() {
+        for per_cell in [1.0, 2.0, 3.0] {
+            let lv = |n: usize| ProjectedIndex::new(&inp.xyz[..n], proj, per_cell).unwrap();
+            let (l0, l1, l2) = (lv(12_800), lv(3_200), lv(800));
+            let gi4 = ProjectedIndex::new(&g4, proj, per_cell + 1.0).unwrap();
+            println!("per_cell {per_cell} (grid {}), ring search", per_cell + 1.0);
+            time("    16-NN self in 12,800", iters, || knn_self_rows_ring(&l0, 16));
+            time("    16-NN of 3,200 in stride-4", iters, || {
+                knn_rows_ring(&gi4, &inp.xyz[..3200], 16)
+            });
+            time("    1-NN of 12,800 in 3,200", iters, || knn_rows_ring(&l1, &inp.xyz, 1));
+            time("    1-NN of stride-2 in 3,200", iters, || knn_rows_ring(&l1, &g2, 1));
+            time("    1-NN of stride-2 in 800", iters, || knn_rows_ring(&l2, &g2, 1));
+            for (tile, margin) in [(1, 1), (2, 1), (2, 2), (3, 2)] {
+                println!(
+                    "per_cell {per_cell} (grid {}), tile {tile}, margin {margin}",
+                    per_cell + 1.0
+                );
+                time("    16-NN self in 12,800", iters, || {
+                    knn_rows_tiled(&l0, &[], true, 16, tile, margin)
+                });
+                time("    16-NN of 3,200 in stride-4", iters, || {
+                    knn_rows_tiled(&gi4, &inp.xyz[..3200], false, 16, tile, margin)
+                });
+                if margin < 3 {
+                    time("    1-NN of 12,800 in 3,200", iters, || {
+                        knn_rows_tiled(&l1, &inp.xyz, false, 1, tile, margin)
+                    });
+                    time("    1-NN of stride-2 in 3,200", iters, || {
+                        knn_rows_tiled(&l1, &g2, false, 1, tile, margin)
+                    });
+                    time("    1-NN of stride-2 in 800", iters, || {
+                        knn_rows_tiled(&l2, &g2, false, 1, tile, margin)
+                    });
+                }
+            }
+        }
+    }
 }

@@ -15,7 +15,7 @@
 //! * distance: squared Euclidean, evaluated in f64 from the f32 coordinates as
 //!   `(dx² + dy²) + dz²`;
 //! * order: nearest first; equal distances are ordered by ascending point index,
-//!   except that in a self-query ([`ProjectedIndex::knn_self_into`]) the query point
+//!   except that in a self-query ([`knn_self_rows`]) the query point
 //!   itself comes first among the points at distance 0;
 //! * points exactly at the origin `[0, 0, 0]` (FFB6D's zero-xyz hole pixels) are
 //!   ordinary candidates; points with `Z ≤ 0` or non-finite coordinates are checked by
@@ -105,17 +105,19 @@ impl TopK {
             self.d.pop();
             self.rank.pop();
         }
-        let mut i = self.d.len();
+        // Insertion step without a memmove call: append, then swap backwards.
+        self.d.push(d);
+        self.rank.push(rank);
+        let mut i = self.d.len() - 1;
         while i > 0 {
             let o = self.d[i - 1].total_cmp(&d).then(self.rank[i - 1].cmp(&rank));
-            if o == std::cmp::Ordering::Greater {
-                i -= 1;
-            } else {
+            if o != std::cmp::Ordering::Greater {
                 break;
             }
+            self.d.swap(i - 1, i);
+            self.rank.swap(i - 1, i);
+            i -= 1;
         }
-        self.d.insert(i, d);
-        self.rank.insert(i, rank);
     }
 
     /// Writes the indices (rank → index) into `out` (length ≤ k).
@@ -124,6 +126,40 @@ impl TopK {
             *o = if r == 0 { self_idx } else { (r - 1) as u32 };
         }
     }
+}
+
+/// `x.floor() as i64` for `x` within ±2⁵³ (without a libm call on plain x86-64); NaN
+/// gives 0 like the cast.
+#[inline(always)]
+fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    if (t as f64) > x {
+        t - 1
+    } else {
+        t
+    }
+}
+
+/// Per-thread scratch of [`ProjectedIndex::knn_tiled`].
+#[derive(Debug, Default)]
+struct TileScratch {
+    pos: Vec<u32>,
+    cx: Vec<f32>,
+    cy: Vec<f32>,
+    cz: Vec<f32>,
+    d32: Vec<f32>,
+    sel: Vec<f32>,
+}
+
+/// A query's projection data for the window bound (see [`ProjectedIndex::window`]).
+#[derive(Debug, Clone, Copy)]
+struct QueryProj {
+    z: f64,
+    uq: f64,
+    vq: f64,
+    ku: f64,
+    kv: f64,
+    margin: f64,
 }
 
 /// A point set binned by image projection for exact k-NN queries (see the module
@@ -219,8 +255,8 @@ impl ProjectedIndex {
         };
         let (u0, v0) = if nb == 0 { (0.0, 0.0) } else { (umin, vmin) };
         let cell_of = |u: f64, v: f64| {
-            let cu = (((u - u0) / cell).floor() as usize).min(cw - 1);
-            let cv = (((v - v0) / cell).floor() as usize).min(ch - 1);
+            let cu = (floor_i64((u - u0) / cell).max(0) as usize).min(cw - 1);
+            let cv = (floor_i64((v - v0) / cell).max(0) as usize).min(ch - 1);
             cv * cw + cu
         };
         let mut count = vec![0u32; cw * ch + 1];
@@ -280,21 +316,6 @@ impl ProjectedIndex {
         out
     }
 
-    /// As [`ProjectedIndex::knn`], writing into `out` (whose length is `k`, at most
-    /// `len`), using `top` as scratch.
-    pub(crate) fn knn_into(&self, q: &[f32; 3], out: &mut [u32], top: &mut TopK) {
-        self.query(q, None, top);
-        top.write(out, 0);
-    }
-
-    /// Self-query of point `i` of the set: as `knn_into(points[i])`, with `i` placed
-    /// first among the points at distance 0.
-    pub(crate) fn knn_self_into(&self, i: u32, out: &mut [u32], top: &mut TopK) {
-        let q = self.all[i as usize];
-        self.query(&q, Some(i), top);
-        top.write(out, i);
-    }
-
     #[inline(always)]
     fn rank(i: u32, self_idx: Option<u32>) -> u64 {
         if Some(i) == self_idx {
@@ -325,6 +346,262 @@ impl ProjectedIndex {
         for &i in self.holes.iter().take(top.k) {
             top.push(dh, Self::rank(i, self_idx));
         }
+    }
+
+    /// Projection of query `q` for the window bound: `(uq, vq, ku, kv, margin)`, or
+    /// `None` when `q` cannot use the bins (non-finite, `Z ≤ 0`, projection not finite).
+    #[inline(always)]
+    fn query_proj(&self, q: &[f32; 3]) -> Option<QueryProj> {
+        if !q.iter().all(|c| c.is_finite()) || q[2] <= 0.0 {
+            return None;
+        }
+        let (x, y, z) = (q[0] as f64, q[1] as f64, q[2] as f64);
+        let uq = self.proj.fx * x / z + self.proj.cx;
+        let vq = self.proj.fy * y / z + self.proj.cy;
+        if !uq.is_finite() || !vq.is_finite() {
+            return None;
+        }
+        Some(QueryProj {
+            z,
+            uq,
+            vq,
+            ku: self.proj.fx * (x * x + z * z).sqrt() / z,
+            kv: self.proj.fy * (y * y + z * z).sqrt() / z,
+            margin: 1e-3 + 1e-9 * (uq.abs() + vq.abs() + self.cell),
+        })
+    }
+
+    /// Cell rectangle `(cu_lo, cu_hi, cv_lo, cv_hi)` (clamped to the grid) that holds
+    /// every binned point within squared distance `r2` of the query (see the module
+    /// docs for the bound); the whole grid when `r ≥ Z` or `r2` is not finite.
+    #[inline(always)]
+    fn window(&self, qp: &QueryProj, r2: f64) -> (i64, i64, i64, i64) {
+        let (cw, ch) = (self.cw as i64, self.ch as i64);
+        let r = r2.sqrt();
+        if r.is_nan() || r >= qp.z {
+            return (0, cw - 1, 0, ch - 1);
+        }
+        let cell = self.cell;
+        let cell_u = |u: f64| floor_i64(((u - self.u0) / cell).clamp(-1.0, cw as f64));
+        let cell_v = |v: f64| floor_i64(((v - self.v0) / cell).clamp(-1.0, ch as f64));
+        let bu = r * qp.ku / (qp.z - r) + qp.margin;
+        let bv = r * qp.kv / (qp.z - r) + qp.margin;
+        (
+            cell_u(qp.uq - bu).max(0),
+            cell_u(qp.uq + bu).min(cw - 1),
+            cell_v(qp.vq - bv).max(0),
+            cell_v(qp.vq + bv).min(ch - 1),
+        )
+    }
+
+    /// Adds the unbinned points (holes, `Z ≤ 0`, non-finite) to `top`.
+    #[inline(always)]
+    fn push_unbinned(&self, q: &[f32; 3], self_idx: Option<u32>, top: &mut TopK) {
+        for (p, &i) in self.other_pts.iter().zip(&self.other_idx) {
+            top.push(dist2_f64(p, q), Self::rank(i, self_idx));
+        }
+        if !self.holes.is_empty() {
+            let dh = dist2_f64(&[0.0; 3], q);
+            for &i in self.holes.iter().take(top.k) {
+                top.push(dh, Self::rank(i, self_idx));
+            }
+        }
+    }
+
+    /// Batched exact k-NN: rows of `min(k, len)` indices for every query (row-major),
+    /// the same as [`ProjectedIndex::knn`] per query (with the self rule for self-queries).
+    ///
+    /// Queries are grouped into tiles of `tile × tile` cells by their projection; a
+    /// tile gathers once the binned points of its cells widened by `margin` cells, and
+    /// each of its queries takes its k best among those plus the unbinned points. The
+    /// answer is exact when the bound window of its k-th distance lies inside the
+    /// gathered cells (every closer or tied binned point then is among them); other
+    /// queries (and those that cannot use the bins) fall back to the ring search.
+    /// `self_query`: the queries are the set's own points, query `i` is point `i`
+    /// (placed first among the points at distance 0). Parallel over tiles (rayon).
+    pub(crate) fn knn_tiled(
+        &self,
+        queries: &[[f32; 3]],
+        self_query: bool,
+        k: usize,
+        tile: usize,
+        margin: usize,
+    ) -> Vec<u32> {
+        use rayon::prelude::*;
+        let kk = k.min(self.n);
+        if kk == 0 || queries.is_empty() {
+            return Vec::new();
+        }
+        let tile = tile.max(1);
+        let (cw, ch) = (self.cw, self.ch);
+        let (tw, th) = (cw.div_ceil(tile), ch.div_ceil(tile));
+        let n_tiles = tw * th;
+        // Tile of every query (`n_tiles` = not binnable: fallback).
+        let tile_of: Vec<u32> = queries
+            .par_iter()
+            .with_min_len(4096)
+            .map(|q| {
+                if self.pts64.is_empty() {
+                    return n_tiles as u32;
+                }
+                let Some(qp) = self.query_proj(q) else { return n_tiles as u32 };
+                let fu = ((qp.uq - self.u0) / self.cell).floor();
+                let fv = ((qp.vq - self.v0) / self.cell).floor();
+                if fu >= 0.0 && fv >= 0.0 && fu < cw as f64 && fv < ch as f64 {
+                    let (cu, cv) = (fu as usize, fv as usize);
+                    ((cv / tile) * tw + cu / tile) as u32
+                } else {
+                    n_tiles as u32
+                }
+            })
+            .collect();
+        // Counting sort of the queries by tile.
+        let mut start = vec![0u32; n_tiles + 2];
+        for &t in &tile_of {
+            start[t as usize + 1] += 1;
+        }
+        for t in 0..=n_tiles {
+            start[t + 1] += start[t];
+        }
+        let mut fill = start.clone();
+        let mut order = vec![0u32; queries.len()];
+        for (qi, &t) in tile_of.iter().enumerate() {
+            order[fill[t as usize] as usize] = qi as u32;
+            fill[t as usize] += 1;
+        }
+        let origin_row: Vec<u32> = if queries.contains(&[0.0; 3]) {
+            let mut top = TopK::new(kk);
+            let mut row = vec![0u32; kk];
+            self.query(&[0.0; 3], None, &mut top);
+            top.write(&mut row, 0);
+            row
+        } else {
+            Vec::new()
+        };
+        let rows: Vec<Vec<u32>> = (0..=n_tiles)
+            .into_par_iter()
+            .filter(|&t| start[t + 1] > start[t])
+            .map_init(TileScratch::default, |sc, t| {
+                let qs = &order[start[t] as usize..start[t + 1] as usize];
+                let mut out = vec![0u32; qs.len() * kk];
+                let mut top = TopK::new(kk);
+                if t == n_tiles {
+                    for (&qi, row) in qs.iter().zip(out.chunks_mut(kk)) {
+                        let q = &queries[qi as usize];
+                        let si = self_query.then_some(qi);
+                        if si.is_none() && *q == [0.0; 3] && !origin_row.is_empty() {
+                            row.copy_from_slice(&origin_row);
+                            continue;
+                        }
+                        self.query(q, si, &mut top);
+                        top.write(row, qi);
+                    }
+                    return out;
+                }
+                let (tu, tv) = ((t % tw) as i64, (t / tw) as i64);
+                let (ti, m) = (tile as i64, margin as i64);
+                let ru_lo = (tu * ti - m).max(0);
+                let ru_hi = ((tu + 1) * ti - 1 + m).min(cw as i64 - 1);
+                let rv_lo = (tv * ti - m).max(0);
+                let rv_hi = ((tv + 1) * ti - 1 + m).min(ch as i64 - 1);
+                // The region's binned points (one contiguous run per cell row), copied
+                // as f32 SoA for the screening pass.
+                let TileScratch { pos, cx, cy, cz, d32, sel } = sc;
+                pos.clear();
+                for v in rv_lo..=rv_hi {
+                    let row = v as usize * cw;
+                    let a = self.start[row + ru_lo as usize];
+                    let b = self.start[row + ru_hi as usize + 1];
+                    pos.extend(a..b);
+                }
+                let m_c = pos.len();
+                // Padded to a multiple of 8 with far points (never selected: their
+                // distance is +inf).
+                let m_pad = m_c.div_ceil(8) * 8;
+                cx.clear();
+                cy.clear();
+                cz.clear();
+                for &s in pos.iter() {
+                    let p = &self.pts64[s as usize];
+                    cx.push(p[0] as f32);
+                    cy.push(p[1] as f32);
+                    cz.push(p[2] as f32);
+                }
+                cx.resize(m_pad, f32::INFINITY);
+                cy.resize(m_pad, 0.0);
+                cz.resize(m_pad, 0.0);
+                d32.resize(m_pad, 0.0);
+                sel.resize(m_c, 0.0);
+                for (&qi, row) in qs.iter().zip(out.chunks_mut(kk)) {
+                    let q = &queries[qi as usize];
+                    let si = self_query.then_some(qi);
+                    top.clear();
+                    // Screening in f32: |d32 − d64| ≤ 5·2⁻²⁴·d (one rounding per
+                    // operation), so every point that can be among the exact k best has
+                    // d32 ≤ t·(1 + 1e-6)², t = the k-th smallest d32.
+                    let (qx, qy, qz) = (q[0], q[1], q[2]);
+                    let mut lanes = [f32::INFINITY; 8];
+                    for (((d, x), y), z) in d32
+                        .chunks_exact_mut(8)
+                        .zip(cx.chunks_exact(8))
+                        .zip(cy.chunks_exact(8))
+                        .zip(cz.chunks_exact(8))
+                    {
+                        for l in 0..8 {
+                            let (dx, dy, dz) = (x[l] - qx, y[l] - qy, z[l] - qz);
+                            let e = dx * dx + dy * dy + dz * dz;
+                            d[l] = e;
+                            lanes[l] = if e < lanes[l] { e } else { lanes[l] };
+                        }
+                    }
+                    let t = if m_c <= kk {
+                        f32::INFINITY
+                    } else if kk == 1 {
+                        lanes.iter().fold(f32::INFINITY, |a, &b| if b < a { b } else { a })
+                    } else {
+                        sel.copy_from_slice(&d32[..m_c]);
+                        let (_, nth, _) = sel.select_nth_unstable_by(kk - 1, f32::total_cmp);
+                        *nth
+                    };
+                    let q64 = [q[0] as f64, q[1] as f64, q[2] as f64];
+                    let screened = t.is_finite();
+                    let tau = if screened { t * (1.0 + 4e-6) + 1e-37 } else { f32::INFINITY };
+                    for (j, &d) in d32[..m_c].iter().enumerate() {
+                        if d <= tau {
+                            let s = pos[j] as usize;
+                            let p = &self.pts64[s];
+                            let (dx, dy, dz) = (p[0] - q64[0], p[1] - q64[1], p[2] - q64[2]);
+                            top.push(dx * dx + dy * dy + dz * dz, Self::rank(self.idx[s], si));
+                        }
+                    }
+                    self.push_unbinned(q, si, &mut top);
+                    let covered = match self.query_proj(q) {
+                        Some(qp) if top.full() => {
+                            let (a, b, c, d) = self.window(&qp, top.worst());
+                            a >= ru_lo && b <= ru_hi && c >= rv_lo && d <= rv_hi
+                        }
+                        _ => false,
+                    };
+                    if !covered {
+                        self.query(q, si, &mut top);
+                    }
+                    top.write(row, qi);
+                }
+                out
+            })
+            .collect();
+        // Scatter the tile rows back to query order.
+        let mut out = vec![0u32; queries.len() * kk];
+        let mut pos = 0usize;
+        for (t, r) in (0..=n_tiles).filter(|&t| start[t + 1] > start[t]).zip(&rows) {
+            let _ = t;
+            for (j, row) in r.chunks(kk).enumerate() {
+                let qi = order[pos + j] as usize;
+                out[qi * kk..(qi + 1) * kk].copy_from_slice(row);
+            }
+            pos += r.len() / kk;
+        }
+        out
     }
 
     /// k-NN among the binned points only (true), or, for a query that cannot use the
@@ -502,9 +779,29 @@ pub fn knn_brute_force(
         .collect()
 }
 
-/// `k`-NN rows of many queries, row-major `queries.len() × min(k, len)`, in parallel.
-/// Queries exactly at the origin (hole pixels) share one brute-force answer.
+/// `k`-NN rows of many queries, row-major `queries.len() × min(k, len)`, in parallel
+/// (exact). Queries exactly at the origin (hole pixels) share one answer.
+///
+/// Many 1-NN queries per point (FFB6D's pixel → point searches) use the tiled search
+/// ([`knn_rows_tiled`]), everything else one ring search per query
+/// ([`knn_rows_ring`]): the faster of the two on the YCB-Video frame
+/// (`ffb6d_timing` example, `TILING=1`). Both give the same rows.
 pub fn knn_rows(index: &ProjectedIndex, queries: &[[f32; 3]], k: usize) -> Vec<u32> {
+    if k <= 1 && queries.len() >= 5 * index.len() {
+        index.knn_tiled(queries, false, k, 1, 1)
+    } else {
+        knn_rows_ring(index, queries, k)
+    }
+}
+
+/// Self-k-NN rows of every point of the set (the point itself first), row-major
+/// `len × min(k, len)`, in parallel ([`knn_self_rows_ring`]).
+pub fn knn_self_rows(index: &ProjectedIndex, k: usize) -> Vec<u32> {
+    knn_self_rows_ring(index, k)
+}
+
+/// `k`-NN rows as [`knn_rows`], by one ring search per query (no tiling).
+pub fn knn_rows_ring(index: &ProjectedIndex, queries: &[[f32; 3]], k: usize) -> Vec<u32> {
     use rayon::prelude::*;
     let kk = k.min(index.len());
     if kk == 0 {
@@ -518,16 +815,16 @@ pub fn knn_rows(index: &ProjectedIndex, queries: &[[f32; 3]], k: usize) -> Vec<u
             if *q == [0.0; 3] {
                 row.copy_from_slice(&origin_row);
             } else {
-                index.knn_into(q, row, &mut top);
+                index.query(q, None, &mut top);
+                top.write(row, 0);
             }
         }
     });
     out
 }
 
-/// Self-k-NN rows of every point of the set (the point itself first), row-major
-/// `len × min(k, len)`, in parallel.
-pub fn knn_self_rows(index: &ProjectedIndex, k: usize) -> Vec<u32> {
+/// Self-k-NN rows as [`knn_self_rows`], by one ring search per point (no tiling).
+pub fn knn_self_rows_ring(index: &ProjectedIndex, k: usize) -> Vec<u32> {
     use rayon::prelude::*;
     let kk = k.min(index.len());
     if kk == 0 {
@@ -537,10 +834,31 @@ pub fn knn_self_rows(index: &ProjectedIndex, k: usize) -> Vec<u32> {
     out.par_chunks_mut(kk * 64).enumerate().for_each(|(c, o)| {
         let mut top = TopK::new(kk);
         for (j, row) in o.chunks_mut(kk).enumerate() {
-            index.knn_self_into((c * 64 + j) as u32, row, &mut top);
+            let i = (c * 64 + j) as u32;
+            let q = index.all[i as usize];
+            index.query(&q, Some(i), &mut top);
+            top.write(row, i);
         }
     });
     out
+}
+
+/// `k`-NN rows as [`knn_rows`] with an explicit tiling (`tile × tile` cells per tile,
+/// `margin` cells gathered around it); the result does not depend on the tiling, only
+/// the speed does. `self_query` as in [`knn_self_rows`] (then `queries` is ignored).
+pub fn knn_rows_tiled(
+    index: &ProjectedIndex,
+    queries: &[[f32; 3]],
+    self_query: bool,
+    k: usize,
+    tile: usize,
+    margin: usize,
+) -> Vec<u32> {
+    if self_query {
+        index.knn_tiled(&index.all, true, k, tile, margin)
+    } else {
+        index.knn_tiled(queries, false, k, tile, margin)
+    }
 }
 
 #[cfg(test)]
@@ -605,6 +923,26 @@ mod tests {
             for (i, row) in selfr.chunks(kk).enumerate() {
                 prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, &pts[i], kk, Some(i as u32)));
                 prop_assert_eq!(row[0], i as u32);
+            }
+            // Both strategies behind `knn_rows`, whatever it picks for this size.
+            prop_assert_eq!(knn_rows_ring(&idx, &queries, k), rows.clone());
+            prop_assert_eq!(knn_rows_tiled(&idx, &queries, false, k, 1, 1), rows);
+            prop_assert_eq!(knn_rows_tiled(&idx, &[], true, k, 2, 1), selfr);
+        }
+
+        #[test]
+        fn tiling_only_changes_speed(seed in 0u64..10_000, n in 1usize..300, k in 1usize..18, tile in 1usize..5, margin in 0usize..4) {
+            let pts = scene(seed, n);
+            let queries = scene(seed + 5, 50);
+            let idx = ProjectedIndex::new(&pts, proj(), 2.0).unwrap();
+            let kk = k.min(n);
+            let rows = knn_rows_tiled(&idx, &queries, false, k, tile, margin);
+            for (q, row) in queries.iter().zip(rows.chunks(kk)) {
+                prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, q, kk, None));
+            }
+            let selfr = knn_rows_tiled(&idx, &[], true, k, tile, margin);
+            for (i, row) in selfr.chunks(kk).enumerate() {
+                prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, &pts[i], kk, Some(i as u32)));
             }
         }
 
