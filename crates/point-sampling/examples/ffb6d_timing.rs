@@ -3,6 +3,8 @@
 //! less sensitive than wall time to other processes sharing the cores.
 //!
 //! Run: `cargo run --release -p point-sampling --example ffb6d_timing [iterations]`
+//! (`TILING=1`: also a sweep of the k-NN strategies and tilings; `min` is the fastest
+//! single iteration's wall time).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // timing tool on fixed files
 

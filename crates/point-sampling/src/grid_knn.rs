@@ -11,6 +11,15 @@
 //! `fy`, `Y_q`), by Cauchy–Schwarz on `X_c/Z_c − X_q/Z_q`. The bound holds for any
 //! positive `fx`, `fy`, so the intrinsics only affect speed, never the result.
 //!
+//! Two exact strategies share this bound: one ring search per query
+//! ([`knn_rows_ring`]), and a tiled search ([`knn_rows_tiled`]) in which the queries
+//! falling into a tile of cells share one gathered candidate list (the tile's cells
+//! widened by a margin), screened in f32 (a point can be among the exact k best only
+//! if its f32 distance is within a factor `1 + 4·10⁻⁶` of the k-th smallest f32
+//! distance; the f32 and f64 distances differ by at most ~5·2⁻²⁴ relative), re-ranked
+//! with the exact f64 distances, and accepted only when the bound window of the exact
+//! k-th distance lies inside the gathered cells (else the ring search answers).
+//!
 //! Semantics (those of scipy's `cKDTree.query` on float32-rounded points):
 //! * distance: squared Euclidean, evaluated in f64 from the f32 coordinates as
 //!   `(dx² + dy²) + dz²`;
