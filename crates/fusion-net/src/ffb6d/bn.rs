@@ -3,7 +3,7 @@
 //! Composed from candle ops, a train-mode BatchNorm costs ~15 tensor ops forward and
 //! more backward, and candle reduces over the batch and spatial dims (0 and 2 of
 //! `[B, C, L]`) on a slow per-element path, for the statistics and for every
-//! broadcast's gradient. [`batch_norm_train`] computes the batch statistics in f64
+//! broadcast's gradient. [`batch_norm_train_stats`] computes the batch statistics in f64
 //! (as PyTorch's CPU BatchNorm does for float32), normalises in one pass, and its
 //! backward is the closed form
 //! `dx = γ·σ⁻¹·(dy − mean(dy) − x̂·mean(dy·x̂))`, `dγ = Σ dy·x̂`, `dβ = Σ dy`
@@ -14,9 +14,12 @@
 
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
+use std::sync::{Arc, Mutex};
 
 struct BnTrain {
     eps: f64,
+    /// Receives the per-channel (mean, biased variance) of the forward, when given.
+    sink: Option<Arc<Mutex<Vec<(f64, f64)>>>>,
 }
 
 fn slice<'a, T: WithDType>(s: &'a [T], l: &Layout) -> Result<&'a [T]> {
@@ -43,15 +46,22 @@ fn stats<T: WithDType>(x: &[T], (b, c, l): (usize, usize, usize), eps: f64) -> V
         .collect()
 }
 
-fn forward<T: WithDType>(
+fn forward_stats<T: WithDType>(
     x: &[T],
     g: &[T],
     bt: &[T],
     dims: (usize, usize, usize),
     eps: f64,
+    sink: Option<&Mutex<Vec<(f64, f64)>>>,
 ) -> Vec<T> {
     let (_, c, l) = dims;
     let st = stats(x, dims, eps);
+    if let Some(sink) = sink {
+        let v: Vec<(f64, f64)> = st.iter().map(|&(m, inv)| (m, 1.0 / (inv * inv) - eps)).collect();
+        if let Ok(mut guard) = sink.lock() {
+            *guard = v;
+        }
+    }
     let mut y = vec![T::from_f64(0.0); x.len()];
     y.par_chunks_mut(l).zip(x.par_chunks(l)).enumerate().for_each(|(p, (yp, xp))| {
         let ci = p % c;
@@ -126,12 +136,13 @@ impl CustomOp3 for BnTrain {
         if l2.shape().elem_count() != dims.1 || l3.shape().elem_count() != dims.1 {
             candle_core::bail!("batch_norm: {} channels vs γ/β of {:?}", dims.1, l2.shape());
         }
+        let sink = self.sink.as_deref();
         let out = match (s1, s2, s3) {
             (CpuStorage::F32(x), CpuStorage::F32(g), CpuStorage::F32(b)) => CpuStorage::F32(
-                forward(slice(x, l1)?, slice(g, l2)?, slice(b, l3)?, dims, self.eps),
+                forward_stats(slice(x, l1)?, slice(g, l2)?, slice(b, l3)?, dims, self.eps, sink),
             ),
             (CpuStorage::F64(x), CpuStorage::F64(g), CpuStorage::F64(b)) => CpuStorage::F64(
-                forward(slice(x, l1)?, slice(g, l2)?, slice(b, l3)?, dims, self.eps),
+                forward_stats(slice(x, l1)?, slice(g, l2)?, slice(b, l3)?, dims, self.eps, sink),
             ),
             _ => candle_core::bail!("batch_norm: f32 / f64 operands of one dtype only"),
         };
@@ -186,8 +197,28 @@ impl CustomOp3 for BnTrain {
 
 /// Train-mode BatchNorm of `x` `[B, C, L]` with batch statistics (biased variance,
 /// computed in f64), affine `γ`, `β` `[C]`; output `[B, C, L]` in `x`'s dtype (f32/f64).
+#[cfg(test)]
 pub fn batch_norm_train(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
-    x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, BnTrain { eps })
+    x.contiguous()?.apply_op3(
+        &gamma.contiguous()?,
+        &beta.contiguous()?,
+        BnTrain { eps, sink: None },
+    )
+}
+
+/// As [`batch_norm_train`], also returning the batch's per-channel (mean, biased
+/// variance) in f64 (for the running statistics).
+pub fn batch_norm_train_stats(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f64,
+) -> Result<(Tensor, Vec<(f64, f64)>)> {
+    let sink = Arc::new(Mutex::new(Vec::new()));
+    let op = BnTrain { eps, sink: Some(sink.clone()) };
+    let y = x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)?;
+    let st = sink.lock().map(|g| g.clone()).unwrap_or_default();
+    Ok((y, st))
 }
 
 #[cfg(test)]

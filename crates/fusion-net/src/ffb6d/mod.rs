@@ -15,13 +15,17 @@ pub mod conv;
 mod loss;
 mod net;
 pub mod ops;
+pub mod optim;
+pub mod synthetic;
+pub mod train;
 mod weights;
 
 use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Tensor};
+use serde::{Deserialize, Serialize};
 
-pub use loss::{ffb6d_loss, Ffb6dLoss};
+pub use loss::{ffb6d_loss, ffb6d_loss_weighted, Ffb6dLoss, LossWeights};
 pub use net::{Ffb6d, BN_EPS, RANDLA_BN_EPS, RANDLA_LEAKY};
 pub use weights::{
     formula_state_dict, formula_values, sin_hash, ParamKind, ParamSpec, WeightSource,
@@ -30,7 +34,7 @@ pub use weights::{
 use crate::NetError;
 
 /// Which behaviour the forward pass follows.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Ffb6dMode {
     /// Reproduces FFB6D exactly, quirks included (raw 0..255 RGB into the CNN and the
     /// point features; `PSPNet.final`'s LogSoftmax applied to the decoder features).
@@ -41,8 +45,10 @@ pub enum Ffb6dMode {
     Clean,
 }
 
-/// FFB6D's constructor arguments. The CNN (ResNet34-PSPNet) has no options in FFB6D.
-#[derive(Debug, Clone, PartialEq)]
+/// FFB6D's constructor arguments plus the width / depth knobs of the small presets.
+/// FFB6D's own network is [`Ffb6dConfig::paper`] (`width_div` 1, ResNet34 blocks
+/// `[3, 4, 6, 3]`); only that configuration has FFB6D's `state_dict` shapes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Ffb6dConfig {
     /// Number of segmentation classes (YCB-Video: 22 with background).
     pub n_classes: usize,
@@ -56,6 +62,21 @@ pub struct Ffb6dConfig {
     pub k_n: usize,
     /// Compatible or clean forward.
     pub mode: Ffb6dMode,
+    /// Divisor of every CNN channel count (ResNet, PSP, up stages) and of the heads'
+    /// hidden width 128 (FFB6D: 1). Must divide 64.
+    #[serde(default = "one")]
+    pub width_div: usize,
+    /// BasicBlocks of the four ResNet stages (FFB6D's ResNet34: 3, 4, 6, 3).
+    #[serde(default = "resnet34_blocks")]
+    pub resnet_blocks: [usize; 4],
+}
+
+fn one() -> usize {
+    1
+}
+
+fn resnet34_blocks() -> [usize; 4] {
+    [3, 4, 6, 3]
 }
 
 impl Ffb6dConfig {
@@ -69,7 +90,43 @@ impl Ffb6dConfig {
             in_c: 9,
             k_n: 16,
             mode: Ffb6dMode::Ffb6dCompatible,
+            width_div: 1,
+            resnet_blocks: resnet34_blocks(),
         }
+    }
+
+    /// The CPU preset: FFB6D's structure at a quarter of the CNN widths (stem 16 …
+    /// PSP 256 channels, heads 32 wide), ResNet18 depth (2 blocks per stage) and
+    /// RandLA-Net widths 8/16/32/64 (fused feature 32-d). Meant for 120×160 images
+    /// and 1,536 points ([`TINY_IMAGE`], [`TINY_POINTS`]).
+    pub fn tiny(n_classes: usize) -> Self {
+        Self {
+            d_out: [8, 16, 32, 64],
+            width_div: 4,
+            resnet_blocks: [2, 2, 2, 2],
+            ..Self::paper(n_classes)
+        }
+    }
+
+    /// A preset by name: `"paper"` or `"tiny"`.
+    pub fn preset(name: &str, n_classes: usize) -> Result<Self, NetError> {
+        match name {
+            "paper" => Ok(Self::paper(n_classes)),
+            "tiny" => Ok(Self::tiny(n_classes)),
+            _ => Err(NetError::Config(format!(
+                "unknown FFB6D preset '{name}' (expected 'paper' or 'tiny')"
+            ))),
+        }
+    }
+
+    /// Channel count `c` of the paper network divided by [`Self::width_div`].
+    pub fn cnn(&self, c: usize) -> usize {
+        (c / self.width_div.max(1)).max(1)
+    }
+
+    /// Width of the fused per-point feature (paper: 128).
+    pub fn feature_dim(&self) -> usize {
+        2 * self.d_out[0] + self.cnn(64)
     }
 
     /// Checks the config.
@@ -86,9 +143,26 @@ impl Ffb6dConfig {
                 self.d_out
             )));
         }
+        if self.width_div == 0 || 64 % self.width_div != 0 {
+            return Err(NetError::Config(format!(
+                "FFB6D: width_div {} must divide 64",
+                self.width_div
+            )));
+        }
+        if self.resnet_blocks.contains(&0) {
+            return Err(NetError::Config(format!(
+                "FFB6D: resnet_blocks {:?} must all be ≥ 1",
+                self.resnet_blocks
+            )));
+        }
         Ok(())
     }
 }
+
+/// Image size (H, W) the [`Ffb6dConfig::tiny`] preset is meant for.
+pub const TINY_IMAGE: (usize, usize) = (120, 160);
+/// Points per frame of the [`Ffb6dConfig::tiny`] preset.
+pub const TINY_POINTS: usize = 1536;
 
 /// FFB6D's input dict for a batch of B frames of H×W pixels and N points.
 ///

@@ -2,6 +2,8 @@
 //! FFB6D's module names, in float32 or float64.
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 
@@ -37,9 +39,11 @@ impl Rec {
 struct Bn {
     g: Var,
     b: Var,
-    rm: Tensor,
-    rv: Tensor,
+    rm: Var,
+    rv: Var,
     eps: f64,
+    /// PyTorch's BatchNorm momentum as f64 bits, shared by all BatchNorms of the net.
+    momentum: Arc<AtomicU64>,
 }
 
 impl Bn {
@@ -49,7 +53,26 @@ impl Bn {
         let rm = bld.buffer(&format!("{prefix}.running_mean"), &[c], ParamKind::RunningMean)?;
         let rv = bld.buffer(&format!("{prefix}.running_var"), &[c], ParamKind::RunningVar)?;
         bld.counter(&format!("{prefix}.num_batches_tracked"));
-        Ok(Self { g, b, rm, rv, eps })
+        Ok(Self { g, b, rm, rv, eps, momentum: bld.bn_momentum.clone() })
+    }
+
+    /// PyTorch's running-statistics update with momentum `m`:
+    /// `r ← (1 − m)·r + m·batch` (unbiased batch variance).
+    fn update_running(&self, st: &[(f64, f64)], n: usize) -> Result<()> {
+        let m = f64::from_bits(self.momentum.load(Ordering::Relaxed));
+        if m <= 0.0 || st.is_empty() {
+            return Ok(());
+        }
+        let unbias = if n > 1 { n as f64 / (n as f64 - 1.0) } else { 1.0 };
+        let upd = |r: &Var, batch: Vec<f64>| -> Result<()> {
+            let old = r.as_tensor().to_dtype(DType::F64)?.to_vec1::<f64>()?;
+            let new: Vec<f64> =
+                old.iter().zip(&batch).map(|(o, b)| (1.0 - m) * o + m * b).collect();
+            let t = Tensor::from_vec(new, old.len(), r.device())?.to_dtype(r.dtype())?;
+            r.set(&t)
+        };
+        upd(&self.rm, st.iter().map(|s| s.0).collect())?;
+        upd(&self.rv, st.iter().map(|s| s.1 * unbias).collect())
     }
 
     /// `x` `[B, C, …]`; train: batch statistics over all but C (biased variance).
@@ -63,11 +86,14 @@ impl Bn {
         let y = if train {
             // One custom op: statistics in f64 (PyTorch's CPU BatchNorm accumulates
             // float32 statistics in double), analytic backward.
-            bn::batch_norm_train(&x3, self.g.as_tensor(), self.b.as_tensor(), self.eps)?
+            let (y, st) =
+                bn::batch_norm_train_stats(&x3, self.g.as_tensor(), self.b.as_tensor(), self.eps)?;
+            self.update_running(&st, bs * l)?;
+            y
         } else {
-            let inv = (self.rv.reshape((1, c, 1))? + self.eps)?.sqrt()?.recip()?;
+            let inv = (self.rv.as_tensor().reshape((1, c, 1))? + self.eps)?.sqrt()?.recip()?;
             let alpha = g.broadcast_mul(&inv)?;
-            let beta = b.sub(&self.rm.reshape((1, c, 1))?.broadcast_mul(&alpha)?)?;
+            let beta = b.sub(&self.rm.as_tensor().reshape((1, c, 1))?.broadcast_mul(&alpha)?)?;
             x3.broadcast_mul(&alpha)?.broadcast_add(&beta)?
         };
         y.reshape(dims)
@@ -412,7 +438,13 @@ struct Head {
 }
 
 impl Head {
-    fn new(bld: B, p: &str, c: usize, o: usize) -> std::result::Result<Self, NetError> {
+    fn new(
+        bld: B,
+        p: &str,
+        c: usize,
+        hidden: usize,
+        o: usize,
+    ) -> std::result::Result<Self, NetError> {
         let mut layers = Vec::new();
         let mut ci = c;
         for i in 0..3 {
@@ -420,14 +452,14 @@ impl Head {
                 bld,
                 &format!("{p}.{i}"),
                 ci,
-                128,
+                hidden,
                 false,
                 false,
                 Act::Relu,
             )?);
-            ci = 128;
+            ci = hidden;
         }
-        let out = Pw::new(bld, &format!("{p}.3.conv"), 128, o, false, true)?;
+        let out = Pw::new(bld, &format!("{p}.3.conv"), hidden, o, false, true)?;
         Ok(Self { layers, out })
     }
 
@@ -465,6 +497,8 @@ pub struct Ffb6d {
     device: Device,
     specs: Vec<ParamSpec>,
     vars: Vec<(String, Var)>,
+    buffers: Vec<(String, Var)>,
+    bn_momentum: Arc<AtomicU64>,
     stem: Conv,
     stem_bn: Bn,
     rndla_pre: ConvBnAct,
@@ -498,40 +532,44 @@ impl Ffb6d {
         cfg.validate()?;
         let mut bld = Builder::new(src, dtype, device)?;
         let b = &mut bld;
-        let stem = Conv::new(b, "cnn_pre_stages.0", 3, 64, 7, 2, 3, false)?;
-        let stem_bn = Bn::new(b, "cnn_pre_stages.1", 64, BN_EPS)?;
+        let c = |x: usize| cfg.cnn(x);
+        let nb = cfg.resnet_blocks;
+        let stem = Conv::new(b, "cnn_pre_stages.0", 3, c(64), 7, 2, 3, false)?;
+        let stem_bn = Bn::new(b, "cnn_pre_stages.1", c(64), BN_EPS)?;
         let rndla_pre =
             ConvBnAct::new(b, "rndla_pre_stages", cfg.in_c, 8, false, true, Act::Leaky)?;
-        let l1 = layer(b, "cnn_ds_stages.0", 64, 64, 3, 1)?;
-        let l2 = layer(b, "cnn_ds_stages.1", 64, 128, 4, 2)?;
-        let l3 = layer(b, "cnn_ds_stages.2.0", 128, 256, 6, 1)?;
-        let l4 = layer(b, "cnn_ds_stages.2.1", 256, 512, 3, 1)?;
+        let l1 = layer(b, "cnn_ds_stages.0", c(64), c(64), nb[0], 1)?;
+        let l2 = layer(b, "cnn_ds_stages.1", c(64), c(128), nb[1], 2)?;
+        let l3 = layer(b, "cnn_ds_stages.2.0", c(128), c(256), nb[2], 1)?;
+        let l4 = layer(b, "cnn_ds_stages.2.1", c(256), c(512), nb[3], 1)?;
         let mut psp_stages = Vec::new();
         for i in 0..4 {
             psp_stages.push(Pw::new(
                 b,
                 &format!("cnn_ds_stages.3.0.stages.{i}.1"),
-                512,
-                512,
+                c(512),
+                c(512),
                 true,
                 false,
             )?);
         }
-        let psp_bottleneck = Pw::new(b, "cnn_ds_stages.3.0.bottleneck", 512 * 5, 1024, true, true)?;
+        let psp_bottleneck =
+            Pw::new(b, "cnn_ds_stages.3.0.bottleneck", c(512) * 5, c(1024), true, true)?;
         let mut rndla_ds = Vec::new();
         let mut d_in = 8;
         for (i, &d) in cfg.d_out.iter().enumerate() {
             rndla_ds.push(DilatedRes::new(b, &format!("rndla_ds_stages.{i}"), d_in, d)?);
             d_in = 2 * d;
         }
-        let rgb_oc = [64usize, 128, 512, 1024];
+        let rgb_oc = [c(64), c(128), c(512), c(1024)];
         let rnd_oc: Vec<usize> = cfg.d_out.iter().map(|d| 2 * d).collect();
         let ds_fuse = fuse_layers(b, "ds", &rgb_oc, &rnd_oc)?;
-        let up1 = PspUp::new(b, "cnn_up_stages.0.0", 1024, 256)?;
-        let up2 = PspUp::new(b, "cnn_up_stages.1.0", 256, 64)?;
-        let final_conv = Pw::new(b, "cnn_up_stages.2.0.0", 64, 64, true, true)?;
-        let up3 = PspUp::new(b, "cnn_up_stages.3.0", 64, 64)?;
-        let final_conv_alias = Pw::alias(b, "cnn_up_stages.3.1.0", "cnn_up_stages.2.0.0", 64, 64)?;
+        let up1 = PspUp::new(b, "cnn_up_stages.0.0", c(1024), c(256))?;
+        let up2 = PspUp::new(b, "cnn_up_stages.1.0", c(256), c(64))?;
+        let final_conv = Pw::new(b, "cnn_up_stages.2.0.0", c(64), c(64), true, true)?;
+        let up3 = PspUp::new(b, "cnn_up_stages.3.0", c(64), c(64))?;
+        let final_conv_alias =
+            Pw::alias(b, "cnn_up_stages.3.1.0", "cnn_up_stages.2.0.0", c(64), c(64))?;
         // RandLA decoder blocks
         let mut rndla_up = Vec::new();
         let mut d = 2 * cfg.d_out[3];
@@ -552,20 +590,23 @@ impl Ffb6d {
             )?);
             d = dout;
         }
-        let up_rgb = [256usize, 64, 64];
+        let up_rgb = [c(256), c(64), c(64)];
         let up_rnd = [rnd_oc[2], rnd_oc[1], rnd_oc[0]];
         let up_fuse = fuse_layers(b, "up", &up_rgb, &up_rnd)?;
-        let feat = rnd_oc[0] + 64;
-        let seg = Head::new(b, "rgbd_seg_layer", feat, cfg.n_classes)?;
-        let ctr = Head::new(b, "ctr_ofst_layer", feat, 3)?;
-        let kp = Head::new(b, "kp_ofst_layer", feat, cfg.n_kps * 3)?;
-        let Builder { specs, vars, .. } = bld;
+        let feat = rnd_oc[0] + c(64);
+        let hw = c(128);
+        let seg = Head::new(b, "rgbd_seg_layer", feat, hw, cfg.n_classes)?;
+        let ctr = Head::new(b, "ctr_ofst_layer", feat, hw, 3)?;
+        let kp = Head::new(b, "kp_ofst_layer", feat, hw, cfg.n_kps * 3)?;
+        let Builder { specs, vars, buffers, bn_momentum, .. } = bld;
         Ok(Self {
             cfg: cfg.clone(),
             dtype,
             device: device.clone(),
             specs,
             vars,
+            buffers,
+            bn_momentum,
             stem,
             stem_bn,
             rndla_pre,
@@ -595,6 +636,67 @@ impl Ffb6d {
     /// The trainable parameters by FFB6D name (each shared tensor once).
     pub fn named_vars(&self) -> &[(String, Var)] {
         &self.vars
+    }
+
+    /// The BatchNorm running statistics by FFB6D name (`*.running_mean`,
+    /// `*.running_var`), updated by every train-mode forward (see
+    /// [`Ffb6d::set_bn_momentum`]).
+    pub fn named_buffers(&self) -> &[(String, Var)] {
+        &self.buffers
+    }
+
+    /// Sets PyTorch's BatchNorm momentum `m` for the following train-mode forwards:
+    /// `running ← (1 − m)·running + m·batch` (unbiased variance). Default 0.1 (PyTorch);
+    /// 0 freezes the running statistics. FFB6D schedules it
+    /// ([`super::optim::ffb6d_bn_momentum`]).
+    pub fn set_bn_momentum(&self, m: f64) {
+        self.bn_momentum.store(m.to_bits(), Ordering::Relaxed);
+    }
+
+    /// The current BatchNorm momentum.
+    pub fn bn_momentum(&self) -> f64 {
+        f64::from_bits(self.bn_momentum.load(Ordering::Relaxed))
+    }
+
+    /// Every tensor of the `state_dict` this network stores (parameters and running
+    /// statistics, aliases once), by FFB6D name, in the net's dtype. Loadable with
+    /// [`WeightSource::Tensors`] or, saved as safetensors, [`WeightSource::Safetensors`].
+    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        self.vars
+            .iter()
+            .chain(self.buffers.iter())
+            .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+            .collect()
+    }
+
+    /// Copies `tensors` (by FFB6D name; every parameter and buffer must be present, with
+    /// its shape) into the network's variables.
+    pub fn load_state_tensors(
+        &self,
+        tensors: &std::collections::HashMap<String, Tensor>,
+        origin: &std::path::Path,
+    ) -> std::result::Result<(), NetError> {
+        for (name, v) in self.vars.iter().chain(self.buffers.iter()) {
+            let t = tensors.get(name).ok_or_else(|| NetError::Checkpoint {
+                path: origin.to_path_buf(),
+                reason: format!("missing tensor {name}"),
+            })?;
+            if t.dims() != v.as_tensor().dims() {
+                return Err(NetError::Checkpoint {
+                    path: origin.to_path_buf(),
+                    reason: format!(
+                        "tensor {name} has shape {:?}, the network expects {:?}",
+                        t.dims(),
+                        v.as_tensor().dims()
+                    ),
+                });
+            }
+            t.to_dtype(self.dtype)
+                .and_then(|t| t.to_device(&self.device))
+                .and_then(|t| v.set(&t))
+                .map_err(|source| NetError::Candle { context: "loading a weight", source })?;
+        }
+        Ok(())
     }
 
     /// Number of trainable parameter elements (shared tensors counted once).

@@ -8,6 +8,8 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicU64;
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor, Var};
 use rayon::prelude::*;
@@ -110,6 +112,30 @@ pub fn formula_values(spec: &ParamSpec, k: usize) -> Vec<f32> {
     }
 }
 
+/// [`WeightSource::Random`]'s values of one entry.
+fn random_values(spec: &ParamSpec, seed: u64) -> Vec<f32> {
+    use rand::{Rng, SeedableRng};
+    let n = spec.numel();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+        seed ^ (spec.index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+    );
+    match spec.kind {
+        ParamKind::NumBatchesTracked => Vec::new(),
+        ParamKind::ConvWeight => {
+            let fan_in = (n / spec.shape.first().copied().unwrap_or(1).max(1)).max(1) as f64;
+            let bound = (6.0 / fan_in).sqrt();
+            (0..n).map(|_| rng.random_range(-bound..bound) as f32).collect()
+        }
+        ParamKind::RunningVar => vec![1.0; n],
+        ParamKind::RunningMean | ParamKind::Bias => vec![0.0; n],
+        ParamKind::AffineWeight => {
+            // PReLU slopes (`….conv.3.weight`, one element) start at PyTorch's 0.25.
+            let v = if spec.name.ends_with(".conv.3.weight") && n == 1 { 0.25 } else { 1.0 };
+            vec![v; n]
+        }
+    }
+}
+
 /// Where the weights of an [`crate::ffb6d::Ffb6d`] come from.
 #[derive(Debug, Clone)]
 pub enum WeightSource {
@@ -117,6 +143,13 @@ pub enum WeightSource {
     Formula,
     /// Zeros (running variances 1): only for building the structure, e.g. to list names.
     Zeros,
+    /// A fresh network for training from scratch, drawn from ChaCha8 seeded with `seed`
+    /// and the entry index: conv weights He-uniform `U(±√(6 / fan_in))`, BatchNorm
+    /// γ = 1, β = 0, conv biases 0, PReLU slopes 0.25, running mean 0, variance 1.
+    Random {
+        /// The seed.
+        seed: u64,
+    },
     /// Tensors by FFB6D name (any dtype; converted). Every entry must be present.
     Tensors(HashMap<String, Tensor>),
     /// A safetensors file holding FFB6D's `state_dict` (a `module.` prefix is accepted).
@@ -151,7 +184,7 @@ fn load_source(src: &WeightSource) -> Result<Option<Loaded>, NetError> {
     let ckpt =
         |path: &Path, reason: String| NetError::Checkpoint { path: path.to_path_buf(), reason };
     Ok(match src {
-        WeightSource::Formula | WeightSource::Zeros => None,
+        WeightSource::Formula | WeightSource::Zeros | WeightSource::Random { .. } => None,
         WeightSource::Tensors(m) => {
             Some(Loaded { tensors: m.clone(), origin: PathBuf::from("<tensors>") })
         }
@@ -184,11 +217,16 @@ fn load_source(src: &WeightSource) -> Result<Option<Loaded>, NetError> {
 pub(crate) struct Builder {
     loaded: Option<Loaded>,
     formula: bool,
+    random: Option<u64>,
     pub(crate) dtype: DType,
     pub(crate) device: Device,
     pub(crate) specs: Vec<ParamSpec>,
     /// Trainable parameters by name (aliases not repeated).
     pub(crate) vars: Vec<(String, Var)>,
+    /// Running statistics by name.
+    pub(crate) buffers: Vec<(String, Var)>,
+    /// BatchNorm momentum (f64 bits) shared by every BatchNorm.
+    pub(crate) bn_momentum: Arc<AtomicU64>,
 }
 
 impl Builder {
@@ -199,10 +237,16 @@ impl Builder {
         Ok(Self {
             loaded: load_source(src)?,
             formula: matches!(src, WeightSource::Formula),
+            random: match src {
+                WeightSource::Random { seed } => Some(*seed),
+                _ => None,
+            },
             dtype,
             device: device.clone(),
             specs: Vec::new(),
             vars: Vec::new(),
+            buffers: Vec::new(),
+            bn_momentum: Arc::new(AtomicU64::new(0.1f64.to_bits())),
         })
     }
 
@@ -240,6 +284,8 @@ impl Builder {
         }
         let vals: Vec<f32> = if self.formula {
             formula_values(spec, spec.index)
+        } else if let Some(seed) = self.random {
+            random_values(spec, seed)
         } else {
             let v = if spec.kind == ParamKind::RunningVar { 1.0 } else { 0.0 };
             vec![v; spec.numel()]
@@ -270,9 +316,13 @@ impl Builder {
         name: &str,
         shape: &[usize],
         kind: ParamKind,
-    ) -> Result<Tensor, NetError> {
+    ) -> Result<Var, NetError> {
         let spec = self.record(name, shape, kind);
-        self.value(&spec)
+        let t = self.value(&spec)?;
+        let v = Var::from_tensor(&t)
+            .map_err(|source| NetError::Candle { context: "creating a Var", source })?;
+        self.buffers.push((name.to_string(), v.clone()));
+        Ok(v)
     }
 
     /// Records the counter `num_batches_tracked` (not used by the forward).

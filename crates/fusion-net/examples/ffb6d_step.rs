@@ -1,0 +1,46 @@
+//! Times FFB6D training steps (train-mode forward, DKS weights, loss, backward, Adam)
+//! and eval forwards at a preset on random well-formed inputs, f32, CPU.
+//!
+//! `cargo run --release -p fusion-net --example ffb6d_step -- [tiny|paper] [runs] [batch]`
+
+use std::time::Instant;
+
+use candle_core::{DType, Device};
+use fusion_net::ffb6d::synthetic::random_sample;
+use fusion_net::ffb6d::train::{Ffb6dBatch, Ffb6dTrainConfig, Ffb6dTrainer};
+use fusion_net::ffb6d::{Ffb6d, Ffb6dConfig, WeightSource, TINY_IMAGE, TINY_POINTS};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let preset = args.first().map(String::as_str).unwrap_or("tiny");
+    let runs: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(3).max(1);
+    let b: usize = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(2).max(1);
+    let cfg = Ffb6dConfig::preset(preset, 22)?;
+    let ((h, w), n) =
+        if preset == "paper" { ((480, 640), 12_800) } else { (TINY_IMAGE, TINY_POINTS) };
+    let samples =
+        (0..b).map(|i| random_sample(&cfg, h, w, n, i as u64)).collect::<Result<Vec<_>, _>>()?;
+    let batch = Ffb6dBatch::from_samples(&samples, &cfg)?;
+    let net = Ffb6d::new(&cfg, &WeightSource::Random { seed: 0 }, DType::F32, &Device::Cpu)?;
+    println!("{preset}: {} parameters, B = {b}, {h}x{w}, N = {n}", net.n_params());
+    let mut tr = Ffb6dTrainer::new(net, Ffb6dTrainConfig::ffb6d(10_000))?;
+    let mut fwd = Vec::new();
+    let mut step = Vec::new();
+    for _ in 0..runs {
+        let t = Instant::now();
+        tr.net().forward(&batch.inputs, false, false)?;
+        fwd.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        let s = tr.step(&batch)?;
+        step.push(t.elapsed().as_secs_f64() * 1e3);
+        println!("  step loss {:.4} (seg {:.4} kp {:.4} ctr {:.4})", s.all, s.seg, s.kp, s.ctr);
+    }
+    println!("eval forward: median {:.0} ms {fwd:.0?}", median(fwd.clone()));
+    println!("train step:   median {:.0} ms {step:.0?}", median(step.clone()));
+    Ok(())
+}
