@@ -1,6 +1,9 @@
 //! Training pipeline of `fusion_net::ffb6d`: presets, the weighted loss, BatchNorm
 //! running statistics, checkpoints (exact resume, keep-last-k, best) at a micro config.
 
+// Test helpers outside `#[test]` functions unwrap too.
+#![allow(clippy::unwrap_used)]
+
 use candle_core::{DType, Device};
 use fusion_net::ffb6d::optim::CyclicLr;
 use fusion_net::ffb6d::synthetic::random_sample;

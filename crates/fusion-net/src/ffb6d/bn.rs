@@ -16,10 +16,13 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, W
 use rayon::prelude::*;
 use std::sync::{Arc, Mutex};
 
+/// Per-channel (mean, biased variance) written by the forward.
+type StatsSink = Arc<Mutex<Vec<(f64, f64)>>>;
+
 struct BnTrain {
     eps: f64,
     /// Receives the per-channel (mean, biased variance) of the forward, when given.
-    sink: Option<Arc<Mutex<Vec<(f64, f64)>>>>,
+    sink: Option<StatsSink>,
 }
 
 fn slice<'a, T: WithDType>(s: &'a [T], l: &Layout) -> Result<&'a [T]> {

@@ -20,7 +20,7 @@ pub fn random_sample(
     n: usize,
     seed: u64,
 ) -> Result<Ffb6dSample, NetError> {
-    if h % 8 != 0 || w % 8 != 0 || h == 0 || w == 0 || n / 256 == 0 {
+    if !h.is_multiple_of(8) || !w.is_multiple_of(8) || h == 0 || w == 0 || n / 256 == 0 {
         return Err(NetError::Config(format!(
             "random FFB6D sample: {h}x{w} must be positive multiples of 8 and N = {n} ≥ 256"
         )));
