@@ -152,7 +152,8 @@ impl Ctx {
     }
 
     fn run_dir(&self, v: Variant, seed: u64) -> PathBuf {
-        self.runs.join(format!("{}-s{seed}", v.name()))
+        // The step count is part of the name, so runs of different lengths never mix.
+        self.runs.join(format!("{}-s{seed}-{}steps", v.name(), self.steps))
     }
 
     /// Trains `v` with `seed` unless a finished run with the same step count exists.
@@ -179,7 +180,7 @@ impl Ctx {
         args.extend(["--steps".into(), self.steps.to_string()]);
         args.extend(["--batch".into(), self.batch.to_string()]);
         args.extend(["--seed".into(), seed.to_string()]);
-        args.extend(["--ckpt-every".into(), "100".into()]);
+        args.extend(["--ckpt-every".into(), "50".into()]);
         args.push("--resume".into());
         args.extend(v.train_args());
         self.exec(args)?;

@@ -130,6 +130,30 @@ fn make_batch(
         .collect()
 }
 
+/// Drops the log lines of steps after `step` (written by a run killed after its last
+/// checkpoint), so a resumed run's log has every step once. Lines that do not parse are
+/// kept. The rewrite is atomic.
+fn truncate_log(path: &Path, step: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let keep: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_none_or(|s| s as usize <= step)
+        })
+        .collect();
+    if keep.len() != text.lines().count() {
+        let mut out = keep.join("\n");
+        if !out.is_empty() {
+            out.push('\n');
+        }
+        rgbd_io::atomic_write(path, out.as_bytes())?;
+    }
+    Ok(())
+}
+
 /// Path of the summary a finished run writes (its presence marks the run as done).
 pub fn summary_path(out_dir: &Path) -> PathBuf {
     out_dir.join("summary.json")
@@ -196,6 +220,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     };
     let mut trainer = Trainer::new(model, tcfg)?;
     let log_path = opts.out_dir.join("log.jsonl");
+    truncate_log(&log_path, start_step)?;
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)

@@ -100,6 +100,18 @@ fn smoke_train_few_steps_then_evaluate() {
     let log = std::fs::read_to_string(out.join("log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 6);
 
+    // A run killed after its step-3 checkpoint left log lines of steps 4–6 behind:
+    // resuming drops them and logs those steps once.
+    std::fs::write(out.join("state.json"), b"{\"step\":3}").unwrap();
+    let s3 = train(&TrainOptions { resume: true, ..opts.clone() }).unwrap();
+    assert_eq!(s3.steps, 6);
+    let log = std::fs::read_to_string(out.join("log.jsonl")).unwrap();
+    let steps: Vec<u64> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, vec![1, 2, 3, 4, 5, 6]);
+
     // Resuming a finished run does no further steps and keeps the checkpoint.
     let s2 = train(&TrainOptions { resume: true, ..opts.clone() }).unwrap();
     assert_eq!(s2.steps, 6);
