@@ -153,25 +153,25 @@ fn fps8_weights_mark_the_points_nearest_the_mesh_keypoints() {
     let mut n_sel = 0;
     for (i, &wi) in w.iter().enumerate() {
         let fg = t.labels[i] > 0;
-        match (fg, wi) {
-            (false, x) => assert_eq!(x, 0.0, "background point {i}"),
-            (true, x) if x == 2.0 => {
-                n_sel += 1;
-                // It is, for some keypoint of its instance, the nearest point of that instance.
-                let g = &frame.gt[t.instance[i]];
-                let obj = objects.by_id(g.obj_id).unwrap();
-                let d2 = |j: usize, c: &nalgebra::Vector3<f64>| {
-                    (0..3).map(|a| (p.xyz[j][a] as f64 - c[a]).powi(2)).sum::<f64>()
-                };
-                let nearest_for_some = obj.keypoints.iter().any(|kp| {
-                    let c = g.pose.apply(kp);
-                    (0..p.xyz.len())
-                        .filter(|&j| t.instance[j] == t.instance[i])
-                        .all(|j| d2(i, &c) <= d2(j, &c) + 1e-9)
-                });
-                assert!(nearest_for_some, "point {i} is not nearest to any keypoint");
-            }
-            (true, x) => assert_eq!(x, 1.0, "foreground point {i}"),
+        if !fg {
+            assert_eq!(wi, 0.0, "background point {i}");
+        } else if wi == 2.0 {
+            n_sel += 1;
+            // It is, for some keypoint of its instance, the nearest point of that instance.
+            let g = &frame.gt[t.instance[i]];
+            let obj = objects.by_id(g.obj_id).unwrap();
+            let d2 = |j: usize, c: &nalgebra::Vector3<f64>| {
+                (0..3).map(|a| (p.xyz[j][a] as f64 - c[a]).powi(2)).sum::<f64>()
+            };
+            let nearest_for_some = obj.keypoints.iter().any(|kp| {
+                let c = g.pose.apply(kp);
+                (0..p.xyz.len())
+                    .filter(|&j| t.instance[j] == t.instance[i])
+                    .all(|j| d2(i, &c) <= d2(j, &c) + 1e-9)
+            });
+            assert!(nearest_for_some, "point {i} is not nearest to any keypoint");
+        } else {
+            assert_eq!(wi, 1.0, "foreground point {i}");
         }
     }
     let n_inst = (0..frame.gt.len()).filter(|gi| t.instance.contains(gi)).count();
