@@ -160,6 +160,7 @@ impl Ctx {
     fn train(&mut self, v: Variant, seed: u64) -> Result<Value> {
         let dir = self.run_dir(v, seed);
         let summary = dir.join("summary.json");
+        let args = self.train_args(v, seed, &dir);
         if summary.exists() {
             let j = read_json(&summary)?;
             if j["steps"].as_u64() == Some(self.steps as u64) {
@@ -168,9 +169,24 @@ impl Ctx {
                     v.name(),
                     summary.display()
                 );
+                self.skipped(&args);
                 return Ok(j);
             }
         }
+        self.exec(args)?;
+        read_json(&summary)
+    }
+
+    /// Records the command that produced a result kept from an earlier invocation.
+    fn skipped(&mut self, args: &[String]) {
+        self.commands.push(format!(
+            "{} {}  # done by an earlier invocation",
+            self.bin.display(),
+            args.join(" ")
+        ));
+    }
+
+    fn train_args(&self, v: Variant, seed: u64, dir: &Path) -> Vec<String> {
         let mut args = s(&["train", "--dataset"]);
         args.push(self.data.to_string_lossy().into());
         args.push("--objects".into());
@@ -183,8 +199,7 @@ impl Ctx {
         args.extend(["--ckpt-every".into(), "50".into()]);
         args.push("--resume".into());
         args.extend(v.train_args());
-        self.exec(args)?;
-        read_json(&summary)
+        args
     }
 
     /// Evaluates a finished run on the test split (FBP on or off) unless done.
@@ -196,21 +211,22 @@ impl Ctx {
             (Some(r), Some(s)) => r >= s,
             _ => false,
         };
-        if !fresh {
-            let mut args = s(&["eval", "--dataset"]);
-            args.push(self.data.to_string_lossy().into());
-            args.push("--objects".into());
-            args.push(self.objects.to_string_lossy().into());
-            args.extend(s(&["--split", "test", "--quiet", "--overlays", "2", "--checkpoint"]));
-            args.push(dir.join("model.safetensors").to_string_lossy().into());
-            args.push("--out".into());
-            args.push(out.to_string_lossy().into());
-            if !fbp {
-                args.push("--no-fbp".into());
-            }
-            self.exec(args)?;
-        } else {
+        let mut args = s(&["eval", "--dataset"]);
+        args.push(self.data.to_string_lossy().into());
+        args.push("--objects".into());
+        args.push(self.objects.to_string_lossy().into());
+        args.extend(s(&["--split", "test", "--quiet", "--overlays", "2", "--checkpoint"]));
+        args.push(dir.join("model.safetensors").to_string_lossy().into());
+        args.push("--out".into());
+        args.push(out.to_string_lossy().into());
+        if !fbp {
+            args.push("--no-fbp".into());
+        }
+        if fresh {
             eprintln!("xtask ablate: skip eval {} seed {seed} fbp={fbp} (done)", v.name());
+            self.skipped(&args);
+        } else {
+            self.exec(args)?;
         }
         read_json(&report)
     }

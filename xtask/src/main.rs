@@ -83,8 +83,8 @@ enum Cmd {
         #[arg(long, default_value = "1,2")]
         seeds: String,
         /// Optimiser steps per training run (the default fits `--table all`, 10 runs,
-        /// in about 3 hours on 2 idle cores).
-        #[arg(long, default_value_t = 2500)]
+        /// in under 3 hours on 2 idle cores, from the measured step times).
+        #[arg(long, default_value_t = 2000)]
         steps: usize,
         #[arg(long, default_value_t = 4)]
         batch: usize,
