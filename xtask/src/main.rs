@@ -95,7 +95,8 @@ enum Cmd {
         #[arg(long, default_value = "docs/results")]
         results: PathBuf,
     },
-    /// Run the criterion benchmarks (release).
+    /// Run the per-frame criterion benchmarks (`benches/benches/pipeline.rs`, bench profile);
+    /// extra arguments go to criterion, e.g. `-- --warm-up-time 1 --measurement-time 3`.
     Bench {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
@@ -303,7 +304,8 @@ fn main() -> Result<()> {
         Cmd::Bench { args } => {
             let st = Command::new(cargo())
                 .current_dir(root())
-                .args(["bench", "-p", "dkspose-benches"])
+                .args(["bench", "-p", "dkspose-benches", "--bench", "pipeline"])
+                .args(if args.is_empty() || args[0] == "--" { None } else { Some("--") })
                 .args(&args)
                 .status()
                 .context("running cargo bench")?;
