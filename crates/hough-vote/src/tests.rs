@@ -242,7 +242,12 @@ proptest! {
             let hi = pts.iter().map(|p| p[k]).fold(f32::NEG_INFINITY, f32::max);
             prop_assert!(m.position[k] >= lo - 1e-5 && m.position[k] <= hi + 1e-5);
         }
-        prop_assert!(m.n_support >= 1 && m.n_support <= pts.len());
+        prop_assert!(m.n_support <= pts.len());
+        // Fast's mean of a sparse set can end farther than the bandwidth from every
+        // point (n_support 0); its inliers then hold the nearest point (checked below).
+        if cfg.mode != MeanShiftMode::Fast {
+            prop_assert!(m.n_support >= 1);
+        }
         prop_assert!(!m.inliers.is_empty());
         prop_assert!(m.inliers.windows(2).all(|w| w[0] < w[1]));
         prop_assert!(m.inliers.iter().all(|&i| i < pts.len()));
