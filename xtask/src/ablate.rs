@@ -251,34 +251,36 @@ fn metrics_of(e: &Value) -> Value {
     })
 }
 
-/// "mean ± half-range [per-seed values]" of `key` over the per-seed metrics.
-fn agg(per_seed: &[Value], key: &str, digits: usize) -> (Option<f64>, String) {
+/// Mean and half of the range of `key` over the per-seed metrics (`None` when no seed
+/// has it), with the per-seed values.
+fn stat(per_seed: &[Value], key: &str) -> Option<(f64, f64, Vec<f64>)> {
     let xs: Vec<f64> = per_seed.iter().filter_map(|m| m[key].as_f64()).collect();
     if xs.is_empty() {
-        return (None, "–".into());
+        return None;
     }
     let mean = xs.iter().sum::<f64>() / xs.len() as f64;
     let lo = xs.iter().cloned().fold(f64::INFINITY, f64::min);
     let hi = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-    let each: Vec<String> = xs.iter().map(|x| format!("{x:.digits$}")).collect();
-    if xs.len() == 1 {
-        (Some(mean), format!("{mean:.digits$}"))
-    } else {
-        (
-            Some(mean),
-            format!("{mean:.digits$} ± {:.digits$} [{}]", (hi - lo) / 2.0, each.join(", ")),
-        )
+    Some((mean, (hi - lo) / 2.0, xs))
+}
+
+/// "mean ± half-range [per-seed values]" of `key` over the per-seed metrics.
+fn agg(per_seed: &[Value], key: &str, digits: usize) -> (Option<f64>, String) {
+    match stat(per_seed, key) {
+        None => (None, "–".into()),
+        Some((mean, _, xs)) if xs.len() == 1 => (Some(mean), format!("{mean:.digits$}")),
+        Some((mean, half, xs)) => {
+            let each: Vec<String> = xs.iter().map(|x| format!("{x:.digits$}")).collect();
+            (Some(mean), format!("{mean:.digits$} ± {half:.digits$} [{}]", each.join(", ")))
+        }
     }
 }
 
-fn spread(per_seed: &[Value], key: &str) -> f64 {
-    let xs: Vec<f64> = per_seed.iter().filter_map(|m| m[key].as_f64()).collect();
-    if xs.len() < 2 {
-        return 0.0;
-    }
-    let lo = xs.iter().cloned().fold(f64::INFINITY, f64::min);
-    let hi = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-    (hi - lo) / 2.0
+/// Means of `key` over seeds for runs `a` and `b`, and the [`verdict`] on `b` vs `a`.
+fn compare(a: &[Value], b: &[Value], key: &str) -> Option<(f64, f64, &'static str)> {
+    let (ma, sa, _) = stat(a, key)?;
+    let (mb, sb, _) = stat(b, key)?;
+    Some((ma, mb, verdict(ma, sa, mb, sb)))
 }
 
 /// Compares two aggregated values against their seed spreads, in words.
@@ -416,21 +418,19 @@ pub fn ablate(o: &AblateOptions) -> Result<()> {
         for v in [Variant::Ffb6d, Variant::Dks(25)] {
             let (off, on) = (get(v, false), get(v, true));
             for (key, what) in [("adds_auc", "ADD-S"), ("add_s_auc", "ADD(S)")] {
-                if let (Some(a), Some(b)) = (agg(&off, key, 2).0, agg(&on, key, 2).0) {
+                if let Some((a, b, word)) = compare(&off, &on, key) {
                     md.push_str(&format!(
-                        "- {}: {what} with FBP {b:.2} vs without {a:.2} — {}.\n",
-                        v.label(),
-                        verdict(a, spread(&off, key), b, spread(&on, key))
+                        "- {}: {what} with FBP {b:.2} vs without {a:.2} — {word}.\n",
+                        v.label()
                     ));
                 }
             }
         }
         md.push_str("- Run time: our network computes its heads on every point either way, so FBP changes only the voting time here.\n");
         let (d, f) = (get(Variant::Dks(25), true), get(Variant::Ffb6d, true));
-        if let (Some(a), Some(b)) = (agg(&f, "add_s_auc", 2).0, agg(&d, "add_s_auc", 2).0) {
+        if let Some((a, b, word)) = compare(&f, &d, "add_s_auc") {
             md.push_str(&format!(
-                "- DKS-25 vs FFB6D-style training (both with FBP), ADD(S): {b:.2} vs {a:.2} — {}.\n",
-                verdict(a, spread(&f, "add_s_auc"), b, spread(&d, "add_s_auc"))
+                "- DKS-25 vs FFB6D-style training (both with FBP), ADD(S): {b:.2} vs {a:.2} — {word}.\n"
             ));
         }
         let j = json!({ "table": 3, "common": common, "rows": rows });
@@ -465,11 +465,8 @@ pub fn ablate(o: &AblateOptions) -> Result<()> {
             md.push_str(&format!("- Highest ADD(S): {} ({bx:.2}).\n", bv.label()));
             let f = get(Variant::Fps8, true);
             let d = get(Variant::Dks(25), true);
-            if let (Some(a), Some(b)) = (agg(&f, "add_s_auc", 2).0, agg(&d, "add_s_auc", 2).0) {
-                md.push_str(&format!(
-                    "- DKS-25 vs FPS8, ADD(S): {b:.2} vs {a:.2} — {}.\n",
-                    verdict(a, spread(&f, "add_s_auc"), b, spread(&d, "add_s_auc"))
-                ));
+            if let Some((a, b, word)) = compare(&f, &d, "add_s_auc") {
+                md.push_str(&format!("- DKS-25 vs FPS8, ADD(S): {b:.2} vs {a:.2} — {word}.\n"));
             }
         }
         let j = json!({ "table": 4, "common": common, "rows": rows });
@@ -566,7 +563,9 @@ mod tests {
         let (m, text) = agg(&ps, "x", 1);
         assert_eq!(m, Some(2.0));
         assert_eq!(text, "2.0 ± 1.0 [1.0, 3.0]");
-        assert_eq!(spread(&ps, "x"), 1.0);
+        assert_eq!(stat(&ps, "x").map(|s| s.1), Some(1.0));
+        let other = vec![json!({"x": 6.0}), json!({"x": 8.0})];
+        assert_eq!(compare(&ps, &other, "x"), Some((2.0, 7.0, "higher, beyond the seed spread")));
         assert_eq!(agg(&[], "x", 1), (None, "–".into()));
         assert!(verdict(50.0, 1.0, 51.5, 1.0).starts_with("within"));
         assert!(verdict(50.0, 1.0, 53.0, 1.0).starts_with("higher"));
