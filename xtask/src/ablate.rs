@@ -54,6 +54,29 @@ impl Variant {
     }
 }
 
+/// Which network and input size an ablation trains (`--preset`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Net {
+    /// `tiny`: the small FFB6D-shaped network (`dkspose train`), 160×120, 1,024 points.
+    Small,
+    /// `ffb6d-tiny` / `paper`: the full FFB6D network (`dkspose train-ffb6d`) at its
+    /// `tiny` (120×160, 1,536 points, narrow) or `paper` (480×640, 12,800 points,
+    /// ResNet34, 33.8 M parameters) preset.
+    Ffb6d { paper: bool },
+}
+
+impl Net {
+    /// Parses `--preset`.
+    pub fn from_preset(p: &str) -> Result<Self> {
+        match p {
+            "tiny" => Ok(Net::Small),
+            "ffb6d-tiny" => Ok(Net::Ffb6d { paper: false }),
+            "paper" => Ok(Net::Ffb6d { paper: true }),
+            _ => bail!("--preset {p}: expected tiny, ffb6d-tiny or paper"),
+        }
+    }
+}
+
 /// Options of `cargo xtask ablate`.
 #[derive(Debug, Clone)]
 pub struct AblateOptions {
@@ -136,6 +159,7 @@ fn hardware() -> Value {
 }
 
 struct Ctx {
+    net: Net,
     bin: PathBuf,
     data: PathBuf,
     objects: PathBuf,
@@ -187,7 +211,10 @@ impl Ctx {
     }
 
     fn train_args(&self, v: Variant, seed: u64, dir: &Path) -> Vec<String> {
-        let mut args = s(&["train", "--dataset"]);
+        let mut args = match self.net {
+            Net::Small => s(&["train", "--dataset"]),
+            Net::Ffb6d { .. } => s(&["train-ffb6d", "--dataset"]),
+        };
         args.push(self.data.to_string_lossy().into());
         args.push("--objects".into());
         args.push(self.objects.to_string_lossy().into());
@@ -196,10 +223,29 @@ impl Ctx {
         args.extend(["--steps".into(), self.steps.to_string()]);
         args.extend(["--batch".into(), self.batch.to_string()]);
         args.extend(["--seed".into(), seed.to_string()]);
-        args.extend(["--ckpt-every".into(), "50".into()]);
+        match self.net {
+            Net::Small => args.extend(["--ckpt-every".into(), "50".into()]),
+            Net::Ffb6d { paper } => {
+                let preset = if paper { "paper" } else { "tiny" };
+                args.extend(s(&["--preset", preset, "--val-every", "50", "--quiet"]));
+            }
+        }
         args.push("--resume".into());
         args.extend(v.train_args());
         args
+    }
+
+    /// The checkpoint a finished run is evaluated with.
+    fn checkpoint(&self, dir: &Path) -> Result<PathBuf> {
+        match self.net {
+            Net::Small => Ok(dir.join("model.safetensors")),
+            Net::Ffb6d { .. } => {
+                let j = read_json(&dir.join("summary.json"))?;
+                j["checkpoint"].as_str().map(PathBuf::from).with_context(|| {
+                    format!("{}: no checkpoint recorded", dir.join("summary.json").display())
+                })
+            }
+        }
     }
 
     /// Evaluates a finished run on the test split (FBP on or off) unless done.
@@ -216,7 +262,7 @@ impl Ctx {
         args.push("--objects".into());
         args.push(self.objects.to_string_lossy().into());
         args.extend(s(&["--split", "test", "--quiet", "--overlays", "2", "--checkpoint"]));
-        args.push(dir.join("model.safetensors").to_string_lossy().into());
+        args.push(self.checkpoint(&dir)?.to_string_lossy().into());
         args.push("--out".into());
         args.push(out.to_string_lossy().into());
         if !fbp {
@@ -298,13 +344,7 @@ fn verdict(a: f64, sa: f64, b: f64, sb: f64) -> &'static str {
 /// Runs the ablation; see [`AblateOptions`].
 pub fn ablate(o: &AblateOptions) -> Result<()> {
     let t0 = Instant::now();
-    if o.preset != "tiny" {
-        bail!(
-            "--preset {}: only `tiny` is available to the ablation yet — the training \
-             pipeline of the full FFB6D network (`paper`) is not wired into `dkspose train`",
-            o.preset
-        );
-    }
+    let net = Net::from_preset(&o.preset)?;
     if o.seeds.is_empty() {
         bail!("--seeds is empty");
     }
@@ -336,6 +376,7 @@ pub fn ablate(o: &AblateOptions) -> Result<()> {
         }
     };
     let mut cx = Ctx {
+        net,
         bin,
         data: data.clone(),
         objects,

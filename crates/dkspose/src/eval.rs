@@ -271,7 +271,7 @@ pub fn estimate_frame(
     match source {
         Source::Network(pred) => {
             let t0 = Instant::now();
-            let p = prepare(frame, objects, &pred.cfg.prep, false, pred.cfg.seed)?;
+            let p = pred.prepare(frame)?;
             let t1 = Instant::now();
             let net = pred.network(&p)?;
             let t2 = Instant::now();
@@ -385,7 +385,7 @@ pub fn evaluate(
         recall,
         timings: t,
         n_params: match source {
-            Source::Network(p) => Some(p.model.n_params()),
+            Source::Network(p) => Some(p.network.n_params()),
             _ => None,
         },
         mean_kp_err: {

@@ -7,7 +7,9 @@
 //! - [`prep`]: frame → network sample (points, neighbours, targets);
 //! - [`predictor`]: [`Predictor`] = network → foreground filtering → MeanShift voting →
 //!   least-squares fit → [`PoseEstimate`]s;
-//! - [`train`]: the training loop (DKS-weighted losses);
+//! - [`prep_ffb6d`]: frame → the full FFB6D network's input (index pyramid, targets);
+//! - [`train`]: the training loop of the small network (DKS-weighted losses);
+//! - [`train_ffb6d`]: the training driver of the full FFB6D network;
 //! - [`eval`]: ADD-S / ADD(S) AUC evaluation over a BOP split, with a GT-sanity mode;
 //! - [`overlay`]: pictures of estimated poses over the RGB image.
 //!
@@ -30,7 +32,9 @@ pub mod overlay;
 pub mod plot;
 pub mod predictor;
 pub mod prep;
+pub mod prep_ffb6d;
 pub mod train;
+pub mod train_ffb6d;
 
 pub use objects::ObjectSet;
 pub use predictor::{PoseEstimate, Predictor, PredictorConfig};

@@ -14,6 +14,8 @@ use dkspose::rgbd_io::{self, BopDataset};
 use dkspose::train::{train, TrainOptions};
 use dkspose::{overlay, ObjectSet, Predictor, PredictorConfig};
 
+mod cli_ffb6d;
+
 #[derive(Parser, Debug)]
 #[command(name = "dkspose", version, about = "DKS-Net 6DoF pose estimation from RGB-D images")]
 struct Cli {
@@ -30,8 +32,11 @@ enum Cmd {
     },
     /// Render a synthetic BOP dataset split from an objects directory.
     Synth(SynthArgs),
-    /// Train a network on a BOP split.
+    /// Train the small network on a BOP split.
     Train(TrainArgs),
+    /// Train the full FFB6D / DKS-Net network (`--preset tiny|paper`) on a BOP split:
+    /// Adam + CyclicLR, DKS weights, validation split, checkpoints, log and loss curve.
+    TrainFfb6d(cli_ffb6d::Ffb6dTrainArgs),
     /// Evaluate a checkpoint (or ground-truth offsets) on a BOP split.
     Eval(EvalArgs),
     /// Estimate poses in one RGB-D frame (files) or in the frames of a BOP scene, and
@@ -532,7 +537,7 @@ fn cmd_predict(a: &PredictArgs) -> Result<()> {
     for (i, load) in frames.iter().enumerate() {
         let frame = load()?;
         let t0 = std::time::Instant::now();
-        let p = dkspose::prep::prepare(&frame, &objects, &predictor.cfg.prep, false, 0)?;
+        let p = predictor.prepare(&frame)?;
         let net = predictor.network(&p)?;
         let mut est = if ransac.is_some() {
             let votes = dkspose::hough_vote::vote_objects(
@@ -637,6 +642,7 @@ fn run(cli: &Cli) -> Result<()> {
         Cmd::Objects { out } => cmd_objects(out),
         Cmd::Synth(a) => cmd_synth(a),
         Cmd::Train(a) => cmd_train(a),
+        Cmd::TrainFfb6d(a) => cli_ffb6d::run_cli(a),
         Cmd::Eval(a) => cmd_eval(a),
     }
 }

@@ -4,13 +4,15 @@
 use std::path::Path;
 
 use dks_geom::Pose;
+use fusion_net::ffb6d::{is_ffb6d_checkpoint, Ffb6dModel};
 use fusion_net::{Model, Prediction};
 use hough_vote::{ObjectVote, VoteConfig};
 use nalgebra::Vector3;
 use rgbd_io::Frame;
 
 use crate::objects::ObjectSet;
-use crate::prep::{prepare, PrepConfig, Prepared};
+use crate::prep::{prepare, NetInput, PrepConfig, Prepared};
+use crate::prep_ffb6d::{prepare_ffb6d, Ffb6dPrepConfig};
 use crate::Result;
 
 /// One estimated object pose.
@@ -119,43 +121,104 @@ pub fn poses_from_offsets(
 
 /// Ground-truth labels and offsets of a prepared frame as `(labels, ctr_of, kp_of)`.
 pub fn gt_offsets(p: &Prepared) -> (Vec<u32>, Vec<[f32; 3]>, Vec<[f32; 3]>) {
-    let s = &p.sample;
-    let ctr = s.ctr_of.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-    let kp = s.kp_of.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-    (s.labels.clone(), ctr, kp)
+    let (labels, ctr, kp) = p.gt_flat();
+    let ctr = ctr.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let kp = kp.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    (labels.to_vec(), ctr, kp)
+}
+
+/// The network of a [`Predictor`]: the small FFB6D-shaped network (`dkspose train`) or
+/// the full FFB6D (`dkspose train-ffb6d`), told apart by the checkpoint's metadata.
+#[derive(Debug)]
+pub enum Network {
+    Tiny(Box<Model>),
+    Ffb6d {
+        model: Box<Ffb6dModel>,
+        /// Input sizes the network was trained at.
+        prep: Ffb6dPrepConfig,
+    },
+}
+
+impl Network {
+    /// Trainable parameters.
+    pub fn n_params(&self) -> usize {
+        match self {
+            Network::Tiny(m) => m.n_params(),
+            Network::Ffb6d { model, .. } => model.n_params(),
+        }
+    }
+
+    /// `(n_classes, n_kps)` the network predicts.
+    pub fn classes_kps(&self) -> (usize, usize) {
+        match self {
+            Network::Tiny(m) => (m.config().n_classes, m.config().n_kps),
+            Network::Ffb6d { model, .. } => (model.config().n_classes, model.config().n_kps),
+        }
+    }
 }
 
 /// A trained network plus its object set, ready to estimate poses.
 #[derive(Debug)]
 pub struct Predictor {
-    pub model: Model,
+    pub network: Network,
     pub objects: ObjectSet,
     pub cfg: PredictorConfig,
 }
 
 impl Predictor {
-    /// Loads a checkpoint (`.safetensors` written by `dkspose train`) for an object set.
+    /// Loads a checkpoint for an object set: a `.safetensors` written by `dkspose train`
+    /// (small network) or by `dkspose train-ffb6d` (FFB6D; its input sizes are read from
+    /// the run's `train_ffb6d.json` beside the `checkpoints/` directory, else the
+    /// preset's).
     pub fn new(checkpoint: &Path, objects: ObjectSet, cfg: PredictorConfig) -> Result<Self> {
-        let model = Model::load(checkpoint)?;
-        let net = model.config();
-        if net.n_classes != objects.n_classes() || net.n_kps != objects.n_kps() {
+        let (network, cfg) = if is_ffb6d_checkpoint(checkpoint)? {
+            let model = Ffb6dModel::load(checkpoint)?;
+            let prep = crate::train_ffb6d::prep_config_of_run(checkpoint, model.config())?;
+            (Network::Ffb6d { model: Box::new(model), prep }, cfg)
+        } else {
+            let model = Model::load(checkpoint)?;
+            let k = model.config().knn_k;
+            (
+                Network::Tiny(Box::new(model)),
+                PredictorConfig { prep: PrepConfig { knn_k: k, ..cfg.prep }, ..cfg },
+            )
+        };
+        let (nc, nk) = network.classes_kps();
+        if nc != objects.n_classes() || nk != objects.n_kps() {
             return Err(crate::Error::Data(format!(
-                "{}: network has {} classes / {} keypoints, object set {} has {} / {}",
+                "{}: network has {nc} classes / {nk} keypoints, object set {} has {} / {}",
                 checkpoint.display(),
-                net.n_classes,
-                net.n_kps,
                 objects.dir.display(),
                 objects.n_classes(),
                 objects.n_kps()
             )));
         }
-        let cfg = PredictorConfig { prep: PrepConfig { knn_k: net.knn_k, ..cfg.prep }, ..cfg };
-        Ok(Predictor { model, objects, cfg })
+        Ok(Predictor { network, objects, cfg })
     }
 
-    /// Runs the network on a prepared frame.
+    /// Prepares a frame for this predictor's network (no targets).
+    pub fn prepare(&self, frame: &Frame) -> Result<Prepared> {
+        match &self.network {
+            Network::Tiny(_) => prepare(frame, &self.objects, &self.cfg.prep, false, self.cfg.seed),
+            Network::Ffb6d { prep, .. } => {
+                prepare_ffb6d(frame, &self.objects, prep, false, self.cfg.seed)
+            }
+        }
+    }
+
+    /// Runs the network on a frame prepared by [`Predictor::prepare`].
     pub fn network(&self, p: &Prepared) -> Result<Prediction> {
-        let mut preds = self.model.predict(std::slice::from_ref(&p.sample))?;
+        let mut preds = match (&self.network, &p.input) {
+            (Network::Tiny(m), NetInput::Tiny(s)) => m.predict(std::slice::from_ref(s))?,
+            (Network::Ffb6d { model, .. }, NetInput::Ffb6d(s)) => {
+                model.predict(std::slice::from_ref(s.as_ref()))?
+            }
+            _ => {
+                return Err(crate::Error::Data(
+                    "frame was prepared for the other network kind".into(),
+                ))
+            }
+        };
         preds.pop().ok_or_else(|| crate::Error::Data("network returned no prediction".into()))
     }
 
@@ -173,7 +236,7 @@ impl Predictor {
 
     /// Estimates the poses of the object set's objects visible in `frame`.
     pub fn predict(&self, frame: &Frame) -> Result<Vec<PoseEstimate>> {
-        let p = prepare(frame, &self.objects, &self.cfg.prep, false, self.cfg.seed)?;
+        let p = self.prepare(frame)?;
         let pred = self.network(&p)?;
         self.poses(&p, &pred)
     }

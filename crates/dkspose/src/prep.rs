@@ -2,6 +2,7 @@
 //! (for training) per-point targets from the ground truth.
 
 use dks_geom::{Intrinsics, Rgb8};
+use fusion_net::ffb6d::train::Ffb6dSample;
 use fusion_net::Sample;
 use nalgebra::Vector3;
 use rgbd_io::Frame;
@@ -117,16 +118,79 @@ pub fn point_targets(frame: &Frame, objects: &ObjectSet, pixels: &[u32]) -> Resu
     Ok(PointTargets { labels, instance })
 }
 
-/// A prepared frame: the network sample plus what voting needs afterwards.
+/// Per-point centre and keypoint offsets `point − target` (m, camera frame) of the
+/// points `xyz` from their GT instances: `(ctr_of [N × 3], kp_of [N × n_kps × 3])`, zero
+/// for background points.
+pub fn point_offsets(
+    frame: &Frame,
+    objects: &ObjectSet,
+    t: &PointTargets,
+    xyz: &[[f32; 3]],
+) -> (Vec<f32>, Vec<f32>) {
+    let n = xyz.len();
+    let n_kps = objects.n_kps();
+    let mut ctr_of = vec![0f32; n * 3];
+    let mut kp_of = vec![0f32; n * n_kps * 3];
+    for i in 0..n {
+        let gi = t.instance[i];
+        if gi == usize::MAX {
+            continue;
+        }
+        let g = &frame.gt[gi];
+        let Some(obj) = objects.by_id(g.obj_id) else { continue };
+        let p = Vector3::new(xyz[i][0] as f64, xyz[i][1] as f64, xyz[i][2] as f64);
+        let c = p - g.pose.apply(&obj.center);
+        for d in 0..3 {
+            ctr_of[i * 3 + d] = c[d] as f32;
+        }
+        for (j, kp) in obj.keypoints.iter().enumerate() {
+            let o = p - g.pose.apply(kp);
+            for d in 0..3 {
+                kp_of[(i * n_kps + j) * 3 + d] = o[d] as f32;
+            }
+        }
+    }
+    (ctr_of, kp_of)
+}
+
+/// The network input of a prepared frame, for the network it was prepared for.
+#[derive(Debug, Clone)]
+pub enum NetInput {
+    /// The small network's sample ([`prepare`]).
+    Tiny(Sample),
+    /// FFB6D's input dict ([`crate::prep_ffb6d::prepare_ffb6d`]).
+    Ffb6d(Box<Ffb6dSample>),
+}
+
+/// A prepared frame: the network input plus what voting needs afterwards.
 #[derive(Debug, Clone)]
 pub struct Prepared {
-    pub sample: Sample,
+    pub input: NetInput,
     /// Sampled points in the camera frame (m), N.
     pub xyz: Vec<[f32; 3]>,
     /// Source pixel (v·W + u at the frame's resolution) of each point.
     pub pixel: Vec<u32>,
     /// Per-point GT (only when prepared with targets).
     pub targets: Option<PointTargets>,
+}
+
+impl Prepared {
+    /// The small network's sample, if prepared for it.
+    pub fn tiny_sample(&self) -> Option<&Sample> {
+        match &self.input {
+            NetInput::Tiny(s) => Some(s),
+            NetInput::Ffb6d(_) => None,
+        }
+    }
+
+    /// Ground-truth `(labels [N], ctr_of [N × 3], kp_of [N × n_kps × 3])` (flat, m) of a
+    /// frame prepared with targets (empty otherwise).
+    pub fn gt_flat(&self) -> (&[u32], &[f32], &[f32]) {
+        match &self.input {
+            NetInput::Tiny(s) => (&s.labels, &s.ctr_of, &s.kp_of),
+            NetInput::Ffb6d(s) => (&s.labels, &s.ctr_targ_ofst, &s.kp_targ_ofst),
+        }
+    }
 }
 
 /// Prepares one frame. With `with_targets`, per-point labels and offsets come from the
@@ -185,38 +249,13 @@ pub fn prepare(
     let mut targets = None;
     if with_targets {
         let t = point_targets(frame, objects, &cloud.pixel)?;
-        let n_kps = objects.n_kps();
-        let mut ctr_of = vec![0f32; n * 3];
-        let mut kp_of = vec![0f32; n * n_kps * 3];
-        for i in 0..n {
-            let gi = t.instance[i];
-            if gi == usize::MAX {
-                continue;
-            }
-            let g = &frame.gt[gi];
-            let Some(obj) = objects.by_id(g.obj_id) else { continue };
-            let p = Vector3::new(
-                cloud.xyz[i][0] as f64,
-                cloud.xyz[i][1] as f64,
-                cloud.xyz[i][2] as f64,
-            );
-            let c = p - g.pose.apply(&obj.center);
-            for d in 0..3 {
-                ctr_of[i * 3 + d] = c[d] as f32;
-            }
-            for (j, kp) in obj.keypoints.iter().enumerate() {
-                let o = p - g.pose.apply(kp);
-                for d in 0..3 {
-                    kp_of[(i * n_kps + j) * 3 + d] = o[d] as f32;
-                }
-            }
-        }
+        let (ctr_of, kp_of) = point_offsets(frame, objects, &t, &cloud.xyz);
         sample.labels = t.labels.clone();
         sample.ctr_of = ctr_of;
         sample.kp_of = kp_of;
         targets = Some(t);
     }
-    Ok(Prepared { sample, xyz: cloud.xyz, pixel: cloud.pixel, targets })
+    Ok(Prepared { input: NetInput::Tiny(sample), xyz: cloud.xyz, pixel: cloud.pixel, targets })
 }
 
 /// Offset-loss weights of the paper's FPS8 baseline (Table 4): the sampled point of each

@@ -16,7 +16,7 @@ use rgbd_io::{BopDataset, Frame};
 use serde::{Deserialize, Serialize};
 
 use crate::objects::ObjectSet;
-use crate::prep::{fps8_weights, prepare, PrepConfig};
+use crate::prep::{fps8_weights, prepare, NetInput, PrepConfig};
 use crate::{Error, Result};
 
 /// Everything a training run needs; saved as `train_config.json` beside the checkpoint.
@@ -120,12 +120,18 @@ fn make_batch(
             let mut f = frames[fi].clone();
             jitter(&mut f.rgb, &mut rng);
             let p = prepare(&f, objects, prep, true, rng.random())?;
-            let mut sample = p.sample.clone();
-            if fps8 {
-                sample.loss_weights =
-                    fps8_weights(&p, &f, objects, &fusion_net::DksConfig::default())?;
+            let w = if fps8 {
+                fps8_weights(&p, &f, objects, &fusion_net::DksConfig::default())?
+            } else {
+                Vec::new()
+            };
+            match p.input {
+                NetInput::Tiny(mut sample) => {
+                    sample.loss_weights = w;
+                    Ok(sample)
+                }
+                NetInput::Ffb6d(_) => Err(crate::Error::Data("prepare gave an FFB6D input".into())),
             }
-            Ok(sample)
         })
         .collect()
 }

@@ -16,6 +16,7 @@ mod loss;
 mod net;
 pub mod ops;
 pub mod optim;
+mod runner;
 pub mod synthetic;
 pub mod train;
 mod weights;
@@ -27,6 +28,7 @@ use serde::{Deserialize, Serialize};
 
 pub use loss::{ffb6d_loss, ffb6d_loss_weighted, Ffb6dLoss, LossWeights};
 pub use net::{Ffb6d, BN_EPS, RANDLA_BN_EPS, RANDLA_LEAKY};
+pub use runner::{is_ffb6d_checkpoint, Ffb6dModel};
 pub use weights::{
     formula_state_dict, formula_values, sin_hash, ParamKind, ParamSpec, WeightSource,
 };

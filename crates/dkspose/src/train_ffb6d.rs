@@ -1,0 +1,624 @@
+//! Training driver of the full FFB6D network (`fusion_net::ffb6d`) on a BOP split.
+//!
+//! Frames are resampled once to the network's image size (RGB bilinear, depth and
+//! masks nearest, intrinsics scaled), then every step draws fresh FFB6D inputs per
+//! frame (`point_sampling::prepare_ffb6d`: FFB6D's `choose`, normals, index pyramid),
+//! per-point targets from the visible masks and GT poses, and colour augmentation.
+//! The next batch is prepared on a worker thread while the network runs.
+//!
+//! Determinism and resume: the frame order of epoch `e` is a shuffle seeded with
+//! `seed + e`, sample `s = step·batch + j` uses frame `order(s / n)[s mod n]` and a
+//! preparation seed derived from `(seed, s)`; the trainer's checkpoint holds weights,
+//! running statistics, Adam's moments, the step and its RNG, so `--resume` continues
+//! exactly where the last checkpoint left off. A validation split (`val_frames`
+//! frames held out from the training split, disjoint from it) is evaluated in eval
+//! mode every `val_every` steps; its loss picks `best.safetensors`.
+//!
+//! Files in `out_dir`: `ffb6d_config.json` (network config), `train_ffb6d.json` (these
+//! options), `checkpoints/ckpt-<step>.safetensors` (last `keep`),
+//! `checkpoints/best.safetensors`, `log.jsonl` (one line per step, plus validation
+//! lines) and `loss.png`.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::time::Instant;
+
+use dks_geom::Rgb8;
+use fusion_net::ffb6d::optim::{AdamConfig, CyclicLr};
+use fusion_net::ffb6d::train::{
+    BnMomentum, CheckpointDir, Ffb6dBatch, Ffb6dSample, Ffb6dTrainConfig, Ffb6dTrainer, LrSchedule,
+};
+use fusion_net::ffb6d::{Ffb6dConfig, LossWeights};
+use fusion_net::DksConfig;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use rgbd_io::{BopDataset, Frame};
+use serde::{Deserialize, Serialize};
+
+use crate::objects::ObjectSet;
+use crate::plot::{LineChart, Series, PALETTE};
+use crate::prep::NetInput;
+use crate::prep_ffb6d::{prepare_resized, resize_frame, Ffb6dPrepConfig};
+use crate::train::load_split;
+use crate::{Error, Result};
+
+/// Options of an FFB6D training run (saved as `train_ffb6d.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Ffb6dTrainOptions {
+    /// BOP dataset root.
+    pub dataset: PathBuf,
+    /// Split to train on (validation frames are held out of it).
+    pub split: String,
+    /// Object set directory.
+    pub objects_dir: PathBuf,
+    /// Run directory.
+    pub out_dir: PathBuf,
+    /// Network preset (`tiny` / `paper`) unless `net` is given.
+    pub preset: String,
+    /// Full network config (overrides `preset`; `n_classes`/`n_kps` are always taken
+    /// from the object set).
+    pub net: Option<Ffb6dConfig>,
+    /// Network image size (H, W), multiples of 8.
+    pub image: (usize, usize),
+    /// Points per frame.
+    pub n_points: usize,
+    /// Total optimiser steps (also sets the CyclicLR period: total/6 per half cycle).
+    pub steps: u64,
+    /// Stop this call after this step (checkpointed; `--resume` continues), while the
+    /// schedule still follows `steps`.
+    pub stop_at: Option<u64>,
+    /// Frames per batch.
+    pub batch: usize,
+    /// Frames held out for validation.
+    pub val_frames: usize,
+    /// Validate (and checkpoint) every this many steps (0: only at the end).
+    pub val_every: u64,
+    /// Step checkpoints to keep.
+    pub keep: usize,
+    /// Constant learning rate instead of FFB6D's CyclicLR.
+    pub lr: Option<f64>,
+    /// CyclicLR bounds (FFB6D: 1e-5, 1e-3).
+    pub lr_range: (f64, f64),
+    /// DKS-Net loss weights (K = 25, 2/0/1); false: FFB6D's foreground mask.
+    pub dks: bool,
+    /// DKS-selected points per frame (the paper's K; Table 4 tries 10 / 25 / 50).
+    #[serde(default = "default_dks_k")]
+    pub dks_k: usize,
+    /// Loss term weights.
+    pub loss: LossWeights,
+    /// Seed of initialisation, data order, sampling and augmentation.
+    pub seed: u64,
+    /// Continue from the newest checkpoint in `out_dir/checkpoints`.
+    pub resume: bool,
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Use at most this many frames of the split.
+    pub max_frames: Option<usize>,
+    /// Colour jitter and pixel noise on training frames.
+    pub augment: bool,
+}
+
+impl Ffb6dTrainOptions {
+    /// Defaults for a preset: `tiny` 120×160 / 1,536 points, `paper` 480×640 / 12,800.
+    pub fn new(dataset: &Path, objects_dir: &Path, out_dir: &Path, preset: &str) -> Self {
+        let (image, n_points) = if preset == "paper" {
+            ((480, 640), 12_800)
+        } else {
+            (fusion_net::ffb6d::TINY_IMAGE, fusion_net::ffb6d::TINY_POINTS)
+        };
+        Self {
+            dataset: dataset.to_path_buf(),
+            split: "train".into(),
+            objects_dir: objects_dir.to_path_buf(),
+            out_dir: out_dir.to_path_buf(),
+            preset: preset.into(),
+            net: None,
+            image,
+            n_points,
+            steps: 1000,
+            stop_at: None,
+            batch: 2,
+            val_frames: 4,
+            val_every: 100,
+            keep: 3,
+            lr: None,
+            lr_range: (1e-5, 1e-3),
+            dks: true,
+            dks_k: 25,
+            loss: LossWeights::paper(),
+            seed: 0,
+            resume: false,
+            progress: true,
+            max_frames: None,
+            augment: true,
+        }
+    }
+}
+
+fn default_dks_k() -> usize {
+    25
+}
+
+/// What a run reports (also written as `summary.json` in the run directory).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Ffb6dTrainSummary {
+    /// Steps completed in total (resumed runs included).
+    pub steps: u64,
+    /// Steps run by this call.
+    pub new_steps: u64,
+    /// Last training loss.
+    pub final_loss: f64,
+    /// Last validation loss.
+    pub val_loss: Option<f64>,
+    /// Best validation loss.
+    pub best_val_loss: Option<f64>,
+    /// Mean seconds per step of this call (data preparation overlapped).
+    pub s_per_step: f64,
+    /// Training / validation frames.
+    pub n_train: usize,
+    pub n_val: usize,
+    /// Parameters of the network.
+    pub n_params: usize,
+    /// Newest checkpoint.
+    pub checkpoint: PathBuf,
+}
+
+/// Writes `v` as pretty JSON to `p`, atomically.
+fn write_json(p: &Path, v: &impl Serialize) -> Result<()> {
+    let bytes =
+        serde_json::to_vec_pretty(v).map_err(|e| Error::Data(format!("{}: {e}", p.display())))?;
+    rgbd_io::atomic_write(p, &bytes)?;
+    Ok(())
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
+    move |source| Error::File { path: path.to_path_buf(), source }
+}
+
+/// Random per-channel gain/offset and per-pixel noise, in place.
+fn augment(rgb: &mut Rgb8, rng: &mut ChaCha8Rng) {
+    let gain: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.8..1.2));
+    let off: [f32; 3] = std::array::from_fn(|_| rng.random_range(-12.0..12.0));
+    let noise = rng.random_range(0.0f32..6.0);
+    for px in rgb.data.chunks_exact_mut(3) {
+        for c in 0..3 {
+            let n = if noise > 0.0 { rng.random_range(-noise..noise) } else { 0.0 };
+            px[c] = (px[c] as f32 * gain[c] + off[c] + n).clamp(0.0, 255.0) as u8;
+        }
+    }
+}
+
+/// One frame (already at the network size) → an FFB6D sample with targets.
+pub fn frame_sample(
+    frame: &Frame,
+    objects: &ObjectSet,
+    n_points: usize,
+    k_n: usize,
+    seed: u64,
+) -> Result<Ffb6dSample> {
+    let (w, h) = (frame.depth.width, frame.depth.height);
+    let cfg = Ffb6dPrepConfig { n_points, k_n, height: h, width: w };
+    let p = prepare_resized(frame, (w, h), objects, &cfg, true, seed)?;
+    match p.input {
+        NetInput::Ffb6d(s) => Ok(*s),
+        NetInput::Tiny(_) => {
+            Err(Error::Data("FFB6D preparation gave a small-network input".into()))
+        }
+    }
+}
+
+/// The input sizes of the FFB6D run a checkpoint belongs to: `image` and `n_points` of
+/// `train_ffb6d.json` in the run directory (the checkpoint's directory or its parent),
+/// else the preset sizes (`paper` for full-width networks, `tiny` otherwise).
+pub fn prep_config_of_run(checkpoint: &Path, net: &Ffb6dConfig) -> Result<Ffb6dPrepConfig> {
+    let dirs = checkpoint.parent().into_iter().flat_map(|d| [Some(d), d.parent()]).flatten();
+    for d in dirs {
+        let p = d.join("train_ffb6d.json");
+        if !p.is_file() {
+            continue;
+        }
+        let text = std::fs::read_to_string(&p).map_err(io_err(&p))?;
+        let o: Ffb6dTrainOptions = serde_json::from_str(&text).map_err(|e| {
+            Error::Data(format!("{}: not a train-ffb6d options file ({e})", p.display()))
+        })?;
+        return Ok(Ffb6dPrepConfig {
+            n_points: o.n_points,
+            k_n: net.k_n,
+            height: o.image.0,
+            width: o.image.1,
+        });
+    }
+    Ok(Ffb6dPrepConfig::for_net(net, net.width_div == 1))
+}
+
+/// SplitMix64 of `x` (seed derivation).
+fn mix(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Frame index of global sample `s` (epoch-wise shuffles seeded with `seed + epoch`).
+fn frame_of(s: u64, n: usize, seed: u64, cache: &mut Option<(u64, Vec<usize>)>) -> usize {
+    let epoch = s / n as u64;
+    if cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
+        let mut order: Vec<usize> = (0..n).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed.wrapping_add(epoch)));
+        *cache = Some((epoch, order));
+    }
+    cache.as_ref().map(|(_, o)| o[(s % n as u64) as usize]).unwrap_or(0)
+}
+
+#[derive(Debug, Serialize)]
+struct LogLine {
+    step: u64,
+    all: f64,
+    seg: f64,
+    kp: f64,
+    ctr: f64,
+    acc: f64,
+    lr: f64,
+    n_selected: usize,
+    s_per_step: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    val: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    val_acc: Option<f64>,
+}
+
+/// Runs (or resumes) a training run; see the module docs.
+pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
+    if opts.batch == 0 || opts.steps == 0 {
+        return Err(Error::Data(format!(
+            "train-ffb6d: batch {} and steps {} must be positive",
+            opts.batch, opts.steps
+        )));
+    }
+    std::fs::create_dir_all(&opts.out_dir).map_err(io_err(&opts.out_dir))?;
+    let objects = ObjectSet::load(&opts.objects_dir)?;
+    let mut net_cfg = match &opts.net {
+        Some(c) => c.clone(),
+        None => Ffb6dConfig::preset(&opts.preset, objects.n_classes())?,
+    };
+    net_cfg.n_classes = objects.n_classes();
+    net_cfg.n_kps = objects.n_kps();
+    net_cfg.validate()?;
+    let (h, w) = opts.image;
+    let ds = BopDataset::open(&opts.dataset)?;
+    let mut frames = load_split(&ds, &opts.split, opts.max_frames)?;
+    if frames.len() <= opts.val_frames {
+        return Err(Error::Data(format!(
+            "{}: split '{}' has {} frames with objects; need more than the {} validation frames",
+            opts.dataset.display(),
+            opts.split,
+            frames.len(),
+            opts.val_frames
+        )));
+    }
+    frames = frames.par_iter().map(|f| resize_frame(f, w, h)).collect();
+    // Disjoint validation split: a seeded shuffle, the first `val_frames` held out.
+    let mut ids: Vec<usize> = (0..frames.len()).collect();
+    ids.shuffle(&mut ChaCha8Rng::seed_from_u64(opts.seed ^ 0x0005_EED0_F7A1));
+    let val_ids: Vec<usize> = ids[..opts.val_frames].to_vec();
+    let mut train_ids: Vec<usize> = ids[opts.val_frames..].to_vec();
+    train_ids.sort_unstable();
+    let k_n = net_cfg.k_n;
+    // Fail early, naming the frame, if a frame cannot be prepared.
+    frame_sample(&frames[train_ids[0]], &objects, opts.n_points, k_n, 0)?;
+    let val_batches: Vec<Ffb6dBatch> = val_ids
+        .chunks(opts.batch)
+        .map(|c| {
+            let s = c
+                .iter()
+                .map(|&i| frame_sample(&frames[i], &objects, opts.n_points, k_n, mix(i as u64)))
+                .collect::<Result<Vec<_>>>()?;
+            Ok(Ffb6dBatch::from_samples(&s, &net_cfg)?)
+        })
+        .collect::<Result<_>>()?;
+
+    write_json(&opts.out_dir.join("ffb6d_config.json"), &net_cfg)?;
+    write_json(&opts.out_dir.join("train_ffb6d.json"), opts)?;
+
+    let cdir = CheckpointDir::new(&opts.out_dir.join("checkpoints"), opts.keep)?;
+    let mut trainer = match (opts.resume, cdir.latest()?) {
+        (true, Some(p)) => {
+            let (t, _) = Ffb6dTrainer::load_cpu(&p)?;
+            if t.net().config() != &net_cfg {
+                return Err(Error::Data(format!(
+                    "{}: checkpoint network config differs from this run's",
+                    p.display()
+                )));
+            }
+            t
+        }
+        _ => {
+            let lr = match opts.lr {
+                Some(l) => LrSchedule::Constant(l),
+                None => LrSchedule::Cyclic(CyclicLr {
+                    base_lr: opts.lr_range.0,
+                    max_lr: opts.lr_range.1,
+                    ..CyclicLr::ffb6d(opts.steps)
+                }),
+            };
+            let tcfg = Ffb6dTrainConfig {
+                loss: opts.loss,
+                dks: opts.dks.then(|| DksConfig { k: opts.dks_k, ..DksConfig::default() }),
+                lr,
+                adam: AdamConfig::default(),
+                bn_momentum: BnMomentum::Ffb6d,
+                seed: opts.seed,
+            };
+            Ffb6dTrainer::new_cpu(&net_cfg, tcfg, opts.seed)?
+        }
+    };
+    let n_params = trainer.net().n_params();
+    let start = trainer.step_count();
+    let log_path = opts.out_dir.join("log.jsonl");
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .map_err(io_err(&log_path))?;
+
+    let bar = if opts.progress {
+        indicatif::ProgressBar::new(opts.steps)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "ffb6d [{elapsed_precise}] {bar:25} {pos}/{len} {per_sec} {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_position(start);
+
+    let evaluate = |tr: &Ffb6dTrainer| -> Result<(f64, f64)> {
+        let mut l = 0.0;
+        let mut a = 0.0;
+        for b in &val_batches {
+            let s = tr.evaluate(b)?;
+            l += s.all;
+            a += s.acc;
+        }
+        let n = val_batches.len().max(1) as f64;
+        Ok((l / n, a / n))
+    };
+
+    let (tx, rx) = mpsc::sync_channel::<Result<Vec<Ffb6dSample>>>(2);
+    let t0 = Instant::now();
+    let mut last = None;
+    let mut last_val = None;
+    let end = opts.stop_at.map_or(opts.steps, |s| s.min(opts.steps));
+    let (batch, seed, n_pts, aug) = (opts.batch, opts.seed, opts.n_points, opts.augment);
+    let result = std::thread::scope(|scope| -> Result<()> {
+        let frames = &frames;
+        let objects = &objects;
+        let train_ids = &train_ids;
+        scope.spawn(move || {
+            let mut cache = None;
+            for step in start..end {
+                let picks: Vec<(u64, usize)> = (0..batch as u64)
+                    .map(|j| {
+                        let s = step * batch as u64 + j;
+                        (s, train_ids[frame_of(s, train_ids.len(), seed, &mut cache)])
+                    })
+                    .collect();
+                let samples = picks
+                    .par_iter()
+                    .map(|&(s, fi)| {
+                        let ps = mix(seed ^ mix(s));
+                        let mut rng = ChaCha8Rng::seed_from_u64(ps);
+                        if aug {
+                            let mut f = frames[fi].clone();
+                            augment(&mut f.rgb, &mut rng);
+                            frame_sample(&f, objects, n_pts, k_n, rng.random())
+                        } else {
+                            frame_sample(&frames[fi], objects, n_pts, k_n, rng.random())
+                        }
+                    })
+                    .collect::<Result<Vec<_>>>();
+                if tx.send(samples).is_err() {
+                    return; // the trainer stopped
+                }
+            }
+        });
+        for step in start..end {
+            let samples = rx
+                .recv()
+                .map_err(|_| Error::Data("train-ffb6d: the data worker stopped".into()))??;
+            let b = Ffb6dBatch::from_samples(&samples, &net_cfg)?;
+            let ts = Instant::now();
+            let s = trainer.step(&b)?;
+            let dt = ts.elapsed().as_secs_f64();
+            let done = step + 1;
+            let validate = (opts.val_every > 0 && done % opts.val_every == 0) || done == end;
+            let (val, val_acc) = if validate && !val_batches.is_empty() {
+                let (l, a) = evaluate(&trainer)?;
+                (Some(l), Some(a))
+            } else {
+                (None, None)
+            };
+            let line = LogLine {
+                step: done,
+                all: s.all,
+                seg: s.seg,
+                kp: s.kp,
+                ctr: s.ctr,
+                acc: s.acc,
+                lr: s.lr,
+                n_selected: s.n_selected,
+                s_per_step: dt,
+                val,
+                val_acc,
+            };
+            if let Ok(j) = serde_json::to_string(&line) {
+                writeln!(log, "{j}").map_err(io_err(&log_path))?;
+            }
+            if validate {
+                cdir.save(&trainer, val, serde_json::json!({ "val_loss": val }))?;
+                if val.is_some() {
+                    last_val = val;
+                }
+            }
+            last = Some(s.all);
+            bar.set_position(done);
+            bar.set_message(format!(
+                "loss {:.3} seg {:.3} kp {:.4} ctr {:.4} lr {:.1e}",
+                s.all, s.seg, s.kp, s.ctr, s.lr
+            ));
+        }
+        drop(rx);
+        Ok(())
+    });
+    result?;
+    bar.finish_and_clear();
+    let new_steps = trainer.step_count() - start;
+    plot_log(&log_path, &opts.out_dir.join("loss.png"))?;
+    let checkpoint = cdir.latest()?.unwrap_or_else(|| cdir.path_of(trainer.step_count()));
+    let summary = Ffb6dTrainSummary {
+        steps: trainer.step_count(),
+        new_steps,
+        final_loss: last.unwrap_or(f64::NAN),
+        val_loss: last_val,
+        best_val_loss: cdir.best_loss(),
+        s_per_step: if new_steps > 0 { t0.elapsed().as_secs_f64() / new_steps as f64 } else { 0.0 },
+        n_train: train_ids.len(),
+        n_val: val_ids.len(),
+        n_params,
+        checkpoint,
+    };
+    write_json(&opts.out_dir.join("summary.json"), &summary)?;
+    Ok(summary)
+}
+
+/// Draws `loss.png` from a run's `log.jsonl`: training loss (log scale) and
+/// validation loss against the step.
+pub fn plot_log(log: &Path, png: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(log).map_err(io_err(log))?;
+    let mut train = Vec::new();
+    let mut val = Vec::new();
+    for (i, l) in text.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(l)
+            .map_err(|e| Error::Data(format!("{} line {}: {e}", log.display(), i + 1)))?;
+        let step = v["step"].as_f64().unwrap_or(0.0);
+        if let Some(a) = v["all"].as_f64() {
+            train.push((step, a));
+        }
+        if let Some(a) = v["val"].as_f64() {
+            val.push((step, a));
+        }
+    }
+    let chart = LineChart {
+        title: "FFB6D training loss".into(),
+        x_label: "step".into(),
+        y_label: "loss".into(),
+        log_y: true,
+        series: vec![
+            Series { name: "train".into(), color: PALETTE[0], points: train },
+            Series { name: "validation".into(), color: PALETTE[1], points: val },
+        ],
+        ..Default::default()
+    };
+    chart.write_png(png, 640, 400)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> PathBuf {
+        let p = std::env::temp_dir().join(format!("dkspose-ffb6d-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).unwrap();
+        p
+    }
+
+    /// A small generated dataset, a micro network: a run, its files, and a resumed run
+    /// that continues to the same weights as an uninterrupted one.
+    #[test]
+    fn runs_logs_checkpoints_and_resumes_exactly() {
+        let root = tmp("run");
+        let objects_dir = root.join("objects");
+        dks_synth::objects::write_builtin_objects(&objects_dir).unwrap();
+        let objects = ObjectSet::load(&objects_dir).unwrap();
+        let ds = root.join("ds");
+        let cfg = dks_synth::scene::SynthConfig {
+            n_scenes: 2,
+            views_per_scene: 3,
+            seed: 4,
+            ..Default::default()
+        };
+        dks_synth::scene::write_dataset_root(&ds, &cfg, &objects.models()).unwrap();
+        dks_synth::scene::generate_dataset(&cfg, &objects.models(), &ds.join("train"), &|_, _| {})
+            .unwrap();
+        // 512 points: levels 512/128/32/8/2, so k = 8 neighbours.
+        let micro = Ffb6dConfig {
+            k_n: 8,
+            d_out: [4, 4, 8, 8],
+            width_div: 8,
+            resnet_blocks: [1, 1, 1, 1],
+            ..Ffb6dConfig::tiny(2)
+        };
+        let base = Ffb6dTrainOptions {
+            net: Some(micro),
+            n_points: 512,
+            steps: 4,
+            val_frames: 2,
+            val_every: 2,
+            keep: 2,
+            progress: false,
+            seed: 3,
+            ..Ffb6dTrainOptions::new(&ds, &objects_dir, &root.join("a"), "tiny")
+        };
+        let a = train_ffb6d(&base).unwrap();
+        assert_eq!((a.steps, a.new_steps, a.n_val), (4, 4, 2));
+        assert!(a.final_loss.is_finite() && a.val_loss.is_some_and(f64::is_finite));
+        let log = std::fs::read_to_string(base.out_dir.join("log.jsonl")).unwrap();
+        assert_eq!(log.lines().count(), 4);
+        assert_eq!(log.lines().filter(|l| l.contains("\"val\"")).count(), 2);
+        assert!(base.out_dir.join("loss.png").is_file());
+        assert!(base.out_dir.join("ffb6d_config.json").is_file());
+        let sj: Ffb6dTrainSummary = serde_json::from_str(
+            &std::fs::read_to_string(base.out_dir.join("summary.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!((sj.steps, sj.checkpoint.clone()), (4, a.checkpoint.clone()));
+        assert!(base.out_dir.join("checkpoints/best.safetensors").is_file());
+
+        // Same run in two halves: stop after 2 steps, resume to 4.
+        let b_opts = Ffb6dTrainOptions { out_dir: root.join("b"), ..base.clone() };
+        let first = train_ffb6d(&Ffb6dTrainOptions { stop_at: Some(2), ..b_opts.clone() }).unwrap();
+        assert_eq!((first.steps, first.new_steps), (2, 2));
+        let b = train_ffb6d(&Ffb6dTrainOptions { resume: true, ..b_opts }).unwrap();
+        assert_eq!((b.steps, b.new_steps), (4, 2));
+        let (ta, _) = Ffb6dTrainer::load_cpu(&a.checkpoint).unwrap();
+        let (tb, _) = Ffb6dTrainer::load_cpu(&b.checkpoint).unwrap();
+        for ((n, x), (_, y)) in
+            ta.state_values().unwrap().iter().zip(tb.state_values().unwrap().iter())
+        {
+            assert!(x == y, "{n} differs between the straight and the resumed run");
+        }
+
+        // The checkpoint drives the predictor: FFB6D network, the run's input sizes.
+        let pred = crate::Predictor::new(&a.checkpoint, objects, Default::default()).unwrap();
+        match &pred.network {
+            crate::predictor::Network::Ffb6d { prep, .. } => {
+                assert_eq!((prep.n_points, prep.k_n, prep.height, prep.width), (512, 8, 120, 160));
+            }
+            crate::predictor::Network::Tiny(_) => panic!("an FFB6D checkpoint loaded as the small net"),
+        }
+        let frame = BopDataset::open(&ds).unwrap().load_frame("train", 0, 0).unwrap();
+        let p = pred.prepare(&frame).unwrap();
+        assert_eq!(p.xyz.len(), 512);
+        let out = pred.network(&p).unwrap();
+        assert_eq!(out.kp_of.len(), 512 * pred.objects.n_kps());
+        // Poses (possibly none from an untrained net) without errors.
+        pred.poses(&p, &out).unwrap();
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+}

@@ -1,0 +1,282 @@
+//! The FFB6D network behind plain Rust types, for callers that must not know candle
+//! (the `dkspose` facade): a CPU trainer built from a config or a checkpoint, and an
+//! inference model returning the same [`Prediction`] as the small network.
+//!
+//! Everything here runs on the CPU in f32. Inputs are [`Ffb6dSample`]s (host vectors);
+//! outputs are host vectors in the conventions of [`Prediction`]: per point (N rows),
+//! offsets `point − target` in metres, camera frame.
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+
+use super::train::{Ffb6dBatch, Ffb6dSample, Ffb6dTrainConfig, Ffb6dTrainer, CKPT_KEY};
+use super::{Ffb6d, Ffb6dConfig, WeightSource};
+use crate::{NetError, Prediction};
+
+fn candle(context: &'static str) -> impl Fn(candle_core::Error) -> NetError {
+    move |source| NetError::Candle { context, source }
+}
+
+impl Ffb6dTrainer {
+    /// A fresh CPU f32 trainer: `net_cfg` initialised from `WeightSource::Random{init_seed}`.
+    pub fn new_cpu(
+        net_cfg: &Ffb6dConfig,
+        train_cfg: Ffb6dTrainConfig,
+        init_seed: u64,
+    ) -> Result<Self, NetError> {
+        let net = Ffb6d::new(
+            net_cfg,
+            &WeightSource::Random { seed: init_seed },
+            DType::F32,
+            &Device::Cpu,
+        )?;
+        Ffb6dTrainer::new(net, train_cfg)
+    }
+
+    /// [`Ffb6dTrainer::load`] on the CPU.
+    pub fn load_cpu(path: &Path) -> Result<(Self, serde_json::Value), NetError> {
+        Ffb6dTrainer::load(path, &Device::Cpu)
+    }
+
+    /// One step on host samples (stacked with [`Ffb6dBatch::from_samples`]).
+    pub fn step_samples(
+        &mut self,
+        samples: &[Ffb6dSample],
+    ) -> Result<super::train::StepStats, NetError> {
+        let b = Ffb6dBatch::from_samples(samples, self.net().config())?;
+        self.step(&b)
+    }
+
+    /// Every parameter and running statistic as `(name, f32 values)`, in state order
+    /// (for comparing two trainers bit for bit).
+    pub fn state_values(&self) -> Result<Vec<(String, Vec<f32>)>, NetError> {
+        state_values(self.net())
+    }
+}
+
+fn state_values(net: &Ffb6d) -> Result<Vec<(String, Vec<f32>)>, NetError> {
+    net.state_tensors()
+        .into_iter()
+        .map(|(n, t)| {
+            let v = t
+                .to_dtype(DType::F32)
+                .and_then(|t| t.flatten_all())
+                .and_then(|t| t.to_vec1::<f32>())
+                .map_err(candle("reading network state"))?;
+            Ok((n, v))
+        })
+        .collect()
+}
+
+/// True when `path` is a safetensors file with the FFB6D training-checkpoint metadata
+/// (as written by [`Ffb6dTrainer::save`]). Unreadable or non-safetensors files give
+/// `Ok(false)` only when they are valid safetensors without that key; I/O errors and
+/// corrupt headers are errors naming the file.
+pub fn is_ffb6d_checkpoint(path: &Path) -> Result<bool, NetError> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path)
+        .map_err(|source| NetError::Io { path: path.to_path_buf(), source })?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(|source| NetError::Io { path: path.to_path_buf(), source })?;
+    let n = u64::from_le_bytes(len);
+    if n > 100_000_000 {
+        return Err(NetError::Checkpoint {
+            path: path.to_path_buf(),
+            reason: format!("safetensors header of {n} bytes: not a safetensors file"),
+        });
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header)
+        .map_err(|source| NetError::Io { path: path.to_path_buf(), source })?;
+    let v: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| NetError::Checkpoint {
+            path: path.to_path_buf(),
+            reason: format!("safetensors header is not JSON ({e})"),
+        })?;
+    Ok(v.get("__metadata__").and_then(|m| m.get(CKPT_KEY)).is_some())
+}
+
+/// An FFB6D network for inference (eval-mode BatchNorm, CPU, f32).
+#[derive(Debug)]
+pub struct Ffb6dModel {
+    net: Ffb6d,
+}
+
+impl Ffb6dModel {
+    /// Loads the network of a training checkpoint ([`Ffb6dTrainer::save`]).
+    pub fn load(path: &Path) -> Result<Self, NetError> {
+        let (t, _) = Ffb6dTrainer::load_cpu(path)?;
+        Ok(Self { net: t.into_net() })
+    }
+
+    /// Builds `cfg` with weights from `src` (e.g. FFB6D's released `.pth` via
+    /// [`WeightSource::Pth`] or a safetensors `state_dict`).
+    pub fn from_source(cfg: &Ffb6dConfig, src: &WeightSource) -> Result<Self, NetError> {
+        Ok(Self { net: Ffb6d::new(cfg, src, DType::F32, &Device::Cpu)? })
+    }
+
+    /// Wraps a trained network.
+    pub fn from_trainer(t: Ffb6dTrainer) -> Self {
+        Self { net: t.into_net() }
+    }
+
+    /// The network's config.
+    pub fn config(&self) -> &Ffb6dConfig {
+        self.net.config()
+    }
+
+    /// Trainable parameters.
+    pub fn n_params(&self) -> usize {
+        self.net.n_params()
+    }
+
+    /// Every parameter and running statistic as `(name, f32 values)`.
+    pub fn state_values(&self) -> Result<Vec<(String, Vec<f32>)>, NetError> {
+        state_values(&self.net)
+    }
+
+    /// Eval-mode forward of a batch of samples (targets may be empty) → one
+    /// [`Prediction`] per sample: argmax labels, `1 − softmax(background)`, centre and
+    /// keypoint offsets (point-major, `N × n_kps` rows for keypoints) and the fused
+    /// 128-d feature (point-major `N × 128`).
+    pub fn predict(&self, samples: &[Ffb6dSample]) -> Result<Vec<Prediction>, NetError> {
+        let cfg = self.net.config();
+        // `from_samples` also stacks targets; inference samples get zero ones.
+        let filled: Vec<Ffb6dSample> = samples
+            .iter()
+            .map(|s| {
+                let n = s.choose.len();
+                let mut s = s.clone();
+                if s.labels.is_empty() {
+                    s.labels = vec![0; n];
+                }
+                if s.kp_targ_ofst.is_empty() {
+                    s.kp_targ_ofst = vec![0.0; n * cfg.n_kps * 3];
+                }
+                if s.ctr_targ_ofst.is_empty() {
+                    s.ctr_targ_ofst = vec![0.0; n * 3];
+                }
+                s
+            })
+            .collect();
+        let batch = Ffb6dBatch::from_samples(&filled, cfg)?;
+        let out = self.net.forward(&batch.inputs, false, false)?;
+        let host = |t: &Tensor, what: &'static str| -> Result<Vec<f32>, NetError> {
+            t.to_dtype(DType::F32)
+                .and_then(|t| t.contiguous())
+                .and_then(|t| t.flatten_all())
+                .and_then(|t| t.to_vec1::<f32>())
+                .map_err(candle(what))
+        };
+        let (b, c, n) = out.pred_rgbd_segs.dims3().map_err(candle("segmentation shape"))?;
+        let probs = candle_nn::ops::softmax(&out.pred_rgbd_segs, 1)
+            .map_err(candle("segmentation softmax"))?;
+        let logits = host(&out.pred_rgbd_segs, "segmentation logits")?;
+        let probs = host(&probs, "segmentation probabilities")?;
+        let kp = host(&out.pred_kp_ofs, "keypoint offsets")?; // [B, K, N, 3]
+        let ctr = host(&out.pred_ctr_ofs, "centre offsets")?; // [B, 1, N, 3]
+        let fd = out.feature.dim(1).map_err(candle("feature shape"))?;
+        let feat = host(
+            &out.feature.transpose(1, 2).map_err(candle("feature transpose"))?,
+            "fused feature",
+        )?; // [B, N, F]
+        let nk = cfg.n_kps;
+        let mut preds = Vec::with_capacity(b);
+        for bi in 0..b {
+            let mut labels = Vec::with_capacity(n);
+            let mut fg_prob = Vec::with_capacity(n);
+            for i in 0..n {
+                let mut best = 0;
+                for k in 1..c {
+                    if logits[(bi * c + k) * n + i] > logits[(bi * c + best) * n + i] {
+                        best = k;
+                    }
+                }
+                labels.push(best as u32);
+                fg_prob.push(1.0 - probs[(bi * c) * n + i]);
+            }
+            let ctr_of = (0..n)
+                .map(|i| {
+                    let o = (bi * n + i) * 3;
+                    [ctr[o], ctr[o + 1], ctr[o + 2]]
+                })
+                .collect();
+            let mut kp_of = Vec::with_capacity(n * nk);
+            for i in 0..n {
+                for k in 0..nk {
+                    let o = ((bi * nk + k) * n + i) * 3;
+                    kp_of.push([kp[o], kp[o + 1], kp[o + 2]]);
+                }
+            }
+            preds.push(Prediction {
+                labels,
+                fg_prob,
+                ctr_of,
+                kp_of,
+                feature: feat[bi * n * fd..(bi + 1) * n * fd].to_vec(),
+            });
+        }
+        Ok(preds)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ffb6d::synthetic::random_sample;
+
+    fn micro() -> Ffb6dConfig {
+        Ffb6dConfig {
+            k_n: 8,
+            d_out: [4, 4, 8, 8],
+            width_div: 8,
+            resnet_blocks: [1, 1, 1, 1],
+            ..Ffb6dConfig::tiny(3)
+        }
+    }
+
+    #[test]
+    fn predict_matches_the_raw_forward_and_checkpoints_are_recognised() {
+        let cfg = micro();
+        let s = random_sample(&cfg, 32, 48, 256, 5).unwrap();
+        let t = Ffb6dTrainer::new_cpu(&cfg, Ffb6dTrainConfig::ffb6d(10), 1).unwrap();
+        let dir = std::env::temp_dir().join(format!("ffb6d-runner-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ck = dir.join("c.safetensors");
+        t.save(&ck, serde_json::Value::Null).unwrap();
+        assert!(is_ffb6d_checkpoint(&ck).unwrap());
+        let plain = dir.join("plain.safetensors");
+        safetensors::serialize_to_file(
+            Vec::<(&str, safetensors::tensor::TensorView<'_>)>::new(),
+            None,
+            &plain,
+        )
+        .unwrap();
+        assert!(!is_ffb6d_checkpoint(&plain).unwrap());
+        std::fs::write(dir.join("bad"), b"\x05\0\0\0\0\0\0\0{oops").unwrap();
+        assert!(is_ffb6d_checkpoint(&dir.join("bad")).is_err());
+
+        let m = Ffb6dModel::load(&ck).unwrap();
+        let mut unlabelled = s.clone();
+        unlabelled.labels.clear();
+        unlabelled.kp_targ_ofst.clear();
+        unlabelled.ctr_targ_ofst.clear();
+        let p = m.predict(&[unlabelled]).unwrap().remove(0);
+        let n = s.choose.len();
+        assert_eq!((p.labels.len(), p.ctr_of.len(), p.kp_of.len()), (n, n, n * cfg.n_kps));
+        // Against the raw forward of the same network.
+        let b = Ffb6dBatch::from_samples(std::slice::from_ref(&s), &cfg).unwrap();
+        let out = m.net.forward(&b.inputs, false, false).unwrap();
+        let kp = out.pred_kp_ofs.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (i, k) = (17, 5);
+        for d in 0..3 {
+            assert_eq!(p.kp_of[i * cfg.n_kps + k][d], kp[(k * n + i) * 3 + d]);
+        }
+        let am = out.pred_rgbd_segs.argmax(1).unwrap().flatten_all().unwrap();
+        let am: Vec<u32> = am.to_dtype(DType::U32).unwrap().to_vec1().unwrap();
+        assert_eq!(p.labels, am);
+        assert!(p.fg_prob.iter().all(|v| (0.0..=1.0).contains(v)));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
