@@ -1063,13 +1063,21 @@ mod tests {
         // Visible vertices whose nearest pixel centre the object's own (written, full)
         // silhouette covers, and how many of those are in mask_visib.
         let (mut in_sil, mut in_sil_visib) = (0usize, 0usize);
+        // Depth-consistent vertices within the depth tolerance of the table plane, and
+        // how many of those are in mask_visib.
+        let (mut contact, mut contact_inside) = (0usize, 0usize);
+        const TOL_M: f64 = 0.003;
         for scene in 0..2 {
             let d = root.join(format!("train/{scene:06}"));
             let gt = rgbd_io::read_scene_gt(&d.join("scene_gt.json")).unwrap();
+            let layout = sample_layout(&cfg, &ms, scene);
             for (im, entries) in &gt {
                 let depth =
                     rgbd_io::read_depth(&d.join(format!("depth/{im:06}.png")), cfg.depth_scale)
                         .unwrap();
+                // The table plane is world z = 0; the camera pose is regenerated from
+                // the seed (deterministic), not read from the masks.
+                let cam_to_world = sample_view(&cfg, &layout, scene, *im).world_to_cam.inverse();
                 for (i, e) in entries.iter().enumerate() {
                     let m = rgbd_io::read_mask(&d.join(format!("mask_visib/{im:06}_{i:06}.png")))
                         .unwrap();
@@ -1083,12 +1091,22 @@ mod tests {
                             continue;
                         }
                         let z = depth.data[(y * w + x) as usize] as f64;
-                        if z <= 0.0 || (z - p.z).abs() > 0.003 {
+                        if z <= 0.0 || (z - p.z).abs() > TOL_M {
                             continue; // occluded or self-occluded vertex
                         }
-                        vis += 1;
                         let hit = m.get(x as usize, y as usize);
-                        inside += usize::from(hit);
+                        if cam_to_world.apply(&p).z.abs() <= TOL_M {
+                            // Within the depth tolerance of the table: the depth test
+                            // cannot tell whether the pixel shows the object or the
+                            // table it stands on (a bottom-rim vertex whose nearest
+                            // pixel centre lies just off the silhouette passes it on
+                            // the table's depth), so "visible" is undecided here.
+                            contact += 1;
+                            contact_inside += usize::from(hit);
+                        } else {
+                            vis += 1;
+                            inside += usize::from(hit);
+                        }
                         if full.get(x as usize, y as usize) {
                             in_sil += 1;
                             in_sil_visib += usize::from(hit);
@@ -1110,27 +1128,33 @@ mod tests {
                 }
             }
         }
+        // Every depth-consistent vertex (contact ones included).
+        let all = vis + contact;
         let frac = inside as f64 / vis as f64;
-        let frac_dil = inside_dil as f64 / vis as f64;
-        let frac_sil = in_sil as f64 / vis as f64;
+        let frac_all = (inside + contact_inside) as f64 / all as f64;
+        let frac_dil = inside_dil as f64 / all as f64;
+        let frac_sil = in_sil as f64 / all as f64;
         let frac_sil_visib = in_sil_visib as f64 / in_sil as f64;
         println!(
-            "{vis} visible vertices: {frac:.4} inside mask_visib, {frac_dil:.4} inside it \
-             dilated by 1 px; {frac_sil:.4} land on a pixel of their own full mask, and of \
-             those {frac_sil_visib:.4} are inside mask_visib"
+            "{vis} visible vertices off the table: {frac:.4} inside mask_visib; {contact} more \
+             within {TOL_M} m of the table (of those {contact_inside} inside mask_visib); all \
+             {all}: {frac_all:.4} inside mask_visib, {frac_dil:.4} inside it dilated by 1 px; \
+             {frac_sil:.4} land on a pixel of their own full mask, and of those \
+             {frac_sil_visib:.4} are inside mask_visib"
         );
-        assert!(vis > 500, "{vis}");
-        // The misses of the undilated check are rim vertices whose nearest pixel centre
-        // lies just outside the object's own rasterized silhouette (on the table, at
-        // the same depth within 3 mm, where the object touches it): no mask that
-        // samples pixel centres can hold them. The reference renderers reach
-        // 99.6–99.8 % against the 1-px-dilated mask (rendering-notes.md §4).
-        assert!(frac_dil >= 0.99, "{frac_dil} of {vis} visible vertices inside dilated mask_visib");
-        assert!(frac >= 0.98, "{frac} of {vis} visible vertices inside mask_visib");
+        assert!(vis > 500 && contact > 20, "{vis} {contact}");
+        // Vertices whose visibility the depth test decides: ≥ 99 % in mask_visib, with
+        // no dilation. The contact vertices left out are bottom-rim vertices: about half
+        // of them round to a pixel centre just off the object's own silhouette, where
+        // the table shows at the same depth, so they are counted by the dilated check
+        // below instead (the reference renderers reach 99.6–99.8 % against the
+        // 1-px-dilated mask, rendering-notes.md §4).
+        assert!(frac >= 0.99, "{frac} of {vis} visible vertices inside mask_visib");
+        assert!(frac_dil >= 0.99, "{frac_dil} of {all} vertices inside dilated mask_visib");
         // Poses, full masks and depth agree: almost every depth-consistent vertex
         // projects into its object's written full silhouette (a pose or half-pixel
         // error would move many of them off it)...
-        assert!(frac_sil >= 0.98, "{frac_sil} of {vis} visible vertices inside their full mask");
+        assert!(frac_sil >= 0.98, "{frac_sil} of {all} vertices inside their full mask");
         // ...and visibility is right: those are in mask_visib unless occluded.
         assert!(
             frac_sil_visib >= 0.99,
