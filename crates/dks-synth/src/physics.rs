@@ -2,7 +2,8 @@
 //! `z = 0` (world frame, z up, metres), optionally inside a square bin, simulated
 //! until every body sleeps or `max_steps` is reached.
 //!
-//! Each object gets a convex-hull collider of its mesh vertices (a bounding-box
+//! Each object gets a convex-hull collider of its mesh vertices, decimated to at most
+//! [`MAX_HULL_VERTICES`] hull vertices (a bounding-box
 //! cuboid when the hull is degenerate); concave objects therefore rest on their hull.
 //! The body frame is the model frame, so the final body poses are the model→world
 //! poses. Rapier runs single-threaded here, so the result depends only on the inputs
@@ -85,6 +86,9 @@ pub fn stacked_heights(meshes: &[&Mesh], base: f64, gap: f64) -> Vec<f64> {
     out
 }
 
+/// Maximum number of vertices of a collision hull (see [`hull_points`]).
+pub const MAX_HULL_VERTICES: usize = 48;
+
 fn hull_points(mesh: &Mesh) -> Vec<Point<Real>> {
     // At most ~2000 points for the hull: every k-th vertex plus the bbox extremes
     // along each axis (so the hull keeps the full extent).
@@ -101,7 +105,58 @@ fn hull_points(mesh: &Mesh) -> Vec<Point<Real>> {
             pts.push(point![v[0], v[1], v[2]]);
         }
     }
-    pts
+    decimate_hull(pts, MAX_HULL_VERTICES)
+}
+
+/// Reduces a point set to at most `max` of its convex-hull vertices: the bbox
+/// extremes along each axis first, then farthest-point sampling over the remaining
+/// hull vertices. The hull of the result lies inside the original hull and keeps its
+/// extent along the axes; contact queries on it cost O(`max`) instead of O(hull
+/// size) (a scanned mesh's hull has hundreds of vertices).
+fn decimate_hull(pts: Vec<Point<Real>>, max: usize) -> Vec<Point<Real>> {
+    let hull: Vec<Point<Real>> = if pts.len() >= 4 {
+        let (v, _) = rapier3d::parry::transformation::convex_hull(&pts);
+        if v.len() >= 4 {
+            v
+        } else {
+            pts
+        }
+    } else {
+        pts
+    };
+    if hull.len() <= max {
+        return hull;
+    }
+    let mut chosen: Vec<usize> = Vec::with_capacity(max);
+    for axis in 0..3 {
+        let by =
+            |a: &(usize, &Point<Real>), b: &(usize, &Point<Real>)| a.1[axis].total_cmp(&b.1[axis]);
+        for i in [hull.iter().enumerate().min_by(by), hull.iter().enumerate().max_by(by)]
+            .into_iter()
+            .flatten()
+            .map(|(i, _)| i)
+        {
+            if !chosen.contains(&i) {
+                chosen.push(i);
+            }
+        }
+    }
+    let mut d2: Vec<Real> = hull
+        .iter()
+        .map(|p| chosen.iter().map(|&c| (p - hull[c]).norm_squared()).fold(Real::MAX, Real::min))
+        .collect();
+    while chosen.len() < max {
+        let Some((far, _)) =
+            d2.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).filter(|(_, d)| **d > 0.0)
+        else {
+            break;
+        };
+        chosen.push(far);
+        for (d, p) in d2.iter_mut().zip(&hull) {
+            *d = d.min((p - hull[far]).norm_squared());
+        }
+    }
+    chosen.into_iter().map(|i| hull[i]).collect()
 }
 
 fn collider_for(mesh: &Mesh) -> ColliderBuilder {
@@ -219,6 +274,25 @@ mod tests {
     use super::*;
     use crate::objects::builtin_objects;
     use ::nalgebra::Rotation3;
+
+    #[test]
+    fn decimated_hull_keeps_the_extent_and_stays_inside() {
+        let objs = builtin_objects();
+        for o in &objs {
+            let full: Vec<Point<Real>> =
+                o.mesh.vertices.iter().map(|v| point![v[0], v[1], v[2]]).collect();
+            let dec = decimate_hull(full.clone(), 24);
+            assert!(dec.len() <= 24 && dec.len() >= 4, "{}", dec.len());
+            // Every kept point is a mesh vertex, and the bbox is unchanged.
+            assert!(dec.iter().all(|p| full.contains(p)));
+            for axis in 0..3 {
+                let lo = |ps: &[Point<Real>]| ps.iter().map(|p| p[axis]).fold(Real::MAX, Real::min);
+                let hi = |ps: &[Point<Real>]| ps.iter().map(|p| p[axis]).fold(Real::MIN, Real::max);
+                assert_eq!(lo(&dec), lo(&full));
+                assert_eq!(hi(&dec), hi(&full));
+            }
+        }
+    }
 
     #[test]
     fn dropped_objects_come_to_rest_on_the_table() {
