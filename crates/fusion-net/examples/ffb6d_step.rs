@@ -16,6 +16,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    fusion_net::ffb6d::prof::prefer_inline_elementwise();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let preset = args.first().map(String::as_str).unwrap_or("tiny");
     let runs: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(3).max(1);

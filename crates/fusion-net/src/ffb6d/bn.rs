@@ -135,6 +135,7 @@ impl CustomOp3 for BnTrain {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        let _p = super::prof::scope("op.bn.fwd");
         let dims = l1.shape().dims3()?;
         if l2.shape().elem_count() != dims.1 || l3.shape().elem_count() != dims.1 {
             candle_core::bail!("batch_norm: {} channels vs γ/β of {:?}", dims.1, l2.shape());
@@ -160,6 +161,7 @@ impl CustomOp3 for BnTrain {
         _y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let _p = super::prof::scope("op.bn.bwd");
         let dims = x.dims3()?;
         let dev = x.device();
         let flat = |t: &Tensor| t.detach().flatten_all();

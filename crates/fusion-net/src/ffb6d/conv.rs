@@ -185,6 +185,7 @@ impl CustomOp2 for Conv2dOp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        let _p = super::prof::scope("op.conv.fwd");
         let x = to_tensor(s1, l1)?;
         let w = to_tensor(s2, l2)?;
         let (o, _, k, _) = w.dims4()?;
@@ -206,6 +207,7 @@ impl CustomOp2 for Conv2dOp {
         _y: &Tensor,
         gy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let _p = super::prof::scope("op.conv.bwd");
         let (o, _, k, _) = w.dims4()?;
         let g = Geo::new(x.dims(), k, self.pad, self.stride)?;
         let gy = to_obp(gy, g, o)?; // [O, B·Ho·Wo]

@@ -12,10 +12,12 @@
 
 mod bn;
 pub mod conv;
+mod fused;
 mod loss;
 mod net;
 pub mod ops;
 pub mod optim;
+pub mod prof;
 pub mod synthetic;
 pub mod train;
 mod weights;

@@ -142,6 +142,7 @@ impl Pw {
 
     /// `x` `[B, C, …]` → `[B, O, …]`.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let _p = super::prof::scope("fwd.pw1x1");
         let mut dims = x.dims().to_vec();
         let bs = dims[0];
         let l: usize = dims[2..].iter().product();
@@ -278,6 +279,7 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let _p = super::prof::scope("fwd.resnet_block");
         let y = ops::relu(&self.bn1.forward(&self.conv1.forward(x)?, train)?)?;
         let y = self.bn2.forward(&self.conv2.forward(&y)?, train)?;
         let r = match &self.down {
@@ -331,6 +333,7 @@ impl PspUp {
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let _p = super::prof::scope("fwd.psp_up");
         let (_, _, h, w) = x.dims4()?;
         let u = ops::bilinear(x, 2 * h, 2 * w, true)?;
         let y = self.bn.forward(&self.conv.forward(&u)?, train)?;
@@ -353,8 +356,9 @@ impl Att {
 
     /// `x` `[B, d, N, K]` → `[B, d_out, N]`.
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let att = ops::softmax_last(&self.fc.forward(x)?)?;
-        let agg = x.mul(&att)?.sum(3)?;
+        let _p = super::prof::scope("fwd.att_pool");
+        // Σ_k x·softmax_k(fc(x)) as one fused op (exact backward)
+        let agg = super::fused::att_pool(x, &self.fc.forward(x)?)?;
         self.mlp.forward(&agg, train)
     }
 }
@@ -409,6 +413,7 @@ impl DilatedRes {
         nei: &Tensor,
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
+        let _p = super::prof::scope("fwd.rndla_block");
         let f_pc = self.mlp1.forward(feat, train)?;
         // relative position encoding [B, 10, N, K]: dist, p_i − p_j, p_i, p_j
         let (bs, n, _) = xyz.dims3()?;
@@ -464,6 +469,7 @@ impl Head {
     }
 
     fn forward(&self, x: &Tensor, train: bool, name: &str, rec: &mut Rec) -> Result<Tensor> {
+        let _p = super::prof::scope("fwd.head");
         let mut y = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
             y = l.forward(&y, train)?;
@@ -755,9 +761,11 @@ impl Ffb6d {
         let idx = |t: &Tensor| t.to_device(&self.device);
 
         // stem
+        let stem = super::prof::scope("fwd.stem");
         let x = ops::relu(&self.stem_bn.forward(&self.stem.forward(&rgb)?, tr)?)?;
         let mut rgb_emb = ops::maxpool3x3s2p1_nonneg(&x)?;
         rec.put("cnn_pre_stages.out", &rgb_emb);
+        drop(stem);
         let mut p_emb = self.rndla_pre.forward(&cld, tr)?;
         rec.put("rndla_pre_stages.out", &p_emb);
 
@@ -863,6 +871,7 @@ impl Ffb6d {
     }
 
     fn psp(&self, feats: &Tensor, tr: bool, rec: &mut Rec) -> Result<Tensor> {
+        let _p = super::prof::scope("fwd.psp");
         let _ = tr; // the PSP module has no BatchNorm
         let (_, _, h, w) = feats.dims4()?;
         let mut priors = Vec::new();
@@ -928,6 +937,7 @@ fn fuse(
     tr: bool,
     rec: &mut Rec,
 ) -> Result<(Tensor, Tensor)> {
+    let _p = super::prof::scope("fwd.fuse");
     let name = |dir: &str, kind: &str| pattern.replacen("{}", dir, 1).replacen("{}", kind, 1);
     rec.put(&format!("{}.in", name("p2r", "pre")), p0);
     let p2r = f.p2r_pre.forward(p0, tr)?;

@@ -82,6 +82,7 @@ fn separable(x: &Tensor, ah: &Tensor, aw: &Tensor) -> Result<Tensor> {
 /// `F.interpolate(mode="bilinear", align_corners=…)` with an explicit size, or with
 /// scale factor 2 and `align_corners=True`). Exact backward.
 pub fn bilinear(x: &Tensor, ho: usize, wo: usize, align_corners: bool) -> Result<Tensor> {
+    let _p = super::prof::scope("op.bilinear");
     let (_, _, h, w) = x.dims4()?;
     let ah = mat(linear_resize_matrix(h, ho, align_corners), ho, h, x.dtype(), x.device())?;
     let aw = mat(linear_resize_matrix(w, wo, align_corners), wo, w, x.dtype(), x.device())?;
@@ -90,6 +91,7 @@ pub fn bilinear(x: &Tensor, ho: usize, wo: usize, align_corners: bool) -> Result
 
 /// Adaptive average pooling of `x` `[B, C, H, W]` to `[B, C, s, s]`. Exact backward.
 pub fn adaptive_avg_pool(x: &Tensor, s: usize) -> Result<Tensor> {
+    let _p = super::prof::scope("op.adaptive_pool");
     let (_, _, h, w) = x.dims4()?;
     let ah = mat(adaptive_pool_matrix(h, s), s, h, x.dtype(), x.device())?;
     let aw = mat(adaptive_pool_matrix(w, s), s, w, x.dtype(), x.device())?;
@@ -121,6 +123,7 @@ pub fn subsample(x: &Tensor, step: usize) -> Result<Tensor> {
 /// (the ResNet stem follows a ReLU, so zero padding equals PyTorch's −∞ padding).
 /// Ties go to the first element of the window in raster order, as in PyTorch.
 pub fn maxpool3x3s2p1_nonneg(x: &Tensor) -> Result<Tensor> {
+    let _p = super::prof::scope("op.maxpool");
     let (_, _, h, w) = x.dims4()?;
     let ho = (h + 2 - 3) / 2 + 1;
     let wo = (w + 2 - 3) / 2 + 1;
@@ -151,26 +154,19 @@ pub fn log_softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
     s.broadcast_sub(&lse)
 }
 
-/// LeakyReLU with slope `a` for x < 0 (the mask carries no gradient: exact).
+/// LeakyReLU with slope `a` for x < 0 (one fused op, exact gradient 1 / `a`).
 pub fn leaky_relu(x: &Tensor, a: f64) -> Result<Tensor> {
-    let pos = x.ge(0.0)?.to_dtype(x.dtype())?;
-    // factor = 1 where x ≥ 0, a elsewhere
-    let factor = pos.affine(1.0 - a, a)?;
-    x.mul(&factor)
+    super::fused::leaky_relu(x, a)
 }
 
 /// ReLU whose gradient at exactly 0 is 0 (PyTorch), not 1 (candle's `relu`).
 pub fn relu(x: &Tensor) -> Result<Tensor> {
-    let pos = x.gt(0.0)?.to_dtype(x.dtype())?;
-    x.mul(&pos)
+    super::fused::relu(x)
 }
 
 /// PReLU with one learned slope `a` (shape `[1]`): `x` for x > 0, `a·x` otherwise.
 pub fn prelu(x: &Tensor, a: &Tensor) -> Result<Tensor> {
-    let pos = x.gt(0.0)?.to_dtype(x.dtype())?;
-    let neg = pos.affine(-1.0, 1.0)?;
-    let xn = x.mul(&neg)?;
-    x.mul(&pos)?.add(&xn.broadcast_mul(a)?)
+    super::fused::prelu(x, a)
 }
 
 /// Gathers point or pixel features: `x` `[B, C, S]`, `idx` `[B, M, K]` (I64, values in
@@ -191,12 +187,14 @@ pub fn gather_points(x: &Tensor, idx: &Tensor) -> Result<Tensor> {
 /// FFB6D's `random_sample`: gather with `K` indices then max over them (first maximum
 /// gets the gradient). `x` `[B, C, S]`, `idx` `[B, M, K]` → `[B, C, M]`.
 pub fn pool_max(x: &Tensor, idx: &Tensor) -> Result<Tensor> {
+    let _p = super::prof::scope("op.gather_max");
     let g = gather_points(x, idx)?; // [B, M, K, C]
     max_first_keepdim(&g, 2)?.squeeze(2)?.transpose(1, 2)?.contiguous()
 }
 
 /// FFB6D's `nearest_interpolation`: `x` `[B, C, S]`, `idx` `[B, M, 1]` → `[B, C, M]`.
 pub fn gather_nearest(x: &Tensor, idx: &Tensor) -> Result<Tensor> {
+    let _p = super::prof::scope("op.gather_nearest");
     let g = gather_points(x, idx)?; // [B, M, 1, C]
     g.squeeze(2)?.transpose(1, 2)?.contiguous()
 }

@@ -11,7 +11,7 @@
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Tensor, Var};
+use candle_core::{CpuStorage, DType, InplaceOp3, Layout, Tensor, Var, WithDType};
 use serde::{Deserialize, Serialize};
 
 use crate::NetError;
@@ -63,7 +63,9 @@ impl Adam {
         for (_, v) in &vars {
             m.push(v.as_tensor().zeros_like().map_err(cand("creating Adam moments"))?);
         }
-        let v = m.clone();
+        // separate storage: the moments are updated in place
+        let v = m.iter().map(|t| t.zeros_like()).collect::<candle_core::Result<Vec<_>>>();
+        let v = v.map_err(cand("creating Adam moments"))?;
         Ok(Self { cfg, vars, m, v, t: 0 })
     }
 
@@ -77,34 +79,25 @@ impl Adam {
         self.t
     }
 
-    /// One update with learning rate `lr` from `grads`.
+    /// One update with learning rate `lr` from `grads`, in place on the parameters'
+    /// and moments' storage (three fused passes per variable, no temporaries).
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<(), NetError> {
         self.t += 1;
         let c = self.cfg;
         let t = self.t as i32;
         let bc1 = 1.0 - c.beta1.powi(t);
         let bc2 = 1.0 - c.beta2.powi(t);
-        let step_size = lr / bc1;
-        let sqrt_bc2 = bc2.sqrt();
         let e = cand("Adam step");
+        let mom1 = Moment { beta: c.beta1, square: false, wd: c.weight_decay };
+        let mom2 = Moment { beta: c.beta2, square: true, wd: c.weight_decay };
+        let upd = Update { step_size: lr / bc1, inv_sqrt_bc2: 1.0 / bc2.sqrt(), eps: c.eps };
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
-            let g = if c.weight_decay != 0.0 {
-                (g + (var.as_tensor() * c.weight_decay).map_err(&e)?).map_err(&e)?
-            } else {
-                g.clone()
-            };
-            let m = ((&self.m[i] * c.beta1).map_err(&e)? + (&g * (1.0 - c.beta1)).map_err(&e)?)
-                .map_err(&e)?;
-            let v = ((&self.v[i] * c.beta2).map_err(&e)?
-                + (g.sqr().map_err(&e)? * (1.0 - c.beta2)).map_err(&e)?)
-            .map_err(&e)?;
-            let denom = ((v.sqrt().map_err(&e)? / sqrt_bc2).map_err(&e)? + c.eps).map_err(&e)?;
-            let upd = (m.div(&denom).map_err(&e)? * step_size).map_err(&e)?;
-            let new = var.as_tensor().sub(&upd).map_err(&e)?;
-            var.set(&new).map_err(&e)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            let g = g.contiguous().map_err(&e)?;
+            let th = var.as_tensor();
+            self.m[i].inplace_op3(&g, th, &mom1).map_err(&e)?;
+            self.v[i].inplace_op3(&g, th, &mom2).map_err(&e)?;
+            th.inplace_op3(&self.m[i], &self.v[i], &upd).map_err(&e)?;
         }
         Ok(())
     }
@@ -113,8 +106,10 @@ impl Adam {
     pub fn state(&self) -> (Vec<(String, Tensor)>, u64) {
         let mut out = Vec::with_capacity(2 * self.vars.len());
         for (i, (n, _)) in self.vars.iter().enumerate() {
-            out.push((format!("m.{n}"), self.m[i].clone()));
-            out.push((format!("v.{n}"), self.v[i].clone()));
+            // copies: the moments are updated in place by later steps
+            for (w, t) in [("m", &self.m[i]), ("v", &self.v[i])] {
+                out.push((format!("{w}.{n}"), t.copy().unwrap_or_else(|_| t.clone())));
+            }
         }
         (out, self.t)
     }
@@ -140,9 +135,12 @@ impl Adam {
                         var.as_tensor().dims()
                     )));
                 }
+                // a private copy: the moments are updated in place
                 *slot = src
                     .to_dtype(var.dtype())
                     .and_then(|x| x.to_device(var.device()))
+                    .and_then(|x| x.contiguous())
+                    .and_then(|x| x.copy())
                     .map_err(cand("loading Adam moments"))?;
             }
         }
@@ -153,6 +151,121 @@ impl Adam {
     /// The dtype of the moments of the first variable (F32 when empty).
     pub fn dtype(&self) -> DType {
         self.vars.first().map(|(_, v)| v.dtype()).unwrap_or(DType::F32)
+    }
+}
+
+fn host<'a, T: WithDType>(s: &'a [T], l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s[a..b]),
+        None => candle_core::bail!("Adam: non-contiguous {what}"),
+    }
+}
+
+/// In place on a moment `m` with sources (g, θ): `g' = g + wd·θ`,
+/// `m ← β·m + (1 − β)·g'` (`g'²` for the second moment). Arithmetic in the
+/// tensors' dtype, in the order of the composed candle ops it replaces.
+struct Moment {
+    beta: f64,
+    square: bool,
+    wd: f64,
+}
+
+impl Moment {
+    fn run<T: WithDType>(&self, m: &mut [T], g: &[T], th: &[T]) -> candle_core::Result<()> {
+        if m.len() != g.len() || m.len() != th.len() {
+            candle_core::bail!("Adam: moment of {} elements, gradient {}", m.len(), g.len());
+        }
+        let (b, omb, wd) = (T::from_f64(self.beta), T::from_f64(1.0 - self.beta), self.wd);
+        let wdt = T::from_f64(wd);
+        for ((m, &g), &th) in m.iter_mut().zip(g).zip(th) {
+            let g = if wd != 0.0 { g + th * wdt } else { g };
+            let g = if self.square { g * g } else { g };
+            *m = *m * b + g * omb;
+        }
+        Ok(())
+    }
+}
+
+impl InplaceOp3 for Moment {
+    fn name(&self) -> &'static str {
+        "ffb6d-adam-moment"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<()> {
+        if !l1.is_contiguous() || l1.start_offset() != 0 {
+            candle_core::bail!("Adam: non-contiguous moment");
+        }
+        match (s1, s2, s3) {
+            (CpuStorage::F32(m), CpuStorage::F32(g), CpuStorage::F32(t)) => {
+                self.run(m, host(g, l2, "gradient")?, host(t, l3, "parameter")?)
+            }
+            (CpuStorage::F64(m), CpuStorage::F64(g), CpuStorage::F64(t)) => {
+                self.run(m, host(g, l2, "gradient")?, host(t, l3, "parameter")?)
+            }
+            _ => candle_core::bail!("Adam: f32 / f64 tensors of one dtype only"),
+        }
+    }
+}
+
+/// In place on θ with sources (m, v):
+/// `θ ← θ − (m / (√v · (1/√(1−β2ᵗ)) + ε)) · step_size`.
+struct Update {
+    step_size: f64,
+    inv_sqrt_bc2: f64,
+    eps: f64,
+}
+
+impl Update {
+    fn run<T: WithDType>(&self, th: &mut [T], m: &[T], v: &[T]) -> candle_core::Result<()> {
+        if th.len() != m.len() || th.len() != v.len() {
+            candle_core::bail!("Adam: parameter of {} elements, moments {}", th.len(), m.len());
+        }
+        let (ss, ib, eps) =
+            (T::from_f64(self.step_size), T::from_f64(self.inv_sqrt_bc2), T::from_f64(self.eps));
+        for ((th, &m), &v) in th.iter_mut().zip(m).zip(v) {
+            // √ in f64 then rounded: the correctly rounded √ of the dtype
+            let sq = T::from_f64(v.to_f64().sqrt());
+            let denom = sq * ib + eps;
+            *th -= (m / denom) * ss;
+        }
+        Ok(())
+    }
+}
+
+impl InplaceOp3 for Update {
+    fn name(&self) -> &'static str {
+        "ffb6d-adam-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<()> {
+        if !l1.is_contiguous() || l1.start_offset() != 0 {
+            candle_core::bail!("Adam: non-contiguous parameter");
+        }
+        match (s1, s2, s3) {
+            (CpuStorage::F32(t), CpuStorage::F32(m), CpuStorage::F32(v)) => {
+                self.run(t, host(m, l2, "moment")?, host(v, l3, "moment")?)
+            }
+            (CpuStorage::F64(t), CpuStorage::F64(m), CpuStorage::F64(v)) => {
+                self.run(t, host(m, l2, "moment")?, host(v, l3, "moment")?)
+            }
+            _ => candle_core::bail!("Adam: f32 / f64 tensors of one dtype only"),
+        }
     }
 }
 

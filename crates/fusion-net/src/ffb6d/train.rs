@@ -397,7 +397,10 @@ impl Ffb6dTrainer {
         batch: &Ffb6dBatch,
         train: bool,
     ) -> Result<(super::Ffb6dLoss, StepStats), NetError> {
+        let fwd = super::prof::scope("step.1 forward");
         let out = self.net.forward(&batch.inputs, train, false)?;
+        drop(fwd);
+        let _p = super::prof::scope("step.2 dks+loss");
         let e = |context| move |source| NetError::Candle { context, source };
         let (b, n) = (batch.len(), batch.host_labels.first().map(|l| l.len()).unwrap_or(0));
         let mut n_selected = 0;
@@ -471,10 +474,13 @@ impl Ffb6dTrainer {
         if !stats.all.is_finite() {
             return Err(NetError::NonFiniteLoss(format!("{stats:?}")));
         }
+        let bwd = super::prof::scope("step.3 backward");
         let grads = loss
             .all
             .backward()
             .map_err(|source| NetError::Candle { context: "FFB6D backward pass", source })?;
+        drop(bwd);
+        let _p = super::prof::scope("step.4 adam");
         self.opt.step(&grads, lr)?;
         self.step += 1;
         stats.lr = lr;

@@ -1,0 +1,43 @@
+//! Per-phase and per-module wall-clock profile of FFB6D training steps (train-mode
+//! forward, DKS, loss, backward, Adam) on random well-formed inputs, f32, CPU.
+//!
+//! `cargo run --release -p fusion-net --example ffb6d_profile -- [tiny|paper] [steps] [batch]`
+//!
+//! Scopes nest (see `fusion_net::ffb6d::prof`): `step.*` are the phases of one step,
+//! `fwd.*` the forward's modules (a RandLA block includes its attentive pooling and
+//! its 1×1 convs), `op.*` the custom ops' forward and backward. Prints ms per step.
+//! candle's element-wise barrier pool is disabled first
+//! (`prof::prefer_inline_elementwise`); set `CANDLE_NUM_THREADS=2` to keep it.
+
+use candle_core::{DType, Device};
+use fusion_net::ffb6d::synthetic::random_sample;
+use fusion_net::ffb6d::train::{Ffb6dBatch, Ffb6dTrainConfig, Ffb6dTrainer};
+use fusion_net::ffb6d::{prof, Ffb6d, Ffb6dConfig, WeightSource, TINY_IMAGE, TINY_POINTS};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    prof::prefer_inline_elementwise();
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let preset = args.first().map(String::as_str).unwrap_or("tiny");
+    let steps: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(3).max(1);
+    let b: usize = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(2).max(1);
+    let cfg = Ffb6dConfig::preset(preset, 22)?;
+    let ((h, w), n) =
+        if preset == "paper" { ((480, 640), 12_800) } else { (TINY_IMAGE, TINY_POINTS) };
+    let samples =
+        (0..b).map(|i| random_sample(&cfg, h, w, n, i as u64)).collect::<Result<Vec<_>, _>>()?;
+    let batch = Ffb6dBatch::from_samples(&samples, &cfg)?;
+    let net = Ffb6d::new(&cfg, &WeightSource::Random { seed: 0 }, DType::F32, &Device::Cpu)?;
+    println!("{preset}: {} parameters, B = {b}, {h}x{w}, N = {n}", net.n_params());
+    let mut tr = Ffb6dTrainer::new(net, Ffb6dTrainConfig::ffb6d(10_000))?;
+    tr.step(&batch)?; // warm-up (allocations, thread pools)
+    prof::enable(true);
+    for _ in 0..steps {
+        tr.step(&batch)?;
+    }
+    prof::enable(false);
+    println!("{:<24} {:>10} {:>8}", "scope", "ms/step", "calls");
+    for (name, ms, calls) in prof::take() {
+        println!("{name:<24} {:>10.1} {:>8}", ms / steps as f64, calls / steps as u64);
+    }
+    Ok(())
+}
