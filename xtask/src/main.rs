@@ -43,6 +43,12 @@ enum Cmd {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// `dkspose train-ffb6d ...` from the release build: the full FFB6D / DKS-Net
+    /// network (`--preset tiny|paper`).
+    TrainFfb6d {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// `dkspose eval ...` from the release build.
     Eval {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -70,6 +76,9 @@ enum Cmd {
         /// 3, 4, 6 or all.
         #[arg(long, default_value = "all")]
         table: String,
+        /// tiny (the small network, 160×120, 1,024 points), ffb6d-tiny (the full FFB6D
+        /// network, narrow, 120×160, 1,536 points) or paper (FFB6D at 480×640, 12,800
+        /// points: for a GPU machine, days on a CPU).
         #[arg(long, default_value = "tiny")]
         preset: String,
         /// BOP dataset root with train and test splits (default: the synthetic dataset
@@ -266,6 +275,9 @@ fn main() -> Result<()> {
         }
         Cmd::Synth { args } => run(&build_release()?, &[vec!["synth".into()], args].concat()),
         Cmd::Train { args } => run(&build_release()?, &[vec!["train".into()], args].concat()),
+        Cmd::TrainFfb6d { args } => {
+            run(&build_release()?, &[vec!["train-ffb6d".into()], args].concat())
+        }
         Cmd::Eval { args } => run(&build_release()?, &[vec!["eval".into()], args].concat()),
         Cmd::Prepare { args } => {
             run(&build_release()?, &[vec!["dataset".into(), "check".into()], args].concat())

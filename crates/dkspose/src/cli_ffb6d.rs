@@ -57,6 +57,14 @@ pub struct Ffb6dTrainArgs {
     /// DKS-selected points per frame (K).
     #[arg(long, default_value_t = 25)]
     pub dks_k: usize,
+    /// The paper's FPS8 baseline: the points nearest to the mesh's 8 keypoints weigh 2
+    /// (instead of DKS's selection).
+    #[arg(long)]
+    pub fps8: bool,
+    /// Batches over which the final network's BatchNorm statistics are re-estimated
+    /// (0: keep the running statistics of training).
+    #[arg(long, default_value_t = 25)]
+    pub bn_recal: usize,
     /// Loss weights seg,kp,ctr (paper: 1,3,1; FFB6D's code: 2,1,1).
     #[arg(long, value_delimiter = ',', num_args = 3)]
     pub loss_weights: Option<Vec<f64>>,
@@ -125,6 +133,8 @@ pub fn run_cli(a: &Ffb6dTrainArgs) -> Result<()> {
     o.lr_range = (a.lr_min, a.lr_max);
     o.dks = !a.no_dks;
     o.dks_k = a.dks_k;
+    o.fps8 = a.fps8;
+    o.bn_recal_batches = a.bn_recal;
     if let Some(w) = &a.loss_weights {
         o.loss = LossWeights { seg: w[0], kp: w[1], ctr: w[2] };
     }

@@ -649,6 +649,9 @@ fn run(cli: &Cli) -> Result<()> {
 
 /// Prints the error chain on one line per cause (no backtrace) and exits with 1.
 fn main() -> std::process::ExitCode {
+    // candle's element-wise thread pool spins against the GEMM threads on small CPUs
+    // (3.2× slower FFB6D steps measured); CANDLE_NUM_THREADS overrides.
+    dkspose::fusion_net::ffb6d::prof::prefer_inline_elementwise();
     let cli = Cli::parse();
     match run(&cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,

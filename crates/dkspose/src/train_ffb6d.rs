@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::objects::ObjectSet;
 use crate::plot::{LineChart, Series, PALETTE};
-use crate::prep::NetInput;
+use crate::prep::{fps8_weights, NetInput};
 use crate::prep_ffb6d::{prepare_resized, resize_frame, Ffb6dPrepConfig};
 use crate::train::load_split;
 use crate::{Error, Result};
@@ -87,6 +87,13 @@ pub struct Ffb6dTrainOptions {
     /// DKS-selected points per frame (the paper's K; Table 4 tries 10 / 25 / 50).
     #[serde(default = "default_dks_k")]
     pub dks_k: usize,
+    /// Batches of training frames over which the final network's BatchNorm statistics
+    /// are re-estimated (precise BN; 0: keep FFB6D's running statistics).
+    #[serde(default = "default_recal")]
+    pub bn_recal_batches: usize,
+    /// The paper's FPS8 baseline weights instead of DKS (Table 4).
+    #[serde(default)]
+    pub fps8: bool,
     /// Loss term weights.
     pub loss: LossWeights,
     /// Seed of initialisation, data order, sampling and augmentation.
@@ -128,6 +135,8 @@ impl Ffb6dTrainOptions {
             lr_range: (1e-5, 1e-3),
             dks: true,
             dks_k: 25,
+            fps8: false,
+            bn_recal_batches: 25,
             loss: LossWeights::paper(),
             seed: 0,
             resume: false,
@@ -139,6 +148,10 @@ impl Ffb6dTrainOptions {
 }
 
 fn default_dks_k() -> usize {
+    25
+}
+
+fn default_recal() -> usize {
     25
 }
 
@@ -178,8 +191,37 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::File { path: path.to_path_buf(), source }
 }
 
-/// Random per-channel gain/offset and per-pixel noise, in place.
+/// Colour augmentation, in place: random per-channel gain/offset, per-pixel noise and,
+/// with probability 0.3, a 3×3 box blur.
 fn augment(rgb: &mut Rgb8, rng: &mut ChaCha8Rng) {
+    jitter_noise(rgb, rng);
+    if rng.random_bool(0.3) {
+        box_blur3(rgb);
+    }
+}
+
+/// 3×3 box blur (edge pixels average their in-image neighbours), in place.
+fn box_blur3(rgb: &mut Rgb8) {
+    let (w, h) = (rgb.width, rgb.height);
+    let src = rgb.data.clone();
+    for v in 0..h {
+        for u in 0..w {
+            for c in 0..3 {
+                let (mut sum, mut cnt) = (0u32, 0u32);
+                for y in v.saturating_sub(1)..(v + 2).min(h) {
+                    for x in u.saturating_sub(1)..(u + 2).min(w) {
+                        sum += u32::from(src[(y * w + x) * 3 + c]);
+                        cnt += 1;
+                    }
+                }
+                rgb.data[(v * w + u) * 3 + c] = ((sum + cnt / 2) / cnt) as u8;
+            }
+        }
+    }
+}
+
+/// Random per-channel gain/offset and per-pixel noise, in place.
+fn jitter_noise(rgb: &mut Rgb8, rng: &mut ChaCha8Rng) {
     let gain: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.8..1.2));
     let off: [f32; 3] = std::array::from_fn(|_| rng.random_range(-12.0..12.0));
     let noise = rng.random_range(0.0f32..6.0);
@@ -199,11 +241,27 @@ pub fn frame_sample(
     k_n: usize,
     seed: u64,
 ) -> Result<Ffb6dSample> {
+    Ok(frame_sample_weighted(frame, objects, n_points, k_n, seed, false)?.0)
+}
+
+/// [`frame_sample`] plus, with `fps8`, the paper's FPS8 baseline weights (the point
+/// nearest to each GT keypoint 2, other foreground 1, background 0; N values; empty
+/// without `fps8`).
+pub fn frame_sample_weighted(
+    frame: &Frame,
+    objects: &ObjectSet,
+    n_points: usize,
+    k_n: usize,
+    seed: u64,
+    fps8: bool,
+) -> Result<(Ffb6dSample, Vec<f32>)> {
     let (w, h) = (frame.depth.width, frame.depth.height);
     let cfg = Ffb6dPrepConfig { n_points, k_n, height: h, width: w };
     let p = prepare_resized(frame, (w, h), objects, &cfg, true, seed)?;
+    let weights =
+        if fps8 { fps8_weights(&p, frame, objects, &DksConfig::default())? } else { Vec::new() };
     match p.input {
-        NetInput::Ffb6d(s) => Ok(*s),
+        NetInput::Ffb6d(s) => Ok((*s, weights)),
         NetInput::Tiny(_) => {
             Err(Error::Data("FFB6D preparation gave a small-network input".into()))
         }
@@ -324,9 +382,11 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     write_json(&opts.out_dir.join("train_ffb6d.json"), opts)?;
 
     let cdir = CheckpointDir::new(&opts.out_dir.join("checkpoints"), opts.keep)?;
+    let mut recalibrated = false;
     let mut trainer = match (opts.resume, cdir.latest()?) {
         (true, Some(p)) => {
-            let (t, _) = Ffb6dTrainer::load_cpu(&p)?;
+            let (t, extra) = Ffb6dTrainer::load_cpu(&p)?;
+            recalibrated = extra["bn_recalibrated"].as_bool() == Some(true);
             if t.net().config() != &net_cfg {
                 return Err(Error::Data(format!(
                     "{}: checkpoint network config differs from this run's",
@@ -346,7 +406,8 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
             };
             let tcfg = Ffb6dTrainConfig {
                 loss: opts.loss,
-                dks: opts.dks.then(|| DksConfig { k: opts.dks_k, ..DksConfig::default() }),
+                dks: (opts.dks && !opts.fps8)
+                    .then(|| DksConfig { k: opts.dks_k, ..DksConfig::default() }),
                 lr,
                 adam: AdamConfig::default(),
                 bn_momentum: BnMomentum::Ffb6d,
@@ -389,12 +450,13 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
         Ok((l / n, a / n))
     };
 
-    let (tx, rx) = mpsc::sync_channel::<Result<Vec<Ffb6dSample>>>(2);
+    let (tx, rx) = mpsc::sync_channel::<Result<Vec<(Ffb6dSample, Vec<f32>)>>>(2);
     let t0 = Instant::now();
     let mut last = None;
     let mut last_val = None;
     let end = opts.stop_at.map_or(opts.steps, |s| s.min(opts.steps));
-    let (batch, seed, n_pts, aug) = (opts.batch, opts.seed, opts.n_points, opts.augment);
+    let (batch, seed, n_pts, aug, fps8) =
+        (opts.batch, opts.seed, opts.n_points, opts.augment, opts.fps8);
     let result = std::thread::scope(|scope| -> Result<()> {
         let frames = &frames;
         let objects = &objects;
@@ -416,9 +478,10 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
                         if aug {
                             let mut f = frames[fi].clone();
                             augment(&mut f.rgb, &mut rng);
-                            frame_sample(&f, objects, n_pts, k_n, rng.random())
+                            frame_sample_weighted(&f, objects, n_pts, k_n, rng.random(), fps8)
                         } else {
-                            frame_sample(&frames[fi], objects, n_pts, k_n, rng.random())
+                            let f = &frames[fi];
+                            frame_sample_weighted(f, objects, n_pts, k_n, rng.random(), fps8)
                         }
                     })
                     .collect::<Result<Vec<_>>>();
@@ -431,7 +494,11 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
             let samples = rx
                 .recv()
                 .map_err(|_| Error::Data("train-ffb6d: the data worker stopped".into()))??;
-            let b = Ffb6dBatch::from_samples(&samples, &net_cfg)?;
+            let (samples, weights): (Vec<_>, Vec<_>) = samples.into_iter().unzip();
+            let mut b = Ffb6dBatch::from_samples(&samples, &net_cfg)?;
+            if fps8 {
+                b.loss_weights = Some(weights);
+            }
             let ts = Instant::now();
             let s = trainer.step(&b)?;
             let dt = ts.elapsed().as_secs_f64();
@@ -477,6 +544,50 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     });
     result?;
     bar.finish_and_clear();
+    if trainer.step_count() == opts.steps && opts.bn_recal_batches > 0 && !recalibrated {
+        // Precise BN for the final network: running statistics averaged over training
+        // batches (no augmentation, fixed seeds) with the final weights.
+        let picks: Vec<usize> = (0..opts.bn_recal_batches * opts.batch)
+            .map(|i| train_ids[i % train_ids.len()])
+            .collect();
+        let batches = picks
+            .chunks(opts.batch)
+            .enumerate()
+            .map(|(bi, c)| {
+                let s = c
+                    .par_iter()
+                    .enumerate()
+                    .map(|(j, &fi)| {
+                        frame_sample(
+                            &frames[fi],
+                            &objects,
+                            opts.n_points,
+                            k_n,
+                            mix((bi * 64 + j) as u64),
+                        )
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                Ok(Ffb6dBatch::from_samples(&s, &net_cfg)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        trainer.recalibrate_bn(&batches)?;
+        let val = if val_batches.is_empty() { None } else { Some(evaluate(&trainer)?.0) };
+        cdir.save(&trainer, val, serde_json::json!({ "val_loss": val, "bn_recalibrated": true }))?;
+        let line = serde_json::json!({
+            "step": trainer.step_count(),
+            "bn_recalibrated_batches": opts.bn_recal_batches,
+            "val_before_recal": last_val,
+            "val": val,
+        });
+        writeln!(log, "{line}").map_err(io_err(&log_path))?;
+        eprintln!(
+            "train-ffb6d: BatchNorm statistics re-estimated over {} batches: validation loss {:?} -> {:?}",
+            opts.bn_recal_batches, last_val, val
+        );
+        if val.is_some() {
+            last_val = val;
+        }
+    }
     let new_steps = trainer.step_count() - start;
     plot_log(&log_path, &opts.out_dir.join("loss.png"))?;
     let checkpoint = cdir.latest()?.unwrap_or_else(|| cdir.path_of(trainer.step_count()));
@@ -573,14 +684,27 @@ mod tests {
             keep: 2,
             progress: false,
             seed: 3,
+            bn_recal_batches: 2,
             ..Ffb6dTrainOptions::new(&ds, &objects_dir, &root.join("a"), "tiny")
         };
+        // FPS8 weights: 2 on at most 8 points per GT instance, 0 exactly on background.
+        let f0 = BopDataset::open(&ds).unwrap().load_frame("train", 0, 0).unwrap();
+        let f0 = resize_frame(&f0, 160, 120);
+        let (smp, w) = frame_sample_weighted(&f0, &objects, 512, 8, 1, true).unwrap();
+        assert_eq!(w.len(), 512);
+        let n2 = w.iter().filter(|&&x| x == 2.0).count();
+        assert!((1..=8 * f0.gt.len()).contains(&n2), "{n2} selected for {} instances", f0.gt.len());
+        for (l, x) in smp.labels.iter().zip(&w) {
+            assert_eq!(*l == 0, *x == 0.0, "label {l} weight {x}");
+        }
         let a = train_ffb6d(&base).unwrap();
         assert_eq!((a.steps, a.new_steps, a.n_val), (4, 4, 2));
         assert!(a.final_loss.is_finite() && a.val_loss.is_some_and(f64::is_finite));
         let log = std::fs::read_to_string(base.out_dir.join("log.jsonl")).unwrap();
-        assert_eq!(log.lines().count(), 4);
-        assert_eq!(log.lines().filter(|l| l.contains("\"val\"")).count(), 2);
+        // 4 steps + the BatchNorm re-estimation; validation at 2, 4 and after it.
+        assert_eq!(log.lines().count(), 5);
+        assert_eq!(log.lines().filter(|l| l.contains("\"val\"")).count(), 3);
+        assert!(log.lines().last().unwrap().contains("bn_recalibrated_batches"));
         assert!(base.out_dir.join("loss.png").is_file());
         assert!(base.out_dir.join("ffb6d_config.json").is_file());
         let sj: Ffb6dTrainSummary = serde_json::from_str(
@@ -594,7 +718,7 @@ mod tests {
         let b_opts = Ffb6dTrainOptions { out_dir: root.join("b"), ..base.clone() };
         let first = train_ffb6d(&Ffb6dTrainOptions { stop_at: Some(2), ..b_opts.clone() }).unwrap();
         assert_eq!((first.steps, first.new_steps), (2, 2));
-        let b = train_ffb6d(&Ffb6dTrainOptions { resume: true, ..b_opts }).unwrap();
+        let b = train_ffb6d(&Ffb6dTrainOptions { resume: true, ..b_opts.clone() }).unwrap();
         assert_eq!((b.steps, b.new_steps), (4, 2));
         let (ta, _) = Ffb6dTrainer::load_cpu(&a.checkpoint).unwrap();
         let (tb, _) = Ffb6dTrainer::load_cpu(&b.checkpoint).unwrap();
@@ -604,13 +728,30 @@ mod tests {
             assert!(x == y, "{n} differs between the straight and the resumed run");
         }
 
+        // FPS8 weights reach the trainer (its selected-point count is theirs).
+        let c = train_ffb6d(&Ffb6dTrainOptions {
+            out_dir: root.join("c"),
+            fps8: true,
+            steps: 1,
+            val_every: 0,
+            ..base.clone()
+        })
+        .unwrap();
+        assert_eq!(c.steps, 1);
+        let line = std::fs::read_to_string(root.join("c/log.jsonl")).unwrap();
+        let v: serde_json::Value = serde_json::from_str(line.lines().next().unwrap()).unwrap();
+        let sel = v["n_selected"].as_u64().unwrap();
+        assert!((1..=8 * 2 * 6).contains(&sel), "FPS8 run selected {sel} points");
+
         // The checkpoint drives the predictor: FFB6D network, the run's input sizes.
         let pred = crate::Predictor::new(&a.checkpoint, objects, Default::default()).unwrap();
         match &pred.network {
             crate::predictor::Network::Ffb6d { prep, .. } => {
                 assert_eq!((prep.n_points, prep.k_n, prep.height, prep.width), (512, 8, 120, 160));
             }
-            crate::predictor::Network::Tiny(_) => panic!("an FFB6D checkpoint loaded as the small net"),
+            crate::predictor::Network::Tiny(_) => {
+                panic!("an FFB6D checkpoint loaded as the small net")
+            }
         }
         let frame = BopDataset::open(&ds).unwrap().load_frame("train", 0, 0).unwrap();
         let p = pred.prepare(&frame).unwrap();

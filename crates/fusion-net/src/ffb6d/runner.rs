@@ -48,6 +48,28 @@ impl Ffb6dTrainer {
         self.step(&b)
     }
 
+    /// Re-estimates every BatchNorm's running statistics with the current weights
+    /// ("precise BN"): train-mode forwards over `batches` with momentum `1/(i+1)`, so
+    /// each running mean / variance becomes the average of the batches' (unbiased)
+    /// statistics. Parameters, optimiser state and step are untouched; the momentum
+    /// is restored. FFB6D's schedule (momentum 0.9) leaves statistics of the last
+    /// training batch only, and with small batches of few scenes the eval-mode network
+    /// is far worse than with batch statistics (measured: validation loss 335 vs 17
+    /// after 100 `tiny` steps).
+    pub fn recalibrate_bn(&self, batches: &[Ffb6dBatch]) -> Result<(), NetError> {
+        let m = self.net().bn_momentum();
+        let mut r = Ok(());
+        for (i, b) in batches.iter().enumerate() {
+            self.net().set_bn_momentum(1.0 / (i as f64 + 1.0));
+            if let Err(e) = self.net().forward(&b.inputs, true, false) {
+                r = Err(e);
+                break;
+            }
+        }
+        self.net().set_bn_momentum(m);
+        r
+    }
+
     /// Every parameter and running statistic as `(name, f32 values)`, in state order
     /// (for comparing two trainers bit for bit).
     pub fn state_values(&self) -> Result<Vec<(String, Vec<f32>)>, NetError> {
@@ -277,6 +299,29 @@ mod tests {
         let am: Vec<u32> = am.to_dtype(DType::U32).unwrap().to_vec1().unwrap();
         assert_eq!(p.labels, am);
         assert!(p.fg_prob.iter().all(|v| (0.0..=1.0).contains(v)));
+
+        // Recalibrated on one batch, eval mode sees that batch's statistics: its loss
+        // equals the batch-statistics loss up to the unbiased-variance factor.
+        // (Enough points that no BatchNorm sees fewer than 32 values: with a handful the
+        // unbiased running variance alone changes the eval output a lot.)
+        let t = Ffb6dTrainer::load_cpu(&ck).unwrap().0;
+        let big: Vec<_> =
+            (0..2).map(|i| random_sample(&cfg, 32, 48, 2048, 9 + i).unwrap()).collect();
+        let b = Ffb6dBatch::from_samples(&big, &cfg).unwrap();
+        let before = t.state_values().unwrap();
+        let bs = t.evaluate_batch_stats(&b).unwrap().all;
+        let ev0 = t.evaluate(&b).unwrap().all;
+        t.recalibrate_bn(std::slice::from_ref(&b)).unwrap();
+        let ev1 = t.evaluate(&b).unwrap().all;
+        assert!((ev1 - bs).abs() < 0.02 * bs.abs(), "eval {ev1} vs batch stats {bs}");
+        assert!((ev0 - bs).abs() > (ev1 - bs).abs(), "init stats {ev0} were already as good");
+        let after = t.state_values().unwrap();
+        for ((n, x), (_, y)) in before.iter().zip(&after) {
+            if n.contains("running_") {
+                continue;
+            }
+            assert!(x == y, "{n} changed by recalibration");
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

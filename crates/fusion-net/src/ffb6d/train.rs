@@ -74,6 +74,10 @@ pub struct Ffb6dBatch {
     pub ctr_targ_ofst: Tensor,
     /// The labels on the host (B vectors of N), for DKS.
     pub host_labels: Vec<Vec<u32>>,
+    /// Per-point offset-loss weights given by the caller (B vectors of N, e.g. the
+    /// paper's FPS8 baseline); when set they replace the trainer's rule (DKS or
+    /// FFB6D's foreground mask). `None` from [`Ffb6dBatch::from_samples`].
+    pub loss_weights: Option<Vec<Vec<f32>>>,
 }
 
 impl Ffb6dBatch {
@@ -188,6 +192,7 @@ impl Ffb6dBatch {
             kp_targ_ofst: stack_f(&|s| &s.kp_targ_ofst, &[b, n, cfg.n_kps, 3])?,
             ctr_targ_ofst: stack_f(&|s| &s.ctr_targ_ofst, &[b, n, 3])?,
             host_labels: samples.iter().map(|s| s.labels.clone()).collect(),
+            loss_weights: None,
         })
     }
 
@@ -404,9 +409,21 @@ impl Ffb6dTrainer {
         let e = |context| move |source| NetError::Candle { context, source };
         let (b, n) = (batch.len(), batch.host_labels.first().map(|l| l.len()).unwrap_or(0));
         let mut n_selected = 0;
-        let point_w = match &self.cfg.dks {
-            None => None,
-            Some(dcfg) => {
+        let point_w = match (&batch.loss_weights, &self.cfg.dks) {
+            (Some(w), _) => {
+                if w.len() != b || w.iter().any(|v| v.len() != n) {
+                    return Err(NetError::Batch(format!(
+                        "loss weights for {} samples of {:?} points, the batch has {b} of {n}",
+                        w.len(),
+                        w.iter().map(Vec::len).collect::<Vec<_>>()
+                    )));
+                }
+                let flat: Vec<f32> = w.iter().flatten().copied().collect();
+                n_selected = flat.iter().filter(|&&x| x > 1.0).count();
+                Some(Tensor::from_vec(flat, (b, n), &Device::Cpu).map_err(e("loss weights"))?)
+            }
+            (None, None) => None,
+            (None, Some(dcfg)) => {
                 let fd = out.feature.dim(1).map_err(e("reading the feature"))?;
                 // [B, F, N] → point-major [B, N, F], no gradient.
                 let feat = out
@@ -490,6 +507,18 @@ impl Ffb6dTrainer {
     /// Loss and accuracy of `batch` in eval mode (running statistics, no update).
     pub fn evaluate(&self, batch: &Ffb6dBatch) -> Result<StepStats, NetError> {
         Ok(self.losses(batch, false)?.1)
+    }
+
+    /// Loss and accuracy of `batch` with train-mode BatchNorm (the batch's own
+    /// statistics, as a step sees them) and nothing updated: the running statistics
+    /// are frozen for the call. Compared with [`Ffb6dTrainer::evaluate`] it tells a
+    /// generalisation gap from a running-statistics one.
+    pub fn evaluate_batch_stats(&self, batch: &Ffb6dBatch) -> Result<StepStats, NetError> {
+        let m = self.net.bn_momentum();
+        self.net.set_bn_momentum(0.0);
+        let r = self.losses(batch, true).map(|x| x.1);
+        self.net.set_bn_momentum(m);
+        r
     }
 
     /// Writes a checkpoint to `path` (atomic): every parameter and running statistic
