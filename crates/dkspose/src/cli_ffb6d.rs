@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use dkspose::fusion_net::ffb6d::{Ffb6dConfig, LossWeights};
+use dkspose::fusion_net::ffb6d::{Ffb6dConfig, Ffb6dMode, LossWeights};
 use dkspose::train_ffb6d::{train_ffb6d, Ffb6dTrainOptions};
 
 /// `dkspose train-ffb6d`: command-line options (every config field overridable).
@@ -89,6 +89,10 @@ pub struct Ffb6dTrainArgs {
     /// Neighbours per point.
     #[arg(long)]
     pub k_n: Option<usize>,
+    /// ffb6d (FFB6D's behaviour and quirks: raw 0..255 RGB, LogSoftmax on the decoder
+    /// features; loads its released weights) or clean (normalised input, no LogSoftmax).
+    #[arg(long, default_value = "ffb6d")]
+    pub mode: String,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Continue from the newest checkpoint in OUT/checkpoints.
@@ -121,6 +125,11 @@ pub fn run_cli(a: &Ffb6dTrainArgs) -> Result<()> {
     if let Some(k) = a.k_n {
         net.k_n = k;
     }
+    net.mode = match a.mode.as_str() {
+        "ffb6d" => Ffb6dMode::Ffb6dCompatible,
+        "clean" => Ffb6dMode::Clean,
+        m => anyhow::bail!("--mode {m}: expected ffb6d or clean"),
+    };
     o.net = Some(net);
     o.split = a.split.clone();
     o.steps = a.steps;

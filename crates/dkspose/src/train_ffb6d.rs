@@ -170,6 +170,9 @@ pub struct Ffb6dTrainSummary {
     pub best_val_loss: Option<f64>,
     /// Mean seconds per step of this call (data preparation overlapped).
     pub s_per_step: f64,
+    /// Wall time of this call (s), data loading and BatchNorm re-estimation included.
+    #[serde(default)]
+    pub elapsed_s: f64,
     /// Training / validation frames.
     pub n_train: usize,
     pub n_val: usize,
@@ -336,6 +339,7 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
             opts.batch, opts.steps
         )));
     }
+    let t_call = Instant::now();
     std::fs::create_dir_all(&opts.out_dir).map_err(io_err(&opts.out_dir))?;
     let objects = ObjectSet::load(&opts.objects_dir)?;
     let mut net_cfg = match &opts.net {
@@ -598,6 +602,7 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
         val_loss: last_val,
         best_val_loss: cdir.best_loss(),
         s_per_step: if new_steps > 0 { t0.elapsed().as_secs_f64() / new_steps as f64 } else { 0.0 },
+        elapsed_s: t_call.elapsed().as_secs_f64(),
         n_train: train_ids.len(),
         n_val: val_ids.len(),
         n_params,
