@@ -194,12 +194,55 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::File { path: path.to_path_buf(), source }
 }
 
-/// Colour augmentation, in place: random per-channel gain/offset, per-pixel noise and,
-/// with probability 0.3, a 3×3 box blur.
-fn augment(rgb: &mut Rgb8, rng: &mut ChaCha8Rng) {
-    jitter_noise(rgb, rng);
+/// Augmentation of a training frame's RGB, in place: with probability 0.3 a synthetic
+/// background pasted behind the objects (every pixel outside the GT visible masks gets
+/// a random smooth colour field with stripes; depth is untouched), then random
+/// per-channel gain/offset and per-pixel noise, and with probability 0.3 a 3×3 box blur.
+fn augment(frame: &mut Frame, rng: &mut ChaCha8Rng) {
     if rng.random_bool(0.3) {
-        box_blur3(rgb);
+        paste_background(frame, rng);
+    }
+    jitter_noise(&mut frame.rgb, rng);
+    if rng.random_bool(0.3) {
+        box_blur3(&mut frame.rgb);
+    }
+}
+
+/// Replaces the pixels outside every GT visible mask with a random background: a
+/// bilinear blend of four random corner colours plus sinusoidal stripes of random
+/// direction, period and contrast.
+fn paste_background(frame: &mut Frame, rng: &mut ChaCha8Rng) {
+    let (w, h) = (frame.rgb.width, frame.rgb.height);
+    let mut object = vec![false; w * h];
+    for g in &frame.gt {
+        if let Some(m) = g.mask_visib.as_ref().filter(|m| m.data.len() == w * h) {
+            for (o, &v) in object.iter_mut().zip(&m.data) {
+                *o |= v;
+            }
+        }
+    }
+    let corners: [[f32; 3]; 4] =
+        std::array::from_fn(|_| std::array::from_fn(|_| rng.random_range(0.0..255.0)));
+    let angle = rng.random_range(0.0..std::f32::consts::PI);
+    let period = rng.random_range(4.0f32..40.0);
+    let contrast = rng.random_range(0.0f32..60.0);
+    let (ca, sa) = (angle.cos(), angle.sin());
+    for v in 0..h {
+        for u in 0..w {
+            let i = v * w + u;
+            if object[i] {
+                continue;
+            }
+            let (x, y) = (u as f32 / w.max(2) as f32, v as f32 / h.max(2) as f32);
+            let phase = (u as f32 * ca + v as f32 * sa) / period * std::f32::consts::TAU;
+            let stripe = contrast * phase.sin();
+            for c in 0..3 {
+                let top = corners[0][c] * (1.0 - x) + corners[1][c] * x;
+                let bot = corners[2][c] * (1.0 - x) + corners[3][c] * x;
+                let val = top * (1.0 - y) + bot * y + stripe;
+                frame.rgb.data[i * 3 + c] = val.clamp(0.0, 255.0) as u8;
+            }
+        }
     }
 }
 
@@ -481,7 +524,7 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
                         let mut rng = ChaCha8Rng::seed_from_u64(ps);
                         if aug {
                             let mut f = frames[fi].clone();
-                            augment(&mut f.rgb, &mut rng);
+                            augment(&mut f, &mut rng);
                             frame_sample_weighted(&f, objects, n_pts, k_n, rng.random(), fps8)
                         } else {
                             let f = &frames[fi];
@@ -692,6 +735,29 @@ mod tests {
             bn_recal_batches: 2,
             ..Ffb6dTrainOptions::new(&ds, &objects_dir, &root.join("a"), "tiny")
         };
+        // Background paste keeps every object pixel and changes the background.
+        {
+            let f0 = BopDataset::open(&ds).unwrap().load_frame("train", 0, 1).unwrap();
+            let mut f1 = f0.clone();
+            paste_background(&mut f1, &mut ChaCha8Rng::seed_from_u64(2));
+            let mut obj = vec![false; f0.rgb.width * f0.rgb.height];
+            for g in &f0.gt {
+                for (o, &v) in obj.iter_mut().zip(&g.mask_visib.as_ref().unwrap().data) {
+                    *o |= v;
+                }
+            }
+            let px = |f: &Frame, i: usize| -> [u8; 3] {
+                [f.rgb.data[i * 3], f.rgb.data[i * 3 + 1], f.rgb.data[i * 3 + 2]]
+            };
+            assert!(obj
+                .iter()
+                .enumerate()
+                .filter(|(_, &o)| o)
+                .all(|(i, _)| px(&f0, i) == px(&f1, i)));
+            let changed = obj.iter().enumerate().filter(|(i, &o)| !o && px(&f0, *i) != px(&f1, *i));
+            assert!(changed.count() > obj.iter().filter(|&&o| !o).count() / 2);
+            assert_eq!(f0.depth, f1.depth);
+        }
         // FPS8 weights: 2 on at most 8 points per GT instance, 0 exactly on background.
         let f0 = BopDataset::open(&ds).unwrap().load_frame("train", 0, 0).unwrap();
         let f0 = resize_frame(&f0, 160, 120);
