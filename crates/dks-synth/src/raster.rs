@@ -31,6 +31,12 @@
 //!   triangles away from every edge pixel are skipped in that pass. Other pixels keep
 //!   the colour shaded at their centre, as with MSAA. Depth and ids always come from
 //!   the exact pass at the pixel centres.
+//! - **Deferred shading**: the rasterizer only resolves visibility (depth, id and,
+//!   per pixel, the instance and face that won the depth test); colour is computed
+//!   afterwards once per pixel (or sub-sample) from that triangle, with the same
+//!   barycentrics bit for bit, so hidden surfaces and overdrawn plane pixels are never
+//!   shaded. Each triangle row is clipped to the span its edge functions allow (plus
+//!   one pixel of margin) before the exact per-pixel test.
 //! - **Background**: an optional ground plane (checker + noise, or a tiled image),
 //!   intersected analytically per pixel (exact depth); rays that miss it or hit it
 //!   beyond `max_depth` get depth 0 and the [`Backdrop`] colour.
@@ -210,8 +216,13 @@ pub struct FullMask {
     pub bbox: Option<[i32; 4]>,
 }
 
+/// No triangle in the visibility buffer ([`Target::prim`]).
+const NO_PRIM: u64 = u64::MAX;
+
 /// A rectangular window `[ou, ou + w) × [ov, ov + h)` of image pixel coordinates with
-/// its buffers.
+/// its buffers: the depth buffer, ids and, for shaded renders, the visibility buffer.
+/// Colour is computed afterwards, once per pixel, from the triangle that won the
+/// depth test (deferred shading), so hidden surfaces are never shaded.
 struct Target {
     ou: i64,
     ov: i64,
@@ -219,10 +230,9 @@ struct Target {
     h: usize,
     depth: Vec<f64>,
     id: Vec<u16>,
-    /// Linear-in-sRGB-byte colour (0–255 scale), when colour is rendered.
-    color: Option<Vec<[f32; 3]>>,
-    /// Where the plane or an object was drawn (for the backdrop).
-    drawn: Vec<bool>,
+    /// Per pixel `instance index << 32 | face index` of the visible triangle, or
+    /// [`NO_PRIM`] (plane or nothing); empty when the target is not shaded.
+    prim: Vec<u64>,
     /// Supersampled colour pass restricted to some output pixels: only samples of
     /// active pixels are needed (others may be skipped or left unshaded).
     active: Option<ActivePixels>,
@@ -255,14 +265,15 @@ impl ActivePixels {
         ActivePixels { ss, w, h, on, sat }
     }
 
-    /// Is the pixel of sample `(x, y)` (≥ 0) active?
+    /// Is the pixel of sample `(x, y)` (image sample coordinates, ≥ 0) active?
     #[inline]
     fn sample_on(&self, x: usize, y: usize) -> bool {
         let (px, py) = (x / self.ss, y / self.ss);
         px < self.w && py < self.h && self.on[py * self.w + px]
     }
 
-    /// Any active pixel among those of the samples `[x0, x1] × [y0, y1]` (≥ 0)?
+    /// Any active pixel among those of the samples `[x0, x1] × [y0, y1]` (image sample
+    /// coordinates, ≥ 0)?
     fn any(&self, x0: usize, y0: usize, x1: usize, y1: usize) -> bool {
         let (px0, py0) = (x0 / self.ss, y0 / self.ss);
         let (px1, py1) = ((x1 / self.ss).min(self.w - 1), (y1 / self.ss).min(self.h - 1));
@@ -273,10 +284,27 @@ impl ActivePixels {
         let s = |x: usize, y: usize| self.sat[y * w1 + x] as i64;
         s(px1 + 1, py1 + 1) - s(px0, py1 + 1) - s(px1 + 1, py0) + s(px0, py0) > 0
     }
+
+    /// Bounding box `[x0, y0, x1, y1]` (inclusive, output pixels) of the active pixels.
+    fn bbox(&self) -> Option<[usize; 4]> {
+        let mut b: Option<[usize; 4]> = None;
+        for y in 0..self.h {
+            for x in 0..self.w {
+                if self.on[y * self.w + x] {
+                    let r = b.get_or_insert([x, y, x, y]);
+                    r[0] = r[0].min(x);
+                    r[1] = r[1].min(y);
+                    r[2] = r[2].max(x);
+                    r[3] = r[3].max(y);
+                }
+            }
+        }
+        b
+    }
 }
 
 impl Target {
-    fn new(ou: i64, ov: i64, w: usize, h: usize, with_color: bool, empty: [u8; 3]) -> Self {
+    fn new(ou: i64, ov: i64, w: usize, h: usize, shaded: bool) -> Self {
         let n = w * h;
         Target {
             ou,
@@ -285,8 +313,7 @@ impl Target {
             h,
             depth: vec![f64::INFINITY; n],
             id: vec![0; n],
-            color: with_color.then(|| vec![empty.map(f32::from); n]),
-            drawn: if with_color { vec![false; n] } else { Vec::new() },
+            prim: if shaded { vec![NO_PRIM; n] } else { Vec::new() },
             active: None,
         }
     }
@@ -413,20 +440,20 @@ fn shade(
     s
 }
 
-/// Rasterizes one instance into `t` (depth test against what is there). When `cover`
-/// is given (one flag per target pixel), every pixel centre the instance covers is
-/// flagged whatever the depth test says: the instance's silhouette as if drawn alone.
-fn draw_instance(
-    k: &Intrinsics,
-    inst: &RenderInstance,
-    opts: &RenderOptions,
-    t: &mut Target,
-    mut cover: Option<&mut [bool]>,
-) {
-    let mesh = inst.mesh;
-    let cam: Vec<Vector3<f64>> = mesh.vertices.iter().map(|p| inst.pose.apply_f32(p)).collect();
-    let proj: Vec<PVert> = cam
-        .iter()
+/// An instance with its vertices in the camera frame and projected (for one set of
+/// intrinsics).
+struct Prepared<'a> {
+    mesh: &'a Mesh,
+    pose: Pose,
+    instance_id: u16,
+    /// Camera-frame vertices (m).
+    cam: Vec<Vector3<f64>>,
+    /// Projected vertices (pixels; NaN behind the camera).
+    proj: Vec<PVert>,
+}
+
+fn project_all(k: &Intrinsics, cam: &[Vector3<f64>]) -> Vec<PVert> {
+    cam.iter()
         .map(|p| {
             let (u, v) = if p.z > 0.0 {
                 (k.fx * p.x / p.z + k.cx, k.fy * p.y / p.z + k.cy)
@@ -435,36 +462,60 @@ fn draw_instance(
             };
             PVert { u, v, z: p.z }
         })
-        .collect();
-    let nv = mesh.vertices.len();
-    let colors = mesh.colors.as_ref().filter(|c| c.len() == nv);
-    let with_color = t.color.is_some();
-    let uvs = mesh.uvs.as_ref().filter(|c| c.len() == nv && with_color);
-    let texture = mesh.texture.as_ref().filter(|_| uvs.is_some());
-    let uvs = uvs.filter(|_| texture.is_some());
-    let vnormals: Option<Vec<Vector3<f64>>> = mesh
-        .normals
-        .as_ref()
-        .filter(|n| n.len() == nv && opts.smooth_shading && with_color)
-        .map(|ns| ns.iter().map(|n| inst.pose.r * dks_geom::v3(n)).collect());
-    let light_dir = opts.light.dir_cam.try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
-    let (u_lo, v_lo) = (t.ou as f64, t.ov as f64);
-    let (u_hi, v_hi) = ((t.ou + t.w as i64 - 1) as f64, (t.ov + t.h as i64 - 1) as f64);
-    let (ifx, ify) = (1.0 / k.fx, 1.0 / k.fy);
-    for f in &mesh.faces {
+        .collect()
+}
+
+impl<'a> Prepared<'a> {
+    fn new(k: &Intrinsics, inst: &RenderInstance<'a>) -> Self {
+        let cam: Vec<Vector3<f64>> =
+            inst.mesh.vertices.iter().map(|p| inst.pose.apply_f32(p)).collect();
+        let proj = project_all(k, &cam);
+        Prepared { mesh: inst.mesh, pose: inst.pose, instance_id: inst.instance_id, cam, proj }
+    }
+
+    /// The same instance projected with other intrinsics (the supersampled pass).
+    fn reprojected(&self, k: &Intrinsics) -> Self {
+        Prepared {
+            mesh: self.mesh,
+            pose: self.pose,
+            instance_id: self.instance_id,
+            cam: self.cam.clone(),
+            proj: project_all(k, &self.cam),
+        }
+    }
+}
+
+/// A triangle set up for rasterization: projected corners in counter-clockwise
+/// (positive-area) order, their mesh vertex indices, the edge equations and the
+/// face normal turned towards the camera (unnormalised, camera frame).
+struct Tri {
+    v: [PVert; 3],
+    ci: [usize; 3],
+    eq: [EdgeEq; 3],
+    inv_area: f64,
+    iz: [f64; 3],
+    n: Vector3<f64>,
+}
+
+impl Tri {
+    /// Sets up face `f` of `p`; `None` when it is skipped (bad index, a vertex at or
+    /// in front of the near plane, culled back face, zero or NaN area).
+    #[inline]
+    fn new(p: &Prepared, f: &[u32; 3], near: f64, cull: bool) -> Option<Tri> {
+        let nv = p.proj.len();
         let [i0, i1, i2] = f.map(|i| i as usize);
         if i0 >= nv || i1 >= nv || i2 >= nv {
-            continue;
+            return None;
         }
-        let (a, mut b, mut c) = (proj[i0], proj[i1], proj[i2]);
-        if a.z <= opts.near || b.z <= opts.near || c.z <= opts.near {
-            continue;
+        let (a, mut b, mut c) = (p.proj[i0], p.proj[i1], p.proj[i2]);
+        if a.z <= near || b.z <= near || c.z <= near {
+            return None;
         }
-        let (pa, pb, pc) = (cam[i0], cam[i1], cam[i2]);
+        let (pa, pb, pc) = (p.cam[i0], p.cam[i1], p.cam[i2]);
         let mut n = (pb - pa).cross(&(pc - pa));
         let facing = n.dot(&pa); // < 0: front face (normal towards the camera)
-        if facing >= 0.0 && opts.cull_backfaces {
-            continue;
+        if facing >= 0.0 && cull {
+            return None;
         }
         if facing > 0.0 {
             n = -n;
@@ -477,8 +528,109 @@ fn draw_instance(
             area = -area;
         }
         if area.is_nan() || area <= 0.0 {
-            continue;
+            return None;
         }
+        Some(Tri {
+            v: [a, b, c],
+            ci,
+            eq: [EdgeEq::new(b, c), EdgeEq::new(c, a), EdgeEq::new(a, b)],
+            inv_area: 1.0 / area,
+            iz: [1.0 / a.z, 1.0 / b.z, 1.0 / c.z],
+            n,
+        })
+    }
+
+    /// Barycentric weights and z-depth (m) at pixel centre `(pu, pv)` when it is
+    /// covered (tie rule included); bit-identical for the rasterizer and the shader.
+    #[inline]
+    fn sample(&self, pu: f64, r: &[f64; 3]) -> Option<([f64; 3], f64)> {
+        let eq = &self.eq;
+        let w0 = eq[0].eval(pu, r[0]);
+        if !inside(w0, eq[0].own) {
+            return None;
+        }
+        let w1 = eq[1].eval(pu, r[1]);
+        if !inside(w1, eq[1].own) {
+            return None;
+        }
+        let w2 = eq[2].eval(pu, r[2]);
+        if !inside(w2, eq[2].own) {
+            return None;
+        }
+        let (b0, b1, b2) = (w0 * self.inv_area, w1 * self.inv_area, w2 * self.inv_area);
+        let inv_z = b0 * self.iz[0] + b1 * self.iz[1] + b2 * self.iz[2];
+        Some(([b0, b1, b2], 1.0 / inv_z))
+    }
+
+    #[inline]
+    fn rows(&self, pv: f64) -> [f64; 3] {
+        [self.eq[0].row(pv), self.eq[1].row(pv), self.eq[2].row(pv)]
+    }
+
+    /// Pixel columns `[lo, hi]` of row `pv` (row terms `r`) that can be covered: each
+    /// edge function is linear in u, so its sign change is at `su − row/a`; the span
+    /// is widened by one pixel on each side so that rounding never drops a covered
+    /// centre (the exact per-pixel test decides).
+    #[inline]
+    fn span(&self, r: &[f64; 3], lo: f64, hi: f64) -> (f64, f64) {
+        let (mut lo, mut hi) = (lo, hi);
+        for (e, row) in self.eq.iter().zip(r) {
+            let slope = e.sign * e.a;
+            if slope == 0.0 {
+                continue;
+            }
+            let cross = e.su - row / e.a;
+            if slope > 0.0 {
+                lo = lo.max(cross - 1.0); // max ignores a NaN crossing
+            } else {
+                hi = hi.min(cross + 1.0);
+            }
+        }
+        (lo, hi)
+    }
+}
+
+/// Rasterizes instance `ii` (its [`Prepared`] form `p`) into `t` (depth test against
+/// what is there; the visibility buffer records the winning face). When `cover` is
+/// given (one flag per target pixel), every pixel centre the instance covers is
+/// flagged whatever the depth test says: the instance's silhouette as if drawn alone.
+fn raster_instance(
+    p: &Prepared,
+    ii: usize,
+    opts: &RenderOptions,
+    t: &mut Target,
+    mut cover: Option<&mut [bool]>,
+) {
+    let (u_lo, v_lo) = (t.ou as f64, t.ov as f64);
+    let (u_hi, v_hi) = ((t.ou + t.w as i64 - 1) as f64, (t.ov + t.h as i64 - 1) as f64);
+    let with_prim = !t.prim.is_empty();
+    let nv = p.proj.len();
+    for (fi, f) in p.mesh.faces.iter().enumerate() {
+        if let Some(act) = &t.active {
+            // Cheap rejection before the triangle setup: no active pixel under the
+            // box of the projected corners (NaN corners are rejected by the setup).
+            let [i0, i1, i2] = f.map(|i| i as usize);
+            if i0 < nv && i1 < nv && i2 < nv {
+                let (a, b, c) = (p.proj[i0], p.proj[i1], p.proj[i2]);
+                let u0 = a.u.min(b.u).min(c.u).max(u_lo);
+                let u1 = a.u.max(b.u).max(c.u).min(u_hi);
+                let v0 = a.v.min(b.v).min(c.v).max(v_lo);
+                let v1 = a.v.max(b.v).max(c.v).min(v_hi);
+                if u0 <= u1
+                    && v0 <= v1
+                    && !act.any(
+                        floor_i64(u0) as usize,
+                        floor_i64(v0) as usize,
+                        u1 as usize,
+                        v1 as usize,
+                    )
+                {
+                    continue;
+                }
+            }
+        }
+        let Some(tri) = Tri::new(p, f, opts.near, opts.cull_backfaces) else { continue };
+        let [a, b, c] = tri.v;
         let umin = a.u.min(b.u).min(c.u).ceil().max(u_lo);
         let umax = a.u.max(b.u).max(c.u).floor().min(u_hi);
         let vmin = a.v.min(b.v).min(c.v).ceil().max(v_lo);
@@ -487,57 +639,21 @@ fn draw_instance(
             continue;
         }
         if let Some(act) = &t.active {
-            let (x0, y0) = ((umin as i64 - t.ou) as usize, (vmin as i64 - t.ov) as usize);
-            let (x1, y1) = ((umax as i64 - t.ou) as usize, (vmax as i64 - t.ov) as usize);
-            if !act.any(x0, y0, x1, y1) {
+            if !act.any(umin as usize, vmin as usize, umax as usize, vmax as usize) {
                 continue;
             }
         }
-        let eq = [EdgeEq::new(b, c), EdgeEq::new(c, a), EdgeEq::new(a, b)];
-        let inv_area = 1.0 / area;
-        let iz = [1.0 / a.z, 1.0 / b.z, 1.0 / c.z];
-        // Depth-divided attributes per corner: albedo rgb, uv, normal.
-        let face_n = n.try_normalize(1e-30).unwrap_or_else(Vector3::zeros);
-        let attrs: Option<[[f64; 8]; 3]> = with_color.then(|| {
-            [0, 1, 2].map(|j| {
-                let vi = ci[j];
-                let col = colors.map_or([180u8; 3], |c| c[vi]);
-                let uv = uvs.map_or([0.0; 2], |u| u[vi]);
-                let nn = vnormals.as_ref().map_or(face_n, |ns| ns[vi]);
-                let r = [
-                    col[0] as f64,
-                    col[1] as f64,
-                    col[2] as f64,
-                    uv[0] as f64,
-                    uv[1] as f64,
-                    nn.x,
-                    nn.y,
-                    nn.z,
-                ];
-                r.map(|x| x * iz[j])
-            })
-        });
+        let code = ((ii as u64) << 32) | fi as u64;
         for v in vmin as i64..=vmax as i64 {
             let pv = v as f64;
             let row = (v - t.ov) as usize * t.w;
-            let r = [eq[0].row(pv), eq[1].row(pv), eq[2].row(pv)];
-            for u in umin as i64..=umax as i64 {
-                let pu = u as f64;
-                let w0 = eq[0].eval(pu, r[0]);
-                if !inside(w0, eq[0].own) {
-                    continue;
-                }
-                let w1 = eq[1].eval(pu, r[1]);
-                if !inside(w1, eq[1].own) {
-                    continue;
-                }
-                let w2 = eq[2].eval(pu, r[2]);
-                if !inside(w2, eq[2].own) {
-                    continue;
-                }
-                let (b0, b1, b2) = (w0 * inv_area, w1 * inv_area, w2 * inv_area);
-                let inv_z = b0 * iz[0] + b1 * iz[1] + b2 * iz[2];
-                let z = 1.0 / inv_z;
+            let r = tri.rows(pv);
+            let (s0, s1) = tri.span(&r, umin, umax);
+            if s0 > s1 {
+                continue;
+            }
+            for u in floor_i64(s0).max(umin as i64)..=floor_i64(s1).min(umax as i64) {
+                let Some((_, z)) = tri.sample(u as f64, &r) else { continue };
                 let idx = row + (u - t.ou) as usize;
                 if let Some(c) = cover.as_deref_mut() {
                     // Exactly the pixels that would be drawn into an empty target.
@@ -549,32 +665,103 @@ fn draw_instance(
                     continue;
                 }
                 t.depth[idx] = z;
-                t.id[idx] = inst.instance_id;
-                if let (Some(buf), Some(at)) = (&mut t.color, &attrs) {
-                    let it = |m: usize| (b0 * at[0][m] + b1 * at[1][m] + b2 * at[2][m]) * z;
-                    let mut alb = [it(0), it(1), it(2)];
-                    if let (Some(tex), true) = (texture, uvs.is_some()) {
-                        let tc = sample_bilinear(tex, it(3), it(4));
-                        for ch in 0..3 {
-                            alb[ch] *= tc[ch] * (1.0 / 255.0);
-                        }
-                    }
-                    let mut nn = if vnormals.is_some() {
-                        Vector3::new(it(5), it(6), it(7)).try_normalize(1e-12).unwrap_or(face_n)
-                    } else {
-                        face_n
-                    };
-                    let p = Vector3::new((pu - k.cx) * ifx * z, (pv - k.cy) * ify * z, z);
-                    if nn.dot(&p) > 0.0 {
-                        nn = -nn;
-                    }
-                    let s = shade(&nn, &p, &opts.light, &light_dir, &opts.point_light);
-                    buf[idx] = [0, 1, 2].map(|ch| (alb[ch] * s[ch]) as f32);
-                    t.drawn[idx] = true;
+                t.id[idx] = p.instance_id;
+                if with_prim {
+                    t.prim[idx] = code;
                 }
             }
         }
     }
+}
+
+/// Per-instance shading inputs: vertex colours, UVs with their texture, rotated
+/// vertex normals (each only when present and consistent).
+struct ShadeData<'a> {
+    colors: Option<&'a Vec<[u8; 3]>>,
+    uvs: Option<&'a Vec<[f32; 2]>>,
+    texture: Option<&'a Rgb8>,
+    vnormals: Option<Vec<Vector3<f64>>>,
+}
+
+impl<'a> ShadeData<'a> {
+    fn new(p: &Prepared<'a>, opts: &RenderOptions) -> Self {
+        let mesh = p.mesh;
+        let nv = mesh.vertices.len();
+        let colors = mesh.colors.as_ref().filter(|c| c.len() == nv);
+        let uvs = mesh.uvs.as_ref().filter(|c| c.len() == nv);
+        let texture = mesh.texture.as_ref().filter(|_| uvs.is_some());
+        let uvs = uvs.filter(|_| texture.is_some());
+        let vnormals = mesh
+            .normals
+            .as_ref()
+            .filter(|n| n.len() == nv && opts.smooth_shading)
+            .map(|ns| ns.iter().map(|n| p.pose.r * dks_geom::v3(n)).collect());
+        ShadeData { colors, uvs, texture, vnormals }
+    }
+}
+
+/// Colour (0–255 scale, before rounding) of the visible triangle `tri` of an
+/// instance at pixel centre `(pu, pv)` of intrinsics `k`: perspective-correct
+/// albedo × texture, Lambert-shaded.
+fn shade_object(
+    k: &Intrinsics,
+    sd: &ShadeData,
+    tri: &Tri,
+    opts: &RenderOptions,
+    light_dir: &Vector3<f64>,
+    pu: f64,
+    pv: f64,
+) -> [f32; 3] {
+    let Some(([b0, b1, b2], z)) = tri.sample(pu, &tri.rows(pv)) else { return [0.0; 3] };
+    let face_n = tri.n.try_normalize(1e-30).unwrap_or_else(Vector3::zeros);
+    // Depth-divided attributes per corner: albedo rgb, uv, normal.
+    let at: [[f64; 8]; 3] = [0, 1, 2].map(|j| {
+        let vi = tri.ci[j];
+        let col = sd.colors.map_or([180u8; 3], |c| c[vi]);
+        let uv = sd.uvs.map_or([0.0; 2], |u| u[vi]);
+        let nn = sd.vnormals.as_ref().map_or(face_n, |ns| ns[vi]);
+        let r = [
+            col[0] as f64,
+            col[1] as f64,
+            col[2] as f64,
+            uv[0] as f64,
+            uv[1] as f64,
+            nn.x,
+            nn.y,
+            nn.z,
+        ];
+        r.map(|x| x * tri.iz[j])
+    });
+    let it = |m: usize| (b0 * at[0][m] + b1 * at[1][m] + b2 * at[2][m]) * z;
+    let mut alb = [it(0), it(1), it(2)];
+    if let (Some(tex), true) = (sd.texture, sd.uvs.is_some()) {
+        let tc = sample_bilinear(tex, it(3), it(4));
+        for ch in 0..3 {
+            alb[ch] *= tc[ch] * (1.0 / 255.0);
+        }
+    }
+    let mut nn = if sd.vnormals.is_some() {
+        Vector3::new(it(5), it(6), it(7)).try_normalize(1e-12).unwrap_or(face_n)
+    } else {
+        face_n
+    };
+    let p = Vector3::new((pu - k.cx) * (1.0 / k.fx) * z, (pv - k.cy) * (1.0 / k.fy) * z, z);
+    if nn.dot(&p) > 0.0 {
+        nn = -nn;
+    }
+    let s = shade(&nn, &p, &opts.light, light_dir, &opts.point_light);
+    [0, 1, 2].map(|ch| (alb[ch] * s[ch]) as f32)
+}
+
+/// Rasterizes one instance into a target without shading (full masks).
+fn draw_instance(
+    k: &Intrinsics,
+    inst: &RenderInstance,
+    opts: &RenderOptions,
+    t: &mut Target,
+    cover: Option<&mut [bool]>,
+) {
+    raster_instance(&Prepared::new(k, inst), 0, opts, t, cover);
 }
 
 /// `x.floor() as i64` without a libm call (the baseline x86-64 target has no
@@ -615,30 +802,81 @@ fn value_noise(x: f64, y: f64, seed: u32) -> f64 {
     top + (bot - top) * sy
 }
 
-/// Draws the ground plane into the whole target (before any object).
-fn draw_plane(k: &Intrinsics, gp: &GroundPlane, light: &Light, t: &mut Target) {
-    let w2c = &gp.world_to_cam;
-    let c2w = w2c.inverse();
-    // Camera centre in the world; the ray of pixel (u, v) has camera direction
-    // d = ((u − cx)/fx, (v − cy)/fy, 1), i.e. world direction R_c2w·d, so the plane
-    // z_w = 0 is hit at camera z-depth z = −C_z / (R_c2w·d)_z.
+/// The ground plane's ray geometry and shading for one set of intrinsics.
+struct PlaneShade<'a> {
+    gp: &'a GroundPlane<'a>,
+    /// Camera centre in the world (m).
+    cw: Vector3<f64>,
+    /// Change of the world ray direction per pixel column / row, and the direction
+    /// at pixel (0, 0).
+    ex: Vector3<f64>,
+    ey: Vector3<f64>,
+    e0: Vector3<f64>,
+    /// Lambert factor per channel (the plane is flat).
+    sh: [f64; 3],
+    inv_noise: f64,
+}
+
+impl<'a> PlaneShade<'a> {
+    fn new(k: &Intrinsics, gp: &'a GroundPlane<'a>, light: &Light) -> Self {
+        let w2c = &gp.world_to_cam;
+        let c2w = w2c.inverse();
+        // Camera centre in the world; the ray of pixel (u, v) has camera direction
+        // d = ((u − cx)/fx, (v − cy)/fy, 1), i.e. world direction R_c2w·d, so the
+        // plane z_w = 0 is hit at camera z-depth z = −C_z / (R_c2w·d)_z.
+        let cw = c2w.t;
+        let rc = c2w.r;
+        let ex = rc.column(0) / k.fx;
+        let ey = rc.column(1) / k.fy;
+        let e0 = rc.column(2) - ex * k.cx - ey * k.cy;
+        // Plane normal facing the camera, in the camera frame, for shading.
+        let n_cam = w2c.r.column(2).into_owned();
+        let nn = if cw.z >= 0.0 { n_cam } else { -n_cam };
+        let l = light.dir_cam.try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
+        let d = light.diffuse * nn.dot(&l).max(0.0);
+        let sh = [0, 1, 2].map(|c| light.ambient + d * light.color[c]);
+        PlaneShade { gp, cw, ex, ey, e0, sh, inv_noise: 1.0 / gp.noise_cell_m }
+    }
+
+    /// Colour at pixel centre `(u, v)` where the plane is at z-depth `z` (m).
+    #[inline]
+    fn color(&self, u: f64, v: f64, z: f64) -> [f32; 3] {
+        let (cw, ex) = (&self.cw, &self.ex);
+        let row_dir = self.e0 + self.ey * v;
+        let px = cw.x + z * (row_dir.x + ex.x * u);
+        let py = cw.y + z * (row_dir.y + ex.y * u);
+        let base = match self.gp.texture {
+            PlaneTexture::Checker { color_a, color_b, cell_m } => {
+                let inv_cell = 1.0 / cell_m;
+                let checker = (floor_i64(px * inv_cell) + floor_i64(py * inv_cell)) & 1;
+                (if checker == 0 { color_a } else { color_b }).map(f64::from)
+            }
+            PlaneTexture::Image { image, tile_m } => {
+                sample_bilinear(image, px / tile_m, py / tile_m)
+            }
+        };
+        let inv_noise = self.inv_noise;
+        let nz = hash01(floor_i64(px * inv_noise), floor_i64(py * inv_noise), self.gp.noise_seed);
+        let m = 1.0 + self.gp.noise_amp * (2.0 * nz - 1.0);
+        [0, 1, 2].map(|c| (base[c] * m * self.sh[c]) as f32)
+    }
+}
+
+/// Writes the ground plane's depth into the whole target (before any object; only
+/// the samples of active pixels in a restricted supersampled pass).
+fn draw_plane_depth(k: &Intrinsics, gp: &GroundPlane, t: &mut Target) {
+    let c2w = gp.world_to_cam.inverse();
     let cw = c2w.t;
     let rc = c2w.r;
-    let ex = rc.column(0) / k.fx; // change of the world direction per pixel column
+    let ex = rc.column(0) / k.fx;
     let ey = rc.column(1) / k.fy;
-    let e0 = rc.column(2) - ex * k.cx - ey * k.cy; // world direction at pixel (0, 0)
-                                                   // Plane normal facing the camera, in the camera frame, for shading.
-    let n_cam = w2c.r.column(2).into_owned();
-    let nn = if cw.z >= 0.0 { n_cam } else { -n_cam };
-    let l = light.dir_cam.try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
-    let d = light.diffuse * nn.dot(&l).max(0.0);
-    let sh = [0, 1, 2].map(|c| light.ambient + d * light.color[c]);
-    let inv_noise = 1.0 / gp.noise_cell_m;
+    let e0 = rc.column(2) - ex * k.cx - ey * k.cy;
     for j in 0..t.h {
         let v = (t.ov + j as i64) as f64;
         let row_dir = e0 + ey * v;
         for i in 0..t.w {
-            if t.active.as_ref().is_some_and(|a| !a.sample_on(i, j)) {
+            let (x, y) = ((t.ou + i as i64) as usize, (t.ov + j as i64) as usize);
+            if t.active.as_ref().is_some_and(|a| !a.sample_on(x, y)) {
                 continue;
             }
             let u = (t.ou + i as i64) as f64;
@@ -650,66 +888,105 @@ fn draw_plane(k: &Intrinsics, gp: &GroundPlane, light: &Light, t: &mut Target) {
             let idx = j * t.w + i;
             t.depth[idx] = z;
             t.id[idx] = 0;
-            if let Some(buf) = &mut t.color {
-                let px = cw.x + z * (row_dir.x + ex.x * u);
-                let py = cw.y + z * (row_dir.y + ex.y * u);
-                let base = match gp.texture {
-                    PlaneTexture::Checker { color_a, color_b, cell_m } => {
-                        let inv_cell = 1.0 / cell_m;
-                        let checker = (floor_i64(px * inv_cell) + floor_i64(py * inv_cell)) & 1;
-                        (if checker == 0 { color_a } else { color_b }).map(f64::from)
-                    }
-                    PlaneTexture::Image { image, tile_m } => {
-                        sample_bilinear(image, px / tile_m, py / tile_m)
-                    }
-                };
-                let nz =
-                    hash01(floor_i64(px * inv_noise), floor_i64(py * inv_noise), gp.noise_seed);
-                let m = 1.0 + gp.noise_amp * (2.0 * nz - 1.0);
-                buf[idx] = [0, 1, 2].map(|c| (base[c] * m * sh[c]) as f32);
-                t.drawn[idx] = true;
-            }
         }
     }
 }
 
-/// Fills the pixels nothing was drawn on with the backdrop colour. `(sw, sh)` is the
-/// size of the full (possibly supersampled) image the target covers.
-fn fill_backdrop(bd: &Backdrop, empty: [u8; 3], scale: f64, t: &mut Target) {
-    let Some(buf) = &mut t.color else { return };
-    for j in 0..t.h {
-        for i in 0..t.w {
-            let idx = j * t.w + i;
-            if t.drawn[idx] || t.active.as_ref().is_some_and(|a| !a.sample_on(i, j)) {
-                continue;
+/// Backdrop colour at sample `(x, y)` (image sample coordinates) of a render at
+/// `scale`× the `w × h` output size.
+fn backdrop_color(
+    bd: &Backdrop,
+    empty: [u8; 3],
+    scale: f64,
+    w: usize,
+    h: usize,
+    x: i64,
+    y: i64,
+) -> [f32; 3] {
+    let (x, y) = (x as f64 / scale, y as f64 / scale);
+    let c: [f64; 3] = match *bd {
+        Backdrop::Flat(c) => if c == [0, 0, 0] { empty } else { c }.map(f64::from),
+        Backdrop::Noise { color_a, color_b, cell_px, seed } => {
+            let s = 1.0 / cell_px.max(1.0);
+            let n = 0.65 * value_noise(x * s, y * s, seed)
+                + 0.35 * value_noise(x * s * 4.0, y * s * 4.0, seed ^ 0x5bd1);
+            [0, 1, 2].map(|k| color_a[k] as f64 + (color_b[k] as f64 - color_a[k] as f64) * n)
+        }
+        Backdrop::Image(img) => {
+            let w = (w as f64).max(1.0);
+            let h = (h as f64).max(1.0);
+            // Map pixel centres to the image's texel centres (no wrap at edges:
+            // clamp by mapping into [0, 1]).
+            let uu = ((x + 0.5) / w).clamp(0.0, 1.0);
+            let vv = ((y + 0.5) / h).clamp(0.0, 1.0);
+            let xs = (uu * img.width as f64 - 0.5).clamp(0.0, img.width as f64 - 1.0);
+            let ys = (vv * img.height as f64 - 0.5).clamp(0.0, img.height as f64 - 1.0);
+            sample_bilinear(
+                img,
+                (xs + 0.5) / img.width as f64,
+                1.0 - (ys + 0.5) / img.height as f64,
+            )
+        }
+    };
+    c.map(|x| x as f32)
+}
+
+/// Deferred shading of a rendered target: the colour of target pixel `idx` from the
+/// visibility buffer (object), the depth (plane) or the backdrop.
+struct Shader<'a, 'b> {
+    k: Intrinsics,
+    opts: &'b RenderOptions<'a>,
+    prepared: &'b [Prepared<'a>],
+    shade: &'b [ShadeData<'a>],
+    plane: Option<PlaneShade<'b>>,
+    light_dir: Vector3<f64>,
+    scale: f64,
+    out_w: usize,
+    out_h: usize,
+    /// The last triangle set up (neighbouring pixels mostly share it).
+    last: Option<(u64, Option<Tri>)>,
+}
+
+impl Shader<'_, '_> {
+    fn pixel(&mut self, t: &Target, idx: usize) -> [f32; 3] {
+        let (i, j) = ((idx % t.w) as i64, (idx / t.w) as i64);
+        let (x, y) = (t.ou + i, t.ov + j);
+        let code = t.prim[idx];
+        if code != NO_PRIM {
+            let (ii, fi) = ((code >> 32) as usize, (code & 0xFFFF_FFFF) as usize);
+            if self.last.as_ref().is_none_or(|(c, _)| *c != code) {
+                let p = &self.prepared[ii];
+                let tri = p
+                    .mesh
+                    .faces
+                    .get(fi)
+                    .and_then(|f| Tri::new(p, f, self.opts.near, self.opts.cull_backfaces));
+                self.last = Some((code, tri));
             }
-            let (x, y) = ((t.ou + i as i64) as f64 / scale, (t.ov + j as i64) as f64 / scale);
-            let c: [f64; 3] = match *bd {
-                Backdrop::Flat(c) => if c == [0, 0, 0] { empty } else { c }.map(f64::from),
-                Backdrop::Noise { color_a, color_b, cell_px, seed } => {
-                    let s = 1.0 / cell_px.max(1.0);
-                    let n = 0.65 * value_noise(x * s, y * s, seed)
-                        + 0.35 * value_noise(x * s * 4.0, y * s * 4.0, seed ^ 0x5bd1);
-                    [0, 1, 2]
-                        .map(|k| color_a[k] as f64 + (color_b[k] as f64 - color_a[k] as f64) * n)
-                }
-                Backdrop::Image(img) => {
-                    let w = (t.w as f64 / scale).max(1.0);
-                    let h = (t.h as f64 / scale).max(1.0);
-                    // Map pixel centres to the image's texel centres (no wrap at edges:
-                    // clamp by mapping into [0, 1]).
-                    let uu = ((x + 0.5) / w).clamp(0.0, 1.0);
-                    let vv = ((y + 0.5) / h).clamp(0.0, 1.0);
-                    let xs = (uu * img.width as f64 - 0.5).clamp(0.0, img.width as f64 - 1.0);
-                    let ys = (vv * img.height as f64 - 0.5).clamp(0.0, img.height as f64 - 1.0);
-                    sample_bilinear(
-                        img,
-                        (xs + 0.5) / img.width as f64,
-                        1.0 - (ys + 0.5) / img.height as f64,
-                    )
-                }
-            };
-            buf[idx] = c.map(|x| x as f32);
+            if let Some((_, Some(tri))) = &self.last {
+                return shade_object(
+                    &self.k,
+                    &self.shade[ii],
+                    tri,
+                    self.opts,
+                    &self.light_dir,
+                    x as f64,
+                    y as f64,
+                );
+            }
+        }
+        let z = t.depth[idx];
+        match &self.plane {
+            Some(ps) if z < f64::INFINITY => ps.color(x as f64, y as f64, z),
+            _ => backdrop_color(
+                &self.opts.backdrop,
+                self.opts.empty_rgb,
+                self.scale,
+                self.out_w,
+                self.out_h,
+                x,
+                y,
+            ),
         }
     }
 }
@@ -753,65 +1030,104 @@ fn render_impl(
 ) -> (RenderOutput, Option<Vec<FullMask>>) {
     let (w, h) = (k.width, k.height);
     let ss = opts.supersample.max(1) as usize;
-    let mut t = Target::new(0, 0, w, h, true, opts.empty_rgb);
+    let mut t = Target::new(0, 0, w, h, true);
     if let Some(gp) = &opts.background {
-        draw_plane(k, gp, &opts.light, &mut t);
+        draw_plane_depth(k, gp, &mut t);
     }
+    let prepared: Vec<Prepared> = instances.iter().map(|i| Prepared::new(k, i)).collect();
     let mut masks = want_masks.then(|| Vec::with_capacity(instances.len()));
-    for inst in instances {
+    for (ii, (inst, p)) in instances.iter().zip(&prepared).enumerate() {
         match &mut masks {
             Some(ms) => match projected_window(k, inst, opts) {
                 Window::Inside => {
                     let mut cover = vec![false; w * h];
-                    draw_instance(k, inst, opts, &mut t, Some(&mut cover));
+                    raster_instance(p, ii, opts, &mut t, Some(&mut cover));
                     let mask = Mask { width: w, height: h, data: cover };
                     let count = mask.count() as u64;
                     let bbox = mask.bbox().map(|[x, y, bw, bh]| [x, y, bw - 1, bh - 1]);
                     ms.push(FullMask { mask, px_count_all: count, bbox });
                 }
                 win => {
-                    draw_instance(k, inst, opts, &mut t, None);
+                    raster_instance(p, ii, opts, &mut t, None);
                     ms.push(full_mask_in(k, inst, opts, win));
                 }
             },
-            None => draw_instance(k, inst, opts, &mut t, None),
+            None => raster_instance(p, ii, opts, &mut t, None),
         }
     }
-    fill_backdrop(&opts.backdrop, opts.empty_rgb, 1.0, &mut t);
     let depth = DepthMap {
         width: w,
         height: h,
         data: t.depth.iter().map(|&z| if z.is_finite() { z as f32 } else { 0.0 }).collect(),
     };
-    let mut color = t.color.take().unwrap_or_default();
-    if ss > 1 {
-        // Edge pixels only: a colour pass at ss× resolution for the pixels next to an
-        // id or depth discontinuity, box-filtered into them; elsewhere the colour
-        // shaded at the pixel centre stays (as MSAA: coverage supersampled, interior
-        // shading once per pixel).
-        let edges = edge_pixels(w, h, &t.id, &depth.data);
+    // Edge pixels get their colour from the supersampled pass below.
+    let edges = (ss > 1).then(|| edge_pixels(w, h, &t.id, &depth.data));
+    let shade: Vec<ShadeData> = prepared.iter().map(|p| ShadeData::new(p, opts)).collect();
+    let light_dir = opts.light.dir_cam.try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
+    let mut color = vec![[0f32; 3]; w * h];
+    {
+        let mut sh = Shader {
+            k: *k,
+            opts,
+            prepared: &prepared,
+            shade: &shade,
+            plane: opts.background.as_ref().map(|gp| PlaneShade::new(k, gp, &opts.light)),
+            light_dir,
+            scale: 1.0,
+            out_w: w,
+            out_h: h,
+            last: None,
+        };
+        for (idx, c) in color.iter_mut().enumerate() {
+            if edges.as_ref().is_some_and(|e| e[idx]) {
+                continue;
+            }
+            *c = sh.pixel(&t, idx);
+        }
+    }
+    if let Some(edges) = edges {
+        // Edge pixels only: a pass at ss× resolution over the window of the pixels
+        // next to an id or depth discontinuity, box-filtered into them; elsewhere the
+        // colour shaded at the pixel centre stays (as MSAA: coverage supersampled,
+        // interior shading once per pixel).
         let ks = k.scaled(ss as f64);
-        let mut ts = Target::new(0, 0, ks.width, ks.height, true, opts.empty_rgb);
-        ts.active = Some(ActivePixels::new(w, h, ss, edges));
-        if let Some(gp) = &opts.background {
-            draw_plane(&ks, gp, &opts.light, &mut ts);
-        }
-        for inst in instances {
-            draw_instance(&ks, inst, opts, &mut ts, None);
-        }
-        fill_backdrop(&opts.backdrop, opts.empty_rgb, ss as f64, &mut ts);
-        let src = ts.color.as_deref().unwrap_or(&[]);
-        let norm = 1.0 / (ss * ss) as f32;
-        if let Some(act) = &ts.active {
+        let act = ActivePixels::new(w, h, ss, edges);
+        if let Some([x0, y0, x1, y1]) = act.bbox() {
+            let (ou, ov) = ((x0 * ss) as i64, (y0 * ss) as i64);
+            let (tw, th) = ((x1 - x0 + 1) * ss, (y1 - y0 + 1) * ss);
+            let mut ts = Target::new(ou, ov, tw, th, true);
+            ts.active = Some(act);
+            if let Some(gp) = &opts.background {
+                draw_plane_depth(&ks, gp, &mut ts);
+            }
+            let prep_s: Vec<Prepared> = prepared.iter().map(|p| p.reprojected(&ks)).collect();
+            for (ii, p) in prep_s.iter().enumerate() {
+                raster_instance(p, ii, opts, &mut ts, None);
+            }
+            let mut sh = Shader {
+                k: ks,
+                opts,
+                prepared: &prep_s,
+                shade: &shade,
+                plane: opts.background.as_ref().map(|gp| PlaneShade::new(&ks, gp, &opts.light)),
+                light_dir,
+                scale: ss as f64,
+                out_w: w,
+                out_h: h,
+                last: None,
+            };
+            let norm = 1.0 / (ss * ss) as f32;
+            let on = ts.active.as_ref().map(|a| a.on.clone()).unwrap_or_default();
             for (p, c) in color.iter_mut().enumerate() {
-                if !act.on[p] {
+                if !on[p] {
                     continue;
                 }
                 let (x, y) = (p % w, p / w);
                 let mut acc = [0f32; 3];
                 for sy in y * ss..(y + 1) * ss {
                     for sx in x * ss..(x + 1) * ss {
-                        let sc = src[sy * ks.width + sx];
+                        let si = (sy - ov as usize) * tw + (sx - ou as usize);
+                        let sc = sh.pixel(&ts, si);
                         for ch in 0..3 {
                             acc[ch] += sc[ch] * norm;
                         }
@@ -920,7 +1236,7 @@ fn full_mask_in(
         Window::Canvas { ou, ov, ou1, ov1 } => (ou, ov, ou1, ov1),
     };
     let (tw, th) = ((ou1 - ou + 1) as usize, (ov1 - ov + 1) as usize);
-    let mut t = Target::new(ou, ov, tw, th, false, [0; 3]);
+    let mut t = Target::new(ou, ov, tw, th, false);
     let mut one = *inst;
     one.instance_id = 1;
     draw_instance(k, &one, opts, &mut t, None);
