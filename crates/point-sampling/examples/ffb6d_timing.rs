@@ -105,6 +105,37 @@ fn main() {
     time("    p2r_ds_nei_idx0: 19,200 × 1-NN in 3,200", iters, || knn_rows(&l1, &g4, 1));
     time("    p2r_up_nei_idx2: 76,800 × 1-NN in 3,200", iters, || knn_rows(&l1, &g2, 1));
     time("    p2r_up_nei_idx1: 76,800 × 1-NN in 800", iters, || knn_rows(&l2, &g2, 1));
+    // Voxel-grid sweep (`VOXEL=1`).
+    if std::env::var_os("VOXEL").is_some() {
+        use point_sampling::voxel_knn::{knn_rows_voxel, knn_self_rows_voxel, VoxelIndex};
+        let g8 = grid(8);
+        for per_cell in [1.0, 2.0, 4.0, 8.0] {
+            let vx = |p: &[[f32; 3]]| VoxelIndex::new(p, per_cell).unwrap();
+            let (v0, v1, v2, v3) =
+                (vx(&inp.xyz), vx(&inp.xyz[..3200]), vx(&inp.xyz[..800]), vx(&inp.xyz[..200]));
+            let (vg2, vg4) = (vx(&g2), vx(&g4));
+            println!("voxel per_cell {per_cell}");
+            time("    bin 12,800", iters, || vx(&inp.xyz));
+            time("    bin stride-2", iters, || vx(&g2));
+            for sub in [1, 2, 3] {
+                println!("  sub {sub}");
+                time("    16-NN self in 12,800", iters, || knn_self_rows_voxel(&v0, 16, sub));
+                time("    16-NN of 3,200 in stride-4", iters, || {
+                    knn_rows_voxel(&vg4, &inp.xyz[..3200], 16, sub)
+                });
+                time("    16-NN of 3,200 in stride-2", iters, || {
+                    knn_rows_voxel(&vg2, &inp.xyz[..3200], 16, sub)
+                });
+                time("    1-NN of 12,800 in 3,200", iters, || {
+                    knn_rows_voxel(&v1, &inp.xyz, 1, sub)
+                });
+                time("    1-NN of stride-2 in 3,200", iters, || knn_rows_voxel(&v1, &g2, 1, sub));
+                time("    1-NN of stride-2 in 800", iters, || knn_rows_voxel(&v2, &g2, 1, sub));
+                time("    1-NN of stride-4 in 200", iters, || knn_rows_voxel(&v3, &g4, 1, sub));
+                time("    1-NN of stride-8 in 800", iters, || knn_rows_voxel(&v2, &g8, 1, sub));
+            }
+        }
+    }
     // Tiling sweep (`TILING=1`): the result does not depend on it, the speed does.
     if std::env::var_os("TILING").is_some() {
         for per_cell in [1.0, 2.0, 3.0] {

@@ -11,6 +11,7 @@ pub mod ffb6d;
 pub mod grid_knn;
 pub mod normalspeed;
 pub mod pyramid;
+pub mod voxel_knn;
 
 pub use ffb6d::{prepare_ffb6d, Ffb6dConfig, Ffb6dInput};
 pub use grid_knn::{knn_brute_force, ProjectedIndex, Projection};

@@ -25,7 +25,8 @@
 use dks_geom::Intrinsics;
 use rayon::prelude::*;
 
-use crate::grid_knn::{knn_rows, knn_self_rows, IndexError, ProjectedIndex, Projection};
+use crate::grid_knn::{dist2_f64, knn_rows, knn_self_rows, IndexError, ProjectedIndex, Projection};
+use crate::voxel_knn::{nn_of_grid, VoxelIndex};
 use crate::SampleError;
 
 /// Shape of the pyramid. [`Default`] is FFB6D's: k = 16, ratio 4,
@@ -223,26 +224,58 @@ impl IndexPyramid {
             (&grids[p].1, &grid_idx[p])
         };
         let kk = cfg.k;
+        // Pixel → point 1-NN of every (level, stride) pair the pyramid needs. A pair
+        // whose stride is a multiple of another needed stride of the same level is a
+        // sub-grid of that one's result (pixel (i, j) of the stride-s grid is pixel
+        // (i·s/s', j·s/s') of the stride-s' grid) and is not searched again.
+        let mut pairs: Vec<(usize, usize)> = (0..n_levels)
+            .map(|i| (i + 1, cfg.ds_strides[i]))
+            .chain((0..cfg.up_strides.len()).map(|j| (n_levels - 1 - j, cfg.up_strides[j])))
+            .collect();
+        pairs.sort_unstable();
+        pairs.dedup();
+        let base_of = |&(l, s): &(usize, usize)| {
+            pairs.iter().copied().filter(|&(l2, s2)| l2 == l && s2 < s && s % s2 == 0).min()
+        };
+        let base: Vec<(usize, usize)> =
+            pairs.iter().filter(|p| base_of(p).is_none()).copied().collect();
+        let base_nn: Vec<Vec<u32>> = base
+            .par_iter()
+            .map(|&(l, s)| {
+                let (grid, _) = grid_of(s);
+                let vi = VoxelIndex::new(&cloud[..n_points[l]], 2.0).map_err(|e| e.to_string())?;
+                Ok(nn_of_grid(&vi, grid, width / s, height / s))
+            })
+            .collect::<Result<_, String>>()
+            .map_err(SampleError::InvalidPyramid)?;
+        let p2r_of = |l: usize, s: usize| -> Vec<u32> {
+            if let Some(b) = base.iter().position(|&p| p == (l, s)) {
+                return base_nn[b].clone();
+            }
+            let (lb, sb) = base_of(&(l, s)).unwrap_or((l, s));
+            let b = base.iter().position(|&p| p == (lb, sb)).unwrap_or(0);
+            let (m, gw_b) = (s / sb, width / sb);
+            let (gh, gw) = (height / s, width / s);
+            (0..gh * gw).map(|g| base_nn[b][(g / gw) * m * gw_b + (g % gw) * m]).collect()
+        };
         let ds: Vec<DsLevel> = (0..n_levels)
             .into_par_iter()
             .map(|i| {
                 let s = cfg.ds_strides[i];
-                let (grid, gidx) = grid_of(s);
+                let (_, gidx) = grid_of(s);
                 let sub_pts = &cloud[..n_points[i + 1]];
-                let ((nei_idx, interp_idx), (r2p_idx, p2r_idx)) = rayon::join(
-                    || {
-                        rayon::join(
-                            || knn_self_rows(&level_idx[i], kk),
-                            || knn_rows(&level_idx[i + 1], &cloud[..n_points[i]], 1),
-                        )
-                    },
-                    || {
-                        rayon::join(
-                            || knn_rows(gidx, sub_pts, kk),
-                            || knn_rows(&level_idx[i + 1], grid, 1),
-                        )
-                    },
+                let (nei_idx, r2p_idx) = rayon::join(
+                    || knn_self_rows(&level_idx[i], kk),
+                    || knn_rows(gidx, sub_pts, kk),
                 );
+                let interp_idx = interp_from_nei(
+                    &cloud[..n_points[i]],
+                    &nei_idx,
+                    kk,
+                    n_points[i + 1],
+                    &level_idx[i + 1],
+                );
+                let p2r_idx = p2r_of(i + 1, s);
                 DsLevel { n_points: n_points[i], nei_idx, interp_idx, stride: s, r2p_idx, p2r_idx }
             })
             .collect();
@@ -251,16 +284,52 @@ impl IndexPyramid {
             .map(|j| {
                 let level = n_levels - 1 - j;
                 let s = cfg.up_strides[j];
-                let (grid, gidx) = grid_of(s);
-                let (r2p_idx, p2r_idx) = rayon::join(
-                    || knn_rows(gidx, &cloud[..n_points[level]], kk),
-                    || knn_rows(&level_idx[level], grid, 1),
-                );
-                UpLevel { level, stride: s, r2p_idx, p2r_idx }
+                let (_, gidx) = grid_of(s);
+                let r2p_idx = knn_rows(gidx, &cloud[..n_points[level]], kk);
+                UpLevel { level, stride: s, r2p_idx, p2r_idx: p2r_of(level, s) }
             })
             .collect();
         Ok(IndexPyramid { k: kk, width, height, n_points, ds, up })
     }
+}
+
+/// `interp`: the nearest of the first `n_sub` points (lowest index among equal
+/// distances) of every point of `pts`, read off its self-k-NN row in `nei`
+/// (`[pts.len() × k]`, nearest first, ties by index after the point itself): the first
+/// entry below `n_sub`, or a lower-index entry below `n_sub` at the same distance. All
+/// sub-level points nearer than that entry precede it in the row, and points at its
+/// distance cut off at the row's end have higher indices, so this is the exact 1-NN;
+/// rows without such an entry are searched in `sub_idx` (the first `n_sub` points).
+fn interp_from_nei(
+    pts: &[[f32; 3]],
+    nei: &[u32],
+    k: usize,
+    n_sub: usize,
+    sub_idx: &ProjectedIndex,
+) -> Vec<u32> {
+    let row_nn = |q: usize| -> Option<u32> {
+        let row = nei.get(q * k..(q + 1) * k)?;
+        let j = row.iter().position(|&i| (i as usize) < n_sub)?;
+        let d0 = dist2_f64(&pts[row[j] as usize], &pts[q]);
+        let mut best = row[j];
+        for &i in &row[j + 1..] {
+            if dist2_f64(&pts[i as usize], &pts[q]) != d0 {
+                break;
+            }
+            if (i as usize) < n_sub {
+                best = best.min(i);
+            }
+        }
+        Some(best)
+    };
+    (0..pts.len())
+        .into_par_iter()
+        .with_min_len(512)
+        .map(|q| match row_nn(q) {
+            Some(i) if k > 0 => i,
+            _ => sub_idx.knn(&pts[q], 1).first().copied().unwrap_or(0),
+        })
+        .collect()
 }
 
 #[cfg(test)]

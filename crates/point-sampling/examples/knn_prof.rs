@@ -1,0 +1,118 @@
+//! Profiling helper: runs one search of FFB6D's pyramid on the real YCB-Video frame
+//! repeatedly (for `perf record`). `cargo run --release -p point-sampling --example
+//! knn_prof -- <self16|r2p|p2r3200|p2r800> [iterations] [per_cell] [sub]`.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // profiling tool on fixed files
+
+use std::path::PathBuf;
+
+use dks_geom::{DepthMap, Intrinsics, Rgb8};
+use point_sampling::ffb6d::{prepare_ffb6d, Ffb6dConfig};
+use point_sampling::voxel_knn::{knn_rows_voxel, knn_self_rows_voxel, nn_of_grid, VoxelIndex};
+
+/// Process CPU time (user + system, s) from `/proc/self/stat` (Linux, 1/100 s ticks).
+fn cpu_s() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = s.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let t = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (t(11) + t(12)) / 100.0
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let which = args.get(1).cloned().unwrap_or_else(|| "p2r800".into());
+    let iters: usize = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(100);
+    let per_cell: f64 = args.get(3).and_then(|a| a.parse().ok()).unwrap_or(4.0);
+    let sub: usize = args.get(4).and_then(|a| a.parse().ok()).unwrap_or(2);
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv/data/0000");
+    assert!(dir.is_dir(), "YCB-Video frames missing at {}", dir.display());
+    let c = image::open(dir.join("000001-color.png")).unwrap().to_rgb8();
+    let rgb = Rgb8 { width: c.width() as usize, height: c.height() as usize, data: c.into_raw() };
+    let d = image::open(dir.join("000001-depth.png")).unwrap().to_luma16();
+    let depth = DepthMap {
+        width: d.width() as usize,
+        height: d.height() as usize,
+        data: d.into_raw().into_iter().map(|v| v as f32 / 10000.0).collect(),
+    };
+    let k = Intrinsics {
+        fx: 1066.778,
+        fy: 1067.487,
+        cx: 312.9869,
+        cy: 241.3109,
+        width: 640,
+        height: 480,
+    };
+    let inp = prepare_ffb6d(&depth, &rgb, &k, &Ffb6dConfig::default(), 7).unwrap();
+    let map = point_sampling::backproject_depth(&depth, &k).unwrap();
+    let grid = |s: usize| -> Vec<[f32; 3]> {
+        let (gh, gw) = (480 / s, 640 / s);
+        (0..gh * gw).map(|g| map[(g / gw) * s * 640 + (g % gw) * s]).collect()
+    };
+    let g2 = grid(2);
+    let t = std::time::Instant::now();
+    let c0 = cpu_s();
+    let mut sum = 0u64;
+    for _ in 0..iters {
+        let r = match which.as_str() {
+            "self16" => knn_self_rows_voxel(&VoxelIndex::new(&inp.xyz, per_cell).unwrap(), 16, sub),
+            "r2p" => {
+                knn_rows_voxel(&VoxelIndex::new(&g2, per_cell).unwrap(), &inp.xyz[..3200], 16, sub)
+            }
+            "grid3200" => {
+                nn_of_grid(&VoxelIndex::new(&inp.xyz[..3200], per_cell).unwrap(), &g2, 320, 240)
+            }
+            "grid800" => {
+                nn_of_grid(&VoxelIndex::new(&inp.xyz[..800], per_cell).unwrap(), &g2, 320, 240)
+            }
+            "grid200" => {
+                nn_of_grid(&VoxelIndex::new(&inp.xyz[..200], per_cell).unwrap(), &grid(4), 160, 120)
+            }
+            "calib" => {
+                // 76,800 queries × 10 candidate distances, the work floor of a p2r search.
+                let mut best = vec![0u32; g2.len()];
+                for (q, b) in g2.iter().zip(best.iter_mut()) {
+                    let mut m = (f64::INFINITY, 0u32);
+                    for (j, p) in inp.xyz[..10].iter().enumerate() {
+                        let d = point_sampling::grid_knn::dist2_f64(p, q);
+                        if d < m.0 {
+                            m = (d, j as u32);
+                        }
+                    }
+                    *b = m.1;
+                }
+                best
+            }
+            "ring3200" => point_sampling::grid_knn::knn_rows(
+                &point_sampling::ProjectedIndex::new(
+                    &inp.xyz[..3200],
+                    point_sampling::Projection::from_intrinsics(&k),
+                    3.0,
+                )
+                .unwrap(),
+                &g2,
+                1,
+            ),
+            "ring800" => point_sampling::grid_knn::knn_rows(
+                &point_sampling::ProjectedIndex::new(
+                    &inp.xyz[..800],
+                    point_sampling::Projection::from_intrinsics(&k),
+                    3.0,
+                )
+                .unwrap(),
+                &g2,
+                1,
+            ),
+            "p2r3200" => {
+                knn_rows_voxel(&VoxelIndex::new(&inp.xyz[..3200], per_cell).unwrap(), &g2, 1, sub)
+            }
+            _ => knn_rows_voxel(&VoxelIndex::new(&inp.xyz[..800], per_cell).unwrap(), &g2, 1, sub),
+        };
+        sum += r[r.len() / 2] as u64;
+    }
+    println!(
+        "{which}: wall {:.3} ms/iter, cpu {:.3} ms/iter ({sum})",
+        t.elapsed().as_secs_f64() * 1e3 / iters as f64,
+        (cpu_s() - c0) * 1e3 / iters as f64
+    );
+}
