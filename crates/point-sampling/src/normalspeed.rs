@@ -67,8 +67,16 @@ pub fn depth_to_mm_ffb6d(depth: &DepthMap) -> Vec<u16> {
             if !DepthMap::is_valid_value(z) {
                 return 0;
             }
-            let raw = (z as f64 * 10000.0).round();
-            ((raw / 10.0).floor()).min(65535.0) as u16
+            // `round(x)` (half away from zero) and `floor(raw / 10)` in integers, exact
+            // for 0 < x < 655360 (beyond, the result saturates anyway); avoids a libm
+            // `round` call per pixel on baseline x86-64.
+            let x = z as f64 * 10000.0;
+            if x >= 655_360.0 {
+                return 65535;
+            }
+            let t = x as u32;
+            let raw = if x - t as f64 >= 0.5 { t + 1 } else { t };
+            (raw / 10).min(65535) as u16
         })
         .collect()
 }
@@ -387,6 +395,32 @@ mod tests {
         let mut mm = DepthMap::new(2, 1);
         mm.data = vec![0.799, 1.001];
         assert_eq!(depth_to_mm_ffb6d(&mm), vec![799, 1001]);
+    }
+
+    #[test]
+    fn depth_to_mm_equals_the_float_formula() {
+        // The integer rounding against `floor(round(z·10⁴) / 10)` in f64, on every
+        // YCB-Video raw value (0.1 mm steps) and on random depths incl. halves.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut d = DepthMap::new(70_000 + 4000, 1);
+        for (i, z) in d.data.iter_mut().enumerate() {
+            *z = if i < 70_000 {
+                i as f32 / 10000.0
+            } else if i % 2 == 0 {
+                (rng.random_range(0..700_000) as f32 * 2.0 + 1.0) / 20000.0
+            } else {
+                rng.random_range(0.0..80.0f32)
+            };
+        }
+        for (z, mm) in d.data.iter().zip(depth_to_mm_ffb6d(&d)) {
+            let want = if DepthMap::is_valid_value(*z) {
+                ((*z as f64 * 10000.0).round() / 10.0).floor().min(65535.0) as u16
+            } else {
+                0
+            };
+            assert_eq!(mm, want, "z = {z}");
+        }
     }
 
     #[test]
