@@ -13,6 +13,9 @@ use fusion_net::ffb6d::train::{Ffb6dBatch, Ffb6dTrainConfig, Ffb6dTrainer};
 use fusion_net::ffb6d::{Ffb6d, Ffb6dConfig, WeightSource, TINY_IMAGE, TINY_POINTS};
 
 fn bench(c: &mut Criterion) {
+    // candle's spinning element-wise pool off (see `prof::prefer_inline_elementwise`);
+    // run with CANDLE_NUM_THREADS=2 to measure with it.
+    fusion_net::ffb6d::prof::prefer_inline_elementwise();
     let cfg = Ffb6dConfig::tiny(22);
     let (h, w) = TINY_IMAGE;
     let samples: Vec<_> =

@@ -12,7 +12,7 @@
 //! Shapes: `x` `[B, C, L]`, `γ`, `β` `[C]`; biased variance (normalisation), as
 //! PyTorch uses for the forward.
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor, WithDType};
 use rayon::prelude::*;
 use std::sync::{Arc, Mutex};
 
@@ -23,6 +23,8 @@ struct BnTrain {
     eps: f64,
     /// Receives the per-channel (mean, biased variance) of the forward, when given.
     sink: Option<StatsSink>,
+    /// The forward's per-channel (mean, 1/σ), reused by the backward.
+    saved: Mutex<Vec<(f64, f64)>>,
 }
 
 fn slice<'a, T: WithDType>(s: &'a [T], l: &Layout) -> Result<&'a [T]> {
@@ -56,9 +58,13 @@ fn forward_stats<T: WithDType>(
     dims: (usize, usize, usize),
     eps: f64,
     sink: Option<&Mutex<Vec<(f64, f64)>>>,
+    saved: &Mutex<Vec<(f64, f64)>>,
 ) -> Vec<T> {
     let (_, c, l) = dims;
     let st = stats(x, dims, eps);
+    if let Ok(mut guard) = saved.lock() {
+        guard.clone_from(&st);
+    }
     if let Some(sink) = sink {
         let v: Vec<(f64, f64)> = st.iter().map(|&(m, inv)| (m, 1.0 / (inv * inv) - eps)).collect();
         if let Ok(mut guard) = sink.lock() {
@@ -83,11 +89,10 @@ fn backward<T: WithDType>(
     g: &[T],
     dy: &[T],
     dims: (usize, usize, usize),
-    eps: f64,
+    st: &[(f64, f64)],
 ) -> (Vec<T>, Vec<T>, Vec<T>) {
     let (b, c, l) = dims;
     let n = (b * l) as f64;
-    let st = stats(x, dims, eps);
     let sums: Vec<(f64, f64)> = (0..c)
         .into_par_iter()
         .map(|ci| {
@@ -142,12 +147,28 @@ impl CustomOp3 for BnTrain {
         }
         let sink = self.sink.as_deref();
         let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(g), CpuStorage::F32(b)) => CpuStorage::F32(
-                forward_stats(slice(x, l1)?, slice(g, l2)?, slice(b, l3)?, dims, self.eps, sink),
-            ),
-            (CpuStorage::F64(x), CpuStorage::F64(g), CpuStorage::F64(b)) => CpuStorage::F64(
-                forward_stats(slice(x, l1)?, slice(g, l2)?, slice(b, l3)?, dims, self.eps, sink),
-            ),
+            (CpuStorage::F32(x), CpuStorage::F32(g), CpuStorage::F32(b)) => {
+                CpuStorage::F32(forward_stats(
+                    slice(x, l1)?,
+                    slice(g, l2)?,
+                    slice(b, l3)?,
+                    dims,
+                    self.eps,
+                    sink,
+                    &self.saved,
+                ))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(g), CpuStorage::F64(b)) => {
+                CpuStorage::F64(forward_stats(
+                    slice(x, l1)?,
+                    slice(g, l2)?,
+                    slice(b, l3)?,
+                    dims,
+                    self.eps,
+                    sink,
+                    &self.saved,
+                ))
+            }
             _ => candle_core::bail!("batch_norm: f32 / f64 operands of one dtype only"),
         };
         Ok((out, l1.shape().clone()))
@@ -164,37 +185,36 @@ impl CustomOp3 for BnTrain {
         let _p = super::prof::scope("op.bn.bwd");
         let dims = x.dims3()?;
         let dev = x.device();
-        let flat = |t: &Tensor| t.detach().flatten_all();
-        let (dx, dg, db) = match x.dtype() {
-            DType::F32 => {
-                let (dx, dg, db) = backward(
-                    &flat(x)?.to_vec1::<f32>()?,
-                    &flat(g)?.to_vec1::<f32>()?,
-                    &flat(dy)?.to_vec1::<f32>()?,
-                    dims,
-                    self.eps,
-                );
+        let dy = dy.contiguous()?;
+        let saved = self.saved.lock().map(|v| v.clone()).unwrap_or_default();
+        let (sx, lx) = x.storage_and_layout();
+        let (sg, lg) = g.storage_and_layout();
+        let (sd, ld) = dy.storage_and_layout();
+        macro_rules! run {
+            ($xv:expr, $gv:expr, $dv:expr) => {{
+                let xs = slice($xv, lx)?;
+                // the forward's statistics, or recomputed (same formula) if absent
+                let st = if saved.len() == dims.1 { saved } else { stats(xs, dims, self.eps) };
+                let (dx, dg, db) = backward(xs, slice($gv, lg)?, slice($dv, ld)?, dims, &st);
                 (
                     Tensor::from_vec(dx, dims, dev)?,
                     Tensor::from_vec(dg, dims.1, dev)?,
                     Tensor::from_vec(db, dims.1, dev)?,
                 )
-            }
-            DType::F64 => {
-                let (dx, dg, db) = backward(
-                    &flat(x)?.to_vec1::<f64>()?,
-                    &flat(g)?.to_vec1::<f64>()?,
-                    &flat(dy)?.to_vec1::<f64>()?,
-                    dims,
-                    self.eps,
-                );
-                (
-                    Tensor::from_vec(dx, dims, dev)?,
-                    Tensor::from_vec(dg, dims.1, dev)?,
-                    Tensor::from_vec(db, dims.1, dev)?,
-                )
-            }
-            d => candle_core::bail!("batch_norm: dtype {d:?} unsupported"),
+            }};
+        }
+        let (dx, dg, db) = match (&*sx, &*sg, &*sd) {
+            (
+                Storage::Cpu(CpuStorage::F32(xv)),
+                Storage::Cpu(CpuStorage::F32(gv)),
+                Storage::Cpu(CpuStorage::F32(dv)),
+            ) => run!(xv, gv, dv),
+            (
+                Storage::Cpu(CpuStorage::F64(xv)),
+                Storage::Cpu(CpuStorage::F64(gv)),
+                Storage::Cpu(CpuStorage::F64(dv)),
+            ) => run!(xv, gv, dv),
+            _ => candle_core::bail!("batch_norm: f32 / f64 CPU operands of one dtype only"),
         };
         Ok((Some(dx), Some(dg.reshape(g.shape())?), Some(db.reshape(g.shape())?)))
     }
@@ -207,7 +227,7 @@ pub fn batch_norm_train(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> 
     x.contiguous()?.apply_op3(
         &gamma.contiguous()?,
         &beta.contiguous()?,
-        BnTrain { eps, sink: None },
+        BnTrain { eps, sink: None, saved: Mutex::new(Vec::new()) },
     )
 }
 
@@ -220,7 +240,7 @@ pub fn batch_norm_train_stats(
     eps: f64,
 ) -> Result<(Tensor, Vec<(f64, f64)>)> {
     let sink = Arc::new(Mutex::new(Vec::new()));
-    let op = BnTrain { eps, sink: Some(sink.clone()) };
+    let op = BnTrain { eps, sink: Some(sink.clone()), saved: Mutex::new(Vec::new()) };
     let y = x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)?;
     let st = sink.lock().map(|g| g.clone()).unwrap_or_default();
     Ok((y, st))

@@ -15,9 +15,7 @@
 //! Shapes: `x` `[B, C, H, W]`, `w` `[O, C, k, k]` (square kernel, `p ≤ k − 1`),
 //! output `[B, O, (H + 2p − k)/s + 1, (W + 2p − k)/s + 1]`; f32 or f64, CPU.
 
-use candle_core::{
-    CpuStorage, CustomOp2, DType, Layout, Result, Shape, Storage, Tensor, WithDType,
-};
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Storage, Tensor, WithDType};
 use rayon::prelude::*;
 
 struct Conv2dOp {
@@ -121,31 +119,36 @@ fn col2im<T: WithDType>(col: &[T], g: Geo) -> Vec<T> {
     x
 }
 
+/// The contiguous f32 / f64 host slice of a CPU tensor, passed to `$f::<T>(slice, g)`
+/// whose `Vec<T>` result becomes a tensor of `$shape` (no copy of the operand).
+macro_rules! on_host {
+    ($t:expr, $shape:expr, $f:ident, $g:expr) => {{
+        let t = $t.contiguous()?;
+        let (st, l) = t.storage_and_layout();
+        let dev = candle_core::Device::Cpu;
+        let range = match l.contiguous_offsets() {
+            Some(r) => r,
+            None => candle_core::bail!("conv2d: non-contiguous operand"),
+        };
+        match &*st {
+            Storage::Cpu(CpuStorage::F32(v)) => {
+                Tensor::from_vec($f(&v[range.0..range.1], $g), $shape, &dev)
+            }
+            Storage::Cpu(CpuStorage::F64(v)) => {
+                Tensor::from_vec($f(&v[range.0..range.1], $g), $shape, &dev)
+            }
+            _ => candle_core::bail!("conv2d: f32 / f64 CPU tensors only"),
+        }
+    }};
+}
+
 /// im2col of a CPU tensor `[B, C, H, W]` as a `[C·k·k, B·Ho·Wo]` tensor.
 fn im2col_t(x: &Tensor, g: Geo) -> Result<Tensor> {
-    let x = x.contiguous()?;
-    let shape = (g.c * g.k * g.k, g.b * g.ho * g.wo);
-    let dev = x.device().clone();
-    match x.dtype() {
-        DType::F32 => Tensor::from_vec(im2col(&x.flatten_all()?.to_vec1::<f32>()?, g), shape, &dev),
-        DType::F64 => Tensor::from_vec(im2col(&x.flatten_all()?.to_vec1::<f64>()?, g), shape, &dev),
-        d => candle_core::bail!("conv2d: dtype {d:?} unsupported (f32 / f64 only)"),
-    }
+    on_host!(x, (g.c * g.k * g.k, g.b * g.ho * g.wo), im2col, g)
 }
 
 fn col2im_t(col: &Tensor, g: Geo) -> Result<Tensor> {
-    let col = col.contiguous()?;
-    let shape = (g.b, g.c, g.h, g.w);
-    let dev = col.device().clone();
-    match col.dtype() {
-        DType::F32 => {
-            Tensor::from_vec(col2im(&col.flatten_all()?.to_vec1::<f32>()?, g), shape, &dev)
-        }
-        DType::F64 => {
-            Tensor::from_vec(col2im(&col.flatten_all()?.to_vec1::<f64>()?, g), shape, &dev)
-        }
-        d => candle_core::bail!("conv2d: dtype {d:?} unsupported (f32 / f64 only)"),
-    }
+    on_host!(col, (g.b, g.c, g.h, g.w), col2im, g)
 }
 
 /// `[O, B·Ho·Wo]` → `[B, O, Ho, Wo]`.
@@ -186,11 +189,21 @@ impl CustomOp2 for Conv2dOp {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let _p = super::prof::scope("op.conv.fwd");
-        let x = to_tensor(s1, l1)?;
         let w = to_tensor(s2, l2)?;
         let (o, _, k, _) = w.dims4()?;
-        let g = Geo::new(x.dims(), k, self.pad, self.stride)?;
-        let col = im2col_t(&x, g)?;
+        let g = Geo::new(l1.shape().dims(), k, self.pad, self.stride)?;
+        // im2col straight from the input's storage (no copy of the input)
+        let (start, end) = match l1.contiguous_offsets() {
+            Some(r) => r,
+            None => candle_core::bail!("conv2d: non-contiguous input"),
+        };
+        let shape = (g.c * g.k * g.k, g.b * g.ho * g.wo);
+        let dev = candle_core::Device::Cpu;
+        let col = match s1 {
+            CpuStorage::F32(v) => Tensor::from_vec(im2col(&v[start..end], g), shape, &dev)?,
+            CpuStorage::F64(v) => Tensor::from_vec(im2col(&v[start..end], g), shape, &dev)?,
+            _ => candle_core::bail!("conv2d: only f32 / f64 are supported"),
+        };
         let y = from_obp(&w.reshape((o, ()))?.matmul(&col)?, g, o)?;
         let shape = y.shape().clone();
         let (st, l) = y.storage_and_layout();
