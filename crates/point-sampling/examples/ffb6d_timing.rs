@@ -105,6 +105,21 @@ fn main() {
     time("    p2r_ds_nei_idx0: 19,200 × 1-NN in 3,200", iters, || knn_rows(&l1, &g4, 1));
     time("    p2r_up_nei_idx2: 76,800 × 1-NN in 3,200", iters, || knn_rows(&l1, &g2, 1));
     time("    p2r_up_nei_idx1: 76,800 × 1-NN in 800", iters, || knn_rows(&l2, &g2, 1));
+    // What the pyramid now runs for the pixel → point 1-NN (p2r_ds0 and p2r_ds1 are
+    // read off the stride-2 results of the same level).
+    {
+        use point_sampling::voxel_knn::{nn_of_grid, VoxelIndex};
+        let vx = |n: usize| VoxelIndex::new(&inp.xyz[..n], 2.0).unwrap();
+        time("    voxel-bin 3,200 points", iters, || vx(3200));
+        let (v1, v2) = (vx(3200), vx(800));
+        time("    nn_of_grid: stride-2 (76,800) in 3,200", iters, || {
+            nn_of_grid(&v1, &g2, 320, 240)
+        });
+        time("    nn_of_grid: stride-2 (76,800) in 800", iters, || nn_of_grid(&v2, &g2, 320, 240));
+        time("    nn_of_grid: stride-4 (19,200) in 3,200", iters, || {
+            nn_of_grid(&v1, &g4, 160, 120)
+        });
+    }
     // Voxel-grid sweep (`VOXEL=1`).
     if std::env::var_os("VOXEL").is_some() {
         use point_sampling::voxel_knn::{knn_rows_voxel, knn_self_rows_voxel, VoxelIndex};

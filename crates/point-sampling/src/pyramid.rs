@@ -243,6 +243,12 @@ impl IndexPyramid {
             .par_iter()
             .map(|&(l, s)| {
                 let (grid, _) = grid_of(s);
+                // The image quadtree wins with many pixels per point (on the YCB-Video
+                // frame: 96 per point, 1.4× faster; at 24 per point the projected ring
+                // search is as fast or faster, `ffb6d_timing`).
+                if grid.len() < 50 * n_points[l] {
+                    return Ok(knn_rows(&level_idx[l], grid, 1));
+                }
                 let vi = VoxelIndex::new(&cloud[..n_points[l]], 2.0).map_err(|e| e.to_string())?;
                 Ok(nn_of_grid(&vi, grid, width / s, height / s))
             })
