@@ -25,10 +25,13 @@ pub mod raster;
 pub mod scene;
 pub mod sensor;
 
-pub use objects::{builtin_objects, fps_keypoints, write_builtin_objects, BuiltinObject};
+pub use objects::{
+    builtin_objects, fps_keypoints, random_distractor, write_builtin_objects, BuiltinObject,
+};
 pub use physics::DropConfig;
 pub use raster::{
-    render, render_full_masks, render_with_full_masks, RenderInstance, RenderOptions, RenderOutput,
+    render, render_full_masks, render_with_full_masks, render_with_full_masks_of, RenderInstance,
+    RenderOptions, RenderOutput,
 };
 pub use scene::{generate_dataset, write_dataset_root, GenStats, ImageList, SynthConfig};
 pub use sensor::SensorConfig;

@@ -396,6 +396,58 @@ pub(crate) fn hsv(h: f64, s: f64, v: f64) -> [u8; 3] {
     [r, g, b].map(|ch| ((ch + m) * 255.0).round().clamp(0.0, 255.0) as u8)
 }
 
+/// A random distractor primitive (m, origin at the bbox centre, closed and outward
+/// like the built-in objects): a box of sides 3–12 cm or a cylinder of radius
+/// 1.5–4.5 cm and height 3–14 cm, coloured per vertex with a random pattern (plain,
+/// stripes, checker or a vertical gradient) of two random colours.
+pub fn random_distractor(rng: &mut impl rand::Rng) -> Mesh {
+    let hue = rng.random::<f64>();
+    let ca = hsv(hue, rng.random_range(0.2..1.0), rng.random_range(0.3..1.0));
+    let cb = hsv(
+        hue + rng.random_range(0.2..0.8),
+        rng.random_range(0.0..1.0),
+        rng.random_range(0.1..1.0),
+    );
+    let pattern = rng.random_range(0..4u32);
+    let cell = rng.random_range(0.008..0.03);
+    let dir =
+        [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+    let (b, height) = if rng.random::<bool>() {
+        let l = [0, 1, 2].map(|_| rng.random_range(0.03..0.12));
+        // About 5 mm cells, so the pattern has vertices to show on.
+        let n = l.map(|x: f64| ((x / 0.005).round() as usize).max(2));
+        let b = voxel_surface(n, |_, _, _| true, |p| [0, 1, 2].map(|k| p[k] / n[k] as f64 * l[k]));
+        (b, l[2])
+    } else {
+        let r: f64 = rng.random_range(0.015..0.045);
+        let h: f64 = rng.random_range(0.03..0.14);
+        let n_side = ((h / 0.005).round() as usize).max(2);
+        (lathe(&cylinder_profile(r, 0.0, h, 6, n_side), 48, |_, _| 1.0), h)
+    };
+    b.finish(move |p| match pattern {
+        0 => ca,
+        1 => {
+            let s = (p[0] * dir[0] + p[1] * dir[1] + p[2] * dir[2]) / cell;
+            if s.floor() as i64 % 2 == 0 {
+                ca
+            } else {
+                cb
+            }
+        }
+        2 => {
+            let c = (p[0] / cell).floor() as i64
+                + (p[1] / cell).floor() as i64
+                + (p[2] / cell).floor() as i64;
+            if c.rem_euclid(2) == 0 {
+                ca
+            } else {
+                cb
+            }
+        }
+        _ => mix(ca, cb, p[2] / height),
+    })
+}
+
 /// L-shaped block, 10 × 7 × 4 cm: an orange/blue checker with a gradient along x.
 fn l_block() -> Mesh {
     let (lx, ly, lz) = (0.10, 0.07, 0.04);
@@ -562,6 +614,25 @@ fn can() -> Mesh {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn random_distractors_are_closed_varied_and_sized() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut sizes = Vec::new();
+        for i in 0..12 {
+            let m = random_distractor(&mut rng);
+            assert_closed(&m, &format!("distractor {i}"));
+            assert!(signed_volume(&m) > 0.0, "distractor {i} is inside out");
+            let (lo, hi) = m.bbox();
+            let ext = [0, 1, 2].map(|k| hi[k] - lo[k]);
+            assert!(ext.iter().all(|e| (0.029..=0.141).contains(e)), "{ext:?}");
+            assert!(m.colors.as_ref().is_some_and(|c| c.len() == m.vertices.len()));
+            sizes.push(ext);
+        }
+        sizes.dedup();
+        assert!(sizes.len() > 6, "distractors must differ");
+    }
 
     /// (closed, consistently oriented): every directed edge appears once and its
     /// reverse exactly once.

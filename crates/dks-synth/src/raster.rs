@@ -1006,7 +1006,7 @@ fn to_rgb8(w: usize, h: usize, buf: &[[f32; 3]]) -> Rgb8 {
 /// images. Instances with `instance_id == 0` are drawn but indistinguishable from the
 /// background in [`RenderOutput::instance`].
 pub fn render(k: &Intrinsics, instances: &[RenderInstance], opts: &RenderOptions) -> RenderOutput {
-    render_impl(k, instances, opts, false).0
+    render_impl(k, instances, opts, None).0
 }
 
 /// [`render`] and [`render_full_masks`] in one go, with identical results: the full
@@ -1018,7 +1018,19 @@ pub fn render_with_full_masks(
     instances: &[RenderInstance],
     opts: &RenderOptions,
 ) -> (RenderOutput, Vec<FullMask>) {
-    let (out, masks) = render_impl(k, instances, opts, true);
+    let (out, masks) = render_impl(k, instances, opts, Some(instances.len()));
+    (out, masks.unwrap_or_default())
+}
+
+/// As [`render_with_full_masks`], with full masks for the first `n_masked` instances
+/// only (the others, e.g. distractors, are drawn and occlude but get no mask).
+pub fn render_with_full_masks_of(
+    k: &Intrinsics,
+    instances: &[RenderInstance],
+    n_masked: usize,
+    opts: &RenderOptions,
+) -> (RenderOutput, Vec<FullMask>) {
+    let (out, masks) = render_impl(k, instances, opts, Some(n_masked.min(instances.len())));
     (out, masks.unwrap_or_default())
 }
 
@@ -1026,7 +1038,7 @@ fn render_impl(
     k: &Intrinsics,
     instances: &[RenderInstance],
     opts: &RenderOptions,
-    want_masks: bool,
+    n_masked: Option<usize>,
 ) -> (RenderOutput, Option<Vec<FullMask>>) {
     let (w, h) = (k.width, k.height);
     let ss = opts.supersample.max(1) as usize;
@@ -1035,9 +1047,10 @@ fn render_impl(
         draw_plane_depth(k, gp, &mut t);
     }
     let prepared: Vec<Prepared> = instances.iter().map(|i| Prepared::new(k, i)).collect();
-    let mut masks = want_masks.then(|| Vec::with_capacity(instances.len()));
+    let mut masks = n_masked.map(Vec::with_capacity);
+    let n_masked = n_masked.unwrap_or(0);
     for (ii, (inst, p)) in instances.iter().zip(&prepared).enumerate() {
-        match &mut masks {
+        match masks.as_mut().filter(|_| ii < n_masked) {
             Some(ms) => match projected_window(k, inst, opts) {
                 Window::Inside => {
                     let mut cover = vec![false; w * h];

@@ -117,6 +117,11 @@ pub struct SynthConfig {
     /// PNGs, images renamed into place without fsync, scene JSON every 4 frames);
     /// [`WritePolicy::default`] is the fully fsynced one.
     pub write_policy: WritePolicy,
+    /// Distractor objects per scene: random primitives ([`random_distractor`]) placed
+    /// or dropped with the objects. They occlude the objects and appear in RGB and
+    /// depth, but get no `scene_gt` entries and no masks of their own; they cut the
+    /// objects' `mask_visib` and lower `visib_fract`. Default 0, at most 64.
+    pub distractors: usize,
 }
 
 /// The YCB-Video camera at 640×480.
@@ -152,6 +157,7 @@ impl Default for SynthConfig {
             physics: None,
             sensor: SensorConfig::default(),
             write_policy: WritePolicy::fast(),
+            distractors: 0,
         }
     }
 }
@@ -217,6 +223,9 @@ impl SynthConfig {
                 );
             }
         }
+        if self.distractors > 64 {
+            return bad("distractors must be <= 64");
+        }
         self.sensor.validate().map_err(SynthError::InvalidConfig)?;
         Ok(())
     }
@@ -247,10 +256,19 @@ pub struct TableLook {
     pub noise_seed: u32,
 }
 
+/// A distractor placed in a scene: its mesh (m, model frame) and model→world pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlacedDistractor {
+    pub mesh: std::sync::Arc<dks_geom::Mesh>,
+    pub model_to_world: Pose,
+}
+
 /// The objects and table of one scene (shared by all its views).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SceneLayout {
     pub objects: Vec<PlacedObject>,
+    /// Distractors (no ground truth), see [`SynthConfig::distractors`].
+    pub distractors: Vec<PlacedDistractor>,
     pub table: TableLook,
     /// Clutter centre on the table (world, m).
     pub center: Vector3<f64>,
@@ -300,6 +318,7 @@ fn rng_for(seed: u64, tag: u64, a: u64, b: u64) -> ChaCha8Rng {
 
 const TAG_LAYOUT: u64 = 1;
 const TAG_VIEW: u64 = 2;
+const TAG_DISTRACTOR: u64 = 3;
 
 fn uniform(rng: &mut ChaCha8Rng, (lo, hi): (f64, f64)) -> f64 {
     if hi > lo {
@@ -338,35 +357,54 @@ pub fn sample_layout(cfg: &SynthConfig, models: &[ObjectModel], scene: u32) -> S
     order.truncate(n);
     let h = cfg.placement_half_extent_m;
     let mut placed: Vec<(PlacedObject, [f64; 2], f64)> = Vec::new();
+    // Distractors come from their own random stream, so turning them on changes
+    // neither which objects a scene holds nor (without physics) where they stand.
+    let mut drng = rng_for(cfg.seed, TAG_DISTRACTOR, scene as u64, 0);
+    let dmeshes: Vec<std::sync::Arc<dks_geom::Mesh>> = (0..cfg.distractors)
+        .map(|_| std::sync::Arc::new(crate::objects::random_distractor(&mut drng)))
+        .collect();
+    let mut distractors = Vec::new();
     if let Some(pc) = &cfg.physics {
-        let meshes: Vec<&dks_geom::Mesh> = order.iter().map(|&mi| &models[mi].mesh).collect();
+        let meshes: Vec<&dks_geom::Mesh> = order
+            .iter()
+            .map(|&mi| &models[mi].mesh)
+            .chain(dmeshes.iter().map(|m| m.as_ref()))
+            .collect();
         let zs = crate::physics::stacked_heights(&meshes, pc.drop_height_m, pc.drop_spacing_m);
-        let starts: Vec<DropObject> = order
+        let random_start = |rng: &mut ChaCha8Rng, z: f64| {
+            let q: nalgebra::UnitQuaternion<f64> =
+                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                    rng.sample::<f64, _>(rand_distr::StandardNormal),
+                    rng.sample::<f64, _>(rand_distr::StandardNormal),
+                    rng.sample::<f64, _>(rand_distr::StandardNormal),
+                    rng.sample::<f64, _>(rand_distr::StandardNormal),
+                ));
+            let e = 0.6 * pc.half_extent_m;
+            let t = Vector3::new(rng.random_range(-e..=e), rng.random_range(-e..=e), z);
+            Pose::new(*q.to_rotation_matrix().matrix(), t)
+        };
+        let mut starts: Vec<DropObject> = order
             .iter()
             .enumerate()
-            .map(|(i, &mi)| {
-                let q: nalgebra::UnitQuaternion<f64> =
-                    nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                        rng.sample::<f64, _>(rand_distr::StandardNormal),
-                        rng.sample::<f64, _>(rand_distr::StandardNormal),
-                        rng.sample::<f64, _>(rand_distr::StandardNormal),
-                        rng.sample::<f64, _>(rand_distr::StandardNormal),
-                    ));
-                let e = 0.6 * pc.half_extent_m;
-                let t = Vector3::new(rng.random_range(-e..=e), rng.random_range(-e..=e), zs[i]);
-                DropObject {
-                    mesh: &models[mi].mesh,
-                    start: Pose::new(*q.to_rotation_matrix().matrix(), t),
-                }
+            .map(|(i, &mi)| DropObject {
+                mesh: &models[mi].mesh,
+                start: random_start(&mut rng, zs[i]),
             })
             .collect();
+        for (j, m) in dmeshes.iter().enumerate() {
+            let start = random_start(&mut drng, zs[order.len() + j]);
+            starts.push(DropObject { mesh: m.as_ref(), start });
+        }
         let res = drop_objects(&starts, pc);
         let lim = if pc.bin_wall_height_m > 0.0 { pc.half_extent_m + 0.02 } else { 1.5 };
+        let kept = |mesh: &dks_geom::Mesh, pose: &Pose| {
+            let zmin =
+                mesh.vertices.iter().map(|v| pose.apply_f32(v).z).fold(f64::INFINITY, f64::min);
+            zmin.is_finite() && zmin > -0.02 && pose.t.x.abs() < lim && pose.t.y.abs() < lim
+        };
         for (&mi, pose) in order.iter().zip(&res.poses) {
             let m = &models[mi];
-            let zmin =
-                m.mesh.vertices.iter().map(|v| pose.apply_f32(v).z).fold(f64::INFINITY, f64::min);
-            if !(zmin.is_finite() && zmin > -0.02 && pose.t.x.abs() < lim && pose.t.y.abs() < lim) {
+            if !kept(&m.mesh, pose) {
                 continue;
             }
             placed.push((
@@ -375,35 +413,30 @@ pub fn sample_layout(cfg: &SynthConfig, models: &[ObjectModel], scene: u32) -> S
                 0.0,
             ));
         }
+        for (m, pose) in dmeshes.iter().zip(&res.poses[order.len()..]) {
+            if kept(m, pose) {
+                distractors.push(PlacedDistractor { mesh: m.clone(), model_to_world: *pose });
+            }
+        }
     } else {
+        let mut circles: Vec<([f64; 2], f64)> = Vec::new();
         for &mi in &order {
             let m = &models[mi];
-            let up = rng.random_range(0..6usize);
-            let yaw = rng.random_range(0.0..std::f64::consts::TAU);
-            let r = *Rotation3::from_axis_angle(&Vector3::z_axis(), yaw).matrix() * up_rotation(up);
-            let (mut zmin, mut rad) = (f64::INFINITY, 0.0f64);
-            for v in &m.mesh.vertices {
-                let q = r * dks_geom::v3(v);
-                zmin = zmin.min(q.z);
-                rad = rad.max(q.x.hypot(q.y));
+            let gap = cfg.placement_gap_m;
+            if let Some((pose, xy, rad)) = place_upright(&m.mesh, &mut rng, &circles, h, gap) {
+                circles.push((xy, rad));
+                placed.push((
+                    PlacedObject { model_index: mi, obj_id: m.obj_id, model_to_world: pose },
+                    xy,
+                    rad,
+                ));
             }
-            if !zmin.is_finite() {
-                continue;
-            }
-            for _ in 0..200 {
-                let xy = [rng.random_range(-h..=h), rng.random_range(-h..=h)];
-                let free = placed.iter().all(|(_, c, r2)| {
-                    (xy[0] - c[0]).hypot(xy[1] - c[1]) > rad + r2 + cfg.placement_gap_m
-                });
-                if free {
-                    let pose = Pose::new(r, Vector3::new(xy[0], xy[1], -zmin));
-                    placed.push((
-                        PlacedObject { model_index: mi, obj_id: m.obj_id, model_to_world: pose },
-                        xy,
-                        rad,
-                    ));
-                    break;
-                }
+        }
+        for m in &dmeshes {
+            let gap = cfg.placement_gap_m;
+            if let Some((pose, xy, rad)) = place_upright(m, &mut drng, &circles, h, gap) {
+                circles.push((xy, rad));
+                distractors.push(PlacedDistractor { mesh: m.clone(), model_to_world: pose });
             }
         }
     }
@@ -431,7 +464,45 @@ pub fn sample_layout(cfg: &SynthConfig, models: &[ObjectModel], scene: u32) -> S
         noise_cell_m: rng.random_range(0.004..0.03),
         noise_seed: rng.random::<u32>(),
     };
-    SceneLayout { objects: placed.into_iter().map(|(p, _, _)| p).collect(), table, center }
+    SceneLayout {
+        objects: placed.into_iter().map(|(p, _, _)| p).collect(),
+        distractors,
+        table,
+        center,
+    }
+}
+
+/// Places `mesh` upright on a random bbox face with a random yaw at a random spot of
+/// `[-h, h]²` whose xy bounding circle keeps `gap` (m) from the `circles` already
+/// there; 200 tries. Returns the model→world pose, the spot and the circle radius.
+fn place_upright(
+    mesh: &dks_geom::Mesh,
+    rng: &mut ChaCha8Rng,
+    circles: &[([f64; 2], f64)],
+    h: f64,
+    gap: f64,
+) -> Option<(Pose, [f64; 2], f64)> {
+    let up = rng.random_range(0..6usize);
+    let yaw = rng.random_range(0.0..std::f64::consts::TAU);
+    let r = *Rotation3::from_axis_angle(&Vector3::z_axis(), yaw).matrix() * up_rotation(up);
+    let (mut zmin, mut rad) = (f64::INFINITY, 0.0f64);
+    for v in &mesh.vertices {
+        let q = r * dks_geom::v3(v);
+        zmin = zmin.min(q.z);
+        rad = rad.max(q.x.hypot(q.y));
+    }
+    if !zmin.is_finite() {
+        return None;
+    }
+    for _ in 0..200 {
+        let xy = [rng.random_range(-h..=h), rng.random_range(-h..=h)];
+        let free =
+            circles.iter().all(|(c, r2)| (xy[0] - c[0]).hypot(xy[1] - c[1]) > rad + r2 + gap);
+        if free {
+            return Some((Pose::new(r, Vector3::new(xy[0], xy[1], -zmin)), xy, rad));
+        }
+    }
+    None
 }
 
 /// World→camera pose of a camera at `eye` looking at `target` (world z up), OpenCV
@@ -543,16 +614,20 @@ pub fn render_view(
     };
     let placed: Vec<(&PlacedObject, &ObjectModel)> =
         layout.objects.iter().filter_map(|p| models.get(p.model_index).map(|m| (p, m))).collect();
+    // Objects get ids 1..=n, distractors the ids after them (no masks, no GT).
     let instances: Vec<RenderInstance> = placed
         .iter()
+        .map(|(p, m)| (&m.mesh, &p.model_to_world))
+        .chain(layout.distractors.iter().map(|d| (d.mesh.as_ref(), &d.model_to_world)))
         .enumerate()
-        .map(|(i, (p, m))| RenderInstance {
-            mesh: &m.mesh,
-            pose: vs.world_to_cam.compose(&p.model_to_world),
+        .map(|(i, (mesh, m2w))| RenderInstance {
+            mesh,
+            pose: vs.world_to_cam.compose(m2w),
             instance_id: (i + 1) as u16,
         })
         .collect();
-    let (mut out, full) = raster::render_with_full_masks(&cfg.k, &instances, &opts);
+    let (mut out, full) =
+        raster::render_with_full_masks_of(&cfg.k, &instances, placed.len(), &opts);
     // Sensor effects first, so px_count_valid sees the final depth.
     let mut srng = rng_for(cfg.seed, TAG_VIEW, scene as u64, view as u64 ^ (1 << 62));
     let sensor = SensorConfig {
@@ -1032,6 +1107,73 @@ mod tests {
             assert_eq!(f.gt.len(), lay.objects.len());
         }
         assert!(repeated);
+    }
+
+    #[test]
+    fn distractors_occlude_but_get_no_ground_truth() {
+        let ms = models();
+        let bin = DropConfig { bin_wall_height_m: 0.08, ..Default::default() };
+        for physics in [None, Some(bin)] {
+            let cfg = SynthConfig {
+                seed: 8,
+                objects_per_scene: (4, 5),
+                distractors: 6,
+                physics,
+                ..Default::default()
+            };
+            assert!(cfg.validate().is_ok());
+            let plain = SynthConfig { distractors: 0, ..cfg.clone() };
+            let (mut cut, mut distractor_px) = (0usize, 0usize);
+            for scene in 0..4 {
+                let lay = sample_layout(&cfg, &ms, scene);
+                assert!(lay.distractors.len() >= 3, "{}", lay.distractors.len());
+                assert_eq!(lay, sample_layout(&cfg, &ms, scene), "deterministic");
+                let bare = SceneLayout { distractors: Vec::new(), ..lay.clone() };
+                if physics.is_none() {
+                    // Distractors have their own random stream: same objects, same spots.
+                    assert_eq!(bare, sample_layout(&plain, &ms, scene));
+                }
+                for view in 0..3 {
+                    let a = render_view(&cfg, &ms, &lay, scene, view);
+                    let b = render_view(&cfg, &ms, &bare, scene, view);
+                    assert_eq!(a.gt.len(), lay.objects.len(), "no GT for distractors");
+                    assert_eq!(a.gt.len(), b.gt.len());
+                    let (za, zb) = (&a.depth.data, &b.depth.data);
+                    for (x, y) in za.iter().zip(zb) {
+                        // Distractors only add surfaces: nearer, or where nothing was.
+                        assert!(*y == 0.0 || *x <= *y, "{x} behind {y}");
+                        distractor_px += usize::from(x != y);
+                    }
+                    for ((ea, ia, va, fa), (eb, ib, vb, fb)) in a.gt.iter().zip(&b.gt) {
+                        assert_eq!(ea.obj_id, eb.obj_id);
+                        assert_eq!(ea.pose, eb.pose);
+                        // The full silhouette ignores distractors...
+                        assert_eq!(fa, fb);
+                        assert_eq!(ia.px_count_all, ib.px_count_all);
+                        assert_eq!(ia.px_count_visib, va.count() as u64);
+                        // ...the visible mask loses exactly the pixels where a
+                        // distractor is in front, and never gains any.
+                        for i in 0..va.data.len() {
+                            if va.data[i] {
+                                assert!(vb.data[i] && za[i] == zb[i], "pixel {i}");
+                            } else if vb.data[i] {
+                                assert!(za[i] <= zb[i]);
+                                cut += 1;
+                            }
+                        }
+                        assert!(ia.visib_fract <= ib.visib_fract);
+                    }
+                }
+            }
+            println!(
+                "physics {}: {distractor_px} px changed by distractors, {cut} object px cut",
+                physics.is_some()
+            );
+            assert!(distractor_px > 200, "distractors barely visible: {distractor_px} px");
+            assert!(cut > 20, "distractors never occlude an object: {cut} px");
+        }
+        let bad = SynthConfig { distractors: 65, ..Default::default() };
+        assert!(bad.validate().is_err());
     }
 
     #[test]

@@ -143,6 +143,9 @@ struct SynthArgs {
     /// Maximum copies of one model per scene.
     #[arg(long, default_value_t = 1)]
     instances: usize,
+    /// Random distractor primitives per scene (occlude, no ground truth; at most 64).
+    #[arg(long, default_value_t = 0)]
+    distractors: usize,
     /// Dataset root to write (camera.json, models/, <split>/).
     #[arg(long)]
     out: PathBuf,
@@ -306,6 +309,7 @@ fn cmd_synth(a: &SynthArgs) -> Result<()> {
         seed: a.seed,
         instances_per_object: a.instances.max(1),
         physics: a.physics.then(dks_synth::physics::DropConfig::default),
+        distractors: a.distractors,
         ..base
     };
     dks_synth::scene::write_dataset_root(&a.out, &cfg, &models)
