@@ -17,7 +17,11 @@
 //! The stride-`s` grid is the full-resolution xyz map sampled at `[::s, ::s]`: pixel
 //! `(i, j)` of the `(H/s) × (W/s)` grid (row-major, index `i·(W/s) + j`) is full-res
 //! pixel `(u, v) = (s·j, s·i)`, zero-xyz hole pixels included. All arrays are row-major
-//! `u32`. Searches are exact ([`crate::grid_knn`]: f64 distances of the f32 points,
+//! `u32`. The pixel → point 1-NN with many pixels per point use the image quadtree of
+//! [`crate::voxel_knn::nn_of_grid`], a level's 1-NN at a stride that is a multiple of
+//! another needed stride is read off that grid's result, and `interp` is read off the
+//! `nei` rows (exact, see `interp_from_nei`). Searches are exact ([`crate::grid_knn`],
+//! [`crate::voxel_knn`]: f64 distances of the f32 points,
 //! nearest first, equal distances by ascending index with the query itself first in
 //! self-queries), which is scipy `cKDTree` on float32 points up to the order of
 //! equal-distance ties.
