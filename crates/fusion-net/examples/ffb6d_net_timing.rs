@@ -2,7 +2,7 @@
 //! train-mode forward + loss + backward) at the parity fixture's size (B = 2,
 //! 120×160, 1,536 points), float32, CPU.
 //!
-//! `cargo run --release -p fusion-net --example ffb6d_timing -- [runs] [--train]`
+//! `cargo run --release -p fusion-net --example ffb6d_net_timing -- [runs] [--train]`
 //!
 //! The convolutions and train-mode BatchNorms run as custom ops (`ffb6d::conv`,
 //! `ffb6d::bn`); the numbers are wall-clock medians, so compare builds back to back on
