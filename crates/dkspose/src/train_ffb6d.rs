@@ -591,6 +591,8 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     });
     result?;
     bar.finish_and_clear();
+    // A resumed checkpoint's re-estimation counts only if no step ran since.
+    let recalibrated = recalibrated && trainer.step_count() == start;
     if trainer.step_count() == opts.steps && opts.bn_recal_batches > 0 && !recalibrated {
         // Precise BN for the final network: running statistics averaged over training
         // batches (no augmentation, fixed seeds) with the final weights.
@@ -789,8 +791,18 @@ mod tests {
         let b_opts = Ffb6dTrainOptions { out_dir: root.join("b"), ..base.clone() };
         let first = train_ffb6d(&Ffb6dTrainOptions { stop_at: Some(2), ..b_opts.clone() }).unwrap();
         assert_eq!((first.steps, first.new_steps), (2, 2));
+        // Stopping at 2 as the end of the run re-estimates the statistics there; going
+        // on to 4 must re-estimate them again for the final network.
+        let first = train_ffb6d(&Ffb6dTrainOptions { steps: 2, resume: true, ..b_opts.clone() });
+        assert_eq!(first.unwrap().new_steps, 0);
         let b = train_ffb6d(&Ffb6dTrainOptions { resume: true, ..b_opts.clone() }).unwrap();
         assert_eq!((b.steps, b.new_steps), (4, 2));
+        let log_b = std::fs::read_to_string(b_opts.out_dir.join("log.jsonl")).unwrap();
+        let last: serde_json::Value = serde_json::from_str(log_b.lines().last().unwrap()).unwrap();
+        assert_eq!(
+            (last["step"].as_u64(), last["bn_recalibrated_batches"].as_u64()),
+            (Some(4), Some(2))
+        );
         let (ta, _) = Ffb6dTrainer::load_cpu(&a.checkpoint).unwrap();
         let (tb, _) = Ffb6dTrainer::load_cpu(&b.checkpoint).unwrap();
         for ((n, x), (_, y)) in
