@@ -72,8 +72,16 @@ pub fn checkpoint_path(out_dir: &Path) -> PathBuf {
     out_dir.join("model.safetensors")
 }
 
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::File { path: path.to_path_buf(), source }
+}
+
+/// Writes `v` as pretty JSON to `p`, atomically.
+pub(crate) fn write_json(p: &Path, v: &impl serde::Serialize) -> Result<()> {
+    let bytes =
+        serde_json::to_vec_pretty(v).map_err(|e| Error::Data(format!("{}: {e}", p.display())))?;
+    rgbd_io::atomic_write(p, &bytes)?;
+    Ok(())
 }
 
 /// Loads every frame of a split (in parallel), keeping those with at least one GT object.
@@ -195,10 +203,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     for f in frames.iter().take(4) {
         prepare(f, &objects, &opts.prep, true, 0)?;
     }
-    let cfg_path = opts.out_dir.join("train_config.json");
-    let cfg_json = serde_json::to_vec_pretty(opts)
-        .map_err(|e| Error::Data(format!("{}: {e}", cfg_path.display())))?;
-    rgbd_io::atomic_write(&cfg_path, &cfg_json)?;
+    write_json(&opts.out_dir.join("train_config.json"), opts)?;
 
     let ckpt = checkpoint_path(&opts.out_dir);
     let state_path = opts.out_dir.join("state.json");
@@ -326,9 +331,6 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         n_frames: frames.len(),
         n_params,
     };
-    let sp = summary_path(&opts.out_dir);
-    let json = serde_json::to_vec_pretty(&summary)
-        .map_err(|e| Error::Data(format!("{}: {e}", sp.display())))?;
-    rgbd_io::atomic_write(&sp, &json)?;
+    write_json(&summary_path(&opts.out_dir), &summary)?;
     Ok(summary)
 }

@@ -42,7 +42,7 @@ use crate::objects::ObjectSet;
 use crate::plot::{LineChart, Series, PALETTE};
 use crate::prep::{fps8_weights, NetInput};
 use crate::prep_ffb6d::{prepare_resized, resize_frame, Ffb6dPrepConfig};
-use crate::train::load_split;
+use crate::train::{io_err, load_split, write_json};
 use crate::{Error, Result};
 
 /// Options of an FFB6D training run (saved as `train_ffb6d.json`).
@@ -182,16 +182,32 @@ pub struct Ffb6dTrainSummary {
     pub checkpoint: PathBuf,
 }
 
-/// Writes `v` as pretty JSON to `p`, atomically.
-fn write_json(p: &Path, v: &impl Serialize) -> Result<()> {
-    let bytes =
-        serde_json::to_vec_pretty(v).map_err(|e| Error::Data(format!("{}: {e}", p.display())))?;
-    rgbd_io::atomic_write(p, &bytes)?;
-    Ok(())
-}
-
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
-    move |source| Error::File { path: path.to_path_buf(), source }
+/// Batches of `batch` frames of `ids` (in order) with targets and no augmentation; the
+/// sample at position `(batch index, slot)` of frame `fi` is prepared with
+/// `seed_of(batch index, slot, fi)`.
+#[allow(clippy::too_many_arguments)]
+fn fixed_batches(
+    frames: &[Frame],
+    ids: &[usize],
+    objects: &ObjectSet,
+    opts: &Ffb6dTrainOptions,
+    k_n: usize,
+    net_cfg: &Ffb6dConfig,
+    seed_of: impl Fn(usize, usize, usize) -> u64 + Sync,
+) -> Result<Vec<Ffb6dBatch>> {
+    ids.chunks(opts.batch)
+        .enumerate()
+        .map(|(bi, c)| {
+            let s = c
+                .par_iter()
+                .enumerate()
+                .map(|(j, &fi)| {
+                    frame_sample(&frames[fi], objects, opts.n_points, k_n, seed_of(bi, j, fi))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            Ok(Ffb6dBatch::from_samples(&s, net_cfg)?)
+        })
+        .collect()
 }
 
 /// Augmentation of a training frame's RGB, in place: with probability 0.3 a synthetic
@@ -414,16 +430,8 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     let k_n = net_cfg.k_n;
     // Fail early, naming the frame, if a frame cannot be prepared.
     frame_sample(&frames[train_ids[0]], &objects, opts.n_points, k_n, 0)?;
-    let val_batches: Vec<Ffb6dBatch> = val_ids
-        .chunks(opts.batch)
-        .map(|c| {
-            let s = c
-                .iter()
-                .map(|&i| frame_sample(&frames[i], &objects, opts.n_points, k_n, mix(i as u64)))
-                .collect::<Result<Vec<_>>>()?;
-            Ok(Ffb6dBatch::from_samples(&s, &net_cfg)?)
-        })
-        .collect::<Result<_>>()?;
+    let val_batches =
+        fixed_batches(&frames, &val_ids, &objects, opts, k_n, &net_cfg, |_, _, fi| mix(fi as u64))?;
 
     write_json(&opts.out_dir.join("ffb6d_config.json"), &net_cfg)?;
     write_json(&opts.out_dir.join("train_ffb6d.json"), opts)?;
@@ -599,26 +607,9 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
         let picks: Vec<usize> = (0..opts.bn_recal_batches * opts.batch)
             .map(|i| train_ids[i % train_ids.len()])
             .collect();
-        let batches = picks
-            .chunks(opts.batch)
-            .enumerate()
-            .map(|(bi, c)| {
-                let s = c
-                    .par_iter()
-                    .enumerate()
-                    .map(|(j, &fi)| {
-                        frame_sample(
-                            &frames[fi],
-                            &objects,
-                            opts.n_points,
-                            k_n,
-                            mix((bi * 64 + j) as u64),
-                        )
-                    })
-                    .collect::<Result<Vec<_>>>()?;
-                Ok(Ffb6dBatch::from_samples(&s, &net_cfg)?)
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let batches = fixed_batches(&frames, &picks, &objects, opts, k_n, &net_cfg, |bi, j, _| {
+            mix((bi * 64 + j) as u64)
+        })?;
         trainer.recalibrate_bn(&batches)?;
         let val = if val_batches.is_empty() { None } else { Some(evaluate(&trainer)?.0) };
         cdir.save(&trainer, val, serde_json::json!({ "val_loss": val, "bn_recalibrated": true }))?;
