@@ -690,6 +690,91 @@ mod tests {
         p
     }
 
+    /// Every index tensor of a training sample prepared from a rendered frame, checked
+    /// by brute force: points are their pixels back-projected, each level is a prefix of
+    /// the one above, self neighbours are k-nearest, pooling rows are the neighbours of
+    /// the kept points, interpolation is 1-NN into the next level, and the fusion
+    /// indices (pixel → nearest point, point → k nearest pixels) use the stride-s grid
+    /// of pixels `(r·s, c·s)` at every encoder stage.
+    #[test]
+    fn ffb6d_sample_indices_agree_with_brute_force() {
+        let root = tmp("idx");
+        let objects_dir = root.join("objects");
+        dks_synth::objects::write_builtin_objects(&objects_dir).unwrap();
+        let objects = ObjectSet::load(&objects_dir).unwrap();
+        let ds = root.join("ds");
+        let cfg = dks_synth::scene::SynthConfig {
+            n_scenes: 1,
+            views_per_scene: 1,
+            seed: 11,
+            ..Default::default()
+        };
+        dks_synth::scene::write_dataset_root(&ds, &cfg, &objects.models()).unwrap();
+        dks_synth::scene::generate_dataset(&cfg, &objects.models(), &ds.join("train"), &|_, _| {})
+            .unwrap();
+        let f = BopDataset::open(&ds).unwrap().load_frame("train", 0, 0).unwrap();
+        let f = resize_frame(&f, 160, 120);
+        let (k, n0) = (8usize, 512usize);
+        let s = frame_sample(&f, &objects, n0, k, 3).unwrap();
+        let (h, w) = (s.height, s.width);
+        let n: Vec<usize> = (0..5).map(|l| n0 >> (2 * l)).collect();
+        let d2 = |a: &[f32], b: &[f32]| -> f64 {
+            (0..3).map(|c| (f64::from(a[c]) - f64::from(b[c])).powi(2)).sum()
+        };
+        let kk = f.intrinsics;
+        let px = |p: usize| -> [f32; 3] {
+            let z = f64::from(f.depth.data[p]);
+            if z <= 0.0 {
+                return [0.0; 3];
+            }
+            let (u, v) = ((p % w) as f64, (p / w) as f64);
+            [((u - kk.cx) * z / kk.fx) as f32, ((v - kk.cy) * z / kk.fy) as f32, z as f32]
+        };
+        for (i, &p) in s.choose.iter().enumerate() {
+            let q = px(p as usize);
+            assert!(d2(&s.cld_xyz[0][i * 3..i * 3 + 3], &q) < 1e-12, "point {i} vs its pixel");
+            for c in 0..3 {
+                assert_eq!(s.cld_rgb_nrm[c * n0 + i], s.cld_xyz[0][i * 3 + c]);
+            }
+        }
+        // Level l's points; level 4 is the prefix of level 3.
+        let level = |l: usize| -> &[f32] { &s.cld_xyz[l.min(3)][..n[l] * 3] };
+        // Is `got` among the k nearest of `q` in `pts` (distance ≤ the k-th smallest)?
+        let in_knn = |q: &[f32], pts: &[f32], got: usize, k: usize| -> bool {
+            let mut d: Vec<f64> = pts.chunks_exact(3).map(|p| d2(q, p)).collect();
+            let dg = d[got];
+            d.sort_by(f64::total_cmp);
+            dg <= d[k - 1]
+        };
+        for l in 0..4 {
+            let (x, xn) = (level(l), level(l + 1));
+            assert_eq!(&x[..n[l + 1] * 3], xn, "level {} is a prefix of level {l}", l + 1);
+            for i in 0..n[l] {
+                let q = &x[i * 3..i * 3 + 3];
+                let row = &s.cld_nei_idx[l][i * k..(i + 1) * k];
+                assert!(row.iter().all(|&j| in_knn(q, x, j as usize, k)), "nei l{l} p{i}");
+                let j = s.cld_interp_idx[l][i] as usize;
+                assert!(in_knn(q, xn, j, 1), "interp l{l} p{i}");
+            }
+            assert_eq!(s.cld_sub_idx[l], s.cld_nei_idx[l][..n[l + 1] * k]);
+            // Encoder fusion l: the stride-[4, 8, 8, 8] grid against level l + 1.
+            let st = if l == 0 { 4 } else { 8 };
+            let (gh, gw) = (h / st, w / st);
+            let grid: Vec<f32> =
+                (0..gh * gw).flat_map(|g| px((g / gw) * st * w + (g % gw) * st)).collect();
+            for g in 0..gh * gw {
+                let j = s.p2r_ds_nei_idx[l][g] as usize;
+                assert!(in_knn(&grid[g * 3..g * 3 + 3], xn, j, 1), "p2r l{l} pixel {g}");
+            }
+            for j in 0..n[l + 1] {
+                let row = &s.r2p_ds_nei_idx[l][j * k..(j + 1) * k];
+                let q = &xn[j * 3..j * 3 + 3];
+                assert!(row.iter().all(|&g| in_knn(q, &grid, g as usize, k)), "r2p l{l} p{j}");
+            }
+        }
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
     /// A small generated dataset, a micro network: a run, its files, and a resumed run
     /// that continues to the same weights as an uninterrupted one.
     #[test]

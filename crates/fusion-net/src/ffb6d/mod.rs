@@ -43,9 +43,11 @@ pub enum Ffb6dMode {
     /// Reproduces FFB6D exactly, quirks included (raw 0..255 RGB into the CNN and the
     /// point features; `PSPNet.final`'s LogSoftmax applied to the decoder features).
     Ffb6dCompatible,
-    /// Quirks fixed (partially implemented): ImageNet-normalised CNN input, point colours
-    /// in 0..1, and no LogSoftmax on the final RGB features. Not checkpoint-compatible in
-    /// behaviour with FFB6D's released weights.
+    /// Quirks fixed: ImageNet-normalised CNN input, point colours in 0..1, no LogSoftmax
+    /// on the final RGB features, and point coordinates (the xyz feature channels and
+    /// every level's `cld_xyz`) taken relative to the frame's cloud centroid, so that a
+    /// rigid shift of the whole cloud does not change the outputs. Not
+    /// checkpoint-compatible in behaviour with FFB6D's released weights.
     Clean,
 }
 

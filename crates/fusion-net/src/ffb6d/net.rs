@@ -741,6 +741,7 @@ impl Ffb6d {
         let dt = self.dtype;
         let mut rgb = inp.rgb.to_dtype(dt)?.to_device(&self.device)?;
         let mut cld = inp.cld_rgb_nrm.to_dtype(dt)?.to_device(&self.device)?;
+        let mut centroid: Option<Tensor> = None;
         if self.cfg.mode == Ffb6dMode::Clean {
             // ImageNet normalisation of the CNN input; point colours in 0..1.
             let mean = Tensor::from_vec(vec![0.485f64, 0.456, 0.406], (1, 3, 1, 1), &self.device)?
@@ -748,7 +749,12 @@ impl Ffb6d {
             let std = Tensor::from_vec(vec![0.229f64, 0.224, 0.225], (1, 3, 1, 1), &self.device)?
                 .to_dtype(dt)?;
             rgb = (rgb / 255.0)?.broadcast_sub(&mean)?.broadcast_div(&std)?;
+            // Point coordinates relative to the frame's cloud centroid (features and every
+            // level's xyz): the offsets to predict do not depend on where the camera is.
             let xyz = cld.narrow(1, 0, 3)?;
+            let c = xyz.mean_keepdim(2)?; // [B, 3, 1]
+            let xyz = xyz.broadcast_sub(&c)?;
+            centroid = Some(c);
             let col = (cld.narrow(1, 3, 3)? / 255.0)?;
             let rest = cld.narrow(1, 6, cld.dim(1)? - 6)?;
             cld = Tensor::cat(&[&xyz, &col, &rest], 1)?;
@@ -756,7 +762,13 @@ impl Ffb6d {
         let xyz: Vec<Tensor> = inp
             .cld_xyz
             .iter()
-            .map(|t| t.to_dtype(dt)?.to_device(&self.device))
+            .map(|t| {
+                let t = t.to_dtype(dt)?.to_device(&self.device)?;
+                match &centroid {
+                    Some(c) => t.broadcast_sub(&c.transpose(1, 2)?),
+                    None => Ok(t),
+                }
+            })
             .collect::<Result<_>>()?;
         let idx = |t: &Tensor| t.to_device(&self.device);
 

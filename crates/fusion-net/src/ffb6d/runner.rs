@@ -259,6 +259,71 @@ mod tests {
     }
 
     #[test]
+    fn clean_mode_ignores_a_shift_of_the_whole_cloud_and_ffb6d_mode_does_not() {
+        let shifted = |s: &Ffb6dSample| {
+            let mut t = s.clone();
+            let n = t.choose.len();
+            let d = [0.3f32, -0.2, 0.5];
+            for (c, dc) in d.iter().enumerate() {
+                for v in &mut t.cld_rgb_nrm[c * n..(c + 1) * n] {
+                    *v += dc;
+                }
+            }
+            for lvl in &mut t.cld_xyz {
+                for p in lvl.chunks_exact_mut(3) {
+                    for c in 0..3 {
+                        p[c] += d[c];
+                    }
+                }
+            }
+            t
+        };
+        for (mode, invariant) in [
+            (super::super::Ffb6dMode::Clean, true),
+            (super::super::Ffb6dMode::Ffb6dCompatible, false),
+        ] {
+            let cfg = Ffb6dConfig { mode, ..micro() };
+            let s = random_sample(&cfg, 32, 48, 512, 4).unwrap();
+            let t = Ffb6dTrainer::new_cpu(&cfg, Ffb6dTrainConfig::ffb6d(10), 2).unwrap();
+            let run = |s: &Ffb6dSample| {
+                let b = Ffb6dBatch::from_samples(std::slice::from_ref(s), &cfg).unwrap();
+                // Eval mode: in train mode every BatchNorm would also remove the
+                // shift (it moves each channel by a constant over the batch).
+                let o = t.net().forward(&b.inputs, false, false).unwrap();
+                o.pred_rgbd_segs.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            };
+            let (a, b) = (run(&s), run(&shifted(&s)));
+            let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let diff = a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            if invariant {
+                assert!(diff <= 1e-5 * scale, "{mode:?}: max diff {diff} of {scale}");
+            } else {
+                assert!(diff > 1e-4 * scale, "{mode:?}: shift changed little ({diff} of {scale})");
+            }
+        }
+    }
+
+    #[test]
+    fn fresh_offset_heads_start_near_zero_and_the_seg_head_does_not() {
+        // Train-mode forward (batch statistics, as in the first optimiser step) of a
+        // freshly drawn network: offsets at centimetre scale, logits at He scale.
+        let cfg = micro();
+        let s = random_sample(&cfg, 32, 48, 512, 3).unwrap();
+        let t = Ffb6dTrainer::new_cpu(&cfg, Ffb6dTrainConfig::ffb6d(10), 7).unwrap();
+        let b = Ffb6dBatch::from_samples(std::slice::from_ref(&s), &cfg).unwrap();
+        let out = t.net().forward(&b.inputs, true, false).unwrap();
+        let rms = |x: &Tensor| {
+            let v = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            (v.iter().map(|a| f64::from(*a).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+        };
+        let (kp, ctr, seg) =
+            (rms(&out.pred_kp_ofs), rms(&out.pred_ctr_ofs), rms(&out.pred_rgbd_segs));
+        assert!(kp > 1e-4 && kp < 0.03, "initial keypoint offsets RMS {kp} m");
+        assert!(ctr > 1e-4 && ctr < 0.03, "initial centre offsets RMS {ctr} m");
+        assert!(seg > 0.2, "initial segmentation logits RMS {seg}");
+    }
+
+    #[test]
     fn predict_matches_the_raw_forward_and_checkpoints_are_recognised() {
         let cfg = micro();
         let s = random_sample(&cfg, 32, 48, 256, 5).unwrap();

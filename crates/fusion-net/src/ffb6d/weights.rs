@@ -112,6 +112,25 @@ pub fn formula_values(spec: &ParamSpec, k: usize) -> Vec<f32> {
     }
 }
 
+/// Gain on the He-uniform bound of a freshly drawn conv weight: [`OFFSET_HEAD_GAIN`] for
+/// the last conv of the keypoint and centre offset heads, 1 elsewhere.
+fn random_init_gain(name: &str) -> f64 {
+    let offset_out = ["kp_ofst_layer.3.", "ctr_ofst_layer.3."];
+    if offset_out.iter().any(|p| name.starts_with(p)) {
+        OFFSET_HEAD_GAIN
+    } else {
+        1.0
+    }
+}
+
+/// Scale of the offset heads' last conv at initialisation (relative to He-uniform). At
+/// full He scale the initial offsets are ≈ 1 m per coordinate against targets of a few
+/// centimetres; the first steps' gradients are then ≈ 25× the later ones, Adam's
+/// second-moment estimate (β₂ = 0.999) keeps them for hundreds of steps and the
+/// effective step size of the whole network collapses. At 1 % the initial offsets are
+/// ≈ 1 cm.
+pub const OFFSET_HEAD_GAIN: f64 = 0.01;
+
 /// [`WeightSource::Random`]'s values of one entry.
 fn random_values(spec: &ParamSpec, seed: u64) -> Vec<f32> {
     use rand::{Rng, SeedableRng};
@@ -123,7 +142,7 @@ fn random_values(spec: &ParamSpec, seed: u64) -> Vec<f32> {
         ParamKind::NumBatchesTracked => Vec::new(),
         ParamKind::ConvWeight => {
             let fan_in = (n / spec.shape.first().copied().unwrap_or(1).max(1)).max(1) as f64;
-            let bound = (6.0 / fan_in).sqrt();
+            let bound = (6.0 / fan_in).sqrt() * random_init_gain(&spec.name);
             (0..n).map(|_| rng.random_range(-bound..bound) as f32).collect()
         }
         ParamKind::RunningVar => vec![1.0; n],
