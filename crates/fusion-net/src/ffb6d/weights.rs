@@ -226,6 +226,12 @@ fn load_source(src: &WeightSource) -> Result<Option<Loaded>, NetError> {
                     Err(e) => return Err(ckpt(path, format!("tensor {name}: {e}"))),
                 }
             }
+            if m.is_empty() {
+                let under = key
+                    .as_deref()
+                    .map_or("at the top level".to_string(), |k| format!("under key {k:?}"));
+                return Err(ckpt(path, format!("no tensors {under}: not a PyTorch state dict")));
+            }
             Some(Loaded { tensors: strip_module(m), origin: path.clone() })
         }
     })
