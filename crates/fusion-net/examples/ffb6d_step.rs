@@ -1,7 +1,10 @@
 //! Times FFB6D training steps (train-mode forward, DKS weights, loss, backward, Adam)
 //! and eval forwards at a preset on random well-formed inputs, f32, CPU.
 //!
-//! `cargo run --release -p fusion-net --example ffb6d_step -- [tiny|paper] [runs] [batch]`
+//! `cargo run --release -p fusion-net --example ffb6d_step -- [tiny|paper] [runs] [batch] [HxWxN]`
+//!
+//! `HxWxN` replaces the preset's input size (image H × W, N points), e.g. `paper 3 2
+//! 120x160x1536` times FFB6D's own widths on small inputs.
 
 use std::time::Instant;
 
@@ -22,8 +25,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let runs: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(3).max(1);
     let b: usize = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(2).max(1);
     let cfg = Ffb6dConfig::preset(preset, 22)?;
-    let ((h, w), n) =
-        if preset == "paper" { ((480, 640), 12_800) } else { (TINY_IMAGE, TINY_POINTS) };
+    let ((h, w), n) = match args.get(3) {
+        Some(size) => {
+            let v: Vec<usize> = size.split('x').filter_map(|t| t.parse().ok()).collect();
+            match v[..] {
+                [h, w, n] => ((h, w), n),
+                _ => return Err(format!("size {size:?}: expected HxWxN, e.g. 120x160x1536").into()),
+            }
+        }
+        None if preset == "paper" => ((480, 640), 12_800),
+        None => (TINY_IMAGE, TINY_POINTS),
+    };
     let samples =
         (0..b).map(|i| random_sample(&cfg, h, w, n, i as u64)).collect::<Result<Vec<_>, _>>()?;
     let batch = Ffb6dBatch::from_samples(&samples, &cfg)?;
