@@ -25,6 +25,7 @@ fn main() {
     let iters: usize = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(100);
     let per_cell: f64 = args.get(3).and_then(|a| a.parse().ok()).unwrap_or(4.0);
     let sub: usize = args.get(4).and_then(|a| a.parse().ok()).unwrap_or(2);
+    let margin: usize = args.get(5).and_then(|a| a.parse().ok()).unwrap_or(1);
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv/data/0000");
     assert!(dir.is_dir(), "YCB-Video frames missing at {}", dir.display());
     let c = image::open(dir.join("000001-color.png")).unwrap().to_rgb8();
@@ -83,6 +84,40 @@ fn main() {
                 }
                 best
             }
+            "pyramid" => {
+                let p = point_sampling::IndexPyramid::build(
+                    &inp.xyz,
+                    &map,
+                    640,
+                    480,
+                    &k,
+                    &point_sampling::PyramidConfig::default(),
+                )
+                .unwrap();
+                p.ds[0].p2r_idx.clone()
+            }
+            "self16ring" => point_sampling::grid_knn::knn_self_rows_ring(
+                &point_sampling::ProjectedIndex::new(
+                    &inp.xyz,
+                    point_sampling::Projection::from_intrinsics(&k),
+                    per_cell,
+                )
+                .unwrap(),
+                16,
+            ),
+            "self16tiled" => point_sampling::grid_knn::knn_rows_tiled(
+                &point_sampling::ProjectedIndex::new(
+                    &inp.xyz,
+                    point_sampling::Projection::from_intrinsics(&k),
+                    per_cell,
+                )
+                .unwrap(),
+                &[],
+                true,
+                16,
+                sub,
+                margin,
+            ),
             "ring3200" => point_sampling::grid_knn::knn_rows(
                 &point_sampling::ProjectedIndex::new(
                     &inp.xyz[..3200],

@@ -157,7 +157,7 @@ struct TileScratch {
     cy: Vec<f32>,
     cz: Vec<f32>,
     d32: Vec<f32>,
-    sel: Vec<f32>,
+    sel: Vec<(f32, u32)>,
 }
 
 /// A query's projection data for the window bound (see [`ProjectedIndex::window`]).
@@ -540,7 +540,7 @@ impl ProjectedIndex {
                 cy.resize(m_pad, 0.0);
                 cz.resize(m_pad, 0.0);
                 d32.resize(m_pad, 0.0);
-                sel.resize(m_c, 0.0);
+                let mut prev_t = f32::INFINITY;
                 for (&qi, row) in qs.iter().zip(out.chunks_mut(kk)) {
                     let q = &queries[qi as usize];
                     let si = self_query.then_some(qi);
@@ -563,24 +563,59 @@ impl ProjectedIndex {
                             lanes[l] = if e < lanes[l] { e } else { lanes[l] };
                         }
                     }
-                    let t = if m_c <= kk {
-                        f32::INFINITY
-                    } else if kk == 1 {
-                        lanes.iter().fold(f32::INFINITY, |a, &b| if b < a { b } else { a })
-                    } else {
-                        sel.copy_from_slice(&d32[..m_c]);
-                        let (_, nth, _) = sel.select_nth_unstable_by(kk - 1, f32::total_cmp);
-                        *nth
-                    };
                     let q64 = [q[0] as f64, q[1] as f64, q[2] as f64];
-                    let screened = t.is_finite();
-                    let tau = if screened { t * (1.0 + 4e-6) + 1e-37 } else { f32::INFINITY };
-                    for (j, &d) in d32[..m_c].iter().enumerate() {
-                        if d <= tau {
-                            let s = pos[j] as usize;
-                            let p = &self.pts64[s];
-                            let (dx, dy, dz) = (p[0] - q64[0], p[1] - q64[1], p[2] - q64[2]);
-                            top.push(dx * dx + dy * dy + dz * dz, Self::rank(self.idx[s], si));
+                    let rerank = |j: usize, top: &mut TopK| {
+                        let s = pos[j] as usize;
+                        let p = &self.pts64[s];
+                        let (dx, dy, dz) = (p[0] - q64[0], p[1] - q64[1], p[2] - q64[2]);
+                        top.push(dx * dx + dy * dy + dz * dz, Self::rank(self.idx[s], si));
+                    };
+                    if m_c <= kk {
+                        (0..m_c).for_each(|j| rerank(j, &mut top));
+                    } else if kk == 1 {
+                        let t = lanes.iter().fold(f32::INFINITY, |a, &b| if b < a { b } else { a });
+                        let tau = t * (1.0 + 4e-6) + 1e-37;
+                        for (j, &d) in d32[..m_c].iter().enumerate() {
+                            if d <= tau || !t.is_finite() {
+                                rerank(j, &mut top);
+                            }
+                        }
+                    } else {
+                        // The k-th smallest f32 distance t: among the candidates within
+                        // a guess `thr` (4× the previous query's t, the queries of a
+                        // tile are neighbours), or among all when fewer than k are
+                        // within it or the screening bound tau exceeds it.
+                        let collect = |thr: f32, sel: &mut Vec<(f32, u32)>| {
+                            sel.clear();
+                            for (j, &d) in d32[..m_c].iter().enumerate() {
+                                if d <= thr {
+                                    sel.push((d, j as u32));
+                                }
+                            }
+                        };
+                        let mut thr = prev_t * 4.0;
+                        collect(thr, sel);
+                        let t = loop {
+                            let t = if sel.len() >= kk {
+                                let (_, nth, _) =
+                                    sel.select_nth_unstable_by(kk - 1, |a, b| a.0.total_cmp(&b.0));
+                                nth.0
+                            } else {
+                                f32::INFINITY
+                            };
+                            if thr == f32::INFINITY || t * (1.0 + 4e-6) + 1e-37 <= thr {
+                                break t;
+                            }
+                            thr = f32::INFINITY;
+                            collect(thr, sel);
+                        };
+                        prev_t = if t.is_finite() { t } else { f32::INFINITY };
+                        let tau =
+                            if t.is_finite() { t * (1.0 + 4e-6) + 1e-37 } else { f32::INFINITY };
+                        for &(d, j) in sel.iter() {
+                            if d <= tau {
+                                rerank(j as usize, &mut top);
+                            }
                         }
                     }
                     self.push_unbinned(q, si, &mut top);

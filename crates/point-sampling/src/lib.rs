@@ -10,6 +10,7 @@ use std::num::NonZero;
 pub mod ffb6d;
 pub mod grid_knn;
 pub mod normalspeed;
+pub mod organized;
 pub mod pyramid;
 pub mod voxel_knn;
 

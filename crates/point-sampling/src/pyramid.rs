@@ -30,6 +30,7 @@ use dks_geom::Intrinsics;
 use rayon::prelude::*;
 
 use crate::grid_knn::{dist2_f64, knn_rows, knn_self_rows, IndexError, ProjectedIndex, Projection};
+use crate::organized::OrganizedGrid;
 use crate::voxel_knn::{nn_of_grid, VoxelIndex};
 use crate::SampleError;
 
@@ -218,14 +219,25 @@ impl IndexPyramid {
             .map(|i| ProjectedIndex::new(&cloud[..n_points[i]], proj, 3.0))
             .collect::<Result<_, _>>()
             .map_err(to_err)?;
-        let grid_idx: Vec<ProjectedIndex> = grids
+        // Each grid is searched directly when it is organised (it is when it comes
+        // from a depth map, see `crate::organized`), else through a binned index.
+        let grid_idx: Vec<GridIndex> = grids
             .par_iter()
-            .map(|(_, g)| ProjectedIndex::new(g, proj, 4.0))
+            .map(|(s, g)| match OrganizedGrid::new(g, width / s, height / s, *s, proj) {
+                Some(o) => Ok(GridIndex::Organized(o)),
+                None => ProjectedIndex::new(g, proj, 4.0).map(GridIndex::Binned),
+            })
             .collect::<Result<_, _>>()
             .map_err(to_err)?;
         let grid_of = |s: usize| {
             let p = strides.iter().position(|&t| t == s).unwrap_or(0);
             (&grids[p].1, &grid_idx[p])
+        };
+        let r2p = |s: usize, pts: &[[f32; 3]]| -> Result<Vec<u32>, SampleError> {
+            match grid_of(s).1 {
+                GridIndex::Organized(o) => o.knn_rows(pts, cfg.k).map_err(to_err),
+                GridIndex::Binned(b) => Ok(knn_rows(b, pts, cfg.k)),
+            }
         };
         let kk = cfg.k;
         // Pixel → point 1-NN of every (level, stride) pair the pyramid needs. A pair
@@ -246,7 +258,14 @@ impl IndexPyramid {
         let base_nn: Vec<Vec<u32>> = base
             .par_iter()
             .map(|&(l, s)| {
-                let (grid, _) = grid_of(s);
+                let (grid, gidx) = grid_of(s);
+                if let GridIndex::Organized(o) = gidx {
+                    // Scatter window: 1.5× the mean point spacing over the valid
+                    // pixels (only the speed depends on it).
+                    let area = (grid.len() - o.n_holes()) as f64 * (s * s) as f64;
+                    let w = P2R_WINDOW_FACTOR * (area / n_points[l] as f64).sqrt();
+                    return Ok(o.nn_of_points(&cloud[..n_points[l]], &level_idx[l], w));
+                }
                 // The image quadtree wins with many pixels per point (on the YCB-Video
                 // frame: 96 per point, 1.4× faster; at 24 per point the projected ring
                 // search is as fast or faster, `ffb6d_timing`).
@@ -272,12 +291,10 @@ impl IndexPyramid {
             .into_par_iter()
             .map(|i| {
                 let s = cfg.ds_strides[i];
-                let (_, gidx) = grid_of(s);
                 let sub_pts = &cloud[..n_points[i + 1]];
-                let (nei_idx, r2p_idx) = rayon::join(
-                    || knn_self_rows(&level_idx[i], kk),
-                    || knn_rows(gidx, sub_pts, kk),
-                );
+                let (nei_idx, r2p_idx) =
+                    rayon::join(|| knn_self_rows(&level_idx[i], kk), || r2p(s, sub_pts));
+                let r2p_idx = r2p_idx?;
                 let interp_idx = interp_from_nei(
                     &cloud[..n_points[i]],
                     &nei_idx,
@@ -286,22 +303,39 @@ impl IndexPyramid {
                     &level_idx[i + 1],
                 );
                 let p2r_idx = p2r_of(i + 1, s);
-                DsLevel { n_points: n_points[i], nei_idx, interp_idx, stride: s, r2p_idx, p2r_idx }
+                Ok(DsLevel {
+                    n_points: n_points[i],
+                    nei_idx,
+                    interp_idx,
+                    stride: s,
+                    r2p_idx,
+                    p2r_idx,
+                })
             })
-            .collect();
+            .collect::<Result<_, SampleError>>()?;
         let up: Vec<UpLevel> = (0..cfg.up_strides.len())
             .into_par_iter()
             .map(|j| {
                 let level = n_levels - 1 - j;
                 let s = cfg.up_strides[j];
-                let (_, gidx) = grid_of(s);
-                let r2p_idx = knn_rows(gidx, &cloud[..n_points[level]], kk);
-                UpLevel { level, stride: s, r2p_idx, p2r_idx: p2r_of(level, s) }
+                let r2p_idx = r2p(s, &cloud[..n_points[level]])?;
+                Ok(UpLevel { level, stride: s, r2p_idx, p2r_idx: p2r_of(level, s) })
             })
-            .collect();
+            .collect::<Result<_, SampleError>>()?;
         Ok(IndexPyramid { k: kk, width, height, n_points, ds, up })
     }
 }
+
+/// The search structure of one fusion grid.
+enum GridIndex<'a> {
+    Organized(OrganizedGrid<'a>),
+    Binned(ProjectedIndex),
+}
+
+/// Scatter window of the pixel → point 1-NN in units of the mean point spacing over
+/// the valid pixels (YCB-Video frame, `knn_prof pyramid`: 1.0 → 74.5, 1.5 → 70.5,
+/// 2.0 → 78.5 CPU-ms per pyramid).
+const P2R_WINDOW_FACTOR: f64 = 1.5;
 
 /// `interp`: the nearest of the first `n_sub` points (lowest index among equal
 /// distances) of every point of `pts`, read off its self-k-NN row in `nei`

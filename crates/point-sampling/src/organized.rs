@@ -1,0 +1,554 @@
+//! Exact pixel ↔ point searches that use the organisation of FFB6D's fusion grids.
+//!
+//! A stride-`s` grid is the back-projected depth sampled at `[::s, ::s]`: grid pixel
+//! `(i, j)` (row-major index `i·gw + j`) holds the camera-frame xyz (m) of full-res
+//! pixel `(u, v) = (s·j, s·i)`, or `[0, 0, 0]` where depth is missing. Re-projecting
+//! its xyz (`u = fx·X/Z + cx`) lands within a tiny, measured distance (`dev`, pixels)
+//! of the nominal `(s·j, s·i)`, so the grid itself is a projection bin with one pixel
+//! per cell and needs no index:
+//!
+//! * [`OrganizedGrid::knn_rows`] (FFB6D's `r2p`: the k nearest grid pixels of each
+//!   point) visits the grid pixels whose nominal position lies in a window around the
+//!   query's projection;
+//! * [`OrganizedGrid::nn_of_points`] (FFB6D's `p2r`: the nearest point of each grid
+//!   pixel) scatters every point to the grid pixels within a window around its
+//!   projection and keeps, per pixel, the nearest.
+//!
+//! Both are exact with the bound of [`crate::grid_knn`]: a point `c` with
+//! `|c − q| ≤ r < Z_q` projects within `B_u = fx·r·√(X_q² + Z_q²) / ((Z_q − r)·Z_q)`
+//! of `q`'s projection in `u` (and `B_v` with `fy`, `Y_q` in `v`). A result is
+//! accepted only when that window, widened by `dev` and a margin, lies inside the
+//! searched window; every other query is answered by the general
+//! [`ProjectedIndex`] (exact). Semantics are those of [`crate::grid_knn`]: squared
+//! distances in f64 from the f32 coordinates, `(dx² + dy²) + dz²`, nearest first,
+//! equal distances by ascending index; zero-xyz hole pixels and points are ordinary
+//! candidates (all at the same distance `|q|²` from a query `q`).
+
+use std::sync::OnceLock;
+
+use rayon::prelude::*;
+
+use crate::grid_knn::{dist2_f64, IndexError, ProjectedIndex, Projection};
+
+/// Widest window half-width (pixels) the direct searches try before handing the query
+/// to the general index.
+const MAX_WINDOW_PX: f64 = 96.0;
+
+/// Projection data of one query for the window bound.
+#[derive(Debug, Clone, Copy)]
+struct QProj {
+    z: f64,
+    u: f64,
+    v: f64,
+    ku: f64,
+    kv: f64,
+    margin: f64,
+}
+
+impl QProj {
+    /// `None` for a query that cannot use the bound (non-finite, `Z ≤ 0`).
+    #[inline(always)]
+    fn new(p: &Projection, q: &[f32; 3]) -> Option<Self> {
+        if !q.iter().all(|c| c.is_finite()) || q[2] <= 0.0 {
+            return None;
+        }
+        let (x, y, z) = (q[0] as f64, q[1] as f64, q[2] as f64);
+        let u = p.fx * x / z + p.cx;
+        let v = p.fy * y / z + p.cy;
+        if !u.is_finite() || !v.is_finite() {
+            return None;
+        }
+        Some(QProj {
+            z,
+            u,
+            v,
+            ku: p.fx * (x * x + z * z).sqrt() / z,
+            kv: p.fy * (y * y + z * z).sqrt() / z,
+            margin: 1e-3 + 1e-9 * (u.abs() + v.abs()),
+        })
+    }
+
+    /// Half-widths `(B_u, B_v)` (pixels, margin included) of the projected window
+    /// holding every point within squared distance `r2`; `None` when `r ≥ Z` or not
+    /// finite.
+    #[inline(always)]
+    fn bound(&self, r2: f64) -> Option<(f64, f64)> {
+        let r = r2.sqrt();
+        if r.is_nan() || r >= self.z {
+            return None;
+        }
+        let f = r / (self.z - r);
+        Some((f * self.ku + self.margin, f * self.kv + self.margin))
+    }
+}
+
+/// Sorted `k` best `(distance, index)` pairs, ties by ascending index.
+#[derive(Debug, Clone)]
+struct Best {
+    k: usize,
+    d: Vec<f64>,
+    i: Vec<u32>,
+}
+
+impl Best {
+    fn new(k: usize) -> Self {
+        Best { k, d: Vec::with_capacity(k + 1), i: Vec::with_capacity(k + 1) }
+    }
+
+    fn clear(&mut self) {
+        self.d.clear();
+        self.i.clear();
+    }
+
+    #[inline(always)]
+    fn full(&self) -> bool {
+        self.d.len() >= self.k
+    }
+
+    #[inline(always)]
+    fn worst(&self) -> f64 {
+        if self.full() {
+            self.d[self.k - 1]
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// Inserts `(d, i)`; `d` must not be NaN.
+    #[inline(always)]
+    fn push(&mut self, d: f64, i: u32) {
+        if self.full() {
+            let last = self.k - 1;
+            if d > self.d[last] || (d == self.d[last] && i > self.i[last]) {
+                return;
+            }
+            self.d.pop();
+            self.i.pop();
+        }
+        self.d.push(d);
+        self.i.push(i);
+        let mut p = self.d.len() - 1;
+        while p > 0 && (self.d[p - 1] > d || (self.d[p - 1] == d && self.i[p - 1] > i)) {
+            self.d.swap(p - 1, p);
+            self.i.swap(p - 1, p);
+            p -= 1;
+        }
+    }
+}
+
+/// A stride-`s` fusion grid (see the module docs) prepared for the direct searches.
+/// Indices are grid pixel indices `i·gw + j`.
+#[derive(Debug)]
+pub struct OrganizedGrid<'a> {
+    pts: &'a [[f32; 3]],
+    gw: usize,
+    gh: usize,
+    stride: f64,
+    proj: Projection,
+    /// Largest `|u − s·j|`, `|v − s·i|` (pixels) over the projectable pixels.
+    dev_u: f64,
+    dev_v: f64,
+    /// Pixels exactly at the origin (holes), ascending.
+    holes: Vec<u32>,
+    /// Other pixels that do not project (`Z ≤ 0`, non-finite), ascending.
+    other: Vec<u32>,
+    /// The general index over all pixels, built on first need (fallback queries).
+    index: OnceLock<Result<ProjectedIndex, IndexError>>,
+}
+
+impl<'a> OrganizedGrid<'a> {
+    /// Wraps the row-major `gh × gw` grid `pts` of stride `stride` (pixel `(i, j)` is
+    /// full-res pixel `(s·j, s·i)` seen by `proj`). Returns `None` when `pts` does not
+    /// have `gw·gh` entries, the projection is invalid, or the grid is not organised
+    /// enough for the direct searches to pay (a pixel re-projects more than `s`
+    /// pixels off its nominal position, or more than 64 non-hole pixels do not
+    /// project); the results never depend on this, only the speed does.
+    pub fn new(
+        pts: &'a [[f32; 3]],
+        gw: usize,
+        gh: usize,
+        stride: usize,
+        proj: Projection,
+    ) -> Option<Self> {
+        let valid_proj = proj.fx.is_finite()
+            && proj.fy.is_finite()
+            && proj.cx.is_finite()
+            && proj.cy.is_finite()
+            && proj.fx > 0.0
+            && proj.fy > 0.0;
+        if pts.len() != gw.checked_mul(gh)? || stride == 0 || !valid_proj {
+            return None;
+        }
+        let s = stride as f64;
+        // (dev_u, dev_v, holes, other) per chunk of rows.
+        type Part = (f64, f64, Vec<u32>, Vec<u32>);
+        let parts: Vec<Part> = pts
+            .par_chunks(gw.max(1) * 16)
+            .enumerate()
+            .map(|(c, chunk)| {
+                let mut part: Part = (0.0, 0.0, Vec::new(), Vec::new());
+                for (o, q) in chunk.iter().enumerate() {
+                    let g = c * gw * 16 + o;
+                    match QProj::new(&proj, q) {
+                        Some(qp) => {
+                            let (i, j) = ((g / gw) as f64, (g % gw) as f64);
+                            part.0 = part.0.max((qp.u - s * j).abs());
+                            part.1 = part.1.max((qp.v - s * i).abs());
+                        }
+                        None if *q == [0.0; 3] => part.2.push(g as u32),
+                        None => part.3.push(g as u32),
+                    }
+                }
+                part
+            })
+            .collect();
+        let mut grid = OrganizedGrid {
+            pts,
+            gw,
+            gh,
+            stride: s,
+            proj,
+            dev_u: 0.0,
+            dev_v: 0.0,
+            holes: Vec::new(),
+            other: Vec::new(),
+            index: OnceLock::new(),
+        };
+        for (du, dv, h, o) in parts {
+            grid.dev_u = grid.dev_u.max(du);
+            grid.dev_v = grid.dev_v.max(dv);
+            grid.holes.extend(h);
+            grid.other.extend(o);
+        }
+        // Non-projecting pixels with Z > 0 (non-finite coordinates) would be visited
+        // by the windows.
+        let organised = grid.other.iter().all(|&o| pts[o as usize][2] <= 0.0)
+            && grid.dev_u.is_finite()
+            && grid.dev_v.is_finite()
+            && grid.dev_u <= s
+            && grid.dev_v <= s
+            && grid.other.len() <= 64;
+        organised.then_some(grid)
+    }
+
+    /// Number of hole pixels (`[0, 0, 0]`).
+    pub fn n_holes(&self) -> usize {
+        self.holes.len()
+    }
+
+    /// Grid size `(gw, gh)`.
+    pub fn size(&self) -> (usize, usize) {
+        (self.gw, self.gh)
+    }
+
+    fn index(&self) -> Result<&ProjectedIndex, IndexError> {
+        self.index
+            .get_or_init(|| ProjectedIndex::new(self.pts, self.proj, 4.0))
+            .as_ref()
+            .map_err(|e| e.clone())
+    }
+
+    /// Grid column/row range `[lo, hi]` whose nominal coordinate `s·j` lies in
+    /// `[c − w, c + w]`, clamped to `0..n`; `None` when empty.
+    #[inline(always)]
+    fn range(&self, c: f64, w: f64, n: usize) -> Option<(usize, usize)> {
+        let lo = ((c - w) / self.stride).ceil().max(0.0);
+        let hi = ((c + w) / self.stride).floor().min(n as f64 - 1.0);
+        (lo <= hi).then_some((lo as usize, hi as usize))
+    }
+
+    /// The `k` nearest grid pixels of every query (row-major `queries.len() × min(k,
+    /// gw·gh)`, nearest first, ties by ascending pixel index), in parallel. Exact.
+    pub fn knn_rows(&self, queries: &[[f32; 3]], k: usize) -> Result<Vec<u32>, IndexError> {
+        let n = self.pts.len();
+        let kk = k.min(n);
+        if kk == 0 {
+            return Ok(Vec::new());
+        }
+        if u32::try_from(n).is_err() {
+            return Err(IndexError::TooManyPoints(n));
+        }
+        // Initial window: about 2·k pixels.
+        let w0 = self.stride * ((2.0 * kk as f64).sqrt() * 0.5).ceil().max(1.0);
+        let mut out = vec![0u32; queries.len() * kk];
+        out.par_chunks_mut(kk * 32).zip(queries.par_chunks(32)).try_for_each(
+            |(o, qs)| -> Result<(), IndexError> {
+                let mut best = Best::new(kk);
+                for (row, q) in o.chunks_mut(kk).zip(qs) {
+                    if self.knn_direct(q, w0, &mut best) {
+                        row.copy_from_slice(&best.i);
+                    } else {
+                        row.copy_from_slice(&self.index()?.knn(q, kk));
+                    }
+                }
+                Ok(())
+            },
+        )?;
+        Ok(out)
+    }
+
+    /// k-NN of `q` by growing windows; false when the general index must answer.
+    fn knn_direct(&self, q: &[f32; 3], w0: f64, best: &mut Best) -> bool {
+        let Some(qp) = QProj::new(&self.proj, q) else { return false };
+        let (mut wu, mut wv) = (w0, w0);
+        let dh = dist2_f64(&[0.0; 3], q);
+        loop {
+            best.clear();
+            if let (Some((j0, j1)), Some((i0, i1))) =
+                (self.range(qp.u, wu, self.gw), self.range(qp.v, wv, self.gh))
+            {
+                for i in i0..=i1 {
+                    let base = i * self.gw;
+                    for (j, p) in self.pts[base + j0..=base + j1].iter().enumerate() {
+                        if p[2] > 0.0 {
+                            let d = dist2_f64(p, q);
+                            if d <= best.worst() {
+                                best.push(d, (base + j0 + j) as u32);
+                            }
+                        }
+                    }
+                }
+            }
+            // Pixels that are not binned: holes (all at distance |q|², only the k
+            // lowest indices can enter) and the rest (checked one by one). Non-hole
+            // pixels with Z > 0 that are not finite cannot occur here (they would be
+            // in `other`).
+            if dh <= best.worst() {
+                for &h in self.holes.iter().take(best.k) {
+                    best.push(dh, h);
+                }
+            }
+            for &o in &self.other {
+                let d = dist2_f64(&self.pts[o as usize], q);
+                if d.is_nan() {
+                    return false;
+                }
+                best.push(d, o);
+            }
+            if !best.full() {
+                if wu >= MAX_WINDOW_PX && wv >= MAX_WINDOW_PX {
+                    return false;
+                }
+                wu = (wu * 2.0).min(MAX_WINDOW_PX);
+                wv = (wv * 2.0).min(MAX_WINDOW_PX);
+                continue;
+            }
+            let Some((bu, bv)) = qp.bound(best.worst()) else { return false };
+            let (nu, nv) = (bu + self.dev_u, bv + self.dev_v);
+            // Covered by the window, or the window spans the whole grid.
+            let (u_max, v_max) =
+                (self.stride * (self.gw - 1) as f64, self.stride * (self.gh - 1) as f64);
+            let u_ok = nu <= wu || (qp.u - wu <= 0.0 && qp.u + wu >= u_max);
+            let v_ok = nv <= wv || (qp.v - wv <= 0.0 && qp.v + wv >= v_max);
+            if u_ok && v_ok {
+                return true;
+            }
+            if nu > MAX_WINDOW_PX || nv > MAX_WINDOW_PX {
+                return false;
+            }
+            // One more pass with the window of the current k-th distance: it holds
+            // every pixel nearer than that, so it is covered after the pass.
+            wu = wu.max(nu * (1.0 + 1e-9) + 1e-6);
+            wv = wv.max(nv * (1.0 + 1e-9) + 1e-6);
+        }
+    }
+
+    /// The nearest of `points` (ties: lowest index) of every grid pixel, `gw·gh`
+    /// entries, in parallel, by scattering each point to the grid pixels whose nominal
+    /// position lies within `w_px` pixels (Chebyshev) of its projection. `index` must
+    /// be a [`ProjectedIndex`] of `points` (it answers the pixels the scatter does not
+    /// cover). Exact for any `w_px`; FFB6D's levels want about 1.5× the point spacing.
+    /// An empty `points` gives an empty result.
+    pub fn nn_of_points(&self, points: &[[f32; 3]], index: &ProjectedIndex, w_px: f64) -> Vec<u32> {
+        if points.is_empty() || index.len() != points.len() || self.pts.is_empty() {
+            return Vec::new();
+        }
+        let w = if w_px.is_finite() { w_px.max(0.0) } else { 0.0 };
+        // Projectable points sorted by v; the rest is checked by brute force per pixel.
+        let mut proj_pts: Vec<(f64, f64, u32)> = Vec::with_capacity(points.len());
+        let mut extra: Vec<u32> = Vec::new();
+        for (i, p) in points.iter().enumerate() {
+            match QProj::new(&self.proj, p) {
+                Some(qp) => proj_pts.push((qp.v, qp.u, i as u32)),
+                None => extra.push(i as u32),
+            }
+        }
+        proj_pts.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        let origin_nn = OnceLock::new();
+        let gw = self.gw;
+        let band = 8usize;
+        let mut out = vec![0u32; self.pts.len()];
+        out.par_chunks_mut(gw * band).enumerate().for_each(|(b, o)| {
+            let (i_lo, i_hi) = (b * band, b * band + o.len() / gw - 1);
+            let mut bd = vec![f64::INFINITY; o.len()];
+            let mut bi = vec![u32::MAX; o.len()];
+            let (v_lo, v_hi) = (self.stride * i_lo as f64 - w, self.stride * i_hi as f64 + w);
+            let a = proj_pts.partition_point(|p| p.0 < v_lo);
+            for &(vc, uc, pi) in proj_pts[a..].iter().take_while(|p| p.0 <= v_hi) {
+                let (Some((r0, r1)), Some((c0, c1))) =
+                    (self.range(vc, w, self.gh), self.range(uc, w, gw))
+                else {
+                    continue;
+                };
+                let p = &points[pi as usize];
+                for i in r0.max(i_lo)..=r1.min(i_hi) {
+                    let base = (i - i_lo) * gw;
+                    for j in c0..=c1 {
+                        let g = base + j;
+                        let d = dist2_f64(p, &self.pts[i * gw + j]);
+                        if d < bd[g] || (d == bd[g] && pi < bi[g]) {
+                            bd[g] = d;
+                            bi[g] = pi;
+                        }
+                    }
+                }
+            }
+            for (o_g, (g, q)) in o.iter_mut().zip(self.pts[i_lo * gw..].iter().enumerate()) {
+                let (i, j) = (i_lo + g / gw, g % gw);
+                *o_g = match QProj::new(&self.proj, q) {
+                    Some(qp) => {
+                        let covered = bi[g] != u32::MAX
+                            && qp.bound(bd[g]).is_some_and(|(bu, bv)| {
+                                bu + (qp.u - self.stride * j as f64).abs() <= w
+                                    && bv + (qp.v - self.stride * i as f64).abs() <= w
+                            });
+                        if covered {
+                            let (mut d0, mut i0) = (bd[g], bi[g]);
+                            for &e in &extra {
+                                let d = dist2_f64(&points[e as usize], q);
+                                if d.total_cmp(&d0).then(e.cmp(&i0)).is_lt() {
+                                    (d0, i0) = (d, e);
+                                }
+                            }
+                            i0
+                        } else {
+                            index.knn(q, 1).first().copied().unwrap_or(0)
+                        }
+                    }
+                    None if *q == [0.0; 3] => *origin_nn
+                        .get_or_init(|| index.knn(&[0.0; 3], 1).first().copied().unwrap_or(0)),
+                    None => index.knn(q, 1).first().copied().unwrap_or(0),
+                };
+            }
+        });
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid_knn::knn_brute_force;
+    use proptest::prelude::*;
+
+    fn proj() -> Projection {
+        Projection { fx: 120.0, fy: 110.0, cx: 31.3, cy: 22.7 }
+    }
+
+    /// A back-projected `gh × gw` stride-`s` grid of a bumpy two-layer surface with
+    /// holes, plus quantised depths for exact ties.
+    fn grid(seed: u64, gw: usize, gh: usize, s: usize) -> Vec<[f32; 3]> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let p = proj();
+        (0..gw * gh)
+            .map(|g| {
+                let (u, v) = ((g % gw * s) as f64, (g / gw * s) as f64);
+                if rng.random::<f64>() < 0.1 || (u > 20.0 && u < 30.0 && v < 12.0) {
+                    return [0.0; 3];
+                }
+                let mut z = 0.7
+                    + 0.1 * (u / 3.0).sin()
+                    + 0.05 * (v / 4.0).cos()
+                    + if v > 25.0 { 0.25 } else { 0.0 };
+                if rng.random::<f64>() < 0.02 {
+                    z = rng.random_range(0.2..3.0);
+                }
+                let z = (z * 100.0).round() / 100.0;
+                [((u - p.cx) * z / p.fx) as f32, ((v - p.cy) * z / p.fy) as f32, z as f32]
+            })
+            .collect()
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+        #[test]
+        fn direct_searches_equal_brute_force(
+            seed in 0u64..10_000,
+            s in 1usize..4,
+            k in 1usize..20,
+            n in 1usize..150,
+            w in 0.0f64..8.0,
+        ) {
+            let (gw, gh) = (60 / s, 45 / s);
+            let g = grid(seed, gw, gh, s);
+            let og = OrganizedGrid::new(&g, gw, gh, s, proj()).unwrap();
+            // Points: grid pixels of the full-res surface (some holes), permuted,
+            // plus a duplicate and an off-surface point.
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+            let full = grid(seed, 60, 45, 1);
+            let mut pts: Vec<[f32; 3]> = (0..n)
+                .map(|_| {
+                    let mut p = full[rng.random_range(0..full.len())];
+                    if rng.random::<f64>() < 0.3 {
+                        p = p.map(|c| c * rng.random_range(0.97..1.03f32));
+                    }
+                    p
+                })
+                .collect();
+            pts.push(pts[0]);
+            pts.push([0.01, -0.02, 0.5]);
+            let rows = og.knn_rows(&pts, k).unwrap();
+            let kk = k.min(g.len());
+            for (q, row) in pts.iter().zip(rows.chunks(kk)) {
+                prop_assert_eq!(row.to_vec(), knn_brute_force(&g, q, kk, None));
+            }
+            let idx = ProjectedIndex::new(&pts, proj(), 3.0).unwrap();
+            let nn = og.nn_of_points(&pts, &idx, w);
+            prop_assert_eq!(nn.len(), g.len());
+            for (q, &i) in g.iter().zip(&nn) {
+                prop_assert_eq!(vec![i], knn_brute_force(&pts, q, 1, None));
+            }
+        }
+    }
+
+    /// A pixel whose only scattered candidate is not its nearest point: the nearer
+    /// one lies just outside the scatter window and must still be found.
+    #[test]
+    fn nearest_point_outside_the_window_is_found() {
+        let p = Projection { fx: 100.0, fy: 100.0, cx: 0.0, cy: 0.0 };
+        let (gw, gh) = (12, 3);
+        // A plane at z = 1 m seen by pixels (u, v) = (j, i).
+        let g: Vec<[f32; 3]> =
+            (0..gw * gh).map(|q| [(q % gw) as f32 / 100.0, (q / gw) as f32 / 100.0, 1.0]).collect();
+        let og = OrganizedGrid::new(&g, gw, gh, 1, p).unwrap();
+        // Point 0: 1 px off pixel (0, 1) but 5 cm behind the plane; point 1: on the
+        // plane 5 px off (4.2 cm away, nearer).
+        let pts = vec![[0.0105, 0.01, 1.05], [0.05, 0.01, 1.0]];
+        let idx = ProjectedIndex::new(&pts, p, 1.0).unwrap();
+        for w in [0.0, 3.0, 5.5, 20.0] {
+            let nn = og.nn_of_points(&pts, &idx, w);
+            assert_eq!(nn[gw], 1, "window {w}");
+            for (q, &i) in g.iter().zip(&nn) {
+                assert_eq!(vec![i], knn_brute_force(&pts, q, 1, None));
+            }
+        }
+        // The k-NN of a query between the rows, from the first window on.
+        let rows = og.knn_rows(&pts, 5).unwrap();
+        for (q, row) in pts.iter().zip(rows.chunks(5)) {
+            assert_eq!(row, knn_brute_force(&g, q, 5, None));
+        }
+    }
+
+    #[test]
+    fn unorganised_grids_are_refused() {
+        let g = grid(1, 20, 15, 1);
+        assert!(OrganizedGrid::new(&g, 20, 15, 1, proj()).is_some());
+        assert!(OrganizedGrid::new(&g, 20, 14, 1, proj()).is_none());
+        // The same xyz claimed to be a stride-3 grid re-projects far off.
+        assert!(OrganizedGrid::new(&g, 20, 15, 3, proj()).is_none());
+        let bad = Projection { fx: -1.0, ..proj() };
+        assert!(OrganizedGrid::new(&g, 20, 15, 1, bad).is_none());
+    }
+}
