@@ -24,6 +24,8 @@ pub mod physics;
 pub mod raster;
 pub mod scene;
 pub mod sensor;
+#[doc(hidden)]
+pub mod stage_timer;
 
 pub use objects::{
     builtin_objects, fps_keypoints, random_distractor, write_builtin_objects, BuiltinObject,

@@ -160,6 +160,12 @@ pub struct RenderOptions<'a> {
     /// Skip triangles facing away from the camera (valid for closed meshes with
     /// outward faces). Default true.
     pub cull_backfaces: bool,
+    /// Per instance (index into the instance slice): skip its back faces even when
+    /// `cull_backfaces` is off. Set it only for meshes where [`is_closed_outward`]
+    /// holds, for which culling is exact; missing entries count as `false`. The test
+    /// is the sign of the projected area (back face: the corners appear clockwise in
+    /// the image, with v down), the quantity that decides coverage. Default empty.
+    pub cull_instances: &'a [bool],
     pub light: Light,
     /// Optional point light. Default none.
     pub point_light: Option<PointLight>,
@@ -181,6 +187,7 @@ impl Default for RenderOptions<'_> {
         RenderOptions {
             near: 0.05,
             cull_backfaces: true,
+            cull_instances: &[],
             light: Light::default(),
             point_light: None,
             smooth_shading: true,
@@ -230,9 +237,15 @@ struct Target {
     h: usize,
     depth: Vec<f64>,
     id: Vec<u16>,
-    /// Per pixel `instance index << 32 | face index` of the visible triangle, or
-    /// [`NO_PRIM`] (plane or nothing); empty when the target is not shaded.
+    /// Per pixel `instance index << 32 | swap bit << 31 | face index` of the visible
+    /// triangle (swap bit: the setup swapped the face's 2nd and 3rd corners, see
+    /// [`Tri::ci`]), or [`NO_PRIM`] (plane or nothing); empty when the target is not
+    /// shaded.
     prim: Vec<u64>,
+    /// Per pixel the barycentric weights of the visible triangle at the pixel centre
+    /// (in [`Tri`] corner order), as the depth test computed them; meaningful where
+    /// `prim` is not [`NO_PRIM`], empty when the target is not shaded.
+    bary: Vec<[f64; 3]>,
     /// Supersampled colour pass restricted to some output pixels: only samples of
     /// active pixels are needed (others may be skipped or left unshaded).
     active: Option<ActivePixels>,
@@ -314,17 +327,19 @@ impl Target {
             depth: vec![f64::INFINITY; n],
             id: vec![0; n],
             prim: if shaded { vec![NO_PRIM; n] } else { Vec::new() },
+            bary: if shaded { vec![[0.0; 3]; n] } else { Vec::new() },
             active: None,
         }
     }
 }
 
-/// Projected vertex: pixel coordinates and camera z (m).
+/// Projected vertex: pixel coordinates, camera z (m) and its inverse (1/m).
 #[derive(Clone, Copy)]
 struct PVert {
     u: f64,
     v: f64,
     z: f64,
+    iz: f64,
 }
 
 /// Edge function `(b − a) × (p − a)` evaluated in a canonical order of `a` and `b`
@@ -359,6 +374,10 @@ struct EdgeEq {
     sign: f64,
     own: bool,
 }
+
+/// Triangles whose pixel box is at most this many columns wide skip the per-row span
+/// clipping (for them it costs more than the per-pixel tests it saves).
+const SPAN_MIN_WIDTH: f64 = 3.0;
 
 impl EdgeEq {
     fn new(p: PVert, q: PVert) -> Self {
@@ -397,14 +416,25 @@ fn sample_bilinear(tex: &Rgb8, u: f64, v: f64) -> [f64; 3] {
     }
     // Wrap first (exact for any finite value), so that the texel index below stays
     // in range even for UVs far outside [0, 1] (|u·W| ≥ 2⁶³ would overflow it).
-    let x = u.rem_euclid(1.0) * w as f64 - 0.5;
-    let y = (1.0 - v.rem_euclid(1.0)) * h as f64 - 0.5;
+    let x = frac(u) * w as f64 - 0.5;
+    let y = (1.0 - frac(v)) * h as f64 - 0.5;
     let (xf, yf) = (floor_i64(x), floor_i64(y));
     let (fx, fy) = (x - xf as f64, y - yf as f64);
-    let x0 = xf.rem_euclid(w) as usize;
-    let x1 = (xf + 1).rem_euclid(w) as usize;
-    let y0 = yf.rem_euclid(h) as usize;
-    let y1 = (yf + 1).rem_euclid(h) as usize;
+    // xf ∈ [-1, w − 1] (and likewise yf), so wrapping is a comparison, not a
+    // division.
+    let wrap = |i: i64, n: i64| {
+        if i < 0 {
+            (i + n) as usize
+        } else if i >= n {
+            (i - n) as usize
+        } else {
+            i as usize
+        }
+    };
+    let x0 = wrap(xf, w);
+    let x1 = wrap(xf + 1, w);
+    let y0 = wrap(yf, h);
+    let y1 = wrap(yf + 1, h);
     let tw = tex.width;
     let px = |x: usize, y: usize| -> [f64; 3] {
         let i = 3 * (y * tw + x);
@@ -460,7 +490,7 @@ fn project_all(k: &Intrinsics, cam: &[Vector3<f64>]) -> Vec<PVert> {
             } else {
                 (f64::NAN, f64::NAN)
             };
-            PVert { u, v, z: p.z }
+            PVert { u, v, z: p.z, iz: 1.0 / p.z }
         })
         .collect()
 }
@@ -486,22 +516,22 @@ impl<'a> Prepared<'a> {
 }
 
 /// A triangle set up for rasterization: projected corners in counter-clockwise
-/// (positive-area) order, their mesh vertex indices, the edge equations and the
-/// face normal turned towards the camera (unnormalised, camera frame).
+/// (positive-area) order (the face's, with the 2nd and 3rd swapped when `swapped`),
+/// the edge equations and the inverse corner depths (1/m).
 struct Tri {
     v: [PVert; 3],
-    ci: [usize; 3],
+    swapped: bool,
     eq: [EdgeEq; 3],
     inv_area: f64,
     iz: [f64; 3],
-    n: Vector3<f64>,
 }
 
 impl Tri {
     /// Sets up face `f` of `p`; `None` when it is skipped (bad index, a vertex at or
-    /// in front of the near plane, culled back face, zero or NaN area).
+    /// in front of the near plane, back face culled by the camera-frame normal
+    /// (`cull`) or by the projected winding (`cull_2d`), zero or NaN area).
     #[inline]
-    fn new(p: &Prepared, f: &[u32; 3], near: f64, cull: bool) -> Option<Tri> {
+    fn new(p: &Prepared, f: &[u32; 3], near: f64, cull: bool, cull_2d: bool) -> Option<Tri> {
         let nv = p.proj.len();
         let [i0, i1, i2] = f.map(|i| i as usize);
         if i0 >= nv || i1 >= nv || i2 >= nv {
@@ -511,20 +541,21 @@ impl Tri {
         if a.z <= near || b.z <= near || c.z <= near {
             return None;
         }
-        let (pa, pb, pc) = (p.cam[i0], p.cam[i1], p.cam[i2]);
-        let mut n = (pb - pa).cross(&(pc - pa));
-        let facing = n.dot(&pa); // < 0: front face (normal towards the camera)
-        if facing >= 0.0 && cull {
+        if cull {
+            let (pa, pb, pc) = (p.cam[i0], p.cam[i1], p.cam[i2]);
+            // < 0: front face (normal towards the camera)
+            if (pb - pa).cross(&(pc - pa)).dot(&pa) >= 0.0 {
+                return None;
+            }
+        }
+        let mut area = edge(a, b, c.u, c.v);
+        // Front faces (outward normal towards the camera) have negative area here.
+        let swapped = area < 0.0;
+        if cull_2d && !swapped {
             return None;
         }
-        if facing > 0.0 {
-            n = -n;
-        }
-        let mut ci = [i0, i1, i2];
-        let mut area = edge(a, b, c.u, c.v);
-        if area < 0.0 {
+        if swapped {
             std::mem::swap(&mut b, &mut c);
-            ci.swap(1, 2);
             area = -area;
         }
         if area.is_nan() || area <= 0.0 {
@@ -532,11 +563,10 @@ impl Tri {
         }
         Some(Tri {
             v: [a, b, c],
-            ci,
+            swapped,
             eq: [EdgeEq::new(b, c), EdgeEq::new(c, a), EdgeEq::new(a, b)],
             inv_area: 1.0 / area,
-            iz: [1.0 / a.z, 1.0 / b.z, 1.0 / c.z],
-            n,
+            iz: [a.iz, b.iz, c.iz],
         })
     }
 
@@ -597,6 +627,7 @@ impl Tri {
 fn raster_instance(
     p: &Prepared,
     ii: usize,
+    cull_2d: bool,
     opts: &RenderOptions,
     t: &mut Target,
     mut cover: Option<&mut [bool]>,
@@ -605,7 +636,9 @@ fn raster_instance(
     let (u_hi, v_hi) = ((t.ou + t.w as i64 - 1) as f64, (t.ov + t.h as i64 - 1) as f64);
     let with_prim = !t.prim.is_empty();
     let nv = p.proj.len();
-    for (fi, f) in p.mesh.faces.iter().enumerate() {
+    // Face indices must fit in 31 bits (the visibility-buffer code); a mesh with
+    // more faces than that could not be held in memory anyway.
+    for (fi, f) in p.mesh.faces.iter().enumerate().take(1 << 31) {
         if let Some(act) = &t.active {
             // Cheap rejection before the triangle setup: no active pixel under the
             // box of the projected corners (NaN corners are rejected by the setup).
@@ -629,7 +662,25 @@ fn raster_instance(
                 }
             }
         }
-        let Some(tri) = Tri::new(p, f, opts.near, opts.cull_backfaces) else { continue };
+        {
+            // No pixel centre in the box of the projected corners: nothing to draw
+            // (checked before the setup; NaN corners fall through to it and are
+            // rejected there).
+            let [i0, i1, i2] = f.map(|i| i as usize);
+            if i0 < nv && i1 < nv && i2 < nv {
+                let (a, b, c) = (p.proj[i0], p.proj[i1], p.proj[i2]);
+                let umin = a.u.min(b.u).min(c.u).ceil().max(u_lo);
+                let umax = a.u.max(b.u).max(c.u).floor().min(u_hi);
+                let vmin = a.v.min(b.v).min(c.v).ceil().max(v_lo);
+                let vmax = a.v.max(b.v).max(c.v).floor().min(v_hi);
+                if umin > umax || vmin > vmax {
+                    continue;
+                }
+            }
+        }
+        let Some(tri) = Tri::new(p, f, opts.near, opts.cull_backfaces, cull_2d) else {
+            continue;
+        };
         let [a, b, c] = tri.v;
         let umin = a.u.min(b.u).min(c.u).ceil().max(u_lo);
         let umax = a.u.max(b.u).max(c.u).floor().min(u_hi);
@@ -643,17 +694,18 @@ fn raster_instance(
                 continue;
             }
         }
-        let code = ((ii as u64) << 32) | fi as u64;
+        let clip_rows = umax - umin >= SPAN_MIN_WIDTH;
+        let code = ((ii as u64) << 32) | (u64::from(tri.swapped) << 31) | fi as u64;
         for v in vmin as i64..=vmax as i64 {
             let pv = v as f64;
             let row = (v - t.ov) as usize * t.w;
             let r = tri.rows(pv);
-            let (s0, s1) = tri.span(&r, umin, umax);
+            let (s0, s1) = if clip_rows { tri.span(&r, umin, umax) } else { (umin, umax) };
             if s0 > s1 {
                 continue;
             }
             for u in floor_i64(s0).max(umin as i64)..=floor_i64(s1).min(umax as i64) {
-                let Some((_, z)) = tri.sample(u as f64, &r) else { continue };
+                let Some((bw, z)) = tri.sample(u as f64, &r) else { continue };
                 let idx = row + (u - t.ou) as usize;
                 if let Some(c) = cover.as_deref_mut() {
                     // Exactly the pixels that would be drawn into an empty target.
@@ -668,6 +720,7 @@ fn raster_instance(
                 t.id[idx] = p.instance_id;
                 if with_prim {
                     t.prim[idx] = code;
+                    t.bary[idx] = bw;
                 }
             }
         }
@@ -700,19 +753,48 @@ impl<'a> ShadeData<'a> {
     }
 }
 
+/// The corners of a visible triangle as the shader needs them: mesh vertex indices
+/// (in [`Tri`] order), their inverse camera depths (1/m) and the face normal turned
+/// towards the camera (unnormalised, camera frame) — the same values [`Tri::new`]
+/// computes, without the edge equations.
+struct ShadeTri {
+    ci: [usize; 3],
+    iz: [f64; 3],
+    n: Vector3<f64>,
+}
+
+impl ShadeTri {
+    /// Face `fi` of `p`, corners swapped as the rasterizer did (`swapped`); `None`
+    /// for a bad face or vertex index.
+    fn new(p: &Prepared, fi: usize, swapped: bool) -> Option<Self> {
+        let f = p.mesh.faces.get(fi)?;
+        let [i0, i1, i2] = f.map(|i| i as usize);
+        let (pa, pb, pc) = (p.cam.get(i0)?, p.cam.get(i1)?, p.cam.get(i2)?);
+        let mut n = (pb - pa).cross(&(pc - pa));
+        if n.dot(pa) > 0.0 {
+            n = -n;
+        }
+        let ci = if swapped { [i0, i2, i1] } else { [i0, i1, i2] };
+        let iz = ci.map(|i| p.proj[i].iz);
+        Some(ShadeTri { ci, iz, n })
+    }
+}
+
 /// Colour (0–255 scale, before rounding) of the visible triangle `tri` of an
-/// instance at pixel centre `(pu, pv)` of intrinsics `k`: perspective-correct
+/// instance at pixel centre `(pu, pv)` of intrinsics `k`, where the rasterizer found
+/// barycentric weights `[b0, b1, b2]` and z-depth `z` (m): perspective-correct
 /// albedo × texture, Lambert-shaded.
+#[allow(clippy::too_many_arguments)]
 fn shade_object(
     k: &Intrinsics,
     sd: &ShadeData,
-    tri: &Tri,
+    tri: &ShadeTri,
     opts: &RenderOptions,
     light_dir: &Vector3<f64>,
-    pu: f64,
-    pv: f64,
+    (pu, pv): (f64, f64),
+    [b0, b1, b2]: [f64; 3],
+    z: f64,
 ) -> [f32; 3] {
-    let Some(([b0, b1, b2], z)) = tri.sample(pu, &tri.rows(pv)) else { return [0.0; 3] };
     let face_n = tri.n.try_normalize(1e-30).unwrap_or_else(Vector3::zeros);
     // Depth-divided attributes per corner: albedo rgb, uv, normal.
     let at: [[f64; 8]; 3] = [0, 1, 2].map(|j| {
@@ -757,11 +839,24 @@ fn shade_object(
 fn draw_instance(
     k: &Intrinsics,
     inst: &RenderInstance,
+    cull_2d: bool,
     opts: &RenderOptions,
     t: &mut Target,
     cover: Option<&mut [bool]>,
 ) {
-    raster_instance(&Prepared::new(k, inst), 0, opts, t, cover);
+    raster_instance(&Prepared::new(k, inst), 0, cull_2d, opts, t, cover);
+}
+
+/// `x.rem_euclid(1.0)` (in `[0, 1]`, bit for bit) without the libm `fmod` call: for
+/// |x| < 2⁵² `x − ⌊x⌋` is the same exact value rounded once; larger finite values
+/// are integers (→ 0).
+#[inline]
+fn frac(x: f64) -> f64 {
+    if x.abs() < 4_503_599_627_370_496.0 {
+        x - floor_i64(x) as f64
+    } else {
+        x.rem_euclid(1.0)
+    }
 }
 
 /// `x.floor() as i64` without a libm call (the baseline x86-64 target has no
@@ -944,7 +1039,7 @@ struct Shader<'a, 'b> {
     out_w: usize,
     out_h: usize,
     /// The last triangle set up (neighbouring pixels mostly share it).
-    last: Option<(u64, Option<Tri>)>,
+    last: Option<(u64, Option<ShadeTri>)>,
 }
 
 impl Shader<'_, '_> {
@@ -953,14 +1048,10 @@ impl Shader<'_, '_> {
         let (x, y) = (t.ou + i, t.ov + j);
         let code = t.prim[idx];
         if code != NO_PRIM {
-            let (ii, fi) = ((code >> 32) as usize, (code & 0xFFFF_FFFF) as usize);
+            let (ii, fi) = ((code >> 32) as usize, (code & 0x7FFF_FFFF) as usize);
             if self.last.as_ref().is_none_or(|(c, _)| *c != code) {
-                let p = &self.prepared[ii];
-                let tri = p
-                    .mesh
-                    .faces
-                    .get(fi)
-                    .and_then(|f| Tri::new(p, f, self.opts.near, self.opts.cull_backfaces));
+                let swapped = code & (1 << 31) != 0;
+                let tri = self.prepared.get(ii).and_then(|p| ShadeTri::new(p, fi, swapped));
                 self.last = Some((code, tri));
             }
             if let Some((_, Some(tri))) = &self.last {
@@ -970,8 +1061,9 @@ impl Shader<'_, '_> {
                     tri,
                     self.opts,
                     &self.light_dir,
-                    x as f64,
-                    y as f64,
+                    (x as f64, y as f64),
+                    t.bary[idx],
+                    t.depth[idx],
                 );
             }
         }
@@ -1042,32 +1134,50 @@ fn render_impl(
 ) -> (RenderOutput, Option<Vec<FullMask>>) {
     let (w, h) = (k.width, k.height);
     let ss = opts.supersample.max(1) as usize;
+    use crate::stage_timer as Clock;
+    use crate::stage_timer::add as tadd;
+    let c0 = Clock::now();
     let mut t = Target::new(0, 0, w, h, true);
     if let Some(gp) = &opts.background {
         draw_plane_depth(k, gp, &mut t);
     }
+    tadd(0, c0);
+    let c0 = Clock::now();
     let prepared: Vec<Prepared> = instances.iter().map(|i| Prepared::new(k, i)).collect();
+    tadd(1, c0);
+    let cull = |ii: usize| opts.cull_instances.get(ii).copied().unwrap_or(false);
     let mut masks = n_masked.map(Vec::with_capacity);
     let n_masked = n_masked.unwrap_or(0);
     for (ii, (inst, p)) in instances.iter().zip(&prepared).enumerate() {
         match masks.as_mut().filter(|_| ii < n_masked) {
             Some(ms) => match projected_window(k, inst, opts) {
                 Window::Inside => {
+                    let c0 = Clock::now();
                     let mut cover = vec![false; w * h];
-                    raster_instance(p, ii, opts, &mut t, Some(&mut cover));
+                    raster_instance(p, ii, cull(ii), opts, &mut t, Some(&mut cover));
                     let mask = Mask { width: w, height: h, data: cover };
                     let count = mask.count() as u64;
                     let bbox = mask.bbox().map(|[x, y, bw, bh]| [x, y, bw - 1, bh - 1]);
                     ms.push(FullMask { mask, px_count_all: count, bbox });
+                    tadd(2, c0);
                 }
                 win => {
-                    raster_instance(p, ii, opts, &mut t, None);
-                    ms.push(full_mask_in(k, inst, opts, win));
+                    let c0 = Clock::now();
+                    raster_instance(p, ii, cull(ii), opts, &mut t, None);
+                    tadd(2, c0);
+                    let c0 = Clock::now();
+                    ms.push(full_mask_in(k, inst, cull(ii), opts, win));
+                    tadd(3, c0);
                 }
             },
-            None => raster_instance(p, ii, opts, &mut t, None),
+            None => {
+                let c0 = Clock::now();
+                raster_instance(p, ii, cull(ii), opts, &mut t, None);
+                tadd(2, c0);
+            }
         }
     }
+    let c0 = Clock::now();
     let depth = DepthMap {
         width: w,
         height: h,
@@ -1075,6 +1185,8 @@ fn render_impl(
     };
     // Edge pixels get their colour from the supersampled pass below.
     let edges = (ss > 1).then(|| edge_pixels(w, h, &t.id, &depth.data));
+    tadd(4, c0);
+    let c0 = Clock::now();
     let shade: Vec<ShadeData> = prepared.iter().map(|p| ShadeData::new(p, opts)).collect();
     let light_dir = opts.light.dir_cam.try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
     let mut color = vec![[0f32; 3]; w * h];
@@ -1098,11 +1210,13 @@ fn render_impl(
             *c = sh.pixel(&t, idx);
         }
     }
+    tadd(5, c0);
     if let Some(edges) = edges {
         // Edge pixels only: a pass at ss× resolution over the window of the pixels
         // next to an id or depth discontinuity, box-filtered into them; elsewhere the
         // colour shaded at the pixel centre stays (as MSAA: coverage supersampled,
         // interior shading once per pixel).
+        let c0 = Clock::now();
         let ks = k.scaled(ss as f64);
         let act = ActivePixels::new(w, h, ss, edges);
         if let Some([x0, y0, x1, y1]) = act.bbox() {
@@ -1110,13 +1224,19 @@ fn render_impl(
             let (tw, th) = ((x1 - x0 + 1) * ss, (y1 - y0 + 1) * ss);
             let mut ts = Target::new(ou, ov, tw, th, true);
             ts.active = Some(act);
+            tadd(12, c0);
+            let c0 = Clock::now();
             if let Some(gp) = &opts.background {
                 draw_plane_depth(&ks, gp, &mut ts);
             }
+            tadd(6, c0);
+            let c0 = Clock::now();
             let prep_s: Vec<Prepared> = prepared.iter().map(|p| p.reprojected(&ks)).collect();
             for (ii, p) in prep_s.iter().enumerate() {
-                raster_instance(p, ii, opts, &mut ts, None);
+                raster_instance(p, ii, cull(ii), opts, &mut ts, None);
             }
+            tadd(7, c0);
+            let c0 = Clock::now();
             let mut sh = Shader {
                 k: ks,
                 opts,
@@ -1148,9 +1268,12 @@ fn render_impl(
                 }
                 *c = acc;
             }
+            tadd(8, c0);
         }
     }
+    let c0 = Clock::now();
     let rgb = to_rgb8(w, h, &color);
+    tadd(9, c0);
     (RenderOutput { rgb, depth, instance: t.id }, masks)
 }
 
@@ -1187,6 +1310,84 @@ fn edge_pixels(w: usize, h: usize, id: &[u16], depth: &[f32]) -> Vec<bool> {
         }
     }
     on
+}
+
+/// True when back-face culling is exact for `mesh`: after welding vertices with
+/// bit-identical positions (texture seams duplicate them), every directed edge occurs
+/// exactly once and its reverse exactly once (a closed, consistently oriented
+/// surface), and every connected component encloses a positive signed volume
+/// (outward-facing). For such a surface every camera ray that hits it enters through
+/// a front face first, and the front faces' projections tile the silhouette (shared
+/// edges are drawn once by the tie rule), so skipping the back faces changes neither
+/// the silhouette nor the visible surface. Self-intersecting surfaces are not
+/// detected. Cost: one sort of the 3·F directed edges.
+pub fn is_closed_outward(mesh: &Mesh) -> bool {
+    let nv = mesh.vertices.len();
+    if mesh.faces.is_empty() || nv > u32::MAX as usize {
+        return false;
+    }
+    // Weld: canonical index = first vertex with the same position bits.
+    let mut by_pos: Vec<(u32, [u32; 3])> = mesh
+        .vertices
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (i as u32, p.map(|c| if c == 0.0 { 0 } else { c.to_bits() })))
+        .collect();
+    by_pos.sort_unstable_by_key(|&(i, b)| (b, i));
+    let mut canon = vec![0u32; nv];
+    let mut first = 0usize;
+    for j in 0..by_pos.len() {
+        if by_pos[j].1 != by_pos[first].1 {
+            first = j;
+        }
+        canon[by_pos[j].0 as usize] = by_pos[first].0;
+    }
+    // Undirected edge `(lo, hi)` with its direction bit (1: drawn lo → hi).
+    let mut edges: Vec<(u32, u32, bool)> = Vec::with_capacity(3 * mesh.faces.len());
+    for f in &mesh.faces {
+        if f.iter().any(|&i| i as usize >= nv) {
+            return false;
+        }
+        let [a, b, c] = f.map(|i| canon[i as usize]);
+        if a == b || b == c || c == a {
+            return false;
+        }
+        for (p, q) in [(a, b), (b, c), (c, a)] {
+            edges.push((p.min(q), p.max(q), p < q));
+        }
+    }
+    edges.sort_unstable();
+    // Each undirected edge exactly twice, once in each direction.
+    if !edges.len().is_multiple_of(2)
+        || edges.chunks_exact(2).any(|e| (e[0].0, e[0].1) != (e[1].0, e[1].1) || e[0].2 == e[1].2)
+    {
+        return false;
+    }
+    // Connected components (union-find over welded vertices) and their volumes.
+    let mut parent: Vec<u32> = (0..nv as u32).collect();
+    fn root(parent: &mut [u32], mut x: u32) -> u32 {
+        while parent[x as usize] != x {
+            let g = parent[parent[x as usize] as usize];
+            parent[x as usize] = g;
+            x = g;
+        }
+        x
+    }
+    for &(a, b, _) in edges.iter().step_by(2) {
+        let (ra, rb) = (root(&mut parent, a), root(&mut parent, b));
+        if ra != rb {
+            parent[ra.max(rb) as usize] = ra.min(rb);
+        }
+    }
+    // Six times the signed volume per component root (`None`: no face there).
+    let mut volume: Vec<Option<f64>> = vec![None; nv];
+    let v = |i: u32| dks_geom::v3(&mesh.vertices[i as usize]);
+    for f in &mesh.faces {
+        let [a, b, c] = f.map(|i| canon[i as usize]);
+        let r = root(&mut parent, a) as usize;
+        *volume[r].get_or_insert(0.0) += v(a).dot(&v(b).cross(&v(c)));
+    }
+    volume.iter().all(|vol| vol.is_none_or(|x| x > 0.0))
 }
 
 /// Where an instance's projection can cover pixel centres.
@@ -1237,6 +1438,7 @@ fn projected_window(k: &Intrinsics, inst: &RenderInstance, opts: &RenderOptions)
 fn full_mask_in(
     k: &Intrinsics,
     inst: &RenderInstance,
+    cull_2d: bool,
     opts: &RenderOptions,
     win: Window,
 ) -> FullMask {
@@ -1252,7 +1454,7 @@ fn full_mask_in(
     let mut t = Target::new(ou, ov, tw, th, false);
     let mut one = *inst;
     one.instance_id = 1;
-    draw_instance(k, &one, opts, &mut t, None);
+    draw_instance(k, &one, cull_2d, opts, &mut t, None);
     let mut mask = Mask::new(k.width, k.height);
     let mut count = 0u64;
     let (mut x0, mut y0, mut x1, mut y1) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
@@ -1286,7 +1488,11 @@ pub fn render_full_masks(
 ) -> Vec<FullMask> {
     instances
         .iter()
-        .map(|inst| full_mask_in(k, inst, opts, projected_window(k, inst, opts)))
+        .enumerate()
+        .map(|(ii, inst)| {
+            let cull = opts.cull_instances.get(ii).copied().unwrap_or(false);
+            full_mask_in(k, inst, cull, opts, projected_window(k, inst, opts))
+        })
         .collect()
 }
 
@@ -1488,6 +1694,104 @@ mod tests {
             assert!(masks[2].bbox.unwrap()[0] < 0);
             assert_eq!(masks[3].px_count_all, 0);
             assert!(masks[0].mask.count() > out.instance.iter().filter(|&&i| i == 1).count());
+        }
+    }
+
+    #[test]
+    fn closed_outward_test_accepts_closed_meshes_only() {
+        let sphere = cube_sphere(0.06, 8);
+        assert!(is_closed_outward(&sphere));
+        // Inside out: closed but facing inwards.
+        let mut inv = sphere.clone();
+        inv.faces.iter_mut().for_each(|f| f.swap(1, 2));
+        assert!(!is_closed_outward(&inv));
+        // A seam: one face gets its own copy of a vertex (same position) → welded.
+        let mut seam = sphere.clone();
+        let v = seam.faces[0][0];
+        seam.vertices.push(seam.vertices[v as usize]);
+        seam.faces[0][0] = (seam.vertices.len() - 1) as u32;
+        assert!(is_closed_outward(&seam));
+        // A hole: one face removed.
+        let mut open = sphere.clone();
+        open.faces.pop();
+        assert!(!is_closed_outward(&open));
+        assert!(!is_closed_outward(&quad(-0.1, -0.1, 0.1, 0.1)));
+        // Two closed components: fine; one of them inside out: not.
+        let mut two = sphere.clone();
+        let n = two.vertices.len() as u32;
+        two.vertices.extend(sphere.vertices.iter().map(|p| [p[0] + 0.5, p[1], p[2]]));
+        two.faces.extend(sphere.faces.iter().map(|f| f.map(|i| i + n)));
+        assert!(is_closed_outward(&two));
+        two.faces.iter_mut().skip(sphere.faces.len()).for_each(|f| f.swap(1, 2));
+        assert!(!is_closed_outward(&two));
+    }
+
+    #[test]
+    fn culling_closed_meshes_changes_nothing() {
+        let k = k160();
+        let sphere = cube_sphere(0.06, 12);
+        let near = quad(-0.05, -0.05, 0.03, 0.03);
+        let rot = Rotation3::from_euler_angles(0.4, -0.3, 0.9);
+        let insts = [
+            RenderInstance {
+                mesh: &sphere,
+                pose: Pose::new(*rot.matrix(), Vector3::new(0.02, 0.0, 0.7)),
+                instance_id: 1,
+            },
+            RenderInstance { mesh: &near, pose: translate([0.0, 0.0, 0.5]), instance_id: 2 },
+            // Truncated by the left image border (its full mask is rendered apart).
+            RenderInstance { mesh: &sphere, pose: translate([-0.25, 0.01, 0.6]), instance_id: 3 },
+        ];
+        let cull = [true, false, true];
+        for ss in [1, 2] {
+            let plain =
+                RenderOptions { cull_backfaces: false, supersample: ss, ..Default::default() };
+            let culled = RenderOptions { cull_instances: &cull, ..plain };
+            let a = render_with_full_masks(&k, &insts, &plain);
+            let b = render_with_full_masks(&k, &insts, &culled);
+            assert!(a.0.instance.contains(&1) && a.0.instance.contains(&3));
+            assert_eq!(a, b, "ss {ss}");
+            assert_eq!(
+                render_full_masks(&k, &insts, &plain),
+                render_full_masks(&k, &insts, &culled)
+            );
+        }
+        // Culling an inside-out sphere keeps its far half: same silhouette, depth
+        // one radius (at the centre) farther.
+        let inv = {
+            let mut m = sphere.clone();
+            m.faces.iter_mut().for_each(|f| f.swap(1, 2));
+            m
+        };
+        let one = [RenderInstance { mesh: &inv, pose: translate([0.0, 0.0, 0.7]), instance_id: 1 }];
+        let wrong =
+            RenderOptions { cull_backfaces: false, cull_instances: &[true], ..Default::default() };
+        let far = render(&k, &one, &wrong);
+        let near = render(&k, &one, &RenderOptions { cull_instances: &[], ..wrong });
+        let mean = |o: &RenderOutput| {
+            let z: Vec<f32> = o.depth.data.iter().copied().filter(|&z| z > 0.0).collect();
+            z.iter().sum::<f32>() / z.len() as f32
+        };
+        assert_eq!(far.instance, near.instance);
+        assert!(mean(&far) > mean(&near) + 0.05, "{} vs {}", mean(&far), mean(&near));
+    }
+
+    #[test]
+    fn frac_equals_rem_euclid_bit_for_bit() {
+        let mut vals = vec![0.0, -0.0, 1.0, -1.0, 0.5, -0.5, 1e-20, -1e-20, 2.5e15, -2.5e15, 1e300];
+        vals.extend([4_503_599_627_370_495.5, -4_503_599_627_370_495.5, 4.6e18, -4.6e18]);
+        let mut x = 0.123_456_789_f64;
+        for _ in 0..10_000 {
+            x = (x * 3.987_654_321 + 0.577).rem_euclid(1.0);
+            vals.push((x - 0.5) * 37.0);
+            vals.push((x - 0.5) * 1e-6);
+            vals.push((x - 0.5) * 1e12);
+        }
+        for v in vals {
+            let (a, b) = (frac(v), v.rem_euclid(1.0));
+            // -0.0 and 0.0 are the same texel coordinate.
+            assert!(a == b && (a != 0.0 || b == 0.0), "{v}: {a} vs {b}");
+            assert_eq!(a.to_bits() & !(1 << 63), b.to_bits() & !(1 << 63), "{v}");
         }
     }
 
