@@ -10,6 +10,11 @@
 //!   draws it). Edge functions are evaluated in a canonical vertex order, so the value
 //!   computed for a shared edge is bit-exactly negated in the two triangles: no cracks
 //!   and no double hits.
+//! - **Back faces** are rasterized (the z-buffer resolves them) unless
+//!   [`RenderOptions::cull_backfaces`] is on, or, per instance,
+//!   [`RenderOptions::cull_instances`] is set for a mesh where
+//!   [`is_closed_outward`] holds: there culling by the projected winding is exact
+//!   (same silhouette, same visible surface) and halves the triangles set up.
 //! - **Near plane**: triangles with any vertex at `z ≤ near` are skipped (no
 //!   clipping); keep the objects farther than `near` (default 0.05 m).
 //! - **Depth** is metric z-depth (not ray length), interpolated perspective-correctly
@@ -33,9 +38,9 @@
 //!   the exact pass at the pixel centres.
 //! - **Deferred shading**: the rasterizer only resolves visibility (depth, id and,
 //!   per pixel, the instance and face that won the depth test); colour is computed
-//!   afterwards once per pixel (or sub-sample) from that triangle, with the same
-//!   barycentrics bit for bit, so hidden surfaces and overdrawn plane pixels are never
-//!   shaded. Each triangle row is clipped to the span its edge functions allow (plus
+//!   afterwards once per pixel (or sub-sample) from that triangle, with the
+//!   barycentrics the depth test computed (kept per pixel), so hidden surfaces and
+//!   overdrawn plane pixels are never shaded and no triangle is set up twice. Each triangle row is clipped to the span its edge functions allow (plus
 //!   one pixel of margin) before the exact per-pixel test.
 //! - **Background**: an optional ground plane (checker + noise, or a tiled image),
 //!   intersected analytically per pixel (exact depth); rays that miss it or hit it
