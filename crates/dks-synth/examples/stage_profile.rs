@@ -60,6 +60,7 @@ fn main() {
     let args: Vec<usize> = argv.iter().map(|a| a.parse().unwrap()).collect();
     let scenes = args.first().copied().unwrap_or(8);
     let views = args.get(1).copied().unwrap_or(2);
+    dks_synth::stage_timer::enable();
     let models = ycb_models();
     for m in &models {
         let t = dks_synth::stage_timer::now();

@@ -1,10 +1,23 @@
 //! Per-thread time accumulators for the generator's stages (profiling only; read by
-//! the `stage_profile` example). Times are this thread's CPU time where Linux's
-//! `/proc/thread-self/schedstat` is readable (ns resolution, insensitive to other
-//! processes competing for the cores), else wall time.
+//! the `stage_profile` example). Off until [`enable`] is called: then times are this
+//! thread's CPU time where Linux's `/proc/thread-self/schedstat` is readable (ns
+//! resolution, insensitive to other processes competing for the cores), else wall
+//! time. While off, a stamp is one wall-clock read and [`add`] does nothing.
 
 use std::cell::RefCell;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
+
+static ENABLED: AtomicBool = AtomicBool::new(false);
+
+/// Turns the accumulators on (for all threads).
+pub fn enable() {
+    ENABLED.store(true, Ordering::Relaxed);
+}
+
+fn enabled() -> bool {
+    ENABLED.load(Ordering::Relaxed)
+}
 
 /// A point in time for [`add`]: thread CPU time (s) or a wall-clock instant.
 #[derive(Debug, Clone, Copy)]
@@ -22,6 +35,9 @@ pub fn thread_cpu_s() -> Option<f64> {
 
 /// The current [`Stamp`].
 pub fn now() -> Stamp {
+    if !enabled() {
+        return Stamp::Wall(Instant::now());
+    }
     thread_cpu_s().map_or_else(|| Stamp::Wall(Instant::now()), Stamp::Cpu)
 }
 
@@ -59,6 +75,9 @@ thread_local! {
 /// Adds the time since `since` (s) to stage `i`.
 #[inline]
 pub fn add(i: usize, since: Stamp) {
+    if !enabled() {
+        return;
+    }
     let dt = since.elapsed_s();
     ACC.with(|a| {
         if let Some(x) = a.borrow_mut().get_mut(i) {
