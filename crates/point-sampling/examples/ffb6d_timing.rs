@@ -120,6 +120,32 @@ fn main() {
             nn_of_grid(&v1, &g4, 160, 120)
         });
     }
+    // What the pyramid runs since the organised-grid searches (`point_sampling::organized`).
+    {
+        use point_sampling::organized::OrganizedGrid;
+        let og2 = OrganizedGrid::new(&g2, 320, 240, 2, proj).unwrap();
+        let og4 = OrganizedGrid::new(&g4, 160, 120, 4, proj).unwrap();
+        time("    organise stride-2 grid (76,800)", iters, || {
+            OrganizedGrid::new(&g2, 320, 240, 2, proj).unwrap().size()
+        });
+        time("    r2p_ds_nei_idx0 organised: 3,200 × 16-NN s4", iters, || {
+            og4.knn_rows(&inp.xyz[..3200], 16).unwrap()
+        });
+        time("    r2p_up_nei_idx2 organised: 3,200 × 16-NN s2", iters, || {
+            og2.knn_rows(&inp.xyz[..3200], 16).unwrap()
+        });
+        time("    r2p_up_nei_idx2 ring: 3,200 × 16-NN s2", iters, || {
+            knn_rows(&ProjectedIndex::new(&g2, proj, 4.0).unwrap(), &inp.xyz[..3200], 16)
+        });
+        // Scatter window as in the pyramid: 1.5 × the mean point spacing.
+        let area = (g2.iter().filter(|p| **p != [0.0; 3]).count() * 4) as f64;
+        time("    p2r scatter: stride-2 (76,800) in 3,200", iters, || {
+            og2.nn_of_points(&inp.xyz[..3200], &l1, 1.5 * (area / 3200.0).sqrt())
+        });
+        time("    p2r scatter: stride-2 (76,800) in 800", iters, || {
+            og2.nn_of_points(&inp.xyz[..800], &l2, 1.5 * (area / 800.0).sqrt())
+        });
+    }
     // Voxel-grid sweep (`VOXEL=1`).
     if std::env::var_os("VOXEL").is_some() {
         use point_sampling::voxel_knn::{knn_rows_voxel, knn_self_rows_voxel, VoxelIndex};

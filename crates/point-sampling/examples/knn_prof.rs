@@ -1,6 +1,8 @@
 //! Profiling helper: runs one search of FFB6D's pyramid on the real YCB-Video frame
 //! repeatedly (for `perf record`). `cargo run --release -p point-sampling --example
-//! knn_prof -- <self16|r2p|p2r3200|p2r800> [iterations] [per_cell] [sub]`.
+//! knn_prof -- <mode> [iterations] [per_cell] [sub|tile] [margin]`; modes: self16, r2p,
+//! grid3200, grid800, grid200, p2r3200, p2r800 (voxel index), self16ring, self16tiled,
+//! ring3200, ring800 (projected index), pyramid (the whole `IndexPyramid::build`), calib.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // profiling tool on fixed files
 

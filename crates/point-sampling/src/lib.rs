@@ -186,8 +186,10 @@ pub fn backproject_depth(depth: &DepthMap, k: &Intrinsics) -> Result<Vec<[f32; 3
 /// nothing. Only the first `W·H` values of `depth.data` are considered.
 pub fn valid_pixels(depth: &DepthMap, max_depth: f32) -> Vec<u32> {
     let n = depth.width.saturating_mul(depth.height).min(depth.data.len()).min(u32::MAX as usize);
+    // Parallel over rows of pixels; rayon's collect keeps the ascending order.
     depth.data[..n]
-        .iter()
+        .par_iter()
+        .with_min_len(16_384)
         .enumerate()
         .filter(|(_, &z)| DepthMap::is_valid_value(z) && z <= max_depth)
         .map(|(i, _)| i as u32)
