@@ -17,6 +17,7 @@ mod loss;
 mod net;
 pub mod ops;
 pub mod optim;
+pub mod parts;
 pub mod prof;
 mod runner;
 pub mod synthetic;

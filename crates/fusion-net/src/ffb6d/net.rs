@@ -23,7 +23,7 @@ type B<'a> = &'a mut Builder;
 
 /// Activation recorder (`<module>.in` / `<module>.out`), active only when asked for.
 pub(crate) struct Rec {
-    on: bool,
+    pub(crate) on: bool,
     pub(crate) map: BTreeMap<String, Tensor>,
 }
 
@@ -36,7 +36,7 @@ impl Rec {
 }
 
 #[derive(Debug)]
-struct Bn {
+pub(super) struct Bn {
     g: Var,
     b: Var,
     rm: Var,
@@ -76,7 +76,7 @@ impl Bn {
     }
 
     /// `x` `[B, C, …]`; train: batch statistics over all but C (biased variance).
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    pub(super) fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let (bs, c) = (dims[0], dims[1]);
         let l: usize = dims[2..].iter().product();
@@ -102,7 +102,7 @@ impl Bn {
 
 /// A 1×1 convolution (Conv1d or Conv2d with kernel 1) as a matmul over channels.
 #[derive(Debug)]
-struct Pw {
+pub(super) struct Pw {
     w: Var,
     b: Option<Var>,
     o: usize,
@@ -162,7 +162,7 @@ impl Pw {
 
 /// A k×k Conv2d (no bias unless given), stride 1 or 2.
 #[derive(Debug)]
-struct Conv {
+pub(super) struct Conv {
     w: Var,
     b: Option<Var>,
     stride: usize,
@@ -189,7 +189,7 @@ impl Conv {
         Ok(Self { w, b, stride, pad })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    pub(super) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // Custom op (im2col + GEMM forward and backward): faster than candle's conv2d
         // and its conv_transpose2d input gradient, and exact for stride 2 with output
         // sizes of different parity, where candle's backward is wrong.
@@ -248,7 +248,7 @@ impl ConvBnAct {
 }
 
 #[derive(Debug)]
-struct BasicBlock {
+pub(super) struct BasicBlock {
     conv1: Conv,
     bn1: Bn,
     conv2: Conv,
@@ -308,7 +308,7 @@ fn layer(
     Ok(v)
 }
 
-fn run_layer(l: &[BasicBlock], x: &Tensor, train: bool) -> Result<Tensor> {
+pub(super) fn run_layer(l: &[BasicBlock], x: &Tensor, train: bool) -> Result<Tensor> {
     let mut y = x.clone();
     for b in l {
         y = b.forward(&y, train)?;
@@ -318,7 +318,7 @@ fn run_layer(l: &[BasicBlock], x: &Tensor, train: bool) -> Result<Tensor> {
 
 /// `PSPUpsample`: ×2 bilinear (align_corners) → conv3×3 + bias → BN → PReLU.
 #[derive(Debug)]
-struct PspUp {
+pub(super) struct PspUp {
     conv: Conv,
     bn: Bn,
     a: Var,
@@ -332,7 +332,7 @@ impl PspUp {
         Ok(Self { conv, bn, a })
     }
 
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    pub(super) fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let _p = super::prof::scope("fwd.psp_up");
         let (_, _, h, w) = x.dims4()?;
         let u = ops::bilinear(x, 2 * h, 2 * w, true)?;
@@ -364,7 +364,7 @@ impl Att {
 }
 
 #[derive(Debug)]
-struct DilatedRes {
+pub(super) struct DilatedRes {
     mlp1: ConvBnAct,
     lfa_mlp1: ConvBnAct,
     att1: Att,
@@ -375,7 +375,12 @@ struct DilatedRes {
 }
 
 impl DilatedRes {
-    fn new(bld: B, p: &str, d_in: usize, d_out: usize) -> std::result::Result<Self, NetError> {
+    pub(super) fn new(
+        bld: B,
+        p: &str,
+        d_in: usize,
+        d_out: usize,
+    ) -> std::result::Result<Self, NetError> {
         let h = d_out / 2;
         Ok(Self {
             mlp1: ConvBnAct::new(bld, &format!("{p}.mlp1"), d_in, h, true, true, Act::Leaky)?,
@@ -406,7 +411,7 @@ impl DilatedRes {
 
     /// `feat` `[B, d_in, N]`, `xyz` `[B, N, 3]`, `nei` `[B, N, K]` → (`lfa` out `[B, d_out, N]`,
     /// block out `[B, 2·d_out, N]`).
-    fn forward(
+    pub(super) fn forward(
         &self,
         feat: &Tensor,
         xyz: &Tensor,
@@ -505,19 +510,19 @@ pub struct Ffb6d {
     vars: Vec<(String, Var)>,
     buffers: Vec<(String, Var)>,
     bn_momentum: Arc<AtomicU64>,
-    stem: Conv,
-    stem_bn: Bn,
+    pub(super) stem: Conv,
+    pub(super) stem_bn: Bn,
     rndla_pre: ConvBnAct,
-    layers: [Vec<BasicBlock>; 4],
+    pub(super) layers: [Vec<BasicBlock>; 4],
     psp_stages: Vec<Pw>,
     psp_bottleneck: Pw,
     rndla_ds: Vec<DilatedRes>,
     ds_fuse: Vec<Fuse>,
-    up1: PspUp,
-    up2: PspUp,
-    final_conv: Pw,
-    up3: PspUp,
-    final_conv_alias: Pw,
+    pub(super) up1: PspUp,
+    pub(super) up2: PspUp,
+    pub(super) final_conv: Pw,
+    pub(super) up3: PspUp,
+    pub(super) final_conv_alias: Pw,
     rndla_up: Vec<ConvBnAct>,
     up_fuse: Vec<Fuse>,
     seg: Head,
@@ -862,7 +867,7 @@ impl Ffb6d {
         })
     }
 
-    fn final_stage(&self, conv: &Pw, x: &Tensor) -> Result<Tensor> {
+    pub(super) fn final_stage(&self, conv: &Pw, x: &Tensor) -> Result<Tensor> {
         let y = conv.forward(x)?;
         match self.cfg.mode {
             Ffb6dMode::Ffb6dCompatible => ops::log_softmax(&y, 1),
@@ -870,7 +875,7 @@ impl Ffb6d {
         }
     }
 
-    fn psp(&self, feats: &Tensor, tr: bool, rec: &mut Rec) -> Result<Tensor> {
+    pub(super) fn psp(&self, feats: &Tensor, tr: bool, rec: &mut Rec) -> Result<Tensor> {
         let _p = super::prof::scope("fwd.psp");
         let _ = tr; // the PSP module has no BatchNorm
         let (_, _, h, w) = feats.dims4()?;
