@@ -241,7 +241,8 @@ impl<'a> OrganizedGrid<'a> {
         (self.gw, self.gh)
     }
 
-    fn index(&self) -> Result<&ProjectedIndex, IndexError> {
+    /// The general binned index of the grid's pixels (built on the first call).
+    pub fn index(&self) -> Result<&ProjectedIndex, IndexError> {
         self.index
             .get_or_init(|| ProjectedIndex::new(self.pts, self.proj, 4.0))
             .as_ref()
