@@ -736,7 +736,7 @@ pub fn render_view_with(
 
 /// Generates `cfg.n_scenes × cfg.views_per_scene` frames into
 /// `out_split_dir/{scene:06}` (BOP layout, scene ids 0.., image ids 0..), rayon-parallel
-/// over scenes. Deterministic for a seed; resumable: frames the scene writer already
+/// over scenes and over the views of each scene. Deterministic for a seed; resumable: frames the scene writer already
 /// has are skipped. Files go through [`BopSceneWriter`] with `cfg.write_policy`:
 /// every image is complete or absent when the process dies (temporary file +
 /// rename); the scene JSON files are rewritten (fsynced) every
@@ -769,7 +769,7 @@ pub fn generate_dataset(
             )?;
             let recorded = recorded_instances(writer.dir())?;
             let mut stats = GenStats::default();
-            let mut layout = None;
+            let mut todo = Vec::new();
             for view in 0..cfg.views_per_scene as u32 {
                 let complete = writer.has_frame(view)
                     && recorded
@@ -777,14 +777,29 @@ pub fn generate_dataset(
                         .is_some_and(|&n| frame_files_exist(writer.dir(), view, n));
                 if complete {
                     stats.frames_skipped += 1;
+                    progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
                 } else {
-                    let layout = layout.get_or_insert_with(|| sample_layout(cfg, models, scene));
-                    let frame = render_view_with(cfg, models, &closed, layout, scene, view);
-                    writer.write_frame(view, &frame.rgb, &frame.depth, &cfg.k, &frame.gt)?;
-                    stats.frames_written += 1;
-                    stats.instances_written += frame.gt.len();
+                    todo.push(view);
                 }
-                progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+            }
+            if !todo.is_empty() {
+                let layout = sample_layout(cfg, models, scene);
+                // Views are rendered in parallel too (a view depends only on the
+                // layout, the scene and its own index, so the files do not depend on
+                // the order); they are written in view order, a few at a time so that
+                // only that many frames are held in memory.
+                for chunk in todo.chunks(2 * rayon::current_num_threads().max(1)) {
+                    let frames: Vec<SynthFrame> = chunk
+                        .par_iter()
+                        .map(|&view| render_view_with(cfg, models, &closed, &layout, scene, view))
+                        .collect();
+                    for (&view, frame) in chunk.iter().zip(frames) {
+                        writer.write_frame(view, &frame.rgb, &frame.depth, &cfg.k, &frame.gt)?;
+                        stats.frames_written += 1;
+                        stats.instances_written += frame.gt.len();
+                        progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+                    }
+                }
             }
             if writer.pending_frames() > 0 {
                 writer.finish()?;
