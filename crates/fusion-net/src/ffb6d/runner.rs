@@ -304,6 +304,31 @@ mod tests {
     }
 
     #[test]
+    fn a_batch_gives_each_sample_the_outputs_it_gets_alone() {
+        // Eval mode (running statistics): batch items must not see each other.
+        let cfg = micro();
+        let t = Ffb6dTrainer::new_cpu(&cfg, Ffb6dTrainConfig::ffb6d(10), 5).unwrap();
+        let s: Vec<_> = (0..3).map(|i| random_sample(&cfg, 32, 48, 512, 20 + i).unwrap()).collect();
+        let run = |ss: &[Ffb6dSample]| {
+            let b = Ffb6dBatch::from_samples(ss, &cfg).unwrap();
+            let o = t.net().forward(&b.inputs, false, false).unwrap();
+            let v = |x: &Tensor| x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            [v(&o.pred_rgbd_segs), v(&o.pred_kp_ofs), v(&o.pred_ctr_ofs)]
+        };
+        let all = run(&s);
+        for (i, si) in s.iter().enumerate() {
+            let one = run(std::slice::from_ref(si));
+            for (k, (a, o)) in all.iter().zip(&one).enumerate() {
+                let n = o.len();
+                let part = &a[i * n..(i + 1) * n];
+                let scale = o.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+                let diff = part.iter().zip(o).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+                assert!(diff <= 1e-4 * scale, "sample {i}, output {k}: {diff} of {scale}");
+            }
+        }
+    }
+
+    #[test]
     fn fresh_offset_heads_start_near_zero_and_the_seg_head_does_not() {
         // Train-mode forward (batch statistics, as in the first optimiser step) of a
         // freshly drawn network: offsets at centimetre scale, logits at He scale.
