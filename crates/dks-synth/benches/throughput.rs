@@ -9,60 +9,16 @@
 
 #![allow(clippy::unwrap_used)] // a benchmark: failing loudly is the right behaviour
 
-use std::path::PathBuf;
-
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use dks_synth::scene::{generate_dataset, ycbv_intrinsics, SynthConfig};
-use dks_synth::DropConfig;
-use rgbd_io::{ModelInfo, ObjectModel};
+use dks_synth::scene::{generate_dataset, SynthConfig};
 
-fn ycb_models() -> Vec<ObjectModel> {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv/models");
-    assert!(root.is_dir(), "shared YCB models missing at {}", root.display());
-    let names = [
-        "003_cracker_box",
-        "004_sugar_box",
-        "005_tomato_soup_can",
-        "006_mustard_bottle",
-        "009_gelatin_box",
-        "010_potted_meat_can",
-    ];
-    names
-        .iter()
-        .enumerate()
-        .map(|(i, n)| {
-            let mesh = rgbd_io::obj::read_obj(&root.join(n).join("textured.obj"), 1.0).unwrap();
-            let (lo, hi) = mesh.bbox();
-            let info = ModelInfo {
-                diameter: 0.0,
-                min: lo.map(f64::from),
-                size: [0, 1, 2].map(|k| (hi[k] - lo[k]) as f64),
-                symmetries_discrete: vec![],
-                symmetries_continuous: vec![],
-            };
-            ObjectModel { obj_id: i as u32 + 1, mesh, info }
-        })
-        .collect()
-}
+#[path = "common/ycb_workload.rs"]
+mod ycb_workload;
+use ycb_workload::{ycb_config, ycb_models};
 
 fn bench(c: &mut Criterion) {
     let models = ycb_models();
-    let k = ycbv_intrinsics();
-    let cfg = SynthConfig {
-        width: k.width,
-        height: k.height,
-        k,
-        n_scenes: 4,
-        views_per_scene: 2,
-        objects_per_scene: (6, 6),
-        cam_distance: (0.7, 1.0),
-        physics: Some(DropConfig {
-            bin_wall_height_m: 0.1,
-            half_extent_m: 0.15,
-            ..Default::default()
-        }),
-        ..Default::default()
-    };
+    let cfg = ycb_config(4, 2);
     let base = std::env::temp_dir().join(format!("dks-synth-bench-{}", std::process::id()));
     let mut run = 0u64;
     let mut g = c.benchmark_group("bop_generation_640x480_6_ycb_objects");

@@ -13,40 +13,12 @@
 
 use std::path::PathBuf;
 
-use dks_synth::scene::{
-    closed_models, render_view_with, sample_layout, ycbv_intrinsics, SynthConfig,
-};
-use dks_synth::DropConfig;
-use rgbd_io::{BopSceneWriter, ModelInfo, ObjectModel};
+use dks_synth::scene::{closed_models, render_view_with, sample_layout, SynthConfig};
+use rgbd_io::BopSceneWriter;
 
-fn ycb_models() -> Vec<ObjectModel> {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv/models");
-    assert!(root.is_dir(), "shared YCB models missing at {}", root.display());
-    let names = [
-        "003_cracker_box",
-        "004_sugar_box",
-        "005_tomato_soup_can",
-        "006_mustard_bottle",
-        "009_gelatin_box",
-        "010_potted_meat_can",
-    ];
-    names
-        .iter()
-        .enumerate()
-        .map(|(i, n)| {
-            let mesh = rgbd_io::obj::read_obj(&root.join(n).join("textured.obj"), 1.0).unwrap();
-            let (lo, hi) = mesh.bbox();
-            let info = ModelInfo {
-                diameter: 0.0,
-                min: lo.map(f64::from),
-                size: [0, 1, 2].map(|k| (hi[k] - lo[k]) as f64),
-                symmetries_discrete: vec![],
-                symmetries_continuous: vec![],
-            };
-            ObjectModel { obj_id: i as u32 + 1, mesh, info }
-        })
-        .collect()
-}
+#[path = "../benches/common/ycb_workload.rs"]
+mod ycb_workload;
+use ycb_workload::{ycb_config, ycb_models};
 
 fn main() {
     let mut argv: Vec<String> = std::env::args().skip(1).collect();
@@ -67,23 +39,7 @@ fn main() {
         let closed = dks_synth::raster::is_closed_outward(&m.mesh);
         println!("obj {}: closed and outward: {closed} ({:.1} ms)", m.obj_id, t.elapsed_s() * 1e3);
     }
-    let k = ycbv_intrinsics();
-    let cfg = SynthConfig {
-        width: k.width,
-        height: k.height,
-        k,
-        n_scenes: scenes,
-        views_per_scene: views,
-        objects_per_scene: (6, 6),
-        cam_distance: (0.7, 1.0),
-        physics: Some(DropConfig {
-            bin_wall_height_m: 0.1,
-            half_extent_m: 0.15,
-            ..Default::default()
-        }),
-        seed: 1,
-        ..Default::default()
-    };
+    let cfg = SynthConfig { seed: 1, ..ycb_config(scenes, views) };
     if let Some(out) = write_to {
         let st = dks_synth::generate_dataset(&cfg, &models, &out, &|_, _| {}).unwrap();
         println!("{st:?} → {}", out.display());
