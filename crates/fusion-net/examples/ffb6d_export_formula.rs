@@ -5,17 +5,15 @@
 //!
 //! `cargo run -p fusion-net --example ffb6d_export_formula -- OUT.safetensors`
 use candle_core::{DType, Device};
-use fusion_net::ffb6d::{Ffb6d, Ffb6dConfig, WeightSource};
+use fusion_net::ffb6d::{Ffb6d, WeightSource};
+
+#[path = "../tests/common/pth_fixture.rs"]
+mod pth_fixture;
+use pth_fixture::micro;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = std::env::args().nth(1).ok_or("usage: ffb6d_export_formula OUT.safetensors")?;
-    let cfg = Ffb6dConfig {
-        k_n: 8,
-        d_out: [2, 2, 4, 4],
-        width_div: 32,
-        resnet_blocks: [1, 1, 1, 1],
-        ..Ffb6dConfig::tiny(3)
-    };
+    let cfg = micro();
     let net = Ffb6d::new(&cfg, &WeightSource::Formula, DType::F32, &Device::Cpu)?;
     let t = net.state_tensors();
     println!("{} tensors, {} parameters", t.len(), net.n_params());

@@ -10,19 +10,12 @@ use std::path::PathBuf;
 use candle_core::{DType, Device};
 use fusion_net::ffb6d::{Ffb6d, Ffb6dConfig, WeightSource};
 
+#[path = "common/pth_fixture.rs"]
+mod pth_fixture;
+use pth_fixture::micro;
+
 fn data(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name)
-}
-
-/// The configuration of `examples/ffb6d_export_formula.rs`.
-fn micro() -> Ffb6dConfig {
-    Ffb6dConfig {
-        k_n: 8,
-        d_out: [2, 2, 4, 4],
-        width_div: 32,
-        resnet_blocks: [1, 1, 1, 1],
-        ..Ffb6dConfig::tiny(3)
-    }
 }
 
 fn pth(path: PathBuf, key: Option<&str>) -> WeightSource {
