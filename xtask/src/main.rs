@@ -91,9 +91,10 @@ enum Cmd {
         /// Comma-separated training seeds.
         #[arg(long, default_value = "1,2")]
         seeds: String,
-        /// Optimiser steps per training run (the default fits `--table all`, 10 runs,
-        /// in under 3 hours on 2 idle cores, from the measured step times).
-        #[arg(long, default_value_t = 2000)]
+        /// Optimiser steps per training run. The default is the configuration run to the
+        /// end on the 2-core development machine (10 runs for `--table all`; see
+        /// docs/results.md for its wall time).
+        #[arg(long, default_value_t = 500)]
         steps: usize,
         #[arg(long, default_value_t = 4)]
         batch: usize,

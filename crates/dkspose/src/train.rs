@@ -56,6 +56,8 @@ pub struct TrainOptions {
 pub struct TrainSummary {
     pub steps: usize,
     pub final_loss: f32,
+    /// Training wall time (s), summed over the sessions of a resumed run (the time a
+    /// killed session spent after its last checkpoint is not counted).
     pub elapsed_s: f64,
     pub checkpoint: PathBuf,
     pub n_frames: usize,
@@ -65,6 +67,9 @@ pub struct TrainSummary {
 #[derive(Debug, Serialize, Deserialize)]
 struct RunState {
     step: usize,
+    /// Training wall time up to `step`, summed over the sessions of a resumed run (s).
+    #[serde(default)]
+    elapsed_s: f64,
 }
 
 /// Path of the latest checkpoint of a run directory.
@@ -207,12 +212,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
 
     let ckpt = checkpoint_path(&opts.out_dir);
     let state_path = opts.out_dir.join("state.json");
-    let (model, start_step) = if opts.resume && ckpt.exists() && state_path.exists() {
+    let (model, start_step, prior_s) = if opts.resume && ckpt.exists() && state_path.exists() {
         let text = std::fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
         let st: RunState = serde_json::from_str(&text).map_err(|e| {
             Error::Data(format!("{}: invalid run state: {e}", state_path.display()))
         })?;
-        (Model::load(&ckpt)?, st.step)
+        (Model::load(&ckpt)?, st.step, st.elapsed_s)
     } else {
         let net = opts.net.clone().unwrap_or_else(|| {
             let mut n = NetConfig::tiny(objects.n_classes());
@@ -220,7 +225,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             n.knn_k = opts.prep.knn_k;
             n
         });
-        (Model::new(net, opts.seed)?, 0)
+        (Model::new(net, opts.seed)?, 0, 0.0)
     };
     let n_params = model.n_params();
     let tcfg = TrainConfig {
@@ -260,7 +265,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let mut last_loss = f32::NAN;
     let save = |trainer: &Trainer, step: usize| -> Result<()> {
         trainer.model().save(&ckpt)?;
-        let st = serde_json::to_vec(&RunState { step })
+        let elapsed_s = prior_s + t_start.elapsed().as_secs_f64();
+        let st = serde_json::to_vec(&RunState { step, elapsed_s })
             .map_err(|e| Error::Data(format!("{}: {e}", state_path.display())))?;
         rgbd_io::atomic_write(&state_path, &st)?;
         Ok(())
@@ -310,7 +316,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             l.kp,
             l.n_selected,
             lr_at(opts.lr, p_steps.max(p_time)),
-            t_start.elapsed().as_secs_f64()
+            prior_s + t_start.elapsed().as_secs_f64()
         );
         bar.set_position(step as u64);
         bar.set_message(format!(
@@ -326,7 +332,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let summary = TrainSummary {
         steps: step,
         final_loss: last_loss,
-        elapsed_s: t_start.elapsed().as_secs_f64(),
+        elapsed_s: prior_s + t_start.elapsed().as_secs_f64(),
         checkpoint: ckpt,
         n_frames: frames.len(),
         n_params,

@@ -101,10 +101,12 @@ fn smoke_train_few_steps_then_evaluate() {
     assert_eq!(log.lines().count(), 6);
 
     // A run killed after its step-3 checkpoint left log lines of steps 4–6 behind:
-    // resuming drops them and logs those steps once.
-    std::fs::write(out.join("state.json"), b"{\"step\":3}").unwrap();
+    // resuming drops them and logs those steps once, and the reported training time
+    // adds the first session's time up to its checkpoint (1000 s here) to its own.
+    std::fs::write(out.join("state.json"), b"{\"step\":3,\"elapsed_s\":1000.0}").unwrap();
     let s3 = train(&TrainOptions { resume: true, ..opts.clone() }).unwrap();
     assert_eq!(s3.steps, 6);
+    assert!(s3.elapsed_s > 1000.0 && s3.elapsed_s < 1000.0 + 10.0 * s.elapsed_s + 60.0);
     let log = std::fs::read_to_string(out.join("log.jsonl")).unwrap();
     let steps: Vec<u64> = log
         .lines()
