@@ -35,6 +35,16 @@ impl Rec {
     }
 }
 
+/// Clean mode: the unit of the offset heads' raw outputs, in metres (FFB6D mode: 1 m).
+/// Offsets to keypoints and centres are a few centimetres, while one Adam step moves
+/// a raw output by roughly the same amount whatever its unit; in decimetres the
+/// per-step jitter of the predicted offsets is ten times smaller than in metres (the
+/// small network's `xyz_scale = 10` does the same). The forward returns metres in both
+/// modes. Measured effect at `tiny` (200 steps, one seed): keypoint loss 2.82 vs 2.85
+/// over the last 25 steps, held-out ADD(S) 25.9 vs 23.7 and ADD-S 39.9 vs 40.1 —
+/// within run-to-run noise (docs/results.md, session 6).
+pub const CLEAN_OFFSET_UNIT_M: f64 = 0.1;
+
 #[derive(Debug)]
 pub(super) struct Bn {
     g: Var,
@@ -867,6 +877,10 @@ impl Ffb6d {
         let segs = self.seg.forward(&feat, tr, "rgbd_seg_layer", rec)?;
         let kp = self.kp.forward(&feat, tr, "kp_ofst_layer", rec)?;
         let ctr = self.ctr.forward(&feat, tr, "ctr_ofst_layer", rec)?;
+        let (kp, ctr) = match self.cfg.mode {
+            Ffb6dMode::Ffb6dCompatible => (kp, ctr),
+            Ffb6dMode::Clean => ((kp * CLEAN_OFFSET_UNIT_M)?, (ctr * CLEAN_OFFSET_UNIT_M)?),
+        };
         let n = feat.dim(2)?;
         let kp = kp.reshape((bs, self.cfg.n_kps, 3, n))?.permute((0, 1, 3, 2))?.contiguous()?;
         let ctr = ctr.reshape((bs, 1, 3, n))?.permute((0, 1, 3, 2))?.contiguous()?;

@@ -304,6 +304,36 @@ mod tests {
     }
 
     #[test]
+    fn clean_mode_offsets_are_the_heads_raw_outputs_in_decimetres() {
+        // pred = CLEAN_OFFSET_UNIT_M · (W·h + b) for the centre head's last conv, with h
+        // its recorded input; FFB6D mode returns W·h + b itself.
+        for (mode, unit) in [
+            (super::super::Ffb6dMode::Clean, super::super::CLEAN_OFFSET_UNIT_M),
+            (super::super::Ffb6dMode::Ffb6dCompatible, 1.0),
+        ] {
+            let cfg = Ffb6dConfig { mode, ..micro() };
+            let s = random_sample(&cfg, 32, 48, 256, 6).unwrap();
+            let t = Ffb6dTrainer::new_cpu(&cfg, Ffb6dTrainConfig::ffb6d(10), 3).unwrap();
+            let b = Ffb6dBatch::from_samples(std::slice::from_ref(&s), &cfg).unwrap();
+            let o = t.net().forward(&b.inputs, false, true).unwrap();
+            let h = o.activations["ctr_ofst_layer.2.out"].squeeze(0).unwrap(); // [C, N]
+            let st: std::collections::HashMap<_, _> = t.net().state_tensors().into_iter().collect();
+            let w = st["ctr_ofst_layer.3.conv.weight"].squeeze(2).unwrap(); // [3, C]
+            let bias = st["ctr_ofst_layer.3.conv.bias"].unsqueeze(1).unwrap(); // [3, 1]
+            let raw = w.matmul(&h).unwrap().broadcast_add(&bias).unwrap(); // [3, N]
+            let raw = raw.t().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let pred = o.pred_ctr_ofs.flatten_all().unwrap().to_vec1::<f32>().unwrap(); // [N, 3]
+            assert_eq!(raw.len(), pred.len());
+            let scale = raw.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 0.0);
+            for (r, p) in raw.iter().zip(&pred) {
+                let want = (f64::from(*r) * unit) as f32;
+                assert!((p - want).abs() <= 1e-5 * scale, "{mode:?}: {p} vs {want}");
+            }
+        }
+    }
+
+    #[test]
     fn a_batch_gives_each_sample_the_outputs_it_gets_alone() {
         // Eval mode (running statistics): batch items must not see each other.
         let cfg = micro();
