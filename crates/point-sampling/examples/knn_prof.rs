@@ -1,8 +1,10 @@
 //! Profiling helper: runs one search of FFB6D's pyramid on the real YCB-Video frame
 //! repeatedly (for `perf record`). `cargo run --release -p point-sampling --example
 //! knn_prof -- <mode> [iterations] [per_cell] [sub|tile] [margin]`; modes: self16, r2p,
-//! grid3200, grid800, grid200, p2r3200, p2r800 (voxel index), self16ring, self16tiled,
-//! ring3200, ring800 (projected index), pyramid (the whole `IndexPyramid::build`), calib.
+//! grid3200, grid800, grid200, p2r3200, p2r800 (voxel index), self16ring, self16window,
+//! self16tiled,
+//! ring3200, ring800 (projected index), pyramid (the whole `IndexPyramid::build`), prepare
+//! (the whole `prepare_ffb6d`), calib.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // profiling tool on fixed files
 
@@ -86,6 +88,9 @@ fn main() {
                 }
                 best
             }
+            "prepare" => {
+                prepare_ffb6d(&depth, &rgb, &k, &Ffb6dConfig::default(), 7).unwrap().choose
+            }
             "pyramid" => {
                 let p = point_sampling::IndexPyramid::build(
                     &inp.xyz,
@@ -98,6 +103,15 @@ fn main() {
                 .unwrap();
                 p.ds[0].p2r_idx.clone()
             }
+            "self16window" => point_sampling::grid_knn::knn_self_rows_window(
+                &point_sampling::ProjectedIndex::new(
+                    &inp.xyz,
+                    point_sampling::Projection::from_intrinsics(&k),
+                    per_cell,
+                )
+                .unwrap(),
+                16,
+            ),
             "self16ring" => point_sampling::grid_knn::knn_self_rows_ring(
                 &point_sampling::ProjectedIndex::new(
                     &inp.xyz,

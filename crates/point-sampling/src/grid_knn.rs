@@ -11,8 +11,12 @@
 //! `fy`, `Y_q`), by Cauchy–Schwarz on `X_c/Z_c − X_q/Z_q`. The bound holds for any
 //! positive `fx`, `fy`, so the intrinsics only affect speed, never the result.
 //!
-//! Two exact strategies share this bound: one ring search per query
-//! ([`knn_rows_ring`]), and a tiled search ([`knn_rows_tiled`]) in which the queries
+//! Three exact strategies share this bound: one window of cells per query
+//! ([`knn_rows_window`], [`knn_self_rows_window`]: the queries in cell order, each
+//! window sized by its predecessor's need, its points ranked exactly by
+//! `crate::kbest` and accepted when the bound window of the k-th distance lies
+//! inside it, else grown, with the ring search as the last resort), one ring search
+//! per query ([`knn_rows_ring`]), and a tiled search ([`knn_rows_tiled`]) in which the queries
 //! falling into a tile of cells share one gathered candidate list (the tile's cells
 //! widened by a margin), screened in f32 (a point can be among the exact k best only
 //! if its f32 distance is within a factor `1 + 4·10⁻⁶` of the k-th smallest f32
@@ -31,6 +35,8 @@
 //!   brute force for every query (non-finite distances sort last, `f64::total_cmp`);
 //! * a query with `Z ≤ 0` (e.g. a hole pixel) is answered by brute force;
 //! * when the set has fewer than `k` points the result holds all of them.
+
+use crate::kbest::{index_of, key_dist, key_rank, rank_of, Candidates};
 
 /// Pinhole projection used to bin points: `u = fx·X/Z + cx`, `v = fy·Y/Z + cy`
 /// (pixels). `fx`, `fy` must be finite and positive.
@@ -158,6 +164,19 @@ struct TileScratch {
     cz: Vec<f32>,
     d32: Vec<f32>,
     sel: Vec<(f32, u32)>,
+}
+
+/// Per-thread scratch of [`ProjectedIndex::query_window`].
+#[derive(Debug)]
+struct WindowScratch {
+    cand: Candidates,
+    top: TopK,
+}
+
+impl WindowScratch {
+    fn new(k: usize) -> Self {
+        WindowScratch { cand: Candidates::default(), top: TopK::new(k) }
+    }
 }
 
 /// A query's projection data for the window bound (see [`ProjectedIndex::window`]).
@@ -401,6 +420,128 @@ impl ProjectedIndex {
             cell_v(qp.vq - bv).max(0),
             cell_v(qp.vq + bv).min(ch - 1),
         )
+    }
+
+    /// Exact k-NN of `q` (`kk = min(k, len)` results written to `out`) from one
+    /// window of cells around its projection, of half-width `w_px` (pixels) at first.
+    /// The window's points (plus the unbinned ones) are ranked exactly
+    /// ([`Candidates`]); the answer is accepted when the bound window of the k-th
+    /// distance lies inside the gathered cells (or they are the whole grid), else the
+    /// window grows to that bound (a few times) before the ring search answers.
+    /// Only candidates within squared distance `d_guess` (m²) are ranked while at
+    /// least `kk` of them are (exact: all others are farther than the k-th); a guess
+    /// that leaves fewer is dropped. Returns the half-width the accepted answer needed
+    /// and its k-th squared distance (the next nearby query's guesses), or `None`
+    /// when the ring search or brute force answered.
+    fn query_window(
+        &self,
+        q: &[f32; 3],
+        self_idx: Option<u32>,
+        kk: usize,
+        w_px: f64,
+        d_guess: f64,
+        sc: &mut WindowScratch,
+        out: &mut [u32],
+    ) -> Option<(f64, f64)> {
+        let si = self_idx.unwrap_or(0);
+        let ring = |sc: &mut WindowScratch, out: &mut [u32]| {
+            self.query(q, self_idx, &mut sc.top);
+            sc.top.write(out, si);
+            None
+        };
+        if kk == 0 || self.pts64.is_empty() {
+            return ring(sc, out);
+        }
+        let Some(qp) = self.query_proj(q) else { return ring(sc, out) };
+        let (cw, ch) = (self.cw as i64, self.ch as i64);
+        let cell = self.cell;
+        let cell_u = |u: f64| floor_i64(((u - self.u0) / cell).clamp(-1.0, cw as f64));
+        let cell_v = |v: f64| floor_i64(((v - self.v0) / cell).clamp(-1.0, ch as f64));
+        let q64 = [q[0] as f64, q[1] as f64, q[2] as f64];
+        let dh = dist2_f64(&[0.0; 3], q);
+        let mut w = if w_px.is_finite() { w_px.max(1e-3) } else { cell };
+        let mut thr = if d_guess >= 0.0 { d_guess } else { f64::INFINITY };
+        for _ in 0..5 {
+            let (cu0, cu1) = (cell_u(qp.uq - w).max(0), cell_u(qp.uq + w).min(cw - 1));
+            let (cv0, cv1) = (cell_v(qp.vq - w).max(0), cell_v(qp.vq + w).min(ch - 1));
+            let whole = cu0 == 0 && cv0 == 0 && cu1 == cw - 1 && cv1 == ch - 1;
+            let c = &mut sc.cand;
+            c.clear();
+            if cu0 <= cu1 {
+                for v in cv0..=cv1 {
+                    let row = (v * cw) as usize;
+                    let a = self.start[row + cu0 as usize] as usize;
+                    let b = self.start[row + cu1 as usize + 1] as usize;
+                    let (pts, idx) = (&self.pts64[a..b], &self.idx[a..b]);
+                    c.extend_within(
+                        b - a,
+                        thr,
+                        |j| {
+                            let p = &pts[j];
+                            let (dx, dy, dz) = (p[0] - q64[0], p[1] - q64[1], p[2] - q64[2]);
+                            dx * dx + dy * dy + dz * dz
+                        },
+                        |j| rank_of(idx[j], self_idx),
+                    );
+                }
+            }
+            // Unbinned points: tested without the threshold (NaN distances too).
+            for (p, &i) in self.other_pts.iter().zip(&self.other_idx) {
+                c.push(dist2_f64(p, q), rank_of(i, self_idx));
+            }
+            // All holes are at the same distance: only the k lowest indices can enter.
+            for &i in self.holes.iter().take(kk) {
+                c.push(dh, rank_of(i, self_idx));
+            }
+            if c.len() < kk {
+                if thr < f64::INFINITY {
+                    thr = f64::INFINITY;
+                    continue;
+                }
+                if !whole {
+                    w *= 2.0;
+                    continue;
+                }
+            }
+            let best = c.select(kk);
+            let dk = best.last().map_or(f64::INFINITY, |&b| key_dist(b));
+            // Filtered-out binned points are farther than `thr`: the list is the exact
+            // k best only when its k-th is within `thr` (unbinned points may fill it
+            // beyond).
+            let within = dk <= thr;
+            if thr < f64::INFINITY && !within {
+                thr = f64::INFINITY;
+                continue;
+            }
+            let r = dk.sqrt();
+            let need = if r < qp.z {
+                let f = r / (qp.z - r);
+                Some((f * qp.ku + qp.margin).max(f * qp.kv + qp.margin))
+            } else {
+                None
+            };
+            let covered = whole || {
+                let (a, b, c, d) = self.window(&qp, dk);
+                need.is_some() && a >= cu0 && b <= cu1 && c >= cv0 && d <= cv1
+            };
+            if covered {
+                for (o, &b) in out.iter_mut().zip(best) {
+                    *o = index_of(key_rank(b), si);
+                }
+                return Some((need.unwrap_or(w), dk));
+            }
+            match need {
+                Some(n) if n.is_finite() => w = w.max(n * (1.0 + 1e-9) + 1e-6),
+                _ => break,
+            }
+        }
+        ring(sc, out)
+    }
+
+    /// Points in cell order: `(binned slot order → point index)`; the unbinned points
+    /// follow in ascending index.
+    fn cell_order(&self) -> impl Iterator<Item = u32> + '_ {
+        self.idx.iter().chain(&self.holes).chain(&self.other_idx).copied()
     }
 
     /// Adds the unbinned points (holes, `Z ≤ 0`, non-finite) to `top`.
@@ -827,21 +968,135 @@ pub fn knn_brute_force(
 /// (exact). Queries exactly at the origin (hole pixels) share one answer.
 ///
 /// Many 1-NN queries per point (FFB6D's pixel → point searches) use the tiled search
-/// ([`knn_rows_tiled`]), everything else one ring search per query
-/// ([`knn_rows_ring`]): the faster of the two on the YCB-Video frame
-/// (`ffb6d_timing` example, `TILING=1`). Both give the same rows.
+/// ([`knn_rows_tiled`]), everything else one window per query
+/// ([`knn_rows_window`]; on the YCB-Video frame it beats the ring search
+/// [`knn_rows_ring`], `knn_prof self16window` vs `self16ring`: 16 vs 28 CPU-ms for
+/// the 12,800 × 16 self-query). All give the same rows.
 pub fn knn_rows(index: &ProjectedIndex, queries: &[[f32; 3]], k: usize) -> Vec<u32> {
     if k <= 1 && queries.len() >= 5 * index.len() {
         index.knn_tiled(queries, false, k, 1, 1)
     } else {
-        knn_rows_ring(index, queries, k)
+        knn_rows_window(index, queries, k)
     }
 }
 
 /// Self-k-NN rows of every point of the set (the point itself first), row-major
-/// `len × min(k, len)`, in parallel ([`knn_self_rows_ring`]).
+/// `len × min(k, len)`, in parallel ([`knn_self_rows_window`]).
 pub fn knn_self_rows(index: &ProjectedIndex, k: usize) -> Vec<u32> {
-    knn_self_rows_ring(index, k)
+    knn_self_rows_window(index, k)
+}
+
+/// Growth of a query's first window over the half-width its predecessor in cell
+/// order needed.
+const WINDOW_GUESS_GROWTH: f64 = 1.2;
+
+/// Growth of a query's candidate threshold (squared distance) over its
+/// predecessor's k-th squared distance.
+const DIST_GUESS_GROWTH: f64 = 1.5;
+
+/// Queries per parallel chunk of the window searches (in cell order: the chunk's
+/// windows are neighbours).
+const WINDOW_CHUNK: usize = 128;
+
+/// Rows of the window search ([`ProjectedIndex::query_window`]) for the queries
+/// `order` (query indices, in cell order so that each query's window guess comes from
+/// a neighbour), written to row `order[j]` of the result (row-major
+/// `n_rows × kk`). `query(i)` is query `i`, `self_query`: query `i` is point `i`.
+fn window_rows<Q>(
+    index: &ProjectedIndex,
+    order: &[u32],
+    n_rows: usize,
+    kk: usize,
+    self_query: bool,
+    query: Q,
+) -> Vec<u32>
+where
+    Q: Fn(u32) -> [f32; 3] + Sync,
+{
+    use rayon::prelude::*;
+    let origin_row = if self_query { Vec::new() } else { index.knn(&[0.0; 3], kk) };
+    // The first guess: about 2k points per window at the mean density.
+    let w0 = index.cell * ((2.0 * kk as f64).sqrt() * 0.5).max(1.0);
+    let mut sorted = vec![0u32; order.len() * kk];
+    sorted.par_chunks_mut(kk * WINDOW_CHUNK).zip(order.par_chunks(WINDOW_CHUNK)).for_each(
+        |(o, qs)| {
+            let mut sc = WindowScratch::new(kk);
+            let (mut w, mut dg) = (w0, f64::INFINITY);
+            for (row, &qi) in o.chunks_mut(kk).zip(qs) {
+                let q = query(qi);
+                if !self_query && q == [0.0; 3] {
+                    row.copy_from_slice(&origin_row);
+                    continue;
+                }
+                let si = self_query.then_some(qi);
+                if let Some((need, dk)) = index.query_window(&q, si, kk, w, dg, &mut sc, row) {
+                    w = need * WINDOW_GUESS_GROWTH;
+                    dg = dk * DIST_GUESS_GROWTH;
+                }
+            }
+        },
+    );
+    let mut pos = vec![u32::MAX; n_rows];
+    for (j, &qi) in order.iter().enumerate() {
+        pos[qi as usize] = j as u32;
+    }
+    let mut out = vec![0u32; n_rows * kk];
+    out.par_chunks_mut(kk * 256).enumerate().for_each(|(c, o)| {
+        for (r, row) in o.chunks_mut(kk).enumerate() {
+            let j = pos[c * 256 + r] as usize;
+            row.copy_from_slice(&sorted[j * kk..(j + 1) * kk]);
+        }
+    });
+    out
+}
+
+/// Self-k-NN rows as [`knn_self_rows`], by one window per point in cell order
+/// (exact; [`ProjectedIndex::query_window`]).
+pub fn knn_self_rows_window(index: &ProjectedIndex, k: usize) -> Vec<u32> {
+    let kk = k.min(index.len());
+    if kk == 0 {
+        return Vec::new();
+    }
+    let order: Vec<u32> = index.cell_order().collect();
+    window_rows(index, &order, index.len(), kk, true, |i| index.all[i as usize])
+}
+
+/// `k`-NN rows as [`knn_rows`], by one window per query, the queries taken in the
+/// order of their projection's cell (exact; [`ProjectedIndex::query_window`]).
+pub fn knn_rows_window(index: &ProjectedIndex, queries: &[[f32; 3]], k: usize) -> Vec<u32> {
+    let kk = k.min(index.len());
+    if kk == 0 || queries.is_empty() {
+        return Vec::new();
+    }
+    let n_cells = index.cw * index.ch;
+    // Counting sort of the queries by cell (`n_cells`: not projectable or off-grid).
+    let cell_of: Vec<u32> = queries
+        .iter()
+        .map(|q| {
+            index
+                .query_proj(q)
+                .and_then(|qp| {
+                    let fu = ((qp.uq - index.u0) / index.cell).floor();
+                    let fv = ((qp.vq - index.v0) / index.cell).floor();
+                    (fu >= 0.0 && fv >= 0.0 && fu < index.cw as f64 && fv < index.ch as f64)
+                        .then(|| fv as u32 * index.cw as u32 + fu as u32)
+                })
+                .unwrap_or(n_cells as u32)
+        })
+        .collect();
+    let mut start = vec![0u32; n_cells + 2];
+    for &c in &cell_of {
+        start[c as usize + 1] += 1;
+    }
+    for c in 0..=n_cells {
+        start[c + 1] += start[c];
+    }
+    let mut order = vec![0u32; queries.len()];
+    for (qi, &c) in cell_of.iter().enumerate() {
+        order[start[c as usize] as usize] = qi as u32;
+        start[c as usize] += 1;
+    }
+    window_rows(index, &order, queries.len(), kk, false, |i| queries[i as usize])
 }
 
 /// `k`-NN rows as [`knn_rows`], by one ring search per query (no tiling).
@@ -968,8 +1223,11 @@ mod tests {
                 prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, &pts[i], kk, Some(i as u32)));
                 prop_assert_eq!(row[0], i as u32);
             }
-            // Both strategies behind `knn_rows`, whatever it picks for this size.
+            // Every strategy, whatever `knn_rows` picks for this size.
             prop_assert_eq!(knn_rows_ring(&idx, &queries, k), rows.clone());
+            prop_assert_eq!(knn_rows_window(&idx, &queries, k), rows.clone());
+            prop_assert_eq!(knn_self_rows_window(&idx, k), selfr.clone());
+            prop_assert_eq!(knn_self_rows_ring(&idx, k), selfr.clone());
             prop_assert_eq!(knn_rows_tiled(&idx, &queries, false, k, 1, 1), rows);
             prop_assert_eq!(knn_rows_tiled(&idx, &[], true, k, 2, 1), selfr);
         }

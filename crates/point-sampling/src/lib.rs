@@ -9,6 +9,7 @@ use std::num::NonZero;
 
 pub mod ffb6d;
 pub mod grid_knn;
+mod kbest;
 pub mod normalspeed;
 pub mod organized;
 pub mod pyramid;

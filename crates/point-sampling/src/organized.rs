@@ -29,6 +29,7 @@ use std::sync::OnceLock;
 use rayon::prelude::*;
 
 use crate::grid_knn::{dist2_f64, IndexError, ProjectedIndex, Projection};
+use crate::kbest::{key_dist, key_rank, Candidates};
 
 /// Widest window half-width (pixels) the direct searches try before handing the query
 /// to the general index.
@@ -82,60 +83,6 @@ impl QProj {
     }
 }
 
-/// Sorted `k` best `(distance, index)` pairs, ties by ascending index.
-#[derive(Debug, Clone)]
-struct Best {
-    k: usize,
-    d: Vec<f64>,
-    i: Vec<u32>,
-}
-
-impl Best {
-    fn new(k: usize) -> Self {
-        Best { k, d: Vec::with_capacity(k + 1), i: Vec::with_capacity(k + 1) }
-    }
-
-    fn clear(&mut self) {
-        self.d.clear();
-        self.i.clear();
-    }
-
-    #[inline(always)]
-    fn full(&self) -> bool {
-        self.d.len() >= self.k
-    }
-
-    #[inline(always)]
-    fn worst(&self) -> f64 {
-        if self.full() {
-            self.d[self.k - 1]
-        } else {
-            f64::INFINITY
-        }
-    }
-
-    /// Inserts `(d, i)`; `d` must not be NaN.
-    #[inline(always)]
-    fn push(&mut self, d: f64, i: u32) {
-        if self.full() {
-            let last = self.k - 1;
-            if d > self.d[last] || (d == self.d[last] && i > self.i[last]) {
-                return;
-            }
-            self.d.pop();
-            self.i.pop();
-        }
-        self.d.push(d);
-        self.i.push(i);
-        let mut p = self.d.len() - 1;
-        while p > 0 && (self.d[p - 1] > d || (self.d[p - 1] == d && self.i[p - 1] > i)) {
-            self.d.swap(p - 1, p);
-            self.i.swap(p - 1, p);
-            p -= 1;
-        }
-    }
-}
-
 /// A stride-`s` fusion grid (see the module docs) prepared for the direct searches.
 /// Indices are grid pixel indices `i·gw + j`.
 #[derive(Debug)]
@@ -154,6 +101,38 @@ pub struct OrganizedGrid<'a> {
     other: Vec<u32>,
     /// The general index over all pixels, built on first need (fallback queries).
     index: OnceLock<Result<ProjectedIndex, IndexError>>,
+    /// Per-pixel data of the scatter certificate, built on first need.
+    cert: OnceLock<Vec<PixCert>>,
+}
+
+/// Per-pixel data of the certificate of [`OrganizedGrid::nn_of_points`]: the pixel's
+/// `Z`, its re-projection's offsets `|u − s·j|`, `|v − s·i|` (pixels) from the
+/// nominal position, `1/k_u`, `1/k_v` and the margin of [`QProj`]; `z = 0` for a
+/// pixel that does not project.
+#[derive(Debug, Clone, Copy)]
+struct PixCert {
+    z: f64,
+    du: f64,
+    dv: f64,
+    iku: f64,
+    ikv: f64,
+    margin: f64,
+}
+
+impl PixCert {
+    /// True when every point within squared distance `d2` of the pixel projects
+    /// within `w` pixels (Chebyshev) of its nominal position: the test
+    /// `B_a(r) + d_a ≤ w` of both axes ([`QProj::bound`], `B = f·k + margin`,
+    /// `f = r/(Z − r)`) solved for `r`: `f ≤ F = min_a (w − margin − d_a)/k_a`, i.e.
+    /// `r ≤ F·Z/(1 + F)` (which implies `r < Z`), shrunk by a relative `10⁻¹²`
+    /// against rounding (the margin of the bound is far larger).
+    #[inline(always)]
+    fn covers(&self, d2: f64, w: f64) -> bool {
+        let f =
+            ((w - self.margin - self.du) * self.iku).min((w - self.margin - self.dv) * self.ikv);
+        let t = f * self.z / (1.0 + f);
+        self.z > 0.0 && f >= 0.0 && d2 <= t * t * (1.0 - 1e-12)
+    }
 }
 
 impl<'a> OrganizedGrid<'a> {
@@ -213,6 +192,7 @@ impl<'a> OrganizedGrid<'a> {
             holes: Vec::new(),
             other: Vec::new(),
             index: OnceLock::new(),
+            cert: OnceLock::new(),
         };
         for (du, dv, h, o) in parts {
             grid.dev_u = grid.dev_u.max(du);
@@ -274,11 +254,9 @@ impl<'a> OrganizedGrid<'a> {
         let mut out = vec![0u32; queries.len() * kk];
         out.par_chunks_mut(kk * 32).zip(queries.par_chunks(32)).try_for_each(
             |(o, qs)| -> Result<(), IndexError> {
-                let mut best = Best::new(kk);
+                let mut c = Candidates::default();
                 for (row, q) in o.chunks_mut(kk).zip(qs) {
-                    if self.knn_direct(q, w0, &mut best) {
-                        row.copy_from_slice(&best.i);
-                    } else {
+                    if !self.knn_direct(q, kk, w0, &mut c, row) {
                         row.copy_from_slice(&self.index()?.knn(q, kk));
                     }
                 }
@@ -288,45 +266,62 @@ impl<'a> OrganizedGrid<'a> {
         Ok(out)
     }
 
-    /// k-NN of `q` by growing windows; false when the general index must answer.
-    fn knn_direct(&self, q: &[f32; 3], w0: f64, best: &mut Best) -> bool {
+    /// k-NN of `q` by growing windows, written to `row` (`k` entries); false when the
+    /// general index must answer.
+    fn knn_direct(
+        &self,
+        q: &[f32; 3],
+        k: usize,
+        w0: f64,
+        c: &mut Candidates,
+        row: &mut [u32],
+    ) -> bool {
         let Some(qp) = QProj::new(&self.proj, q) else { return false };
         let (mut wu, mut wv) = (w0, w0);
         let dh = dist2_f64(&[0.0; 3], q);
+        let q64 = [q[0] as f64, q[1] as f64, q[2] as f64];
         loop {
-            best.clear();
+            c.clear();
             if let (Some((j0, j1)), Some((i0, i1))) =
                 (self.range(qp.u, wu, self.gw), self.range(qp.v, wv, self.gh))
             {
                 for i in i0..=i1 {
-                    let base = i * self.gw;
-                    for (j, p) in self.pts[base + j0..=base + j1].iter().enumerate() {
-                        if p[2] > 0.0 {
-                            let d = dist2_f64(p, q);
-                            if d <= best.worst() {
-                                best.push(d, (base + j0 + j) as u32);
+                    let base = i * self.gw + j0;
+                    let pts = &self.pts[base..=i * self.gw + j1];
+                    // Pixels with Z ≤ 0 are not candidates here (NaN is never within
+                    // the threshold): they are the holes and `other`, added below.
+                    c.extend_within(
+                        pts.len(),
+                        f64::INFINITY,
+                        |j| {
+                            let p = &pts[j];
+                            let (dx, dy, dz) =
+                                (p[0] as f64 - q64[0], p[1] as f64 - q64[1], p[2] as f64 - q64[2]);
+                            if p[2] > 0.0 {
+                                dx * dx + dy * dy + dz * dz
+                            } else {
+                                f64::NAN
                             }
-                        }
-                    }
+                        },
+                        |j| (base + j) as u32 + 1,
+                    );
                 }
             }
             // Pixels that are not binned: holes (all at distance |q|², only the k
             // lowest indices can enter) and the rest (checked one by one). Non-hole
             // pixels with Z > 0 that are not finite cannot occur here (they would be
             // in `other`).
-            if dh <= best.worst() {
-                for &h in self.holes.iter().take(best.k) {
-                    best.push(dh, h);
-                }
+            for &h in self.holes.iter().take(k) {
+                c.push(dh, h + 1);
             }
             for &o in &self.other {
                 let d = dist2_f64(&self.pts[o as usize], q);
                 if d.is_nan() {
                     return false;
                 }
-                best.push(d, o);
+                c.push(d, o + 1);
             }
-            if !best.full() {
+            if c.len() < k {
                 if wu >= MAX_WINDOW_PX && wv >= MAX_WINDOW_PX {
                     return false;
                 }
@@ -334,7 +329,9 @@ impl<'a> OrganizedGrid<'a> {
                 wv = (wv * 2.0).min(MAX_WINDOW_PX);
                 continue;
             }
-            let Some((bu, bv)) = qp.bound(best.worst()) else { return false };
+            let best = c.select(k);
+            let dk = best.last().map_or(f64::INFINITY, |&b| key_dist(b));
+            let Some((bu, bv)) = qp.bound(dk) else { return false };
             let (nu, nv) = (bu + self.dev_u, bv + self.dev_v);
             // Covered by the window, or the window spans the whole grid.
             let (u_max, v_max) =
@@ -342,6 +339,9 @@ impl<'a> OrganizedGrid<'a> {
             let u_ok = nu <= wu || (qp.u - wu <= 0.0 && qp.u + wu >= u_max);
             let v_ok = nv <= wv || (qp.v - wv <= 0.0 && qp.v + wv >= v_max);
             if u_ok && v_ok {
+                for (o, &b) in row.iter_mut().zip(best) {
+                    *o = key_rank(b) - 1;
+                }
                 return true;
             }
             if nu > MAX_WINDOW_PX || nv > MAX_WINDOW_PX {
@@ -352,6 +352,27 @@ impl<'a> OrganizedGrid<'a> {
             wu = wu.max(nu * (1.0 + 1e-9) + 1e-6);
             wv = wv.max(nv * (1.0 + 1e-9) + 1e-6);
         }
+    }
+
+    /// [`PixCert`] of every pixel, in parallel.
+    fn pixel_certs(&self) -> Vec<PixCert> {
+        let (gw, s) = (self.gw, self.stride);
+        self.pts
+            .par_iter()
+            .with_min_len(2048)
+            .enumerate()
+            .map(|(g, q)| match QProj::new(&self.proj, q) {
+                Some(qp) => PixCert {
+                    z: qp.z,
+                    du: (qp.u - s * (g % gw) as f64).abs(),
+                    dv: (qp.v - s * (g / gw) as f64).abs(),
+                    iku: 1.0 / qp.ku,
+                    ikv: 1.0 / qp.kv,
+                    margin: qp.margin,
+                },
+                None => PixCert { z: 0.0, du: 0.0, dv: 0.0, iku: 0.0, ikv: 0.0, margin: 0.0 },
+            })
+            .collect()
     }
 
     /// The nearest of `points` (ties: lowest index) of every grid pixel, `gw·gh`
@@ -375,6 +396,7 @@ impl<'a> OrganizedGrid<'a> {
             }
         }
         proj_pts.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        let cert = self.cert.get_or_init(|| self.pixel_certs());
         let origin_nn = OnceLock::new();
         let gw = self.gw;
         let band = 8usize;
@@ -394,41 +416,37 @@ impl<'a> OrganizedGrid<'a> {
                 let p = &points[pi as usize];
                 for i in r0.max(i_lo)..=r1.min(i_hi) {
                     let base = (i - i_lo) * gw;
-                    for j in c0..=c1 {
-                        let g = base + j;
-                        let d = dist2_f64(p, &self.pts[i * gw + j]);
-                        if d < bd[g] || (d == bd[g] && pi < bi[g]) {
-                            bd[g] = d;
-                            bi[g] = pi;
-                        }
+                    let row = &self.pts[i * gw + c0..=i * gw + c1];
+                    let bdr = &mut bd[base + c0..=base + c1];
+                    let bir = &mut bi[base + c0..=base + c1];
+                    // Branch-free update (the winner changes unpredictably).
+                    for ((q, bd), bi) in row.iter().zip(bdr).zip(bir) {
+                        let d = dist2_f64(p, q);
+                        let better = (d < *bd) | ((d == *bd) & (pi < *bi));
+                        *bd = if better { d } else { *bd };
+                        *bi = if better { pi } else { *bi };
                     }
                 }
             }
+            let cert = &cert[i_lo * gw..];
             for (o_g, (g, q)) in o.iter_mut().zip(self.pts[i_lo * gw..].iter().enumerate()) {
-                let (i, j) = (i_lo + g / gw, g % gw);
-                *o_g = match QProj::new(&self.proj, q) {
-                    Some(qp) => {
-                        let covered = bi[g] != u32::MAX
-                            && qp.bound(bd[g]).is_some_and(|(bu, bv)| {
-                                bu + (qp.u - self.stride * j as f64).abs() <= w
-                                    && bv + (qp.v - self.stride * i as f64).abs() <= w
-                            });
-                        if covered {
-                            let (mut d0, mut i0) = (bd[g], bi[g]);
-                            for &e in &extra {
-                                let d = dist2_f64(&points[e as usize], q);
-                                if d.total_cmp(&d0).then(e.cmp(&i0)).is_lt() {
-                                    (d0, i0) = (d, e);
-                                }
+                *o_g = if cert[g].z > 0.0 {
+                    if bi[g] != u32::MAX && cert[g].covers(bd[g], w) {
+                        let (mut d0, mut i0) = (bd[g], bi[g]);
+                        for &e in &extra {
+                            let d = dist2_f64(&points[e as usize], q);
+                            if d.total_cmp(&d0).then(e.cmp(&i0)).is_lt() {
+                                (d0, i0) = (d, e);
                             }
-                            i0
-                        } else {
-                            index.knn(q, 1).first().copied().unwrap_or(0)
                         }
+                        i0
+                    } else {
+                        index.knn(q, 1).first().copied().unwrap_or(0)
                     }
-                    None if *q == [0.0; 3] => *origin_nn
-                        .get_or_init(|| index.knn(&[0.0; 3], 1).first().copied().unwrap_or(0)),
-                    None => index.knn(q, 1).first().copied().unwrap_or(0),
+                } else if *q == [0.0; 3] {
+                    *origin_nn.get_or_init(|| index.knn(&[0.0; 3], 1).first().copied().unwrap_or(0))
+                } else {
+                    index.knn(q, 1).first().copied().unwrap_or(0)
                 };
             }
         });

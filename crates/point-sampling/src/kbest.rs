@@ -1,0 +1,207 @@
+//! Exact selection of the `k` best candidates of one query from a gathered candidate
+//! list, shared by the window searches of [`crate::grid_knn`] and
+//! [`crate::organized`].
+//!
+//! A candidate is a squared distance `d` (f64, non-negative or NaN) and a rank: `0`
+//! for the query itself in self-queries, `index + 1` otherwise, so that sorting by
+//! `(d, rank)` gives "nearest first, equal distances by ascending index, the query
+//! itself first". Both are packed into one `u128` key whose integer order is
+//! `f64::total_cmp` on the distance, then the rank (the brute-force reference's
+//! order, NaN of either sign included).
+
+/// Rank of point `i` (`0` for the query itself, else `i + 1`; fits `u32` for the at
+/// most `u32::MAX` points an index holds, whose indices are `< u32::MAX`).
+#[inline(always)]
+pub(crate) fn rank_of(i: u32, self_idx: Option<u32>) -> u32 {
+    if Some(i) == self_idx {
+        0
+    } else {
+        i.wrapping_add(1)
+    }
+}
+
+/// Point index of a rank (inverse of [`rank_of`]).
+#[inline(always)]
+pub(crate) fn index_of(rank: u32, self_idx: u32) -> u32 {
+    if rank == 0 {
+        self_idx
+    } else {
+        rank - 1
+    }
+}
+
+/// Per-thread scratch list of `(d, rank)` candidates.
+///
+/// [`Candidates::select`] ranks `u64` keys (cheap to move, so the standard library's
+/// branch-free small sorts apply): the order-preserving bits of `d` with their low
+/// [`SLOT_BITS`] replaced by the candidate's slot. That order is exact except among
+/// candidates whose distances agree in all the other bits (exact ties, or
+/// distances within a relative ~2⁻⁴² of each other); when such a group touches the
+/// selected k, all candidates are ranked again by the full `u128` key.
+#[derive(Debug, Default, Clone)]
+pub(crate) struct Candidates {
+    /// Order-preserving distance bits ([`dist_bits`]) and rank of each candidate.
+    m: Vec<u64>,
+    r: Vec<u32>,
+    keys: Vec<u64>,
+    wide: Vec<u128>,
+    best: Vec<u128>,
+}
+
+/// Slot bits of the fast keys (lists up to `2^SLOT_BITS` candidates).
+const SLOT_BITS: u32 = 10;
+const SLOT_MASK: u64 = (1 << SLOT_BITS) - 1;
+
+impl Candidates {
+    #[inline(always)]
+    pub(crate) fn clear(&mut self) {
+        self.m.clear();
+        self.r.clear();
+    }
+
+    #[inline(always)]
+    pub(crate) fn len(&self) -> usize {
+        self.m.len()
+    }
+
+    /// Adds a candidate.
+    #[inline(always)]
+    pub(crate) fn push(&mut self, d: f64, rank: u32) {
+        self.m.push(dist_bits(d));
+        self.r.push(rank);
+    }
+
+    /// Adds the candidates `(d(j), rank(j))`, `j = 0..n`, whose distance is `≤ thr`,
+    /// without a branch per candidate.
+    #[inline(always)]
+    pub(crate) fn extend_within(
+        &mut self,
+        n: usize,
+        thr: f64,
+        mut d: impl FnMut(usize) -> f64,
+        mut rank: impl FnMut(usize) -> u32,
+    ) {
+        let mut len = self.m.len();
+        self.m.resize(len + n, 0);
+        self.r.resize(len + n, 0);
+        let (m, r) = (&mut self.m[..len + n], &mut self.r[..len + n]);
+        for j in 0..n {
+            let dj = d(j);
+            m[len] = dist_bits(dj);
+            r[len] = rank(j);
+            len += usize::from(dj <= thr);
+        }
+        self.m.truncate(len);
+        self.r.truncate(len);
+    }
+
+    /// The `min(k, len)` best candidates as keys ([`key`]), sorted.
+    pub(crate) fn select(&mut self, k: usize) -> &[u128] {
+        let n = self.m.len();
+        let k = k.min(n);
+        self.best.clear();
+        if k == 0 {
+            return &self.best;
+        }
+        if n <= 1 << SLOT_BITS && self.select_fast(k) {
+            return &self.best;
+        }
+        self.wide.clear();
+        self.wide.extend(self.m.iter().zip(&self.r).map(|(&m, &r)| (m as u128) << 32 | r as u128));
+        if n > k {
+            self.wide.select_nth_unstable(k - 1);
+        }
+        self.wide[..k].sort_unstable();
+        self.best.extend_from_slice(&self.wide[..k]);
+        &self.best
+    }
+
+    /// The fast path of [`Candidates::select`]; false when a group of equal
+    /// truncated distances touches the selection (then nothing is written).
+    fn select_fast(&mut self, k: usize) -> bool {
+        let n = self.m.len();
+        self.keys.clear();
+        self.keys.extend(self.m.iter().enumerate().map(|(j, &m)| (m & !SLOT_MASK) | j as u64));
+        // Short lists: one sort (branch-free small sorts) beats selecting first.
+        if n <= 48 {
+            self.keys.sort_unstable();
+        } else if n > k {
+            self.keys.select_nth_unstable(k - 1);
+            self.keys[..k].sort_unstable();
+        }
+        let (top, rest) = self.keys.split_at_mut(k);
+        let t = |x: u64| x & !SLOT_MASK;
+        let tk = t(top[k - 1]);
+        if top.windows(2).any(|w| t(w[0]) == t(w[1])) || rest.iter().any(|&x| t(x) == tk) {
+            return false;
+        }
+        self.best.extend(top.iter().map(|&x| {
+            let j = (x & SLOT_MASK) as usize;
+            (self.m[j] as u128) << 32 | self.r[j] as u128
+        }));
+        true
+    }
+}
+
+/// The bits of `d` mapped so that unsigned order is `f64::total_cmp` (negative
+/// values: all bits flipped; others: sign bit set).
+#[inline(always)]
+fn dist_bits(d: f64) -> u64 {
+    let b = d.to_bits();
+    if b >> 63 == 1 {
+        !b
+    } else {
+        b | 1 << 63
+    }
+}
+
+/// The key of `(d, rank)`: [`dist_bits`] of `d`, then the rank.
+#[cfg(test)]
+#[inline(always)]
+pub(crate) fn key(d: f64, rank: u32) -> u128 {
+    (dist_bits(d) as u128) << 32 | rank as u128
+}
+
+/// Distance of a key.
+#[inline(always)]
+pub(crate) fn key_dist(key: u128) -> f64 {
+    let m = (key >> 32) as u64;
+    f64::from_bits(if m >> 63 == 1 { m & !(1 << 63) } else { !m })
+}
+
+/// Rank of a key.
+#[inline(always)]
+pub(crate) fn key_rank(key: u128) -> u32 {
+    key as u32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn selection_orders_by_distance_then_rank() {
+        let mut c = Candidates::default();
+        for (d, r) in [(0.5, 9), (0.25, 4), (0.5, 2), (0.0, 7), (f64::NAN, 1), (0.0, 3)] {
+            c.push(d, r);
+        }
+        let best: Vec<(f64, u32)> =
+            c.select(4).iter().map(|&k| (key_dist(k), key_rank(k))).collect();
+        assert_eq!(best, vec![(0.0, 3), (0.0, 7), (0.25, 4), (0.5, 2)]);
+        // NaN sorts last, a negative NaN first (`total_cmp`).
+        assert_eq!(key_rank(c.select(6)[5]), 1);
+        assert_eq!(c.select(10).len(), 6);
+        c.push(-f64::NAN, 11);
+        assert_eq!(key_rank(c.select(1)[0]), 11);
+        for d in [0.0, 1e-300, 0.3, 7.5e10, f64::INFINITY] {
+            assert_eq!(key_dist(key(d, 3)), d);
+        }
+        let mut v = [3.0, -1.0, 0.0, f64::NAN, -f64::NAN, 1e-9, f64::INFINITY];
+        let mut by_key = v;
+        by_key.sort_by_key(|&d| key(d, 0));
+        v.sort_by(f64::total_cmp);
+        assert_eq!(by_key.map(f64::to_bits), v.map(f64::to_bits));
+        assert_eq!(index_of(rank_of(5, Some(5)), 5), 5);
+        assert_eq!(index_of(rank_of(5, Some(2)), 2), 5);
+    }
+}
