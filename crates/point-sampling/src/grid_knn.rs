@@ -36,7 +36,7 @@
 //! * a query with `Z ≤ 0` (e.g. a hole pixel) is answered by brute force;
 //! * when the set has fewer than `k` points the result holds all of them.
 
-use crate::kbest::{index_of, key_dist, key_rank, rank_of, Candidates};
+use crate::kbest::{index_of, key_dist, key_rank, rank_of, Candidates, TopK};
 
 /// Pinhole projection used to bin points: `u = fx·X/Z + cx`, `v = fy·Y/Z + cy`
 /// (pixels). `fx`, `fy` must be finite and positive.
@@ -71,76 +71,6 @@ pub fn dist2_f64(a: &[f32; 3], b: &[f32; 3]) -> f64 {
     let dy = a[1] as f64 - b[1] as f64;
     let dz = a[2] as f64 - b[2] as f64;
     dx * dx + dy * dy + dz * dz
-}
-
-/// The `k` best (distance, rank, index) entries seen so far, sorted ascending.
-/// `rank` is 0 for the query itself (self-queries) and `index + 1` otherwise, so that
-/// ties at equal distance order by index with the query first.
-#[derive(Debug, Clone)]
-pub(crate) struct TopK {
-    k: usize,
-    d: Vec<f64>,
-    rank: Vec<u64>,
-}
-
-impl TopK {
-    pub(crate) fn new(k: usize) -> Self {
-        TopK { k, d: Vec::with_capacity(k + 1), rank: Vec::with_capacity(k + 1) }
-    }
-
-    fn clear(&mut self) {
-        self.d.clear();
-        self.rank.clear();
-    }
-
-    fn full(&self) -> bool {
-        self.d.len() >= self.k
-    }
-
-    /// The current k-th distance (`+inf` until full).
-    #[inline(always)]
-    fn worst(&self) -> f64 {
-        if self.full() {
-            self.d[self.k - 1]
-        } else {
-            f64::INFINITY
-        }
-    }
-
-    #[inline(always)]
-    fn push(&mut self, d: f64, rank: u64) {
-        if self.full() {
-            let last = self.k - 1;
-            // NaN never enters a full list (it would sort last).
-            match d.total_cmp(&self.d[last]) {
-                std::cmp::Ordering::Greater => return,
-                std::cmp::Ordering::Equal if rank > self.rank[last] => return,
-                _ => {}
-            }
-            self.d.pop();
-            self.rank.pop();
-        }
-        // Insertion step without a memmove call: append, then swap backwards.
-        self.d.push(d);
-        self.rank.push(rank);
-        let mut i = self.d.len() - 1;
-        while i > 0 {
-            let o = self.d[i - 1].total_cmp(&d).then(self.rank[i - 1].cmp(&rank));
-            if o != std::cmp::Ordering::Greater {
-                break;
-            }
-            self.d.swap(i - 1, i);
-            self.rank.swap(i - 1, i);
-            i -= 1;
-        }
-    }
-
-    /// Writes the indices (rank → index) into `out` (length ≤ k).
-    fn write(&self, out: &mut [u32], self_idx: u32) {
-        for (o, &r) in out.iter_mut().zip(&self.rank) {
-            *o = if r == 0 { self_idx } else { (r - 1) as u32 };
-        }
-    }
 }
 
 /// `x.floor() as i64` for `x` within ±2⁵³ (without a libm call on plain x86-64); NaN
@@ -371,7 +301,7 @@ impl ProjectedIndex {
         }
         // All holes are at the same distance: only the k lowest indices can enter.
         let dh = dist2_f64(&[0.0; 3], q);
-        for &i in self.holes.iter().take(top.k) {
+        for &i in self.holes.iter().take(top.k()) {
             top.push(dh, Self::rank(i, self_idx));
         }
     }
@@ -552,7 +482,7 @@ impl ProjectedIndex {
         }
         if !self.holes.is_empty() {
             let dh = dist2_f64(&[0.0; 3], q);
-            for &i in self.holes.iter().take(top.k) {
+            for &i in self.holes.iter().take(top.k()) {
                 top.push(dh, Self::rank(i, self_idx));
             }
         }
@@ -792,7 +722,7 @@ impl ProjectedIndex {
     /// k-NN among the binned points only (true), or, for a query that cannot use the
     /// bins, brute force over all points (false).
     fn query_binned(&self, q: &[f32; 3], self_idx: Option<u32>, top: &mut TopK) -> bool {
-        if top.k == 0 || self.n == 0 {
+        if top.k() == 0 || self.n == 0 {
             return false;
         }
         let finite = q.iter().all(|c| c.is_finite());
@@ -1254,8 +1184,13 @@ mod tests {
             let queries = scene(seed + 1, 40);
             let p = Projection { fx, fy: fx * 0.7, cx, cy: -cx };
             let idx = ProjectedIndex::new(&pts, p, 3.0).unwrap();
-            for q in &queries {
+            let rows = knn_rows_window(&idx, &queries, 16);
+            for (q, row) in queries.iter().zip(rows.chunks(16)) {
                 prop_assert_eq!(idx.knn(q, 16), knn_brute_force(&pts, q, 16, None));
+                prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, q, 16, None));
+            }
+            for (i, row) in knn_self_rows_window(&idx, 16).chunks(16).enumerate() {
+                prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, &pts[i], 16, Some(i as u32)));
             }
         }
     }

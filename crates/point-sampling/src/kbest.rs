@@ -1,6 +1,7 @@
-//! Exact selection of the `k` best candidates of one query from a gathered candidate
-//! list, shared by the window searches of [`crate::grid_knn`] and
-//! [`crate::organized`].
+//! The top-k lists of every exact k-NN search of the crate: [`Candidates`], the exact
+//! selection of the `k` best from a gathered candidate list (the window searches of
+//! [`crate::grid_knn`] and [`crate::organized`]), and [`TopK`], the incremental list
+//! of the ring and tiled searches ([`crate::grid_knn`]) and of [`crate::voxel_knn`].
 //!
 //! A candidate is a squared distance `d` (f64, non-negative or NaN) and a rank: `0`
 //! for the query itself in self-queries, `index + 1` otherwise, so that sorting by
@@ -175,6 +176,144 @@ pub(crate) fn key_rank(key: u128) -> u32 {
     key as u32
 }
 
+/// The k best `(distance², rank)` of one query, ascending by `(d, rank)` in the
+/// `f64::total_cmp` order (the one top-k list of the incremental searches: the ring
+/// search of [`crate::grid_knn`] and the group scans of [`crate::voxel_knn`]);
+/// `rank` as [`rank_of`] (widened). With an admission bound (see [`TopK::reset`])
+/// candidates beyond it are never admitted.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct TopK {
+    k: usize,
+    len: usize,
+    d: Vec<f64>,
+    r: Vec<u64>,
+    /// Admission bound: the initial bound until full, then the k-th distance.
+    worst: f64,
+}
+
+impl TopK {
+    /// An empty list of `k` entries without admission bound.
+    pub(crate) fn new(k: usize) -> Self {
+        let mut t = TopK::default();
+        t.reset(k, f64::INFINITY);
+        t
+    }
+
+    /// Empties the list for `k` entries; candidates with distance² `> bound` are not
+    /// admitted by [`TopK::push`] (pass `+inf` for none).
+    #[inline(always)]
+    pub(crate) fn reset(&mut self, k: usize, bound: f64) {
+        self.k = k;
+        self.len = 0;
+        if self.d.len() < k {
+            self.d.resize(k, 0.0);
+            self.r.resize(k, 0);
+        }
+        self.worst = bound;
+    }
+
+    /// Empties the list (same `k`, no admission bound).
+    #[inline(always)]
+    pub(crate) fn clear(&mut self) {
+        self.reset(self.k, f64::INFINITY);
+    }
+
+    /// Capacity `k`.
+    #[inline(always)]
+    pub(crate) fn k(&self) -> usize {
+        self.k
+    }
+
+    /// True when `k` entries are held.
+    #[inline(always)]
+    pub(crate) fn full(&self) -> bool {
+        self.len >= self.k
+    }
+
+    /// The admission bound: the k-th distance once full (`+inf`, or the bound of
+    /// [`TopK::reset`], before).
+    #[inline(always)]
+    pub(crate) fn worst(&self) -> f64 {
+        self.worst
+    }
+
+    /// Admits `(d, rank)` when it is among the k best and within the admission
+    /// bound. NaN distances (and a NaN k-th) take [`TopK::push_total`].
+    #[inline(always)]
+    pub(crate) fn push(&mut self, d: f64, rank: u64) {
+        if d > self.worst {
+            return;
+        }
+        if d.is_nan() || self.worst.is_nan() {
+            return self.push_total(d, rank);
+        }
+        if self.k == 0 {
+            return;
+        }
+        let mut i = if self.len < self.k {
+            self.len += 1;
+            self.len - 1
+        } else {
+            let last = self.k - 1;
+            if d == self.d[last] && rank > self.r[last] {
+                return;
+            }
+            last
+        };
+        while i > 0 {
+            let (pd, pr) = (self.d[i - 1], self.r[i - 1]);
+            if pd < d || (pd == d && pr < rank) {
+                break;
+            }
+            self.d[i] = pd;
+            self.r[i] = pr;
+            i -= 1;
+        }
+        self.d[i] = d;
+        self.r[i] = rank;
+        if self.len == self.k {
+            self.worst = self.d[self.k - 1];
+        }
+    }
+
+    /// As [`TopK::push`] in the `f64::total_cmp` order, for any distance (NaN too)
+    /// and without the admission bound.
+    pub(crate) fn push_total(&mut self, d: f64, rank: u64) {
+        use std::cmp::Ordering;
+        if self.k == 0 {
+            return;
+        }
+        let key = |a: f64, ra: u64, b: f64, rb: u64| a.total_cmp(&b).then(ra.cmp(&rb));
+        let mut i = if self.len < self.k {
+            self.len += 1;
+            self.len - 1
+        } else {
+            let last = self.k - 1;
+            if key(d, rank, self.d[last], self.r[last]) != Ordering::Less {
+                return;
+            }
+            last
+        };
+        while i > 0 && key(self.d[i - 1], self.r[i - 1], d, rank) == Ordering::Greater {
+            self.d[i] = self.d[i - 1];
+            self.r[i] = self.r[i - 1];
+            i -= 1;
+        }
+        self.d[i] = d;
+        self.r[i] = rank;
+        if self.len == self.k {
+            self.worst = self.d[self.k - 1];
+        }
+    }
+
+    /// Writes the held indices (rank → index, `self_idx` for rank 0) into `out`.
+    pub(crate) fn write(&self, out: &mut [u32], self_idx: u32) {
+        for (o, &r) in out.iter_mut().zip(&self.r[..self.len]) {
+            *o = if r == 0 { self_idx } else { (r - 1) as u32 };
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -203,5 +342,23 @@ mod tests {
         assert_eq!(by_key.map(f64::to_bits), v.map(f64::to_bits));
         assert_eq!(index_of(rank_of(5, Some(5)), 5), 5);
         assert_eq!(index_of(rank_of(5, Some(2)), 2), 5);
+    }
+
+    #[test]
+    fn topk_matches_a_full_sort() {
+        let ds = [0.5, 0.25, f64::NAN, 0.5, 0.0, -f64::NAN, 0.25, 1.0, 0.5, f64::INFINITY];
+        for k in 0..=ds.len() + 1 {
+            let mut t = TopK::new(k);
+            for (i, &d) in ds.iter().enumerate() {
+                t.push(d, i as u64 + 1);
+            }
+            let mut all: Vec<(f64, u64)> =
+                ds.iter().enumerate().map(|(i, &d)| (d, i as u64 + 1)).collect();
+            all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let mut out = vec![u32::MAX; k.min(ds.len())];
+            t.write(&mut out, 0);
+            let want: Vec<u32> = all.iter().take(k).map(|p| p.1 as u32 - 1).collect();
+            assert_eq!(out, want, "k = {k}");
+        }
     }
 }

@@ -22,6 +22,7 @@
 use rayon::prelude::*;
 
 use crate::grid_knn::dist2_f64;
+use crate::kbest::TopK;
 
 /// A point set (camera frame or any frame, m) binned in a 3-D uniform voxel grid for
 /// exact k-NN queries ([`knn_rows_voxel`], [`knn_self_rows_voxel`]). Point indices
@@ -69,100 +70,6 @@ fn floor_i64(x: f64) -> i64 {
         t - 1
     } else {
         t
-    }
-}
-
-/// The k best `(distance², rank)` of one query, ascending; `rank` is 0 for the query
-/// itself (self-queries) and `index + 1` otherwise. Entries above the initial bound are
-/// never admitted (see [`TopK::reset`]).
-#[derive(Debug, Clone, Default)]
-struct TopK {
-    k: usize,
-    len: usize,
-    d: Vec<f64>,
-    r: Vec<u64>,
-    /// Admission bound: the initial bound until full, then the k-th distance.
-    worst: f64,
-}
-
-impl TopK {
-    /// Empties the list for `k` entries; candidates with distance² `> bound` are not
-    /// admitted by [`TopK::push`] (pass `+inf` for none).
-    #[inline(always)]
-    fn reset(&mut self, k: usize, bound: f64) {
-        self.k = k;
-        self.len = 0;
-        if self.d.len() < k {
-            self.d.resize(k, 0.0);
-            self.r.resize(k, 0);
-        }
-        self.worst = bound;
-    }
-
-    /// Admits `(d, rank)` when it is among the k best (by `(d, rank)`); `d` finite
-    /// or `+inf`.
-    #[inline(always)]
-    fn push(&mut self, d: f64, rank: u64) {
-        if d > self.worst {
-            return;
-        }
-        let mut i = if self.len < self.k {
-            self.len += 1;
-            self.len - 1
-        } else {
-            let last = self.k - 1;
-            if d == self.d[last] && rank > self.r[last] {
-                return;
-            }
-            last
-        };
-        while i > 0 {
-            let (pd, pr) = (self.d[i - 1], self.r[i - 1]);
-            if pd < d || (pd == d && pr < rank) {
-                break;
-            }
-            self.d[i] = pd;
-            self.r[i] = pr;
-            i -= 1;
-        }
-        self.d[i] = d;
-        self.r[i] = rank;
-        if self.len == self.k {
-            self.worst = self.d[self.k - 1];
-        }
-    }
-
-    /// As [`TopK::push`] in the `f64::total_cmp` order, for any distance (NaN too)
-    /// and without the admission bound.
-    fn push_total(&mut self, d: f64, rank: u64) {
-        use std::cmp::Ordering;
-        let key = |a: f64, ra: u64, b: f64, rb: u64| a.total_cmp(&b).then(ra.cmp(&rb));
-        let mut i = if self.len < self.k {
-            self.len += 1;
-            self.len - 1
-        } else {
-            let last = self.k - 1;
-            if key(d, rank, self.d[last], self.r[last]) != Ordering::Less {
-                return;
-            }
-            last
-        };
-        while i > 0 && key(self.d[i - 1], self.r[i - 1], d, rank) == Ordering::Greater {
-            self.d[i] = self.d[i - 1];
-            self.r[i] = self.r[i - 1];
-            i -= 1;
-        }
-        self.d[i] = d;
-        self.r[i] = rank;
-        if self.len == self.k {
-            self.worst = self.d[self.k - 1];
-        }
-    }
-
-    fn write(&self, out: &mut [u32], self_idx: u32) {
-        for (o, &r) in out.iter_mut().zip(&self.r[..self.len]) {
-            *o = if r == 0 { self_idx } else { (r - 1) as u32 };
-        }
     }
 }
 
@@ -543,7 +450,7 @@ impl VoxelIndex {
             let dy = sc.cy[j] as f64 - qy;
             let dz = sc.cz[j] as f64 - qz;
             let d = dx * dx + dy * dy + dz * dz;
-            if d <= top.worst {
+            if d <= top.worst() {
                 top.push(d, rank_of(sc.cr[j], si));
             }
         }
