@@ -7,10 +7,8 @@ use std::time::Instant;
 use fusion_net::toy::scene;
 use fusion_net::{Model, NetConfig, NetError, Sample, TrainConfig, Trainer};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+mod common;
+use common::median;
 
 fn main() -> Result<(), NetError> {
     let steps: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(10).max(1);

@@ -22,10 +22,8 @@ fn cpu_ms() -> f64 {
     (t(11) + t(12)) * 10.0
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+mod common;
+use common::median;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     prof::prefer_inline_elementwise();

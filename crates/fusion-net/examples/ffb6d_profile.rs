@@ -9,10 +9,9 @@
 //! candle's element-wise barrier pool is disabled first
 //! (`prof::prefer_inline_elementwise`); set `CANDLE_NUM_THREADS=2` to keep it.
 
-use candle_core::{DType, Device};
-use fusion_net::ffb6d::synthetic::random_sample;
-use fusion_net::ffb6d::train::{Ffb6dBatch, Ffb6dTrainConfig, Ffb6dTrainer};
-use fusion_net::ffb6d::{prof, Ffb6d, Ffb6dConfig, WeightSource, TINY_IMAGE, TINY_POINTS};
+use fusion_net::ffb6d::{prof, Ffb6dConfig, TINY_IMAGE, TINY_POINTS};
+
+mod common;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     prof::prefer_inline_elementwise();
@@ -23,12 +22,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let cfg = Ffb6dConfig::preset(preset, 22)?;
     let ((h, w), n) =
         if preset == "paper" { ((480, 640), 12_800) } else { (TINY_IMAGE, TINY_POINTS) };
-    let samples =
-        (0..b).map(|i| random_sample(&cfg, h, w, n, i as u64)).collect::<Result<Vec<_>, _>>()?;
-    let batch = Ffb6dBatch::from_samples(&samples, &cfg)?;
-    let net = Ffb6d::new(&cfg, &WeightSource::Random { seed: 0 }, DType::F32, &Device::Cpu)?;
-    println!("{preset}: {} parameters, B = {b}, {h}x{w}, N = {n}", net.n_params());
-    let mut tr = Ffb6dTrainer::new(net, Ffb6dTrainConfig::ffb6d(10_000))?;
+    let (batch, mut tr) = common::random_trainer(preset, &cfg, (h, w), n, b)?;
     tr.step(&batch)?; // warm-up (allocations, thread pools)
     prof::enable(true);
     for _ in 0..steps {

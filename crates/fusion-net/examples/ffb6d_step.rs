@@ -8,15 +8,10 @@
 
 use std::time::Instant;
 
-use candle_core::{DType, Device};
-use fusion_net::ffb6d::synthetic::random_sample;
-use fusion_net::ffb6d::train::{Ffb6dBatch, Ffb6dTrainConfig, Ffb6dTrainer};
-use fusion_net::ffb6d::{Ffb6d, Ffb6dConfig, WeightSource, TINY_IMAGE, TINY_POINTS};
+use fusion_net::ffb6d::{Ffb6dConfig, TINY_IMAGE, TINY_POINTS};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+mod common;
+use common::median;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     fusion_net::ffb6d::prof::prefer_inline_elementwise();
@@ -36,12 +31,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         None if preset == "paper" => ((480, 640), 12_800),
         None => (TINY_IMAGE, TINY_POINTS),
     };
-    let samples =
-        (0..b).map(|i| random_sample(&cfg, h, w, n, i as u64)).collect::<Result<Vec<_>, _>>()?;
-    let batch = Ffb6dBatch::from_samples(&samples, &cfg)?;
-    let net = Ffb6d::new(&cfg, &WeightSource::Random { seed: 0 }, DType::F32, &Device::Cpu)?;
-    println!("{preset}: {} parameters, B = {b}, {h}x{w}, N = {n}", net.n_params());
-    let mut tr = Ffb6dTrainer::new(net, Ffb6dTrainConfig::ffb6d(10_000))?;
+    let (batch, mut tr) = common::random_trainer(preset, &cfg, (h, w), n, b)?;
     let mut fwd = Vec::new();
     let mut step = Vec::new();
     for _ in 0..runs {

@@ -78,6 +78,34 @@ impl<'a> ParamBuilder<'a> {
         Ok(self.insert(format!("{name}.bias"), b, &[dout])?.as_tensor().clone())
     }
 
+    /// One weight per input j of a layer on the concatenation of its inputs, shape
+    /// (dout, taps·dins[j]), named `{name}.{base}` (one input) or `{name}.{base}{j}`,
+    /// drawn in input order with fan-in taps·Σ dins; then the BatchNorm `{name}.bn` over
+    /// `dout` channels.
+    pub(crate) fn weights_per_input_bn(
+        &mut self,
+        name: &str,
+        base: &str,
+        taps: usize,
+        dins: &[usize],
+        dout: usize,
+    ) -> Result<(Vec<Tensor>, RowBn)> {
+        let fan_in: usize = taps * dins.iter().sum::<usize>();
+        let weights = dins
+            .iter()
+            .enumerate()
+            .map(|(j, &din)| {
+                let wname = if dins.len() == 1 {
+                    format!("{name}.{base}")
+                } else {
+                    format!("{name}.{base}{j}")
+                };
+                self.weight(&wname, taps * din, dout, fan_in)
+            })
+            .collect::<Result<_>>()?;
+        Ok((weights, self.batch_norm(&format!("{name}.bn"), dout)?))
+    }
+
     /// BatchNorm over `c` channels, variables `{name}.weight/bias/running_mean/running_var`.
     pub(crate) fn batch_norm(&mut self, name: &str, c: usize) -> Result<RowBn> {
         Ok(RowBn {
@@ -156,17 +184,8 @@ impl MixBnRelu {
         dins: &[usize],
         dout: usize,
     ) -> Result<Self> {
-        let fan_in: usize = dins.iter().sum();
-        let weights = dins
-            .iter()
-            .enumerate()
-            .map(|(j, &din)| {
-                let lname =
-                    if dins.len() == 1 { format!("{name}.lin") } else { format!("{name}.lin{j}") };
-                p.weight(&lname, din, dout, fan_in)
-            })
-            .collect::<Result<_>>()?;
-        Ok(Self { weights, bn: p.batch_norm(&format!("{name}.bn"), dout)? })
+        let (weights, bn) = p.weights_per_input_bn(name, "lin", 1, dins, dout)?;
+        Ok(Self { weights, bn })
     }
 
     /// Σ_j x_j · W_jᵀ before normalisation.
@@ -232,20 +251,8 @@ impl Conv3x3BnRelu {
         dins: &[usize],
         dout: usize,
     ) -> Result<Self> {
-        let fan_in: usize = 9 * dins.iter().sum::<usize>();
-        let weights = dins
-            .iter()
-            .enumerate()
-            .map(|(j, &din)| {
-                let cname = if dins.len() == 1 {
-                    format!("{name}.conv")
-                } else {
-                    format!("{name}.conv{j}")
-                };
-                p.weight(&cname, 9 * din, dout, fan_in)
-            })
-            .collect::<Result<_>>()?;
-        Ok(Self { weights, bn: p.batch_norm(&format!("{name}.bn"), dout)? })
+        let (weights, bn) = p.weights_per_input_bn(name, "conv", 9, dins, dout)?;
+        Ok(Self { weights, bn })
     }
 
     pub(crate) fn forward_t(&self, xs: &[&Tensor], taps: &Tensor, train: bool) -> Result<Tensor> {

@@ -39,6 +39,7 @@ mod error;
 pub mod ffb6d;
 mod fusion;
 mod heads;
+mod host;
 mod image;
 mod inputs;
 mod layers;

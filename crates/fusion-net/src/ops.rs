@@ -8,16 +8,11 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::cpu::kernels::VecOps;
+use candle_core::{DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let data = s.as_slice::<f32>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("{what}: expected a contiguous f32 tensor"),
-    }
-}
+use crate::host::{Float, FloatOp};
 
 fn lock<T>(m: &Mutex<T>) -> Result<std::sync::MutexGuard<'_, T>> {
     m.lock().map_err(|_| candle_core::Error::Msg("custom-op cache lock poisoned".into()))
@@ -48,26 +43,19 @@ impl KnnMaxPool {
         k: usize,
     ) -> Result<Tensor> {
         let op = KnnMaxPool { knn, k, argmax: Mutex::new(Vec::new()) };
-        g.contiguous()?.apply_op3(&rel.contiguous()?, &w.contiguous()?, op)
+        g.contiguous()?.apply_op3(&rel.contiguous()?, &w.contiguous()?, Float(op))
     }
 }
 
-impl CustomOp3 for KnnMaxPool {
-    fn name(&self) -> &'static str {
-        "knn-max-pool"
-    }
+impl FloatOp<3> for KnnMaxPool {
+    const NAME: &'static str = "knn-max-pool";
+    const DTYPES: &'static [DType] = &[DType::F32];
 
-    fn cpu_fwd(
+    fn fwd<T: WithDType>(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (g, rel, w) =
-            (contiguous(s1, l1, "G")?, contiguous(s2, l2, "rel")?, contiguous(s3, l3, "W")?);
+        [g, rel, w]: [&[T]; 3],
+        [l1, l2, l3]: [&Layout; 3],
+    ) -> Result<(Vec<T>, Shape)> {
         let (rg, c) = l1.shape().dims2()?;
         let (rk, d) = l2.shape().dims2()?;
         let (cw, dw) = l3.shape().dims2()?;
@@ -83,18 +71,18 @@ impl CustomOp3 for KnnMaxPool {
         }
         let r = rk / k;
         // Wᵀ (D, C) so that the inner loops run over contiguous channels.
-        let mut wt = vec![0f32; d * c];
+        let mut wt = vec![T::zero(); d * c];
         for ch in 0..c {
             for dd in 0..d {
                 wt[dd * c + ch] = w[ch * d + dd];
             }
         }
-        let mut out = vec![0f32; r * c];
+        let mut out = vec![T::zero(); r * c];
         let mut arg = vec![0u32; r * c];
         out.par_chunks_mut(c).zip(arg.par_chunks_mut(c)).enumerate().for_each_init(
-            || vec![0f32; c],
+            || vec![T::zero(); c],
             |v, (i, (o, a))| {
-                o.fill(f32::NEG_INFINITY);
+                o.fill(T::from_f64(f64::NEG_INFINITY));
                 for j in 0..k {
                     let slot = i * k + j;
                     let row = self.knn[slot] as usize;
@@ -112,22 +100,20 @@ impl CustomOp3 for KnnMaxPool {
                     }
                 }
                 for x in o.iter_mut() {
-                    *x = x.max(0.0);
+                    *x = VecOps::max(*x, T::zero());
                 }
             },
         );
         *lock(&self.argmax)? = arg;
-        Ok((CpuStorage::F32(out), Shape::from((r, c))))
+        Ok((out, Shape::from((r, c))))
     }
 
     fn bwd(
         &self,
-        g: &Tensor,
-        rel: &Tensor,
-        w: &Tensor,
+        [g, rel, w]: [&Tensor; 3],
         res: &Tensor,
         grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    ) -> Result<[Option<Tensor>; 3]> {
         let (rg, c) = g.dims2()?;
         let (_, d) = rel.dims2()?;
         let rel_v = rel.flatten_all()?.to_vec1::<f32>()?;
@@ -154,11 +140,11 @@ impl CustomOp3 for KnnMaxPool {
             }
         }
         let dev = g.device();
-        Ok((
+        Ok([
             Some(Tensor::from_vec(dg, (rg, c), dev)?),
             None,
             Some(Tensor::from_vec(dw, w.shape(), dev)?),
-        ))
+        ])
     }
 }
 
@@ -185,26 +171,19 @@ impl RowBatchNorm {
         stats: BnStats,
     ) -> Result<Tensor> {
         let op = RowBatchNorm { eps, stats, cache: Mutex::new((Vec::new(), Vec::new())) };
-        x.contiguous()?.apply_op3(gamma, beta, op)
+        x.contiguous()?.apply_op3(gamma, beta, Float(op))
     }
 }
 
-impl CustomOp3 for RowBatchNorm {
-    fn name(&self) -> &'static str {
-        "row-batch-norm"
-    }
+impl FloatOp<3> for RowBatchNorm {
+    const NAME: &'static str = "row-batch-norm";
+    const DTYPES: &'static [DType] = &[DType::F32];
 
-    fn cpu_fwd(
+    fn fwd<T: WithDType>(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (x, gamma, beta) =
-            (contiguous(s1, l1, "x")?, contiguous(s2, l2, "gamma")?, contiguous(s3, l3, "beta")?);
+        [x, gamma, beta]: [&[T]; 3],
+        [l1, _, _]: [&Layout; 3],
+    ) -> Result<(Vec<T>, Shape)> {
         let (r, c) = l1.shape().dims2()?;
         if gamma.len() != c || beta.len() != c || r < 2 {
             candle_core::bail!("row-batch-norm: x {r}×{c}, γ {}, β {}", gamma.len(), beta.len());
@@ -212,22 +191,23 @@ impl CustomOp3 for RowBatchNorm {
         let mut sum = vec![0f64; c];
         for row in x.chunks_exact(c) {
             for (s, &v) in sum.iter_mut().zip(row) {
-                *s += v as f64;
+                *s += v.to_f64();
             }
         }
         let mean: Vec<f64> = sum.iter().map(|s| s / r as f64).collect();
         let mut var = vec![0f64; c];
         for row in x.chunks_exact(c) {
             for ((s, &v), m) in var.iter_mut().zip(row).zip(&mean) {
-                *s += (v as f64 - m).powi(2);
+                *s += (v.to_f64() - m).powi(2);
             }
         }
         var.iter_mut().for_each(|v| *v /= r as f64);
         let inv: Vec<f64> = var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
-        let scale: Vec<f32> = (0..c).map(|j| (gamma[j] as f64 * inv[j]) as f32).collect();
-        let shift: Vec<f32> =
-            (0..c).map(|j| (beta[j] as f64 - mean[j] * gamma[j] as f64 * inv[j]) as f32).collect();
-        let mut y = vec![0f32; r * c];
+        let scale: Vec<T> = (0..c).map(|j| T::from_f64(gamma[j].to_f64() * inv[j])).collect();
+        let shift: Vec<T> = (0..c)
+            .map(|j| T::from_f64(beta[j].to_f64() - mean[j] * gamma[j].to_f64() * inv[j]))
+            .collect();
+        let mut y = vec![T::zero(); r * c];
         for (yr, xr) in y.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
             for j in 0..c {
                 yr[j] = xr[j] * scale[j] + shift[j];
@@ -238,17 +218,15 @@ impl CustomOp3 for RowBatchNorm {
             var.iter().map(|&v| v as f32).collect(),
         ));
         *lock(&self.cache)? = (mean, inv);
-        Ok((CpuStorage::F32(y), Shape::from((r, c))))
+        Ok((y, Shape::from((r, c))))
     }
 
     fn bwd(
         &self,
-        x: &Tensor,
-        gamma: &Tensor,
-        _beta: &Tensor,
+        [x, gamma, _]: [&Tensor; 3],
         _res: &Tensor,
         grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    ) -> Result<[Option<Tensor>; 3]> {
         let (r, c) = x.dims2()?;
         let xv = x.flatten_all()?.to_vec1::<f32>()?;
         let gv = grad.flatten_all()?.to_vec1::<f32>()?;
@@ -283,7 +261,7 @@ impl CustomOp3 for RowBatchNorm {
         let to = |v: Vec<f64>| {
             Tensor::from_vec(v.into_iter().map(|x| x as f32).collect::<Vec<_>>(), c, dev)
         };
-        Ok((Some(Tensor::from_vec(dx, (r, c), dev)?), Some(to(dgamma)?), Some(to(dbeta)?)))
+        Ok([Some(Tensor::from_vec(dx, (r, c), dev)?), Some(to(dgamma)?), Some(to(dbeta)?)])
     }
 }
 
@@ -294,26 +272,23 @@ pub(crate) struct RowAffine;
 
 impl RowAffine {
     pub(crate) fn apply(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
-        x.contiguous()?.apply_op3_no_bwd(&scale.contiguous()?, &shift.contiguous()?, &RowAffine)
+        x.contiguous()?.apply_op3_no_bwd(
+            &scale.contiguous()?,
+            &shift.contiguous()?,
+            &Float(RowAffine),
+        )
     }
 }
 
-impl CustomOp3 for RowAffine {
-    fn name(&self) -> &'static str {
-        "row-affine"
-    }
+impl FloatOp<3> for RowAffine {
+    const NAME: &'static str = "row-affine";
+    const DTYPES: &'static [DType] = &[DType::F32];
 
-    fn cpu_fwd(
+    fn fwd<T: WithDType>(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (x, scale, shift) =
-            (contiguous(s1, l1, "x")?, contiguous(s2, l2, "scale")?, contiguous(s3, l3, "shift")?);
+        [x, scale, shift]: [&[T]; 3],
+        [l1, _, _]: [&Layout; 3],
+    ) -> Result<(Vec<T>, Shape)> {
         let (r, c) = l1.shape().dims2()?;
         if scale.len() != c || shift.len() != c {
             candle_core::bail!(
@@ -322,13 +297,13 @@ impl CustomOp3 for RowAffine {
                 shift.len()
             );
         }
-        let mut y = vec![0f32; r * c];
+        let mut y = vec![T::zero(); r * c];
         for (yr, xr) in y.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
             for j in 0..c {
                 yr[j] = xr[j] * scale[j] + shift[j];
             }
         }
-        Ok((CpuStorage::F32(y), Shape::from((r, c))))
+        Ok((y, Shape::from((r, c))))
     }
 }
 

@@ -12,9 +12,11 @@
 //! Shapes: `x` `[B, C, L]`, `γ`, `β` `[C]`; biased variance (normalisation), as
 //! PyTorch uses for the forward.
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor, WithDType};
+use candle_core::{Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 use std::sync::{Arc, Mutex};
+
+use crate::host::{with_host, Float, FloatOp};
 
 /// Per-channel (mean, biased variance) written by the forward.
 type StatsSink = Arc<Mutex<Vec<(f64, f64)>>>;
@@ -25,13 +27,6 @@ struct BnTrain {
     sink: Option<StatsSink>,
     /// The forward's per-channel (mean, 1/σ), reused by the backward.
     saved: Mutex<Vec<(f64, f64)>>,
-}
-
-fn slice<'a, T: WithDType>(s: &'a [T], l: &Layout) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s[a..b]),
-        None => candle_core::bail!("batch_norm: non-contiguous operand"),
-    }
 }
 
 /// Per-channel (mean, 1/sqrt(var + eps)) of `x` `[B, C, L]`, in f64.
@@ -126,97 +121,46 @@ fn backward<T: WithDType>(
     (dx, dg, db)
 }
 
-impl CustomOp3 for BnTrain {
-    fn name(&self) -> &'static str {
-        "ffb6d-batch-norm-train"
-    }
+impl FloatOp<3> for BnTrain {
+    const NAME: &'static str = "ffb6d-batch-norm-train";
 
-    fn cpu_fwd(
+    fn fwd<T: WithDType>(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+        [x, g, b]: [&[T]; 3],
+        [l1, l2, l3]: [&Layout; 3],
+    ) -> Result<(Vec<T>, Shape)> {
         let _p = super::prof::scope("op.bn.fwd");
         let dims = l1.shape().dims3()?;
         if l2.shape().elem_count() != dims.1 || l3.shape().elem_count() != dims.1 {
             candle_core::bail!("batch_norm: {} channels vs γ/β of {:?}", dims.1, l2.shape());
         }
-        let sink = self.sink.as_deref();
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(g), CpuStorage::F32(b)) => {
-                CpuStorage::F32(forward_stats(
-                    slice(x, l1)?,
-                    slice(g, l2)?,
-                    slice(b, l3)?,
-                    dims,
-                    self.eps,
-                    sink,
-                    &self.saved,
-                ))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(g), CpuStorage::F64(b)) => {
-                CpuStorage::F64(forward_stats(
-                    slice(x, l1)?,
-                    slice(g, l2)?,
-                    slice(b, l3)?,
-                    dims,
-                    self.eps,
-                    sink,
-                    &self.saved,
-                ))
-            }
-            _ => candle_core::bail!("batch_norm: f32 / f64 operands of one dtype only"),
-        };
-        Ok((out, l1.shape().clone()))
+        let y = forward_stats(x, g, b, dims, self.eps, self.sink.as_deref(), &self.saved);
+        Ok((y, l1.shape().clone()))
     }
 
     fn bwd(
         &self,
-        x: &Tensor,
-        g: &Tensor,
-        _b: &Tensor,
+        [x, g, _]: [&Tensor; 3],
         _y: &Tensor,
         dy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    ) -> Result<[Option<Tensor>; 3]> {
         let _p = super::prof::scope("op.bn.bwd");
         let dims = x.dims3()?;
         let dev = x.device();
+        let gshape = g.shape();
         let dy = dy.contiguous()?;
         let saved = self.saved.lock().map(|v| v.clone()).unwrap_or_default();
-        let (sx, lx) = x.storage_and_layout();
-        let (sg, lg) = g.storage_and_layout();
-        let (sd, ld) = dy.storage_and_layout();
-        macro_rules! run {
-            ($xv:expr, $gv:expr, $dv:expr) => {{
-                let xs = slice($xv, lx)?;
-                // the forward's statistics, or recomputed (same formula) if absent
-                let st = if saved.len() == dims.1 { saved } else { stats(xs, dims, self.eps) };
-                let (dx, dg, db) = backward(xs, slice($gv, lg)?, slice($dv, ld)?, dims, &st);
-                (
-                    Tensor::from_vec(dx, dims, dev)?,
-                    Tensor::from_vec(dg, dims.1, dev)?,
-                    Tensor::from_vec(db, dims.1, dev)?,
-                )
-            }};
-        }
-        let (dx, dg, db) = match (&*sx, &*sg, &*sd) {
+        let (dx, dg, db) = with_host!("batch_norm", [x, g, dy], |T| {
+            // the forward's statistics, or recomputed (same formula) if absent
+            let st = if saved.len() == dims.1 { saved } else { stats(x, dims, self.eps) };
+            let (dx, dg, db) = backward(x, g, dy, dims, &st);
             (
-                Storage::Cpu(CpuStorage::F32(xv)),
-                Storage::Cpu(CpuStorage::F32(gv)),
-                Storage::Cpu(CpuStorage::F32(dv)),
-            ) => run!(xv, gv, dv),
-            (
-                Storage::Cpu(CpuStorage::F64(xv)),
-                Storage::Cpu(CpuStorage::F64(gv)),
-                Storage::Cpu(CpuStorage::F64(dv)),
-            ) => run!(xv, gv, dv),
-            _ => candle_core::bail!("batch_norm: f32 / f64 CPU operands of one dtype only"),
-        };
-        Ok((Some(dx), Some(dg.reshape(g.shape())?), Some(db.reshape(g.shape())?)))
+                Tensor::from_vec(dx, dims, dev)?,
+                Tensor::from_vec(dg, dims.1, dev)?,
+                Tensor::from_vec(db, dims.1, dev)?,
+            )
+        });
+        Ok([Some(dx), Some(dg.reshape(gshape)?), Some(db.reshape(gshape)?)])
     }
 }
 
@@ -227,7 +171,7 @@ pub fn batch_norm_train(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> 
     x.contiguous()?.apply_op3(
         &gamma.contiguous()?,
         &beta.contiguous()?,
-        BnTrain { eps, sink: None, saved: Mutex::new(Vec::new()) },
+        Float(BnTrain { eps, sink: None, saved: Mutex::new(Vec::new()) }),
     )
 }
 
@@ -240,7 +184,7 @@ pub fn batch_norm_train_stats(
     eps: f64,
 ) -> Result<(Tensor, Vec<(f64, f64)>)> {
     let sink = Arc::new(Mutex::new(Vec::new()));
-    let op = BnTrain { eps, sink: Some(sink.clone()), saved: Mutex::new(Vec::new()) };
+    let op = Float(BnTrain { eps, sink: Some(sink.clone()), saved: Mutex::new(Vec::new()) });
     let y = x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)?;
     let st = sink.lock().map(|g| g.clone()).unwrap_or_default();
     Ok((y, st))

@@ -15,8 +15,10 @@
 //! Shapes: `x` `[B, C, H, W]`, `w` `[O, C, k, k]` (square kernel, `p ≤ k − 1`),
 //! output `[B, O, (H + 2p − k)/s + 1, (W + 2p − k)/s + 1]`; f32 or f64, CPU.
 
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Storage, Tensor, WithDType};
+use candle_core::{Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
+
+use crate::host::{with_host, Float, FloatOp};
 
 struct Conv2dOp {
     pad: usize,
@@ -119,36 +121,21 @@ fn col2im<T: WithDType>(col: &[T], g: Geo) -> Vec<T> {
     x
 }
 
-/// The contiguous f32 / f64 host slice of a CPU tensor, passed to `$f::<T>(slice, g)`
-/// whose `Vec<T>` result becomes a tensor of `$shape` (no copy of the operand).
-macro_rules! on_host {
-    ($t:expr, $shape:expr, $f:ident, $g:expr) => {{
-        let t = $t.contiguous()?;
-        let (st, l) = t.storage_and_layout();
-        let dev = candle_core::Device::Cpu;
-        let range = match l.contiguous_offsets() {
-            Some(r) => r,
-            None => candle_core::bail!("conv2d: non-contiguous operand"),
-        };
-        match &*st {
-            Storage::Cpu(CpuStorage::F32(v)) => {
-                Tensor::from_vec($f(&v[range.0..range.1], $g), $shape, &dev)
-            }
-            Storage::Cpu(CpuStorage::F64(v)) => {
-                Tensor::from_vec($f(&v[range.0..range.1], $g), $shape, &dev)
-            }
-            _ => candle_core::bail!("conv2d: f32 / f64 CPU tensors only"),
-        }
-    }};
-}
-
 /// im2col of a CPU tensor `[B, C, H, W]` as a `[C·k·k, B·Ho·Wo]` tensor.
 fn im2col_t(x: &Tensor, g: Geo) -> Result<Tensor> {
-    on_host!(x, (g.c * g.k * g.k, g.b * g.ho * g.wo), im2col, g)
+    let x = x.contiguous()?;
+    let shape = (g.c * g.k * g.k, g.b * g.ho * g.wo);
+    with_host!("conv2d", [x], |T| Tensor::from_vec(im2col(x, g), shape, &candle_core::Device::Cpu))
 }
 
 fn col2im_t(col: &Tensor, g: Geo) -> Result<Tensor> {
-    on_host!(col, (g.b, g.c, g.h, g.w), col2im, g)
+    let col = col.contiguous()?;
+    let shape = (g.b, g.c, g.h, g.w);
+    with_host!("conv2d", [col], |T| Tensor::from_vec(
+        col2im(col, g),
+        shape,
+        &candle_core::Device::Cpu
+    ))
 }
 
 /// `[O, B·Ho·Wo]` → `[B, O, Ho, Wo]`.
@@ -161,65 +148,27 @@ fn to_obp(y: &Tensor, g: Geo, o: usize) -> Result<Tensor> {
     y.reshape((g.b, o, g.ho * g.wo))?.transpose(0, 1)?.contiguous()?.reshape((o, g.b * g.ho * g.wo))
 }
 
-/// Copies a CPU storage viewed through a contiguous layout into a tensor.
-fn to_tensor(s: &CpuStorage, l: &Layout) -> Result<Tensor> {
-    let (start, end) = match l.contiguous_offsets() {
-        Some(o) => o,
-        None => candle_core::bail!("conv2d: non-contiguous operand"),
-    };
-    let dims = l.shape().dims();
-    let dev = candle_core::Device::Cpu;
-    match s {
-        CpuStorage::F32(v) => Tensor::from_slice(&v[start..end], dims, &dev),
-        CpuStorage::F64(v) => Tensor::from_slice(&v[start..end], dims, &dev),
-        _ => candle_core::bail!("conv2d: only f32 / f64 are supported"),
-    }
-}
+impl FloatOp<2> for Conv2dOp {
+    const NAME: &'static str = "ffb6d-conv2d";
 
-impl CustomOp2 for Conv2dOp {
-    fn name(&self) -> &'static str {
-        "ffb6d-conv2d"
-    }
-
-    fn cpu_fwd(
+    fn fwd<T: WithDType>(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+        [x, w]: [&[T]; 2],
+        [lx, lw]: [&Layout; 2],
+    ) -> Result<(Vec<T>, Shape)> {
         let _p = super::prof::scope("op.conv.fwd");
-        let w = to_tensor(s2, l2)?;
-        let (o, _, k, _) = w.dims4()?;
-        let g = Geo::new(l1.shape().dims(), k, self.pad, self.stride)?;
-        // im2col straight from the input's storage (no copy of the input)
-        let (start, end) = match l1.contiguous_offsets() {
-            Some(r) => r,
-            None => candle_core::bail!("conv2d: non-contiguous input"),
-        };
-        let shape = (g.c * g.k * g.k, g.b * g.ho * g.wo);
         let dev = candle_core::Device::Cpu;
-        let col = match s1 {
-            CpuStorage::F32(v) => Tensor::from_vec(im2col(&v[start..end], g), shape, &dev)?,
-            CpuStorage::F64(v) => Tensor::from_vec(im2col(&v[start..end], g), shape, &dev)?,
-            _ => candle_core::bail!("conv2d: only f32 / f64 are supported"),
-        };
+        let w = Tensor::from_slice(w, lw.shape().dims(), &dev)?;
+        let (o, _, k, _) = w.dims4()?;
+        let g = Geo::new(lx.shape().dims(), k, self.pad, self.stride)?;
+        // im2col straight from the input's storage (no copy of the input)
+        let shape = (g.c * g.k * g.k, g.b * g.ho * g.wo);
+        let col = Tensor::from_vec(im2col(x, g), shape, &dev)?;
         let y = from_obp(&w.reshape((o, ()))?.matmul(&col)?, g, o)?;
-        let shape = y.shape().clone();
-        let (st, l) = y.storage_and_layout();
-        match &*st {
-            Storage::Cpu(c) if l.is_contiguous() && l.start_offset() == 0 => Ok((c.clone(), shape)),
-            _ => candle_core::bail!("conv2d: unexpected output storage"),
-        }
+        Ok((y.flatten_all()?.to_vec1::<T>()?, y.shape().clone()))
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _y: &Tensor,
-        gy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(&self, [x, w]: [&Tensor; 2], _y: &Tensor, gy: &Tensor) -> Result<[Option<Tensor>; 2]> {
         let _p = super::prof::scope("op.conv.bwd");
         let (o, _, k, _) = w.dims4()?;
         let g = Geo::new(x.dims(), k, self.pad, self.stride)?;
@@ -228,7 +177,7 @@ impl CustomOp2 for Conv2dOp {
         let gw = gy.matmul(&col.t()?)?.reshape(w.dims())?;
         let gcol = w.detach().reshape((o, ()))?.t()?.matmul(&gy)?; // [C·k·k, B·Ho·Wo]
         let gx = col2im_t(&gcol, g)?;
-        Ok((Some(gx), Some(gw)))
+        Ok([Some(gx), Some(gw)])
     }
 }
 
@@ -240,7 +189,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, pad: usize, stride: usize) -> Result<Tenso
     if k != k2 || pad >= k || stride == 0 {
         candle_core::bail!("conv2d: kernel {k}x{k2}, padding {pad}, stride {stride} unsupported");
     }
-    x.contiguous()?.apply_op2(&w.contiguous()?, Conv2dOp { pad, stride })
+    x.contiguous()?.apply_op2(&w.contiguous()?, Float(Conv2dOp { pad, stride }))
 }
 
 #[cfg(test)]

@@ -10,21 +10,14 @@
 //! Shapes are given per op; f32 or f64, CPU, contiguous operands (others are made
 //! contiguous by the wrappers).
 
-use candle_core::{
-    CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Storage, Tensor, WithDType,
-};
+use candle_core::{Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
+
+use crate::host::{with_host, Float, FloatOp};
 
 /// Below this many elements the element-wise loops run on the calling thread.
 const PAR_MIN: usize = 1 << 15;
 const CHUNK: usize = 1 << 13;
-
-fn slice<'a, T: WithDType>(s: &'a [T], l: &Layout, what: &str) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s[a..b]),
-        None => candle_core::bail!("{what}: non-contiguous operand"),
-    }
-}
 
 /// `out[i] = f(a[i])`, in parallel chunks for large inputs.
 fn map1<T: WithDType, F: Fn(T) -> T + Sync>(a: &[T], f: F) -> Vec<T> {
@@ -60,27 +53,6 @@ fn map2<T: WithDType, F: Fn(T, T) -> T + Sync>(a: &[T], b: &[T], f: F) -> Vec<T>
         }
     }
     out
-}
-
-/// Same for two tensors of one dtype.
-macro_rules! with_host2 {
-    ($what:expr, $a:expr, $b:expr, $shape:expr, |$x:ident, $y:ident| $body:expr) => {{
-        let (sa, la) = $a.storage_and_layout();
-        let (sb, lb) = $b.storage_and_layout();
-        match (&*sa, &*sb) {
-            (Storage::Cpu(CpuStorage::F32(a)), Storage::Cpu(CpuStorage::F32(b))) => {
-                let ($x, $y) = (slice(a, la, $what)?, slice(b, lb, $what)?);
-                let r: Vec<f32> = $body;
-                Tensor::from_vec(r, $shape, &candle_core::Device::Cpu)
-            }
-            (Storage::Cpu(CpuStorage::F64(a)), Storage::Cpu(CpuStorage::F64(b))) => {
-                let ($x, $y) = (slice(a, la, $what)?, slice(b, lb, $what)?);
-                let r: Vec<f64> = $body;
-                Tensor::from_vec(r, $shape, &candle_core::Device::Cpu)
-            }
-            _ => candle_core::bail!("{}: f32 / f64 CPU tensors of one dtype only", $what),
-        }
-    }};
 }
 
 /// ReLU (`relu`: gradient only where x > 0) or LeakyReLU (1 for x ≥ 0, `a` below).
@@ -127,87 +99,63 @@ struct Leaky {
     a: f64,
 }
 
-impl CustomOp1 for Leaky {
-    fn name(&self) -> &'static str {
-        "ffb6d-leaky-relu"
+impl FloatOp<1> for Leaky {
+    const NAME: &'static str = "ffb6d-leaky-relu";
+
+    fn fwd<T: WithDType>(&self, [x]: [&[T]; 1], [l]: [&Layout; 1]) -> Result<(Vec<T>, Shape)> {
+        let (af, zero) = (T::from_f64(self.a), T::zero());
+        Ok((map1(x, |x| if x >= zero { x } else { x * af }), l.shape().clone()))
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let a = self.a;
-        let out = match s {
-            CpuStorage::F32(v) => {
-                let af = a as f32;
-                CpuStorage::F32(map1(slice(v, l, "relu")?, |x| if x >= 0.0 { x } else { x * af }))
-            }
-            CpuStorage::F64(v) => {
-                CpuStorage::F64(map1(slice(v, l, "relu")?, |x| if x >= 0.0 { x } else { x * a }))
-            }
-            _ => candle_core::bail!("relu: f32 / f64 only"),
-        };
-        Ok((out, l.shape().clone()))
-    }
-
-    fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+    fn bwd(&self, [x]: [&Tensor; 1], _y: &Tensor, g: &Tensor) -> Result<[Option<Tensor>; 1]> {
         let g = g.contiguous()?;
         let a = self.a;
         // ReLU (a = 0): gradient only where x > 0; LeakyReLU: 1 for x ≥ 0, a below.
         let relu = a == 0.0;
-        let t = with_host2!("relu backward", x, g, x.shape(), |xs, gs| leaky_bwd(xs, gs, a, relu))?;
-        Ok(Some(t))
+        let shape = x.shape();
+        let t = with_host!("relu backward", [x, g], |T| {
+            Tensor::from_vec(leaky_bwd(x, g, a, relu), shape, &candle_core::Device::Cpu)
+        })?;
+        Ok([Some(t)])
     }
 }
 
 /// ReLU whose gradient at exactly 0 is 0 (PyTorch). Any shape.
 pub fn relu(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(Leaky { a: 0.0 })
+    x.contiguous()?.apply_op1(Float(Leaky { a: 0.0 }))
 }
 
 /// LeakyReLU: `x` for x ≥ 0, `a·x` below (gradient 1 / `a`). Any shape.
 pub fn leaky_relu(x: &Tensor, a: f64) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(Leaky { a })
+    x.contiguous()?.apply_op1(Float(Leaky { a }))
 }
 
 /// PReLU with one slope: `x` for x > 0, `a·x` otherwise.
 struct Prelu;
 
-impl CustomOp2 for Prelu {
-    fn name(&self) -> &'static str {
-        "ffb6d-prelu"
+impl FloatOp<2> for Prelu {
+    const NAME: &'static str = "ffb6d-prelu";
+
+    fn fwd<T: WithDType>(
+        &self,
+        [x, a]: [&[T]; 2],
+        [l, _]: [&Layout; 2],
+    ) -> Result<(Vec<T>, Shape)> {
+        let Some(&a) = a.first() else { candle_core::bail!("prelu: empty slope") };
+        let zero = T::zero();
+        Ok((map1(x, |x| if x > zero { x } else { a * x }), l.shape().clone()))
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let out = match (s1, s2) {
-            (CpuStorage::F32(x), CpuStorage::F32(a)) => {
-                let a = slice(a, l2, "prelu")?[0];
-                CpuStorage::F32(map1(slice(x, l1, "prelu")?, |x| if x > 0.0 { x } else { a * x }))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(a)) => {
-                let a = slice(a, l2, "prelu")?[0];
-                CpuStorage::F64(map1(slice(x, l1, "prelu")?, |x| if x > 0.0 { x } else { a * x }))
-            }
-            _ => candle_core::bail!("prelu: f32 / f64 operands of one dtype only"),
-        };
-        Ok((out, l1.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        a: &Tensor,
-        _y: &Tensor,
-        g: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(&self, [x, a]: [&Tensor; 2], _y: &Tensor, g: &Tensor) -> Result<[Option<Tensor>; 2]> {
         let g = g.contiguous()?;
         let av = a.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1::<f64>()?[0];
-        let gx = with_host2!("prelu backward", x, g, x.shape(), |xs, gs| prelu_bwd_x(xs, gs, av))?;
-        let ga = with_host2!("prelu backward", x, g, a.shape(), |xs, gs| prelu_bwd_a(xs, gs))?;
-        Ok((Some(gx), Some(ga)))
+        let dev = candle_core::Device::Cpu;
+        let (xs, ash) = (x.shape(), a.shape());
+        let (gx, ga) = with_host!("prelu backward", [x, g], |T| {
+            let gx = Tensor::from_vec(prelu_bwd_x(x, g, av), xs, &dev)?;
+            (gx, Tensor::from_vec(prelu_bwd_a(x, g), ash, &dev)?)
+        });
+        Ok([Some(gx), Some(ga)])
     }
 }
 
@@ -216,7 +164,7 @@ pub fn prelu(x: &Tensor, a: &Tensor) -> Result<Tensor> {
     if a.elem_count() != 1 {
         candle_core::bail!("prelu: one slope expected, got shape {:?}", a.dims());
     }
-    x.contiguous()?.apply_op2(&a.contiguous()?, Prelu)
+    x.contiguous()?.apply_op2(&a.contiguous()?, Float(Prelu))
 }
 
 /// Attentive pooling over the last dimension: `x`, `s` `[R, K]` (R rows, any leading
@@ -275,78 +223,32 @@ fn att_bwd<T: WithDType>(x: &[T], s: &[T], g: &[T], k: usize) -> (Vec<T>, Vec<T>
     (dx, ds)
 }
 
-impl CustomOp2 for AttPool {
-    fn name(&self) -> &'static str {
-        "ffb6d-att-pool"
-    }
+impl FloatOp<2> for AttPool {
+    const NAME: &'static str = "ffb6d-att-pool";
 
-    fn cpu_fwd(
+    fn fwd<T: WithDType>(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let dims = l1.shape().dims();
-        if l2.shape().dims() != dims || dims.is_empty() {
-            candle_core::bail!("att_pool: x {:?} vs scores {:?}", dims, l2.shape().dims());
+        [x, s]: [&[T]; 2],
+        [lx, ls]: [&Layout; 2],
+    ) -> Result<(Vec<T>, Shape)> {
+        let dims = lx.shape().dims();
+        if ls.shape().dims() != dims || dims.is_empty() {
+            candle_core::bail!("att_pool: x {:?} vs scores {:?}", dims, ls.shape().dims());
         }
         let k = dims[dims.len() - 1];
-        let out = match (s1, s2) {
-            (CpuStorage::F32(x), CpuStorage::F32(s)) => {
-                CpuStorage::F32(att_fwd(slice(x, l1, "att_pool")?, slice(s, l2, "att_pool")?, k))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(s)) => {
-                CpuStorage::F64(att_fwd(slice(x, l1, "att_pool")?, slice(s, l2, "att_pool")?, k))
-            }
-            _ => candle_core::bail!("att_pool: f32 / f64 operands of one dtype only"),
-        };
-        Ok((out, Shape::from(&dims[..dims.len() - 1])))
+        Ok((att_fwd(x, s, k), Shape::from(&dims[..dims.len() - 1])))
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        s: &Tensor,
-        _y: &Tensor,
-        g: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(&self, [x, s]: [&Tensor; 2], _y: &Tensor, g: &Tensor) -> Result<[Option<Tensor>; 2]> {
         let g = g.contiguous()?;
         let k = x.dim(candle_core::D::Minus1)?;
-        let (sx, lx) = x.storage_and_layout();
-        let (ss, ls) = s.storage_and_layout();
-        let (sg, lg) = g.storage_and_layout();
+        let shape = x.shape();
         let dev = candle_core::Device::Cpu;
-        let (dx, ds) = match (&*sx, &*ss, &*sg) {
-            (
-                Storage::Cpu(CpuStorage::F32(xv)),
-                Storage::Cpu(CpuStorage::F32(sv)),
-                Storage::Cpu(CpuStorage::F32(gv)),
-            ) => {
-                let (dx, ds) = att_bwd(
-                    slice(xv, lx, "att_pool")?,
-                    slice(sv, ls, "att_pool")?,
-                    slice(gv, lg, "att_pool")?,
-                    k,
-                );
-                (Tensor::from_vec(dx, x.shape(), &dev)?, Tensor::from_vec(ds, x.shape(), &dev)?)
-            }
-            (
-                Storage::Cpu(CpuStorage::F64(xv)),
-                Storage::Cpu(CpuStorage::F64(sv)),
-                Storage::Cpu(CpuStorage::F64(gv)),
-            ) => {
-                let (dx, ds) = att_bwd(
-                    slice(xv, lx, "att_pool")?,
-                    slice(sv, ls, "att_pool")?,
-                    slice(gv, lg, "att_pool")?,
-                    k,
-                );
-                (Tensor::from_vec(dx, x.shape(), &dev)?, Tensor::from_vec(ds, x.shape(), &dev)?)
-            }
-            _ => candle_core::bail!("att_pool: f32 / f64 operands of one dtype only"),
-        };
-        Ok((Some(dx), Some(ds)))
+        let (dx, ds) = with_host!("att_pool", [x, s, g], |T| {
+            let (dx, ds) = att_bwd(x, s, g, k);
+            (Tensor::from_vec(dx, shape, &dev)?, Tensor::from_vec(ds, shape, &dev)?)
+        });
+        Ok([Some(dx), Some(ds)])
     }
 }
 
@@ -354,7 +256,7 @@ impl CustomOp2 for AttPool {
 /// `Σ_k x_k · softmax_k(s)` (softmax over the last dimension, max subtracted,
 /// accumulated in f64). Exact backward for both operands.
 pub fn att_pool(x: &Tensor, s: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(&s.contiguous()?, AttPool)
+    x.contiguous()?.apply_op2(&s.contiguous()?, Float(AttPool))
 }
 
 #[cfg(test)]

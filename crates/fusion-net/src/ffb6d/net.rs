@@ -50,8 +50,8 @@ impl Bn {
     fn new(bld: B, prefix: &str, c: usize, eps: f64) -> std::result::Result<Self, NetError> {
         let g = bld.param(&format!("{prefix}.weight"), &[c], ParamKind::AffineWeight)?;
         let b = bld.param(&format!("{prefix}.bias"), &[c], ParamKind::Bias)?;
-        let rm = bld.buffer(&format!("{prefix}.running_mean"), &[c], ParamKind::RunningMean)?;
-        let rv = bld.buffer(&format!("{prefix}.running_var"), &[c], ParamKind::RunningVar)?;
+        let rm = bld.buffer(&format!("{prefix}.running_mean"), c, ParamKind::RunningMean)?;
+        let rv = bld.buffer(&format!("{prefix}.running_var"), c, ParamKind::RunningVar)?;
         bld.counter(&format!("{prefix}.num_batches_tracked"));
         Ok(Self { g, b, rm, rv, eps, momentum: bld.bn_momentum.clone() })
     }
@@ -794,7 +794,6 @@ impl Ffb6d {
                 _ => self.psp(&rgb_emb, tr, rec)?,
             };
             rec.put(&format!("cnn_ds_stages.{i}.out"), &rgb0);
-            let (bs, c, hr, wr) = rgb0.dims4()?;
             let (lfa, f_enc) =
                 self.rndla_ds[i].forward(&p_emb, &xyz[i], &idx(&inp.cld_nei_idx[i])?, tr)?;
             rec.put(&format!("rndla_ds_stages.{i}.lfa.out"), &lfa);
@@ -803,20 +802,9 @@ impl Ffb6d {
             if i == 0 {
                 ds_emb.push(f_enc.clone());
             }
-            let f = &self.ds_fuse[i];
-            let (nrgb, np) = fuse(
-                f,
-                &format!("ds_fuse_{{}}_{{}}_layers.{i}"),
-                &rgb0,
-                (bs, c, hr, wr),
-                &f_s,
-                &idx(&inp.p2r_ds_nei_idx[i])?,
-                &idx(&inp.r2p_ds_nei_idx[i])?,
-                tr,
-                rec,
-            )?;
-            rgb_emb = nrgb;
-            p_emb = np;
+            let nei = [idx(&inp.p2r_ds_nei_idx[i])?, idx(&inp.r2p_ds_nei_idx[i])?];
+            let name = format!("ds_fuse_{{}}_{{}}_layers.{i}");
+            (rgb_emb, p_emb) = fuse(&self.ds_fuse[i], &name, &rgb0, &f_s, &nei, tr, rec)?;
             ds_emb.push(p_emb.clone());
         }
 
@@ -827,26 +815,14 @@ impl Ffb6d {
                 _ => self.final_stage(&self.final_conv, &rgb_emb)?,
             };
             rec.put(&format!("cnn_up_stages.{j}.out"), &rgb0);
-            let (bs, c, hr, wr) = rgb0.dims4()?;
             let interp = ops::gather_nearest(&p_emb, &idx(&inp.cld_interp_idx[3 - j])?)?;
             let cat = Tensor::cat(&[&ds_emb[ds_emb.len() - j - 2], &interp], 1)?;
             rec.put(&format!("rndla_up_stages.{j}.in"), &cat);
             let f_dec = self.rndla_up[j].forward(&cat, tr)?;
             rec.put(&format!("rndla_up_stages.{j}.out"), &f_dec);
-            let f = &self.up_fuse[j];
-            let (nrgb, np) = fuse(
-                f,
-                &format!("up_fuse_{{}}_{{}}_layers.{j}"),
-                &rgb0,
-                (bs, c, hr, wr),
-                &f_dec,
-                &idx(&inp.p2r_up_nei_idx[j])?,
-                &idx(&inp.r2p_up_nei_idx[j])?,
-                tr,
-                rec,
-            )?;
-            rgb_emb = nrgb;
-            p_emb = np;
+            let nei = [idx(&inp.p2r_up_nei_idx[j])?, idx(&inp.r2p_up_nei_idx[j])?];
+            let name = format!("up_fuse_{{}}_{{}}_layers.{j}");
+            (rgb_emb, p_emb) = fuse(&self.up_fuse[j], &name, &rgb0, &f_dec, &nei, tr, rec)?;
         }
         let rgb_final =
             self.final_stage(&self.final_conv_alias, &self.up3.forward(&rgb_emb, tr)?)?;
@@ -941,20 +917,21 @@ fn fuse_layers(
         .collect())
 }
 
-/// One bidirectional fusion: returns (new rgb `[B, c, h, w]`, new points `[B, C_p, M]`).
-/// `pattern` has two `{}` for the direction and the kind (`ds_fuse_{}_{}_layers.i`).
+/// One bidirectional fusion of `rgb0` `[B, c, h, w]` and points `p0` `[B, C_p, M]`
+/// with the neighbour indices `[p2r, r2p]`: returns (new rgb `[B, c, h, w]`, new points
+/// `[B, C_p, M]`). `pattern` has two `{}` for the direction and the kind
+/// (`ds_fuse_{}_{}_layers.i`).
 fn fuse(
     f: &Fuse,
     pattern: &str,
     rgb0: &Tensor,
-    (bs, c, hr, wr): (usize, usize, usize, usize),
     p0: &Tensor,
-    p2r_idx: &Tensor,
-    r2p_idx: &Tensor,
+    [p2r_idx, r2p_idx]: &[Tensor; 2],
     tr: bool,
     rec: &mut Rec,
 ) -> Result<(Tensor, Tensor)> {
     let _p = super::prof::scope("fwd.fuse");
+    let (bs, c, hr, wr) = rgb0.dims4()?;
     let name = |dir: &str, kind: &str| pattern.replacen("{}", dir, 1).replacen("{}", kind, 1);
     rec.put(&format!("{}.in", name("p2r", "pre")), p0);
     let p2r = f.p2r_pre.forward(p0, tr)?;

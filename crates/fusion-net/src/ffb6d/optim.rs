@@ -11,9 +11,10 @@
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, DType, InplaceOp3, Layout, Tensor, Var, WithDType};
+use candle_core::{DType, Tensor, Var, WithDType};
 use serde::{Deserialize, Serialize};
 
+use crate::host::{Inplace, InplaceKernel};
 use crate::NetError;
 
 /// Adam hyper-parameters (PyTorch's `torch.optim.Adam` defaults; FFB6D: weight decay 0).
@@ -88,9 +89,10 @@ impl Adam {
         let bc1 = 1.0 - c.beta1.powi(t);
         let bc2 = 1.0 - c.beta2.powi(t);
         let e = cand("Adam step");
-        let mom1 = Moment { beta: c.beta1, square: false, wd: c.weight_decay };
-        let mom2 = Moment { beta: c.beta2, square: true, wd: c.weight_decay };
-        let upd = Update { step_size: lr / bc1, inv_sqrt_bc2: 1.0 / bc2.sqrt(), eps: c.eps };
+        let mom1 = Inplace(Moment { beta: c.beta1, square: false, wd: c.weight_decay });
+        let mom2 = Inplace(Moment { beta: c.beta2, square: true, wd: c.weight_decay });
+        let upd =
+            Inplace(Update { step_size: lr / bc1, inv_sqrt_bc2: 1.0 / bc2.sqrt(), eps: c.eps });
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             let g = g.contiguous().map_err(&e)?;
@@ -154,13 +156,6 @@ impl Adam {
     }
 }
 
-fn host<'a, T: WithDType>(s: &'a [T], l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s[a..b]),
-        None => candle_core::bail!("Adam: non-contiguous {what}"),
-    }
-}
-
 /// In place on a moment `m` with sources (g, θ): `g' = g + wd·θ`,
 /// `m ← β·m + (1 − β)·g'` (`g'²` for the second moment). Arithmetic in the
 /// tensors' dtype, in the order of the composed candle ops it replaces.
@@ -170,7 +165,10 @@ struct Moment {
     wd: f64,
 }
 
-impl Moment {
+impl InplaceKernel for Moment {
+    const NAME: &'static str = "ffb6d-adam-moment";
+    const OPERANDS: [&'static str; 3] = ["moment", "gradient", "parameter"];
+
     fn run<T: WithDType>(&self, m: &mut [T], g: &[T], th: &[T]) -> candle_core::Result<()> {
         if m.len() != g.len() || m.len() != th.len() {
             candle_core::bail!("Adam: moment of {} elements, gradient {}", m.len(), g.len());
@@ -186,35 +184,6 @@ impl Moment {
     }
 }
 
-impl InplaceOp3 for Moment {
-    fn name(&self) -> &'static str {
-        "ffb6d-adam-moment"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<()> {
-        if !l1.is_contiguous() || l1.start_offset() != 0 {
-            candle_core::bail!("Adam: non-contiguous moment");
-        }
-        match (s1, s2, s3) {
-            (CpuStorage::F32(m), CpuStorage::F32(g), CpuStorage::F32(t)) => {
-                self.run(m, host(g, l2, "gradient")?, host(t, l3, "parameter")?)
-            }
-            (CpuStorage::F64(m), CpuStorage::F64(g), CpuStorage::F64(t)) => {
-                self.run(m, host(g, l2, "gradient")?, host(t, l3, "parameter")?)
-            }
-            _ => candle_core::bail!("Adam: f32 / f64 tensors of one dtype only"),
-        }
-    }
-}
-
 /// In place on θ with sources (m, v):
 /// `θ ← θ − (m / (√v · (1/√(1−β2ᵗ)) + ε)) · step_size`.
 struct Update {
@@ -223,7 +192,10 @@ struct Update {
     eps: f64,
 }
 
-impl Update {
+impl InplaceKernel for Update {
+    const NAME: &'static str = "ffb6d-adam-update";
+    const OPERANDS: [&'static str; 3] = ["parameter", "moment", "moment"];
+
     fn run<T: WithDType>(&self, th: &mut [T], m: &[T], v: &[T]) -> candle_core::Result<()> {
         if th.len() != m.len() || th.len() != v.len() {
             candle_core::bail!("Adam: parameter of {} elements, moments {}", th.len(), m.len());
@@ -237,35 +209,6 @@ impl Update {
             *th -= (m / denom) * ss;
         }
         Ok(())
-    }
-}
-
-impl InplaceOp3 for Update {
-    fn name(&self) -> &'static str {
-        "ffb6d-adam-update"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<()> {
-        if !l1.is_contiguous() || l1.start_offset() != 0 {
-            candle_core::bail!("Adam: non-contiguous parameter");
-        }
-        match (s1, s2, s3) {
-            (CpuStorage::F32(t), CpuStorage::F32(m), CpuStorage::F32(v)) => {
-                self.run(t, host(m, l2, "moment")?, host(v, l3, "moment")?)
-            }
-            (CpuStorage::F64(t), CpuStorage::F64(m), CpuStorage::F64(v)) => {
-                self.run(t, host(m, l2, "moment")?, host(v, l3, "moment")?)
-            }
-            _ => candle_core::bail!("Adam: f32 / f64 tensors of one dtype only"),
-        }
     }
 }
 

@@ -320,6 +320,14 @@ impl Builder {
             .map_err(cand)
     }
 
+    /// A new variable `name` of `shape`, initialised from the weight source.
+    fn new_var(&mut self, name: &str, shape: &[usize], kind: ParamKind) -> Result<Var, NetError> {
+        let spec = self.record(name, shape, kind);
+        let t = self.value(&spec)?;
+        Var::from_tensor(&t)
+            .map_err(|source| NetError::Candle { context: "creating a Var", source })
+    }
+
     /// A trainable parameter.
     pub(crate) fn param(
         &mut self,
@@ -327,25 +335,20 @@ impl Builder {
         shape: &[usize],
         kind: ParamKind,
     ) -> Result<Var, NetError> {
-        let spec = self.record(name, shape, kind);
-        let t = self.value(&spec)?;
-        let v = Var::from_tensor(&t)
-            .map_err(|source| NetError::Candle { context: "creating a Var", source })?;
+        let v = self.new_var(name, shape, kind)?;
         self.vars.push((name.to_string(), v.clone()));
         Ok(v)
     }
 
-    /// A buffer (running statistic); `num_batches_tracked` is only recorded.
+    /// A 1-D buffer of `c` values (running statistic); `num_batches_tracked` is only
+    /// recorded.
     pub(crate) fn buffer(
         &mut self,
         name: &str,
-        shape: &[usize],
+        c: usize,
         kind: ParamKind,
     ) -> Result<Var, NetError> {
-        let spec = self.record(name, shape, kind);
-        let t = self.value(&spec)?;
-        let v = Var::from_tensor(&t)
-            .map_err(|source| NetError::Candle { context: "creating a Var", source })?;
+        let v = self.new_var(name, &[c], kind)?;
         self.buffers.push((name.to_string(), v.clone()));
         Ok(v)
     }

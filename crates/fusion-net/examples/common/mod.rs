@@ -1,0 +1,34 @@
+//! Helpers shared by the fusion-net examples (each includes this file with `mod common;`;
+//! not every example uses every helper).
+#![allow(dead_code)]
+
+use candle_core::{DType, Device};
+use fusion_net::ffb6d::synthetic::random_sample;
+use fusion_net::ffb6d::train::{Ffb6dBatch, Ffb6dTrainConfig, Ffb6dTrainer};
+use fusion_net::ffb6d::{Ffb6d, Ffb6dConfig, WeightSource};
+
+/// The median of the timings `v` (the upper middle one for an even count); `v` must not
+/// be empty.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// A batch of `b` random well-formed samples (an `h × w` image, `n` points each) and a
+/// trainer (FFB6D's Adam schedule) on a randomly initialised (seed 0) f32 CPU network of
+/// `cfg`; prints a header line naming `preset`.
+pub fn random_trainer(
+    preset: &str,
+    cfg: &Ffb6dConfig,
+    (h, w): (usize, usize),
+    n: usize,
+    b: usize,
+) -> Result<(Ffb6dBatch, Ffb6dTrainer), Box<dyn std::error::Error>> {
+    let samples =
+        (0..b).map(|i| random_sample(cfg, h, w, n, i as u64)).collect::<Result<Vec<_>, _>>()?;
+    let batch = Ffb6dBatch::from_samples(&samples, cfg)?;
+    let net = Ffb6d::new(cfg, &WeightSource::Random { seed: 0 }, DType::F32, &Device::Cpu)?;
+    println!("{preset}: {} parameters, B = {b}, {h}x{w}, N = {n}", net.n_params());
+    let tr = Ffb6dTrainer::new(net, Ffb6dTrainConfig::ffb6d(10_000))?;
+    Ok((batch, tr))
+}
