@@ -78,6 +78,24 @@ pub(crate) fn read_dir_sorted(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// Every file below `dir` (recursively; directories themselves are not listed), sorted
+/// by path. For comparing written dataset trees (e.g. that a resumed run rewrote nothing).
+pub fn files_below(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for p in read_dir_sorted(&d)? {
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
 impl BopDataset {
     /// Opens a dataset root: reads `camera.json` (or the first `camera*.json`) and
     /// `models/models_info.json` when they exist. The root must be a directory.
@@ -645,23 +663,9 @@ mod tests {
     }
 
     fn files(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-        let mut out = Vec::new();
-        let mut stack = vec![dir.to_path_buf()];
-        while let Some(d) = stack.pop() {
-            for e in std::fs::read_dir(&d).unwrap() {
-                let p = e.unwrap().path();
-                if p.is_dir() {
-                    stack.push(p);
-                } else {
-                    out.push((
-                        p.strip_prefix(dir).unwrap().to_path_buf(),
-                        std::fs::read(&p).unwrap(),
-                    ));
-                }
-            }
-        }
-        out.sort();
-        out
+        let read =
+            |p: PathBuf| (p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+        files_below(dir).unwrap().into_iter().map(read).collect()
     }
 
     #[test]

@@ -27,26 +27,15 @@ const ROT_TOL_WRITE: f64 = 1e-3;
 /// image, and `depth_scale` (depth PNG value × `depth_scale` = millimetres).
 #[derive(Debug, Clone, PartialEq)]
 pub struct CameraJson {
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
-    pub width: usize,
-    pub height: usize,
+    /// `fx`, `fy`, `cx`, `cy` (pixels), `width`, `height`.
+    pub intrinsics: Intrinsics,
     pub depth_scale: f64,
 }
 
 impl CameraJson {
-    /// The intrinsics as a `dks-geom` type.
+    /// The intrinsics as a `dks-geom` type (a copy of the `intrinsics` field).
     pub fn intrinsics(&self) -> Intrinsics {
-        Intrinsics {
-            fx: self.fx,
-            fy: self.fy,
-            cx: self.cx,
-            cy: self.cy,
-            width: self.width,
-            height: self.height,
-        }
+        self.intrinsics
     }
 }
 
@@ -288,6 +277,40 @@ fn top_level(path: &Path) -> Result<Vec<(u32, Value)>> {
     obj.iter().map(|(k, v)| Ok((parse_id(path, k)?, v.clone()))).collect()
 }
 
+/// Reads a per-image instance file (`scene_gt.json`, `scene_gt_info.json`):
+/// `{ "image id": [instance, ...], ... }`, each instance parsed by
+/// `parse(image id, index in the list, value)`.
+fn read_instance_lists<T>(
+    path: &Path,
+    mut parse: impl FnMut(u32, usize, &Value) -> Result<T>,
+) -> Result<BTreeMap<u32, Vec<T>>> {
+    let mut out = BTreeMap::new();
+    for (im, v) in top_level(path)? {
+        let arr = v.as_array().ok_or_else(|| {
+            IoError::invalid(path, format!("entry {im}: expected an array, found {}", kind(&v)))
+        })?;
+        let list =
+            arr.iter().enumerate().map(|(i, inst)| parse(im, i, inst)).collect::<Result<_>>()?;
+        out.insert(im, list);
+    }
+    Ok(out)
+}
+
+/// Writes a per-image instance file (atomically), each instance encoded by
+/// `encode(image id, index in the list, instance)`; the inverse of [`read_instance_lists`].
+fn write_instance_lists<T>(
+    path: &Path,
+    lists: &BTreeMap<u32, Vec<T>>,
+    encode: impl Fn(u32, usize, &T) -> Result<Value>,
+) -> Result<()> {
+    let mut entries = Vec::with_capacity(lists.len());
+    for (&im, list) in lists {
+        let arr = list.iter().enumerate().map(|(i, e)| encode(im, i, e)).collect::<Result<_>>()?;
+        entries.push((im, Value::Array(arr)));
+    }
+    write_id_map(path, entries)
+}
+
 // ---------------------------------------------------------------- test targets
 
 /// One entry of `test_targets_bop19.json`: evaluate `inst_count` instances of
@@ -337,18 +360,20 @@ pub fn read_camera_json(path: &Path) -> Result<CameraJson> {
     let o = as_object(path, &v, "")?;
     let ctx = "";
     let cam = CameraJson {
-        fx: num(path, o, ctx, "fx")?,
-        fy: num(path, o, ctx, "fy")?,
-        cx: num(path, o, ctx, "cx")?,
-        cy: num(path, o, ctx, "cy")?,
-        width: uint(path, o, ctx, "width")? as usize,
-        height: uint(path, o, ctx, "height")? as usize,
+        intrinsics: Intrinsics {
+            fx: num(path, o, ctx, "fx")?,
+            fy: num(path, o, ctx, "fy")?,
+            cx: num(path, o, ctx, "cx")?,
+            cy: num(path, o, ctx, "cy")?,
+            width: uint(path, o, ctx, "width")? as usize,
+            height: uint(path, o, ctx, "height")? as usize,
+        },
         depth_scale: match o.get("depth_scale") {
             Some(d) => finite(path, d, ctx, "depth_scale")?,
             None => 1.0,
         },
     };
-    if !cam.intrinsics().is_valid() {
+    if !cam.intrinsics.is_valid() {
         return Err(IoError::invalid(
             path,
             "camera intrinsics are not valid (need fx, fy, width, height > 0)",
@@ -365,10 +390,11 @@ pub fn read_camera_json(path: &Path) -> Result<CameraJson> {
 
 /// Writes a BOP `camera.json` (atomically).
 pub fn write_camera_json(path: &Path, cam: &CameraJson) -> Result<()> {
-    finite_out(path, &[cam.fx, cam.fy, cam.cx, cam.cy, cam.depth_scale], "")?;
+    let k = &cam.intrinsics;
+    finite_out(path, &[k.fx, k.fy, k.cx, k.cy, cam.depth_scale], "")?;
     let v = serde_json::json!({
-        "cx": cam.cx, "cy": cam.cy, "depth_scale": cam.depth_scale,
-        "fx": cam.fx, "fy": cam.fy, "height": cam.height, "width": cam.width,
+        "cx": k.cx, "cy": k.cy, "depth_scale": cam.depth_scale,
+        "fx": k.fx, "fy": k.fy, "height": k.height, "width": k.width,
     });
     let s = serde_json::to_string_pretty(&v)
         .map_err(|e| IoError::invalid(path, format!("cannot serialise JSON: {e}")))?;
@@ -433,97 +459,67 @@ pub fn write_scene_camera(path: &Path, cams: &BTreeMap<u32, SceneCamera>) -> Res
 
 /// Reads `scene_gt.json`: image id → instances, poses converted to metres.
 pub fn read_scene_gt(path: &Path) -> Result<BTreeMap<u32, Vec<GtEntry>>> {
-    let mut out = BTreeMap::new();
-    for (im, v) in top_level(path)? {
-        let arr = v.as_array().ok_or_else(|| {
-            IoError::invalid(path, format!("entry {im}: expected an array, found {}", kind(&v)))
-        })?;
-        let mut list = Vec::with_capacity(arr.len());
-        for (i, inst) in arr.iter().enumerate() {
-            let ctx0 = format!("entry {im}, gt {i}: ");
-            let o = as_object(path, inst, &ctx0)?;
-            let id = uint(path, o, &ctx0, "obj_id")?;
-            let obj_id = u32::try_from(id)
-                .map_err(|_| IoError::invalid(path, format!("{ctx0}obj_id {id} is too large")))?;
-            let ctx = format!("entry {im}, gt {i}, obj {obj_id}: ");
-            let r = numbers(path, o, &ctx, "cam_R_m2c", 9)?;
-            let r = rotation(path, &r, &ctx, "cam_R_m2c")?;
-            let t = numbers(path, o, &ctx, "cam_t_m2c", 3)?;
-            let t = Vector3::new(t[0], t[1], t[2]) / MM_PER_M;
-            list.push(GtEntry { obj_id, pose: Pose::new(r, t) });
-        }
-        out.insert(im, list);
-    }
-    Ok(out)
+    read_instance_lists(path, |im, i, inst| {
+        let ctx0 = format!("entry {im}, gt {i}: ");
+        let o = as_object(path, inst, &ctx0)?;
+        let id = uint(path, o, &ctx0, "obj_id")?;
+        let obj_id = u32::try_from(id)
+            .map_err(|_| IoError::invalid(path, format!("{ctx0}obj_id {id} is too large")))?;
+        let ctx = format!("entry {im}, gt {i}, obj {obj_id}: ");
+        let r = numbers(path, o, &ctx, "cam_R_m2c", 9)?;
+        let r = rotation(path, &r, &ctx, "cam_R_m2c")?;
+        let t = numbers(path, o, &ctx, "cam_t_m2c", 3)?;
+        let t = Vector3::new(t[0], t[1], t[2]) / MM_PER_M;
+        Ok(GtEntry { obj_id, pose: Pose::new(r, t) })
+    })
 }
 
 /// Writes `scene_gt.json` (atomically), translations in millimetres.
 pub fn write_scene_gt(path: &Path, gt: &BTreeMap<u32, Vec<GtEntry>>) -> Result<()> {
-    let mut entries = Vec::with_capacity(gt.len());
-    for (im, list) in gt {
-        let mut arr = Vec::with_capacity(list.len());
-        for (i, e) in list.iter().enumerate() {
-            check_rotation_out(path, &e.pose, &format!("entry {im}, gt {i}, obj {}: ", e.obj_id))?;
-            let t: Vec<f64> = (e.pose.t * MM_PER_M).iter().copied().collect();
-            arr.push(serde_json::json!({
-                "cam_R_m2c": row_major(&e.pose.r), "cam_t_m2c": t, "obj_id": e.obj_id,
-            }));
-        }
-        entries.push((*im, Value::Array(arr)));
-    }
-    write_id_map(path, entries)
+    write_instance_lists(path, gt, |im, i, e| {
+        check_rotation_out(path, &e.pose, &format!("entry {im}, gt {i}, obj {}: ", e.obj_id))?;
+        let t: Vec<f64> = (e.pose.t * MM_PER_M).iter().copied().collect();
+        Ok(serde_json::json!({
+            "cam_R_m2c": row_major(&e.pose.r), "cam_t_m2c": t, "obj_id": e.obj_id,
+        }))
+    })
 }
 
 // ---------------------------------------------------------------- scene_gt_info.json
 
 /// Reads `scene_gt_info.json`: image id → per-instance visibility statistics.
 pub fn read_scene_gt_info(path: &Path) -> Result<BTreeMap<u32, Vec<GtInfo>>> {
-    let mut out = BTreeMap::new();
-    for (im, v) in top_level(path)? {
-        let arr = v.as_array().ok_or_else(|| {
-            IoError::invalid(path, format!("entry {im}: expected an array, found {}", kind(&v)))
-        })?;
-        let mut list = Vec::with_capacity(arr.len());
-        for (i, inst) in arr.iter().enumerate() {
-            let ctx = format!("entry {im}, gt {i}: ");
-            let o = as_object(path, inst, &ctx)?;
-            let visib_fract = num(path, o, &ctx, "visib_fract")?;
-            if !(-1e-9..=1.0 + 1e-9).contains(&visib_fract) {
-                return Err(IoError::invalid(
-                    path,
-                    format!("{ctx}visib_fract is {visib_fract}, expected a value in [0, 1]"),
-                ));
-            }
-            list.push(GtInfo {
-                bbox_obj: ints4(path, o, &ctx, "bbox_obj")?,
-                bbox_visib: ints4(path, o, &ctx, "bbox_visib")?,
-                px_count_all: uint(path, o, &ctx, "px_count_all")?,
-                px_count_valid: uint(path, o, &ctx, "px_count_valid")?,
-                px_count_visib: uint(path, o, &ctx, "px_count_visib")?,
-                visib_fract,
-            });
+    read_instance_lists(path, |im, i, inst| {
+        let ctx = format!("entry {im}, gt {i}: ");
+        let o = as_object(path, inst, &ctx)?;
+        let visib_fract = num(path, o, &ctx, "visib_fract")?;
+        if !(-1e-9..=1.0 + 1e-9).contains(&visib_fract) {
+            return Err(IoError::invalid(
+                path,
+                format!("{ctx}visib_fract is {visib_fract}, expected a value in [0, 1]"),
+            ));
         }
-        out.insert(im, list);
-    }
-    Ok(out)
+        Ok(GtInfo {
+            bbox_obj: ints4(path, o, &ctx, "bbox_obj")?,
+            bbox_visib: ints4(path, o, &ctx, "bbox_visib")?,
+            px_count_all: uint(path, o, &ctx, "px_count_all")?,
+            px_count_valid: uint(path, o, &ctx, "px_count_valid")?,
+            px_count_visib: uint(path, o, &ctx, "px_count_visib")?,
+            visib_fract,
+        })
+    })
 }
 
 /// Writes `scene_gt_info.json` (atomically).
 pub fn write_scene_gt_info(path: &Path, info: &BTreeMap<u32, Vec<GtInfo>>) -> Result<()> {
-    let mut entries = Vec::with_capacity(info.len());
-    for (im, list) in info {
-        let mut arr = Vec::with_capacity(list.len());
-        for (i, g) in list.iter().enumerate() {
-            finite_out(path, &[g.visib_fract], &format!("entry {im}, gt {i}: "))?;
-            arr.push(serde_json::json!({
-                "bbox_obj": g.bbox_obj, "bbox_visib": g.bbox_visib,
-                "px_count_all": g.px_count_all, "px_count_valid": g.px_count_valid,
-                "px_count_visib": g.px_count_visib, "visib_fract": g.visib_fract,
-            }));
-        }
-        entries.push((*im, Value::Array(arr)));
-    }
-    write_id_map(path, entries)
+    write_instance_lists(path, info, |im, i, g| {
+        finite_out(path, &[g.visib_fract], &format!("entry {im}, gt {i}: "))?;
+        Ok(serde_json::json!({
+            "bbox_obj": g.bbox_obj, "bbox_visib": g.bbox_visib,
+            "px_count_all": g.px_count_all, "px_count_valid": g.px_count_valid,
+            "px_count_visib": g.px_count_visib, "visib_fract": g.visib_fract,
+        }))
+    })
 }
 
 // ---------------------------------------------------------------- models_info.json

@@ -256,19 +256,8 @@ fn check_lists_every_problem_of_a_broken_bop_dataset() {
     let root = temp_dir("check-bop");
     let (w, h) = (24, 16);
     let k = Intrinsics { fx: 30.0, fy: 30.0, cx: 11.5, cy: 7.5, width: w, height: h };
-    write_camera_json(
-        &root.join("camera.json"),
-        &CameraJson {
-            fx: k.fx,
-            fy: k.fy,
-            cx: k.cx,
-            cy: k.cy,
-            width: w,
-            height: h,
-            depth_scale: 1.0,
-        },
-    )
-    .unwrap();
+    write_camera_json(&root.join("camera.json"), &CameraJson { intrinsics: k, depth_scale: 1.0 })
+        .unwrap();
     let mut infos = BTreeMap::new();
     for id in [1u32, 2] {
         infos.insert(

@@ -20,7 +20,7 @@ fn lmo_frame_loads_with_gt_and_metric_depth() {
     assert_eq!(ids.len(), 200);
     assert!(ids.contains(&3));
     let cam = ds.camera().unwrap();
-    assert_eq!((cam.width, cam.height), (640, 480));
+    assert_eq!((cam.intrinsics.width, cam.intrinsics.height), (640, 480));
 
     let f = ds.load_frame("test", 2, 3).unwrap();
     assert_eq!((f.rgb.width, f.rgb.height, f.rgb.data.len()), (640, 480, 640 * 480 * 3));

@@ -94,11 +94,8 @@ fn bop_scene_write_read_round_trip_and_resume() {
     let k = Intrinsics { fx: 40.123456789, fy: 41.5, cx: 15.75, cy: 11.25, width: w, height: h };
     let depth_scale = 0.1;
     write_models_info(&root.join("models/models_info.json"), &models_info()).unwrap();
-    write_camera_json(
-        &root.join("camera.json"),
-        &CameraJson { fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy, width: w, height: h, depth_scale },
-    )
-    .unwrap();
+    write_camera_json(&root.join("camera.json"), &CameraJson { intrinsics: k, depth_scale })
+        .unwrap();
 
     let split = root.join("train_synt");
     let mut wr = BopSceneWriter::create(&split, 5, depth_scale).unwrap();
@@ -242,12 +239,14 @@ fn keypoints_and_camera_round_trip_exactly() {
     write_keypoints_txt(&p, &kps).unwrap();
     assert_eq!(read_keypoints_txt(&p).unwrap(), kps);
     let cam = CameraJson {
-        fx: 1066.778,
-        fy: 1067.487,
-        cx: 312.9869,
-        cy: 241.3109,
-        width: 640,
-        height: 480,
+        intrinsics: Intrinsics {
+            fx: 1066.778,
+            fy: 1067.487,
+            cx: 312.9869,
+            cy: 241.3109,
+            width: 640,
+            height: 480,
+        },
         depth_scale: 0.1,
     };
     let cp = root.join("camera.json");
