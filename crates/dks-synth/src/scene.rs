@@ -850,15 +850,7 @@ pub fn write_dataset_root(
     models: &[ObjectModel],
 ) -> Result<(), SynthError> {
     cfg.validate()?;
-    let cam = CameraJson {
-        fx: cfg.k.fx,
-        fy: cfg.k.fy,
-        cx: cfg.k.cx,
-        cy: cfg.k.cy,
-        width: cfg.k.width,
-        height: cfg.k.height,
-        depth_scale: cfg.depth_scale,
-    };
+    let cam = CameraJson { intrinsics: cfg.k, depth_scale: cfg.depth_scale };
     rgbd_io::write_camera_json(&root.join("camera.json"), &cam)?;
     crate::objects::write_models_dir(&root.join("models"), models)?;
     Ok(())
@@ -1011,22 +1003,12 @@ mod tests {
     }
 
     fn files_with_mtimes(dir: &Path) -> Vec<(std::path::PathBuf, std::time::SystemTime, Vec<u8>)> {
-        let mut out = Vec::new();
-        let mut stack = vec![dir.to_path_buf()];
-        while let Some(d) = stack.pop() {
-            for e in std::fs::read_dir(&d).unwrap() {
-                let p = e.unwrap().path();
-                if p.is_dir() {
-                    stack.push(p);
-                } else {
-                    let md = std::fs::metadata(&p).unwrap();
-                    let bytes = std::fs::read(&p).unwrap();
-                    out.push((p, md.modified().unwrap(), bytes));
-                }
-            }
-        }
-        out.sort_by(|a, b| a.0.cmp(&b.0));
-        out
+        let read = |p: std::path::PathBuf| {
+            let mtime = std::fs::metadata(&p).unwrap().modified().unwrap();
+            let bytes = std::fs::read(&p).unwrap();
+            (p, mtime, bytes)
+        };
+        rgbd_io::files_below(dir).unwrap().into_iter().map(read).collect()
     }
 
     #[test]

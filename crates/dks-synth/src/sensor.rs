@@ -119,27 +119,35 @@ fn blur(img: &mut [f32], w: usize, h: usize, sigma: f64) {
     let sum: f32 = kern.iter().sum();
     let kern: Vec<f32> = kern.iter().map(|k| k / sum).collect();
     let mut tmp = vec![0f32; img.len()];
+    let (wi, hi) = (w as i64, h as i64);
+    // horizontal pass img → tmp, then vertical pass tmp → img
+    blur_pass(img, &mut tmp, w, h, &kern, |u, v, d| {
+        v * w + (u as i64 + d).clamp(0, wi - 1) as usize
+    });
+    blur_pass(&tmp, img, w, h, &kern, |u, v, d| (v as i64 + d).clamp(0, hi - 1) as usize * w + u);
+}
+
+/// One 1-D pass of [`blur`] over an interleaved `w × h × 3` image:
+/// `dst[(v·w + u)·3 + c] = Σ_j kern[j] · src[at(u, v, j − r)·3 + c]` with
+/// `r = (kern.len() − 1) / 2` and `at` the (clamped) pixel index at offset `d` along the
+/// pass's axis.
+fn blur_pass(
+    src: &[f32],
+    dst: &mut [f32],
+    w: usize,
+    h: usize,
+    kern: &[f32],
+    at: impl Fn(usize, usize, i64) -> usize,
+) {
+    let r = (kern.len() / 2) as i64;
     for v in 0..h {
         for u in 0..w {
             for c in 0..3 {
                 let mut a = 0.0;
                 for (j, k) in kern.iter().enumerate() {
-                    let x = (u as i64 + j as i64 - r).clamp(0, w as i64 - 1) as usize;
-                    a += k * img[(v * w + x) * 3 + c];
+                    a += k * src[at(u, v, j as i64 - r) * 3 + c];
                 }
-                tmp[(v * w + u) * 3 + c] = a;
-            }
-        }
-    }
-    for v in 0..h {
-        for u in 0..w {
-            for c in 0..3 {
-                let mut a = 0.0;
-                for (j, k) in kern.iter().enumerate() {
-                    let y = (v as i64 + j as i64 - r).clamp(0, h as i64 - 1) as usize;
-                    a += k * tmp[(y * w + u) * 3 + c];
-                }
-                img[(v * w + u) * 3 + c] = a;
+                dst[(v * w + u) * 3 + c] = a;
             }
         }
     }

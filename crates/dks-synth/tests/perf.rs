@@ -4,9 +4,33 @@
 
 use std::time::Instant;
 
-use dks_synth::scene::{render_view, sample_layout, sample_view, ycbv_intrinsics};
+use dks_synth::scene::{
+    render_view, sample_layout, sample_view, ycbv_intrinsics, SceneLayout, ViewSample,
+};
 use dks_synth::{builtin_objects, SynthConfig};
 use dks_synth::{render, render_full_masks, RenderInstance, RenderOptions};
+use rgbd_io::ObjectModel;
+
+#[allow(clippy::unwrap_used)] // a measurement workload: failing loudly is right
+#[path = "../benches/common/ycb_workload.rs"]
+mod ycb_workload;
+
+/// The layout's objects (no distractors) as seen from `vs`, instance ids 1..=n.
+fn object_instances<'a>(
+    models: &'a [ObjectModel],
+    lay: &SceneLayout,
+    vs: &ViewSample,
+) -> Vec<RenderInstance<'a>> {
+    lay.objects
+        .iter()
+        .enumerate()
+        .map(|(i, o)| RenderInstance {
+            mesh: &models[o.model_index].mesh,
+            pose: vs.world_to_cam.compose(&o.model_to_world),
+            instance_id: i as u16 + 1,
+        })
+        .collect()
+}
 
 #[test]
 #[ignore]
@@ -45,16 +69,7 @@ fn render_speed() {
         let (mut t_render, mut t_masks, mut t_table) = (0.0, 0.0, 0.0);
         for (s, lay) in layouts.iter().enumerate() {
             let vs = sample_view(&cfg, lay, s as u32, 0);
-            let insts: Vec<RenderInstance> = lay
-                .objects
-                .iter()
-                .enumerate()
-                .map(|(i, o)| RenderInstance {
-                    mesh: &models[o.model_index].mesh,
-                    pose: vs.world_to_cam.compose(&o.model_to_world),
-                    instance_id: i as u16 + 1,
-                })
-                .collect();
+            let insts = object_instances(&models, lay, &vs);
             let opts = RenderOptions { light: vs.light, ..Default::default() };
             let gp = dks_synth::raster::GroundPlane::checker(
                 vs.world_to_cam,
@@ -99,40 +114,11 @@ fn render_speed() {
 #[test]
 #[ignore]
 fn ycb_breakdown() {
-    use dks_synth::DropConfig;
-    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/ycbv/models");
-    let names = [
-        "003_cracker_box",
-        "004_sugar_box",
-        "005_tomato_soup_can",
-        "006_mustard_bottle",
-        "009_gelatin_box",
-        "010_potted_meat_can",
-    ];
-    let models: Vec<rgbd_io::ObjectModel> = names
-        .iter()
-        .enumerate()
-        .map(|(i, n)| {
-            let mesh = rgbd_io::obj::read_obj(&root.join(n).join("textured.obj"), 1.0).unwrap();
-            let info = dks_synth::models::model_info_of(&mesh);
-            rgbd_io::ObjectModel { obj_id: i as u32 + 1, mesh, info }
-        })
-        .collect();
-    let k = ycbv_intrinsics();
-    let cfg = SynthConfig {
-        width: k.width,
-        height: k.height,
-        k,
-        objects_per_scene: (6, 6),
-        cam_distance: (0.7, 1.0),
-        physics: Some(DropConfig {
-            bin_wall_height_m: 0.1,
-            half_extent_m: 0.15,
-            ..Default::default()
-        }),
-        ..Default::default()
-    };
+    // the throughput bench's own workload (models and config)
+    let defaults = SynthConfig::default();
+    let models = ycb_workload::ycb_models();
+    let cfg = ycb_workload::ycb_config(defaults.n_scenes, defaults.views_per_scene);
+    let k = cfg.k;
     let t = Instant::now();
     let lay = sample_layout(&cfg, &models, 0);
     println!(
@@ -142,16 +128,7 @@ fn ycb_breakdown() {
     );
     {
         let vs = sample_view(&cfg, &lay, 0, 0);
-        let insts: Vec<RenderInstance> = lay
-            .objects
-            .iter()
-            .enumerate()
-            .map(|(i, o)| RenderInstance {
-                mesh: &models[o.model_index].mesh,
-                pose: vs.world_to_cam.compose(&o.model_to_world),
-                instance_id: i as u16 + 1,
-            })
-            .collect();
+        let insts = object_instances(&models, &lay, &vs);
         let opts = RenderOptions { cull_backfaces: false, ..Default::default() };
         let t = Instant::now();
         let out = render(&k, &insts, &opts);
