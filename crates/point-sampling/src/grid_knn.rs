@@ -898,13 +898,17 @@ pub fn knn_brute_force(
 /// (exact). Queries exactly at the origin (hole pixels) share one answer.
 ///
 /// Many 1-NN queries per point (FFB6D's pixel → point searches) use the tiled search
-/// ([`knn_rows_tiled`]), everything else one window per query
-/// ([`knn_rows_window`]; on the YCB-Video frame it beats the ring search
-/// [`knn_rows_ring`], `knn_prof self16window` vs `self16ring`: 16 vs 28 CPU-ms for
-/// the 12,800 × 16 self-query). All give the same rows.
+/// ([`knn_rows_tiled`]), other 1-NN queries one ring search each ([`knn_rows_ring`]),
+/// k > 1 one window per query ([`knn_rows_window`]). On the YCB-Video frame
+/// (`ffb6d_timing`, `knn_prof self16window` vs `self16ring`) the window search wins
+/// for k = 16 (12,800 × 16 self-query: 16–18 vs 28–30 CPU-ms; 3,200 × 16 in the
+/// stride-4 grid: 6 vs 8.5) and loses for k = 1 (12,800 × 1 in 3,200 points: 7 vs
+/// 4). All give the same rows.
 pub fn knn_rows(index: &ProjectedIndex, queries: &[[f32; 3]], k: usize) -> Vec<u32> {
     if k <= 1 && queries.len() >= 5 * index.len() {
         index.knn_tiled(queries, false, k, 1, 1)
+    } else if k <= 1 {
+        knn_rows_ring(index, queries, k)
     } else {
         knn_rows_window(index, queries, k)
     }
