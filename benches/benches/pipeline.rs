@@ -15,8 +15,7 @@ use rand_chacha::ChaCha8Rng;
 
 fn intrinsics(w: usize) -> Intrinsics {
     let s = w as f64 / 640.0;
-    Intrinsics { fx: 1066.778, fy: 1067.487, cx: 312.9869, cy: 241.3109, width: 640, height: 480 }
-        .scaled(s)
+    dkspose::rgbd_io::ycb::ycb_camera(0).scaled(s)
 }
 
 /// A tilted plane with a few boxes on it: every pixel has depth.

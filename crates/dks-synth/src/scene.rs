@@ -124,9 +124,9 @@ pub struct SynthConfig {
     pub distractors: usize,
 }
 
-/// The YCB-Video camera at 640×480.
+/// The YCB-Video camera at 640×480 (the first real camera, videos 0000–0059).
 pub fn ycbv_intrinsics() -> Intrinsics {
-    Intrinsics { fx: 1066.778, fy: 1067.487, cx: 312.9869, cy: 241.3109, width: 640, height: 480 }
+    rgbd_io::ycb::ycb_camera(0)
 }
 
 impl Default for SynthConfig {

@@ -55,6 +55,15 @@ fn main() {
         (0..gh * gw).map(|g| map[(g / gw) * s * 640 + (g % gw) * s]).collect()
     };
     let g2 = grid(2);
+    // The projected index of `pts` (built inside each timed call, like the other indices).
+    let projected = |pts: &[[f32; 3]], per_cell: f64| {
+        point_sampling::ProjectedIndex::new(
+            pts,
+            point_sampling::Projection::from_intrinsics(&k),
+            per_cell,
+        )
+        .unwrap()
+    };
     let t = std::time::Instant::now();
     let c0 = cpu_s();
     let mut sum = 0u64;
@@ -103,57 +112,26 @@ fn main() {
                 .unwrap();
                 p.ds[0].p2r_idx.clone()
             }
-            "self16window" => point_sampling::grid_knn::knn_self_rows_window(
-                &point_sampling::ProjectedIndex::new(
-                    &inp.xyz,
-                    point_sampling::Projection::from_intrinsics(&k),
-                    per_cell,
-                )
-                .unwrap(),
-                16,
-            ),
-            "self16ring" => point_sampling::grid_knn::knn_self_rows_ring(
-                &point_sampling::ProjectedIndex::new(
-                    &inp.xyz,
-                    point_sampling::Projection::from_intrinsics(&k),
-                    per_cell,
-                )
-                .unwrap(),
-                16,
-            ),
+            "self16window" => {
+                point_sampling::grid_knn::knn_self_rows_window(&projected(&inp.xyz, per_cell), 16)
+            }
+            "self16ring" => {
+                point_sampling::grid_knn::knn_self_rows_ring(&projected(&inp.xyz, per_cell), 16)
+            }
             "self16tiled" => point_sampling::grid_knn::knn_rows_tiled(
-                &point_sampling::ProjectedIndex::new(
-                    &inp.xyz,
-                    point_sampling::Projection::from_intrinsics(&k),
-                    per_cell,
-                )
-                .unwrap(),
+                &projected(&inp.xyz, per_cell),
                 &[],
                 true,
                 16,
                 sub,
                 margin,
             ),
-            "ring3200" => point_sampling::grid_knn::knn_rows(
-                &point_sampling::ProjectedIndex::new(
-                    &inp.xyz[..3200],
-                    point_sampling::Projection::from_intrinsics(&k),
-                    3.0,
-                )
-                .unwrap(),
-                &g2,
-                1,
-            ),
-            "ring800" => point_sampling::grid_knn::knn_rows(
-                &point_sampling::ProjectedIndex::new(
-                    &inp.xyz[..800],
-                    point_sampling::Projection::from_intrinsics(&k),
-                    3.0,
-                )
-                .unwrap(),
-                &g2,
-                1,
-            ),
+            "ring3200" => {
+                point_sampling::grid_knn::knn_rows(&projected(&inp.xyz[..3200], 3.0), &g2, 1)
+            }
+            "ring800" => {
+                point_sampling::grid_knn::knn_rows(&projected(&inp.xyz[..800], 3.0), &g2, 1)
+            }
             "p2r3200" => {
                 knn_rows_voxel(&VoxelIndex::new(&inp.xyz[..3200], per_cell).unwrap(), &g2, 1, sub)
             }

@@ -238,17 +238,7 @@ fn keypoints_and_camera_round_trip_exactly() {
     let p = root.join("obj_8_kps.txt");
     write_keypoints_txt(&p, &kps).unwrap();
     assert_eq!(read_keypoints_txt(&p).unwrap(), kps);
-    let cam = CameraJson {
-        intrinsics: Intrinsics {
-            fx: 1066.778,
-            fy: 1067.487,
-            cx: 312.9869,
-            cy: 241.3109,
-            width: 640,
-            height: 480,
-        },
-        depth_scale: 0.1,
-    };
+    let cam = CameraJson { intrinsics: ycb::ycb_camera(0), depth_scale: 0.1 };
     let cp = root.join("camera.json");
     write_camera_json(&cp, &cam).unwrap();
     assert_eq!(read_camera_json(&cp).unwrap(), cam);
