@@ -1,7 +1,8 @@
 //! Per-phase and per-module wall-clock profile of FFB6D training steps (train-mode
 //! forward, DKS, loss, backward, Adam) on random well-formed inputs, f32, CPU.
 //!
-//! `cargo run --release -p fusion-net --example ffb6d_profile -- [tiny|paper] [steps] [batch]`
+//! `cargo run --release -p fusion-net --example ffb6d_profile -- [tiny|paper] [steps] [batch] [HxWxN]`
+//! (`HxWxN`: see `ffb6d_step`)
 //!
 //! Scopes nest (see `fusion_net::ffb6d::prof`): `step.*` are the phases of one step,
 //! `fwd.*` the forward's modules (a RandLA block includes its attentive pooling and
@@ -9,7 +10,7 @@
 //! candle's element-wise barrier pool is disabled first
 //! (`prof::prefer_inline_elementwise`); set `CANDLE_NUM_THREADS=2` to keep it.
 
-use fusion_net::ffb6d::{prof, Ffb6dConfig, TINY_IMAGE, TINY_POINTS};
+use fusion_net::ffb6d::{prof, Ffb6dConfig};
 
 mod common;
 
@@ -20,8 +21,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let steps: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(3).max(1);
     let b: usize = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(2).max(1);
     let cfg = Ffb6dConfig::preset(preset, 22)?;
-    let ((h, w), n) =
-        if preset == "paper" { ((480, 640), 12_800) } else { (TINY_IMAGE, TINY_POINTS) };
+    let ((h, w), n) = common::input_size(preset, args.get(3))?;
     let (batch, mut tr) = common::random_trainer(preset, &cfg, (h, w), n, b)?;
     tr.step(&batch)?; // warm-up (allocations, thread pools)
     prof::enable(true);

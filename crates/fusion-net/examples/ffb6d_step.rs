@@ -8,7 +8,7 @@
 
 use std::time::Instant;
 
-use fusion_net::ffb6d::{Ffb6dConfig, TINY_IMAGE, TINY_POINTS};
+use fusion_net::ffb6d::Ffb6dConfig;
 
 mod common;
 use common::median;
@@ -20,17 +20,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let runs: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(3).max(1);
     let b: usize = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(2).max(1);
     let cfg = Ffb6dConfig::preset(preset, 22)?;
-    let ((h, w), n) = match args.get(3) {
-        Some(size) => {
-            let v: Vec<usize> = size.split('x').filter_map(|t| t.parse().ok()).collect();
-            match v[..] {
-                [h, w, n] => ((h, w), n),
-                _ => return Err(format!("size {size:?}: expected HxWxN, e.g. 120x160x1536").into()),
-            }
-        }
-        None if preset == "paper" => ((480, 640), 12_800),
-        None => (TINY_IMAGE, TINY_POINTS),
-    };
+    let ((h, w), n) = common::input_size(preset, args.get(3))?;
     let (batch, mut tr) = common::random_trainer(preset, &cfg, (h, w), n, b)?;
     let mut fwd = Vec::new();
     let mut step = Vec::new();

@@ -14,6 +14,25 @@ pub fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// The input size of an example run: `HxWxN` from the command line (image H × W, N
+/// points), else the preset's (`paper`: 480×640, 12,800; otherwise 120×160, 1,536).
+pub fn input_size(
+    preset: &str,
+    arg: Option<&String>,
+) -> Result<((usize, usize), usize), Box<dyn std::error::Error>> {
+    match arg {
+        Some(size) => {
+            let v: Vec<usize> = size.split('x').filter_map(|t| t.parse().ok()).collect();
+            match v[..] {
+                [h, w, n] => Ok(((h, w), n)),
+                _ => Err(format!("size {size:?}: expected HxWxN, e.g. 120x160x1536").into()),
+            }
+        }
+        None if preset == "paper" => Ok(((480, 640), 12_800)),
+        None => Ok((fusion_net::ffb6d::TINY_IMAGE, fusion_net::ffb6d::TINY_POINTS)),
+    }
+}
+
 /// A batch of `b` random well-formed samples (an `h × w` image, `n` points each) and a
 /// trainer (FFB6D's Adam schedule) on a randomly initialised (seed 0) f32 CPU network of
 /// `cfg`; prints a header line naming `preset`.

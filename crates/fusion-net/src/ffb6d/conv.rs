@@ -12,12 +12,17 @@
 //!   `dX = col2im(Wᵀ · dY)`, two GEMMs plus the exact adjoint scatter; any stride, any
 //!   output parity.
 //!
+//! The GEMMs read and write the host buffers in place ([`super::gemm::gemm_into`],
+//! one product per sample), so no operand is copied into a candle tensor and no result
+//! is transposed. [`conv2d_bias`] adds an optional bias inside the same op.
+//!
 //! Shapes: `x` `[B, C, H, W]`, `w` `[O, C, k, k]` (square kernel, `p ≤ k − 1`),
 //! output `[B, O, (H + 2p − k)/s + 1, (W + 2p − k)/s + 1]`; f32 or f64, CPU.
 
 use candle_core::{Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
+use super::gemm::{gemm_into, Mat};
 use crate::host::{with_host, Float, FloatOp};
 
 struct Conv2dOp {
@@ -121,31 +126,119 @@ fn col2im<T: WithDType>(col: &[T], g: Geo) -> Vec<T> {
     x
 }
 
-/// im2col of a CPU tensor `[B, C, H, W]` as a `[C·k·k, B·Ho·Wo]` tensor.
-fn im2col_t(x: &Tensor, g: Geo) -> Result<Tensor> {
-    let x = x.contiguous()?;
-    let shape = (g.c * g.k * g.k, g.b * g.ho * g.wo);
-    with_host!("conv2d", [x], |T| Tensor::from_vec(im2col(x, g), shape, &candle_core::Device::Cpu))
+/// `y` `[B, O, Ho·Wo]` (+)= `W`·columns, batch by batch: the columns of sample b are
+/// `col[:, b·Ho·Wo .. (b+1)·Ho·Wo]` of `[C·k·k, B·Ho·Wo]`.
+fn conv_gemm<T: WithDType>(
+    y: &mut [T],
+    w: &[T],
+    col: &[T],
+    g: Geo,
+    o: usize,
+    acc: bool,
+) -> Result<()> {
+    let (ckk, hw) = (g.c * g.k * g.k, g.ho * g.wo);
+    let wm = Mat::rows(w, o, ckk, ckk)?;
+    for (b, yb) in y.chunks_mut(o * hw).enumerate() {
+        let cb = Mat::rows(&col[b * hw..], ckk, hw, g.b * hw)?;
+        gemm_into(yb, hw, wm, cb, acc)?;
+    }
+    Ok(())
 }
 
-fn col2im_t(col: &Tensor, g: Geo) -> Result<Tensor> {
-    let col = col.contiguous()?;
-    let shape = (g.b, g.c, g.h, g.w);
-    with_host!("conv2d", [col], |T| Tensor::from_vec(
-        col2im(col, g),
-        shape,
-        &candle_core::Device::Cpu
-    ))
+/// Forward: `[B, O, Ho, Wo]` elements of `conv(x, w) (+ bias)`.
+fn conv_fwd<T: WithDType>(
+    x: &[T],
+    w: &[T],
+    bias: Option<&[T]>,
+    g: Geo,
+    o: usize,
+) -> Result<Vec<T>> {
+    let p = super::prof::scope("op.conv.fwd.im2col");
+    let col = im2col(x, g);
+    drop(p);
+    let _p = super::prof::scope("op.conv.fwd.gemm");
+    let hw = g.ho * g.wo;
+    let mut y = vec![T::zero(); g.b * o * hw];
+    if let Some(bias) = bias {
+        for yb in y.chunks_mut(o * hw) {
+            for (row, &v) in yb.chunks_mut(hw).zip(bias) {
+                row.fill(v);
+            }
+        }
+    }
+    conv_gemm(&mut y, w, &col, g, o, bias.is_some())?;
+    Ok(y)
 }
 
-/// `[O, B·Ho·Wo]` → `[B, O, Ho, Wo]`.
-fn from_obp(y: &Tensor, g: Geo, o: usize) -> Result<Tensor> {
-    y.reshape((o, g.b, g.ho * g.wo))?.transpose(0, 1)?.contiguous()?.reshape((g.b, o, g.ho, g.wo))
+/// Backward: `(dx, dw, dbias)` from the output gradient `gy` `[B, O, Ho·Wo]`.
+fn conv_bwd<T: WithDType>(
+    x: &[T],
+    w: &[T],
+    gy: &[T],
+    g: Geo,
+    o: usize,
+) -> Result<(Vec<T>, Vec<T>, Vec<T>)> {
+    let (ckk, hw, n_out) = (g.c * g.k * g.k, g.ho * g.wo, g.b * g.ho * g.wo);
+    let p = super::prof::scope("op.conv.bwd.im2col");
+    let col = im2col(x, g); // recomputed, not stored
+    drop(p);
+    let p = super::prof::scope("op.conv.bwd.gw");
+    let mut dw = vec![T::zero(); o * ckk];
+    for b in 0..g.b {
+        let gyb = Mat::rows(&gy[b * o * hw..(b + 1) * o * hw], o, hw, hw)?;
+        let cbt = Mat::rows(&col[b * hw..], ckk, hw, n_out)?.t();
+        gemm_into(&mut dw, ckk, gyb, cbt, b > 0)?;
+    }
+    drop(p);
+    let p = super::prof::scope("op.conv.bwd.gcol");
+    let mut gcol = col; // same shape: reuse the buffer, fully overwritten below
+    let wt = Mat::rows(w, o, ckk, ckk)?.t();
+    for b in 0..g.b {
+        let gyb = Mat::rows(&gy[b * o * hw..(b + 1) * o * hw], o, hw, hw)?;
+        gemm_into(&mut gcol[b * hw..], n_out, wt, gyb, false)?;
+    }
+    drop(p);
+    let _p = super::prof::scope("op.conv.bwd.col2im");
+    let dx = col2im(&gcol, g);
+    let mut db = vec![0f64; o];
+    for gb in gy.chunks(o * hw) {
+        for (acc, row) in db.iter_mut().zip(gb.chunks(hw)) {
+            *acc += row.iter().map(|v| v.to_f64()).sum::<f64>();
+        }
+    }
+    Ok((dx, dw, db.into_iter().map(T::from_f64).collect()))
 }
 
-/// `[B, O, Ho, Wo]` → `[O, B·Ho·Wo]`.
-fn to_obp(y: &Tensor, g: Geo, o: usize) -> Result<Tensor> {
-    y.reshape((g.b, o, g.ho * g.wo))?.transpose(0, 1)?.contiguous()?.reshape((o, g.b * g.ho * g.wo))
+/// Geometry and output shape of `x` `[B, C, H, W]` ⊛ `w` `[O, C, k, k]`.
+fn conv_geo(lx: &[usize], lw: &[usize], pad: usize, stride: usize) -> Result<(Geo, usize, Shape)> {
+    let [o, c, k, k2] = lw else { candle_core::bail!("conv2d: weight must be [O, C, k, k]") };
+    let g = Geo::new(lx, *k, pad, stride)?;
+    if k != k2 || *c != g.c {
+        candle_core::bail!("conv2d: input {lx:?} and weight {lw:?} do not match");
+    }
+    Ok((g, *o, Shape::from((g.b, *o, g.ho, g.wo))))
+}
+
+/// The gradients of `conv(x, w) (+ bias)` as tensors.
+fn conv_grads(
+    x: &Tensor,
+    w: &Tensor,
+    gy: &Tensor,
+    pad: usize,
+    stride: usize,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let _p = super::prof::scope("op.conv.bwd");
+    let (g, o, _) = conv_geo(x.dims(), w.dims(), pad, stride)?;
+    let (xd, wd, gy) = (x.detach().contiguous()?, w.detach().contiguous()?, gy.contiguous()?);
+    let dev = x.device();
+    with_host!("conv2d backward", [xd, wd, gy], |T| {
+        let (dx, dw, db) = conv_bwd::<T>(xd, wd, gy, g, o)?;
+        Ok((
+            Tensor::from_vec(dx, x.dims(), dev)?,
+            Tensor::from_vec(dw, w.dims(), dev)?,
+            Tensor::from_vec(db, o, dev)?,
+        ))
+    })
 }
 
 impl FloatOp<2> for Conv2dOp {
@@ -157,27 +250,40 @@ impl FloatOp<2> for Conv2dOp {
         [lx, lw]: [&Layout; 2],
     ) -> Result<(Vec<T>, Shape)> {
         let _p = super::prof::scope("op.conv.fwd");
-        let dev = candle_core::Device::Cpu;
-        let w = Tensor::from_slice(w, lw.shape().dims(), &dev)?;
-        let (o, _, k, _) = w.dims4()?;
-        let g = Geo::new(lx.shape().dims(), k, self.pad, self.stride)?;
-        // im2col straight from the input's storage (no copy of the input)
-        let shape = (g.c * g.k * g.k, g.b * g.ho * g.wo);
-        let col = Tensor::from_vec(im2col(x, g), shape, &dev)?;
-        let y = from_obp(&w.reshape((o, ()))?.matmul(&col)?, g, o)?;
-        Ok((y.flatten_all()?.to_vec1::<T>()?, y.shape().clone()))
+        let (g, o, shape) = conv_geo(lx.dims(), lw.dims(), self.pad, self.stride)?;
+        Ok((conv_fwd(x, w, None, g, o)?, shape))
     }
 
     fn bwd(&self, [x, w]: [&Tensor; 2], _y: &Tensor, gy: &Tensor) -> Result<[Option<Tensor>; 2]> {
-        let _p = super::prof::scope("op.conv.bwd");
-        let (o, _, k, _) = w.dims4()?;
-        let g = Geo::new(x.dims(), k, self.pad, self.stride)?;
-        let gy = to_obp(gy, g, o)?; // [O, B·Ho·Wo]
-        let col = im2col_t(&x.detach(), g)?; // [C·k·k, B·Ho·Wo]
-        let gw = gy.matmul(&col.t()?)?.reshape(w.dims())?;
-        let gcol = w.detach().reshape((o, ()))?.t()?.matmul(&gy)?; // [C·k·k, B·Ho·Wo]
-        let gx = col2im_t(&gcol, g)?;
+        let (gx, gw, _) = conv_grads(x, w, gy, self.pad, self.stride)?;
         Ok([Some(gx), Some(gw)])
+    }
+}
+
+impl FloatOp<3> for Conv2dOp {
+    const NAME: &'static str = "ffb6d-conv2d-bias";
+
+    fn fwd<T: WithDType>(
+        &self,
+        [x, w, b]: [&[T]; 3],
+        [lx, lw, lb]: [&Layout; 3],
+    ) -> Result<(Vec<T>, Shape)> {
+        let _p = super::prof::scope("op.conv.fwd");
+        let (g, o, shape) = conv_geo(lx.dims(), lw.dims(), self.pad, self.stride)?;
+        if lb.dims() != [o] {
+            candle_core::bail!("conv2d: bias {:?} for {o} outputs", lb.dims());
+        }
+        Ok((conv_fwd(x, w, Some(b), g, o)?, shape))
+    }
+
+    fn bwd(
+        &self,
+        [x, w, _]: [&Tensor; 3],
+        _y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<[Option<Tensor>; 3]> {
+        let (gx, gw, gb) = conv_grads(x, w, gy, self.pad, self.stride)?;
+        Ok([Some(gx), Some(gw), Some(gb)])
     }
 }
 
@@ -185,11 +291,27 @@ impl FloatOp<2> for Conv2dOp {
 /// `pad ≤ k − 1`, stride `stride`, no bias (PyTorch's `F.conv2d`); forward and both
 /// gradients as im2col + GEMM (see the module docs). Any stride and any output parity.
 pub fn conv2d(x: &Tensor, w: &Tensor, pad: usize, stride: usize) -> Result<Tensor> {
+    conv2d_bias(x, w, None, pad, stride)
+}
+
+/// [`conv2d`] plus a per-output-channel `bias` `[O]` (one op, its gradient the sum of
+/// the output gradient over batch and pixels).
+pub fn conv2d_bias(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    pad: usize,
+    stride: usize,
+) -> Result<Tensor> {
     let (_, _, k, k2) = w.dims4()?;
     if k != k2 || pad >= k || stride == 0 {
         candle_core::bail!("conv2d: kernel {k}x{k2}, padding {pad}, stride {stride} unsupported");
     }
-    x.contiguous()?.apply_op2(&w.contiguous()?, Float(Conv2dOp { pad, stride }))
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    match bias {
+        Some(b) => x.apply_op3(&w, &b.contiguous()?, Float(Conv2dOp { pad, stride })),
+        None => x.apply_op2(&w, Float(Conv2dOp { pad, stride })),
+    }
 }
 
 #[cfg(test)]
@@ -270,6 +392,32 @@ mod tests {
     fn stride2_mixed_parity_matches_finite_differences() {
         check(6, 8, 3, 1, 2, false); // output 3×4 (candle's native backward is wrong)
         check(7, 9, 3, 1, 2, false); // output 4×5, odd input sizes
+    }
+
+    #[test]
+    fn bias_is_added_per_channel_and_gets_the_summed_gradient() {
+        let dev = Device::Cpu;
+        let (b, c, o, h, w) = (2usize, 3usize, 4usize, 5usize, 6usize);
+        let x = Var::from_vec(seq(b * c * h * w, 0.37), (b, c, h, w), &dev).unwrap();
+        let k = Var::from_vec(seq(o * c * 9, 0.71), (o, c, 3, 3), &dev).unwrap();
+        let bias = Var::from_vec(seq(o, 1.9), o, &dev).unwrap();
+        let y = conv2d_bias(x.as_tensor(), k.as_tensor(), Some(bias.as_tensor()), 1, 2).unwrap();
+        let r = conv2d(x.as_tensor(), k.as_tensor(), 1, 2)
+            .unwrap()
+            .broadcast_add(&bias.as_tensor().reshape((1, o, 1, 1)).unwrap())
+            .unwrap();
+        let wt = Tensor::from_vec(seq(y.elem_count(), 0.13), y.dims(), &dev).unwrap();
+        let diff = |a: &Tensor, b: &Tensor| {
+            (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap()
+        };
+        assert!(diff(&y, &r) < 1e-13);
+        let g = (&y * &wt).unwrap().sum_all().unwrap().backward().unwrap();
+        let gr = (&r * &wt).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [x.as_tensor(), k.as_tensor(), bias.as_tensor()] {
+            assert!(diff(g.get(v).unwrap(), gr.get(v).unwrap()) < 1e-12);
+        }
+        let bad = Tensor::zeros(o + 1, DType::F64, &dev).unwrap();
+        assert!(conv2d_bias(x.as_tensor(), k.as_tensor(), Some(&bad), 1, 1).is_err());
     }
 
     #[test]

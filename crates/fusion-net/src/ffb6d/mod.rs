@@ -13,6 +13,7 @@
 mod bn;
 pub mod conv;
 mod fused;
+mod gemm;
 mod loss;
 mod net;
 pub mod ops;

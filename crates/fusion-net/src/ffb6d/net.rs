@@ -115,7 +115,6 @@ impl Bn {
 pub(super) struct Pw {
     w: Var,
     b: Option<Var>,
-    o: usize,
     c: usize,
 }
 
@@ -135,7 +134,7 @@ impl Pw {
         } else {
             None
         };
-        Ok(Self { w, b, o, c })
+        Ok(Self { w, b, c })
     }
 
     fn alias(
@@ -147,26 +146,22 @@ impl Pw {
     ) -> std::result::Result<Self, NetError> {
         let w = bld.alias(&format!("{prefix}.weight"), &format!("{of}.weight"))?;
         let b = bld.alias(&format!("{prefix}.bias"), &format!("{of}.bias"))?;
-        Ok(Self { w, b: Some(b), o, c })
+        if w.dims().first() != Some(&o) || w.dims().get(1) != Some(&c) {
+            return Err(NetError::Config(format!(
+                "{prefix}: aliased weight {of} is {:?}, expected {o} × {c}",
+                w.dims()
+            )));
+        }
+        Ok(Self { w, b: Some(b), c })
     }
 
     /// `x` `[B, C, …]` → `[B, O, …]`.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let _p = super::prof::scope("fwd.pw1x1");
-        let mut dims = x.dims().to_vec();
-        let bs = dims[0];
-        let l: usize = dims[2..].iter().product();
-        let w = self.w.as_tensor().reshape((self.o, self.c))?;
-        let y = w
-            .broadcast_left(bs)?
-            .contiguous()?
-            .matmul(&x.reshape((bs, self.c, l))?.contiguous()?)?;
-        let y = match &self.b {
-            Some(b) => y.broadcast_add(&b.as_tensor().reshape((1, self.o, 1))?)?,
-            None => y,
-        };
-        dims[1] = self.o;
-        y.reshape(dims)
+        if x.dims().get(1) != Some(&self.c) {
+            candle_core::bail!("1×1 conv: input {:?}, expected {} channels", x.dims(), self.c);
+        }
+        super::gemm::pointwise(x, self.w.as_tensor(), self.b.as_ref().map(Var::as_tensor))
     }
 }
 
@@ -203,11 +198,8 @@ impl Conv {
         // Custom op (im2col + GEMM forward and backward): faster than candle's conv2d
         // and its conv_transpose2d input gradient, and exact for stride 2 with output
         // sizes of different parity, where candle's backward is wrong.
-        let y = conv::conv2d(x, self.w.as_tensor(), self.pad, self.stride)?;
-        match &self.b {
-            Some(b) => y.broadcast_add(&b.as_tensor().reshape((1, (), 1, 1))?),
-            None => Ok(y),
-        }
+        let b = self.b.as_ref().map(Var::as_tensor);
+        conv::conv2d_bias(x, self.w.as_tensor(), b, self.pad, self.stride)
     }
 }
 

@@ -12,6 +12,7 @@ use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Tensor, Var, WithDType};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::host::{Inplace, InplaceKernel};
@@ -156,6 +157,24 @@ impl Adam {
     }
 }
 
+/// `f(d_i, a_i, b_i)` for every element, on rayon's pool in chunks of 2¹⁵ (each element
+/// is computed alone, so the result does not depend on the split).
+fn par_elementwise<T: Send + Sync, F: Fn(&mut T, &T, &T) + Sync>(
+    d: &mut [T],
+    a: &[T],
+    b: &[T],
+    f: F,
+) {
+    const CHUNK: usize = 1 << 15;
+    d.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK)).zip(b.par_chunks(CHUNK)).for_each(
+        |((d, a), b)| {
+            for ((d, a), b) in d.iter_mut().zip(a).zip(b) {
+                f(d, a, b);
+            }
+        },
+    );
+}
+
 /// In place on a moment `m` with sources (g, θ): `g' = g + wd·θ`,
 /// `m ← β·m + (1 − β)·g'` (`g'²` for the second moment). Arithmetic in the
 /// tensors' dtype, in the order of the composed candle ops it replaces.
@@ -175,11 +194,12 @@ impl InplaceKernel for Moment {
         }
         let (b, omb, wd) = (T::from_f64(self.beta), T::from_f64(1.0 - self.beta), self.wd);
         let wdt = T::from_f64(wd);
-        for ((m, &g), &th) in m.iter_mut().zip(g).zip(th) {
+        let square = self.square;
+        par_elementwise(m, g, th, |m, &g, &th| {
             let g = if wd != 0.0 { g + th * wdt } else { g };
-            let g = if self.square { g * g } else { g };
+            let g = if square { g * g } else { g };
             *m = *m * b + g * omb;
-        }
+        });
         Ok(())
     }
 }
@@ -202,12 +222,12 @@ impl InplaceKernel for Update {
         }
         let (ss, ib, eps) =
             (T::from_f64(self.step_size), T::from_f64(self.inv_sqrt_bc2), T::from_f64(self.eps));
-        for ((th, &m), &v) in th.iter_mut().zip(m).zip(v) {
+        par_elementwise(th, m, v, |th, &m, &v| {
             // √ in f64 then rounded: the correctly rounded √ of the dtype
             let sq = T::from_f64(v.to_f64().sqrt());
             let denom = sq * ib + eps;
             *th -= (m / denom) * ss;
-        }
+        });
         Ok(())
     }
 }
