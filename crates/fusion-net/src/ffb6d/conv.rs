@@ -22,7 +22,7 @@
 use candle_core::{Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use super::gemm::{gemm_into, Mat};
+use super::gemm::{channel_sums, gemm_into, Mat};
 use crate::host::{with_host, Float, FloatOp};
 
 struct Conv2dOp {
@@ -170,14 +170,16 @@ fn conv_fwd<T: WithDType>(
     Ok(y)
 }
 
-/// Backward: `(dx, dw, dbias)` from the output gradient `gy` `[B, O, Ho·Wo]`.
+/// Backward: `(dx, dw, dbias)` from the output gradient `gy` `[B, O, Ho·Wo]`; `dx`
+/// only when `need_dx`, `dbias` only when `need_db`.
 fn conv_bwd<T: WithDType>(
     x: &[T],
     w: &[T],
     gy: &[T],
-    g: Geo,
-    o: usize,
-) -> Result<(Vec<T>, Vec<T>, Vec<T>)> {
+    (g, o): (Geo, usize),
+    need_dx: bool,
+    need_db: bool,
+) -> Result<(Option<Vec<T>>, Vec<T>, Option<Vec<T>>)> {
     let (ckk, hw, n_out) = (g.c * g.k * g.k, g.ho * g.wo, g.b * g.ho * g.wo);
     let p = super::prof::scope("op.conv.bwd.im2col");
     let col = im2col(x, g); // recomputed, not stored
@@ -190,6 +192,10 @@ fn conv_bwd<T: WithDType>(
         gemm_into(&mut dw, ckk, gyb, cbt, b > 0)?;
     }
     drop(p);
+    let db = if need_db { Some(channel_sums(gy, g.b, o, hw)) } else { None };
+    if !need_dx {
+        return Ok((None, dw, db));
+    }
     let p = super::prof::scope("op.conv.bwd.gcol");
     let mut gcol = col; // same shape: reuse the buffer, fully overwritten below
     let wt = Mat::rows(w, o, ckk, ckk)?.t();
@@ -199,14 +205,7 @@ fn conv_bwd<T: WithDType>(
     }
     drop(p);
     let _p = super::prof::scope("op.conv.bwd.col2im");
-    let dx = col2im(&gcol, g);
-    let mut db = vec![0f64; o];
-    for gb in gy.chunks(o * hw) {
-        for (acc, row) in db.iter_mut().zip(gb.chunks(hw)) {
-            *acc += row.iter().map(|v| v.to_f64()).sum::<f64>();
-        }
-    }
-    Ok((dx, dw, db.into_iter().map(T::from_f64).collect()))
+    Ok((Some(col2im(&gcol, g)), dw, db))
 }
 
 /// Geometry and output shape of `x` `[B, C, H, W]` ⊛ `w` `[O, C, k, k]`.
@@ -219,24 +218,27 @@ fn conv_geo(lx: &[usize], lw: &[usize], pad: usize, stride: usize) -> Result<(Ge
     Ok((g, *o, Shape::from((g.b, *o, g.ho, g.wo))))
 }
 
-/// The gradients of `conv(x, w) (+ bias)` as tensors.
+/// The gradients of `conv(x, w) (+ bias)` as tensors. The input gradient is computed
+/// only when `x` is tracked by autograd (not for the input image), the bias gradient
+/// only with `bias`.
 fn conv_grads(
     x: &Tensor,
     w: &Tensor,
     gy: &Tensor,
-    pad: usize,
-    stride: usize,
-) -> Result<(Tensor, Tensor, Tensor)> {
+    (pad, stride): (usize, usize),
+    bias: bool,
+) -> Result<(Option<Tensor>, Tensor, Option<Tensor>)> {
     let _p = super::prof::scope("op.conv.bwd");
     let (g, o, _) = conv_geo(x.dims(), w.dims(), pad, stride)?;
     let (xd, wd, gy) = (x.detach().contiguous()?, w.detach().contiguous()?, gy.contiguous()?);
     let dev = x.device();
+    let need_dx = x.track_op();
     with_host!("conv2d backward", [xd, wd, gy], |T| {
-        let (dx, dw, db) = conv_bwd::<T>(xd, wd, gy, g, o)?;
+        let (dx, dw, db) = conv_bwd::<T>(xd, wd, gy, (g, o), need_dx, bias)?;
         Ok((
-            Tensor::from_vec(dx, x.dims(), dev)?,
+            dx.map(|v| Tensor::from_vec(v, x.dims(), dev)).transpose()?,
             Tensor::from_vec(dw, w.dims(), dev)?,
-            Tensor::from_vec(db, o, dev)?,
+            db.map(|v| Tensor::from_vec(v, o, dev)).transpose()?,
         ))
     })
 }
@@ -255,8 +257,8 @@ impl FloatOp<2> for Conv2dOp {
     }
 
     fn bwd(&self, [x, w]: [&Tensor; 2], _y: &Tensor, gy: &Tensor) -> Result<[Option<Tensor>; 2]> {
-        let (gx, gw, _) = conv_grads(x, w, gy, self.pad, self.stride)?;
-        Ok([Some(gx), Some(gw)])
+        let (gx, gw, _) = conv_grads(x, w, gy, (self.pad, self.stride), false)?;
+        Ok([gx, Some(gw)])
     }
 }
 
@@ -282,8 +284,8 @@ impl FloatOp<3> for Conv2dOp {
         _y: &Tensor,
         gy: &Tensor,
     ) -> Result<[Option<Tensor>; 3]> {
-        let (gx, gw, gb) = conv_grads(x, w, gy, self.pad, self.stride)?;
-        Ok([Some(gx), Some(gw), Some(gb)])
+        let (gx, gw, gb) = conv_grads(x, w, gy, (self.pad, self.stride), true)?;
+        Ok([gx, Some(gw), gb])
     }
 }
 

@@ -165,43 +165,75 @@ impl Pointwise {
         Ok(y)
     }
 
-    /// `(dx, dW, dbias)` for the output gradient `g` `[B, O, L]`.
+    /// `(dx, dW, dbias)` for the output gradient `g` `[B, O, L]`; `dx` only when
+    /// `need_dx`, `dbias` only when `need_db`.
     fn grads<T: WithDType>(
         x: &[T],
         w: &[T],
         g: &[T],
         (b, c, l, o): (usize, usize, usize, usize),
-    ) -> Result<(Vec<T>, Vec<T>, Vec<T>)> {
-        let mut dx = vec![T::zero(); b * c * l];
+        need_dx: bool,
+        need_db: bool,
+    ) -> Result<PwGrads<T>> {
+        let mut dx = if need_dx { Some(vec![T::zero(); b * c * l]) } else { None };
         let mut dw = vec![T::zero(); o * c];
         let wt = Mat::rows(w, o, c, c)?.t();
         for bi in 0..b {
             let gb = Mat::rows(&g[bi * o * l..(bi + 1) * o * l], o, l, l)?;
-            gemm_into(&mut dx[bi * c * l..(bi + 1) * c * l], l, wt, gb, false)?;
+            if let Some(dx) = dx.as_mut() {
+                gemm_into(&mut dx[bi * c * l..(bi + 1) * c * l], l, wt, gb, false)?;
+            }
             let xbt = Mat::rows(&x[bi * c * l..(bi + 1) * c * l], c, l, l)?.t();
             gemm_into(&mut dw, c, gb, xbt, bi > 0)?;
         }
-        let mut db = vec![0f64; o];
-        for gb in g.chunks(o * l) {
-            for (acc, row) in db.iter_mut().zip(gb.chunks(l.max(1))) {
-                *acc += row.iter().map(|v| v.to_f64()).sum::<f64>();
-            }
-        }
-        Ok((dx, dw, db.into_iter().map(T::from_f64).collect()))
+        let db = if need_db { Some(channel_sums(g, b, o, l)) } else { None };
+        Ok((dx, dw, db))
     }
 }
 
-fn pw_bwd(x: &Tensor, w: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+/// `(dx, dW, dbias)` of a 1×1 convolution; `None` where not asked for.
+type PwGrads<T> = (Option<Vec<T>>, Vec<T>, Option<Vec<T>>);
+
+/// Per-channel sums of `g` `[B, O, L]` over B and L (accumulated in f64), `[O]`; one
+/// rayon task per channel.
+pub(crate) fn channel_sums<T: WithDType>(g: &[T], b: usize, o: usize, l: usize) -> Vec<T> {
+    use rayon::prelude::*;
+    (0..o)
+        .into_par_iter()
+        .map(|ch| {
+            let s: f64 = (0..b)
+                .map(|bi| {
+                    g[(bi * o + ch) * l..(bi * o + ch + 1) * l]
+                        .iter()
+                        .map(|v| v.to_f64())
+                        .sum::<f64>()
+                })
+                .sum();
+            T::from_f64(s)
+        })
+        .collect()
+}
+
+/// The gradients of a 1×1 convolution as tensors. The input gradient is computed only
+/// when `x` is tracked by autograd (not for network inputs), the bias gradient only
+/// with `bias`.
+fn pw_bwd(
+    x: &Tensor,
+    w: &Tensor,
+    g: &Tensor,
+    bias: bool,
+) -> Result<(Option<Tensor>, Tensor, Option<Tensor>)> {
     let dims = pw_dims(x.dims(), w.dims())?;
     let (xd, wd) = (x.detach().contiguous()?, w.detach().contiguous()?);
     let g = g.contiguous()?;
     let dev = x.device();
+    let need_dx = x.track_op();
     with_host!("pointwise backward", [xd, wd, g], |T| {
-        let (dx, dw, db) = Pointwise::grads::<T>(xd, wd, g, dims)?;
+        let (dx, dw, db) = Pointwise::grads::<T>(xd, wd, g, dims, need_dx, bias)?;
         Ok((
-            Tensor::from_vec(dx, x.dims(), dev)?,
+            dx.map(|v| Tensor::from_vec(v, x.dims(), dev)).transpose()?,
             Tensor::from_vec(dw, w.dims(), dev)?,
-            Tensor::from_vec(db, dims.3, dev)?,
+            db.map(|v| Tensor::from_vec(v, dims.3, dev)).transpose()?,
         ))
     })
 }
@@ -225,8 +257,8 @@ impl FloatOp<2> for PointwiseNoBias {
 
     fn bwd(&self, [x, w]: [&Tensor; 2], _y: &Tensor, g: &Tensor) -> Result<[Option<Tensor>; 2]> {
         let _p = super::prof::scope("op.pw.bwd");
-        let (dx, dw, _) = pw_bwd(x, w, g)?;
-        Ok([Some(dx), Some(dw)])
+        let (dx, dw, _) = pw_bwd(x, w, g, false)?;
+        Ok([dx, Some(dw)])
     }
 }
 
@@ -252,8 +284,8 @@ impl FloatOp<3> for PointwiseBias {
 
     fn bwd(&self, [x, w, _]: [&Tensor; 3], _y: &Tensor, g: &Tensor) -> Result<[Option<Tensor>; 3]> {
         let _p = super::prof::scope("op.pw.bwd");
-        let (dx, dw, db) = pw_bwd(x, w, g)?;
-        Ok([Some(dx), Some(dw), Some(db)])
+        let (dx, dw, db) = pw_bwd(x, w, g, true)?;
+        Ok([dx, Some(dw), db])
     }
 }
 
