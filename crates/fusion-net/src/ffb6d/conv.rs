@@ -22,7 +22,7 @@
 use candle_core::{Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use super::gemm::{channel_sums, gemm_into, Mat};
+use super::gemm::{channel_sums, gemm_into, Grads, Mat};
 use crate::host::{with_host, Float, FloatOp};
 
 struct Conv2dOp {
@@ -179,7 +179,7 @@ fn conv_bwd<T: WithDType>(
     (g, o): (Geo, usize),
     need_dx: bool,
     need_db: bool,
-) -> Result<(Option<Vec<T>>, Vec<T>, Option<Vec<T>>)> {
+) -> Result<Grads<T>> {
     let (ckk, hw, n_out) = (g.c * g.k * g.k, g.ho * g.wo, g.b * g.ho * g.wo);
     let p = super::prof::scope("op.conv.bwd.im2col");
     let col = im2col(x, g); // recomputed, not stored

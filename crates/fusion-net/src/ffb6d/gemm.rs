@@ -174,7 +174,7 @@ impl Pointwise {
         (b, c, l, o): (usize, usize, usize, usize),
         need_dx: bool,
         need_db: bool,
-    ) -> Result<PwGrads<T>> {
+    ) -> Result<Grads<T>> {
         let mut dx = if need_dx { Some(vec![T::zero(); b * c * l]) } else { None };
         let mut dw = vec![T::zero(); o * c];
         let wt = Mat::rows(w, o, c, c)?.t();
@@ -191,8 +191,8 @@ impl Pointwise {
     }
 }
 
-/// `(dx, dW, dbias)` of a 1×1 convolution; `None` where not asked for.
-type PwGrads<T> = (Option<Vec<T>>, Vec<T>, Option<Vec<T>>);
+/// `(dx, dW, dbias)` of a convolution as host vectors; `None` where not asked for.
+pub(crate) type Grads<T> = (Option<Vec<T>>, Vec<T>, Option<Vec<T>>);
 
 /// Per-channel sums of `g` `[B, O, L]` over B and L (accumulated in f64), `[O]`; one
 /// rayon task per channel.
