@@ -9,8 +9,10 @@
 //! `dx = γ·σ⁻¹·(dy − mean(dy) − x̂·mean(dy·x̂))`, `dγ = Σ dy·x̂`, `dβ = Σ dy`
 //! (sums over batch and positions, accumulated in f64).
 //!
-//! Shapes: `x` `[B, C, L]`, `γ`, `β` `[C]`; biased variance (normalisation), as
-//! PyTorch uses for the forward.
+//! Shapes: `x` `[B, C, L…]` (any trailing dims, taken as one of length L: no reshape
+//! node, whose backward would cost candle a zero-fill and an add of the whole
+//! gradient), `γ`, `β` `[C]`; biased variance (normalisation), as PyTorch uses for
+//! the forward.
 
 use candle_core::{Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
@@ -121,6 +123,14 @@ fn backward<T: WithDType>(
     (dx, dg, db)
 }
 
+/// `[B, C, L…]` as (B, C, L = the product of the trailing dims).
+fn bcl(dims: &[usize]) -> Result<(usize, usize, usize)> {
+    match dims {
+        [b, c, rest @ ..] => Ok((*b, *c, rest.iter().product())),
+        _ => candle_core::bail!("batch_norm: input {dims:?} must be [B, C, …]"),
+    }
+}
+
 impl FloatOp<3> for BnTrain {
     const NAME: &'static str = "ffb6d-batch-norm-train";
 
@@ -130,7 +140,7 @@ impl FloatOp<3> for BnTrain {
         [l1, l2, l3]: [&Layout; 3],
     ) -> Result<(Vec<T>, Shape)> {
         let _p = super::prof::scope("op.bn.fwd");
-        let dims = l1.shape().dims3()?;
+        let dims = bcl(l1.dims())?;
         if l2.shape().elem_count() != dims.1 || l3.shape().elem_count() != dims.1 {
             candle_core::bail!("batch_norm: {} channels vs γ/β of {:?}", dims.1, l2.shape());
         }
@@ -145,8 +155,8 @@ impl FloatOp<3> for BnTrain {
         dy: &Tensor,
     ) -> Result<[Option<Tensor>; 3]> {
         let _p = super::prof::scope("op.bn.bwd");
-        let dims = x.dims3()?;
-        let dev = x.device();
+        let dims = bcl(x.dims())?;
+        let (dev, xshape) = (x.device(), x.shape());
         let gshape = g.shape();
         let dy = dy.contiguous()?;
         let saved = self.saved.lock().map(|v| v.clone()).unwrap_or_default();
@@ -155,7 +165,7 @@ impl FloatOp<3> for BnTrain {
             let st = if saved.len() == dims.1 { saved } else { stats(x, dims, self.eps) };
             let (dx, dg, db) = backward(x, g, dy, dims, &st);
             (
-                Tensor::from_vec(dx, dims, dev)?,
+                Tensor::from_vec(dx, xshape, dev)?,
                 Tensor::from_vec(dg, dims.1, dev)?,
                 Tensor::from_vec(db, dims.1, dev)?,
             )
@@ -164,7 +174,7 @@ impl FloatOp<3> for BnTrain {
     }
 }
 
-/// Train-mode BatchNorm of `x` `[B, C, L]` with batch statistics (biased variance,
+/// Train-mode BatchNorm of `x` `[B, C, L…]` (statistics over all but C) with batch statistics (biased variance,
 /// computed in f64), affine `γ`, `β` `[C]`; output `[B, C, L]` in `x`'s dtype (f32/f64).
 #[cfg(test)]
 pub fn batch_norm_train(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {

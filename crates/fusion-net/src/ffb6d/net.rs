@@ -90,17 +90,19 @@ impl Bn {
         let dims = x.dims().to_vec();
         let (bs, c) = (dims[0], dims[1]);
         let l: usize = dims[2..].iter().product();
+        if train {
+            // One custom op on `x` as it is (no reshape nodes in the graph): statistics
+            // in f64 (PyTorch's CPU BatchNorm accumulates float32 statistics in
+            // double), analytic backward.
+            let (y, st) =
+                bn::batch_norm_train_stats(x, self.g.as_tensor(), self.b.as_tensor(), self.eps)?;
+            self.update_running(&st, bs * l)?;
+            return Ok(y);
+        }
         let x3 = x.reshape((bs, c, l))?;
         let g = self.g.as_tensor().reshape((1, c, 1))?;
         let b = self.b.as_tensor().reshape((1, c, 1))?;
-        let y = if train {
-            // One custom op: statistics in f64 (PyTorch's CPU BatchNorm accumulates
-            // float32 statistics in double), analytic backward.
-            let (y, st) =
-                bn::batch_norm_train_stats(&x3, self.g.as_tensor(), self.b.as_tensor(), self.eps)?;
-            self.update_running(&st, bs * l)?;
-            y
-        } else {
+        let y = {
             let inv = (self.rv.as_tensor().reshape((1, c, 1))? + self.eps)?.sqrt()?.recip()?;
             let alpha = g.broadcast_mul(&inv)?;
             let beta = b.sub(&self.rm.as_tensor().reshape((1, c, 1))?.broadcast_mul(&alpha)?)?;
