@@ -29,6 +29,35 @@ struct BnTrain {
     sink: Option<StatsSink>,
     /// The forward's per-channel (mean, 1/σ), reused by the backward.
     saved: Mutex<Vec<(f64, f64)>>,
+    /// An activation applied to the normalised output in the same op: `Some(a)` is
+    /// LeakyReLU with slope `a` (1 for z ≥ 0), `Some(0.0)` ReLU (gradient only where
+    /// z > 0) — the arithmetic of `fused::leaky_relu` / `fused::relu`.
+    act: Option<f64>,
+}
+
+/// `act(z)` as `fused::Leaky` computes it: `z` for z ≥ 0, else `z·a`.
+fn act_fwd<T: WithDType>(z: T, af: T) -> T {
+    if z >= T::zero() {
+        z
+    } else {
+        z * af
+    }
+}
+
+/// The gradient through `act` at `z` (see [`BnTrain::act`]).
+fn act_bwd<T: WithDType>(z: T, g: T, a: f64, af: T) -> T {
+    let zero = T::zero();
+    if a == 0.0 {
+        if z > zero {
+            g
+        } else {
+            zero
+        }
+    } else if z >= zero {
+        g
+    } else {
+        g * af
+    }
 }
 
 /// Per-channel (mean, 1/sqrt(var + eps)) of `x` `[B, C, L]`, in f64.
@@ -56,6 +85,7 @@ fn forward_stats<T: WithDType>(
     eps: f64,
     sink: Option<&Mutex<Vec<(f64, f64)>>>,
     saved: &Mutex<Vec<(f64, f64)>>,
+    act: Option<f64>,
 ) -> Vec<T> {
     let (_, c, l) = dims;
     let st = stats(x, dims, eps);
@@ -76,8 +106,39 @@ fn forward_stats<T: WithDType>(
         for (yv, xv) in yp.iter_mut().zip(xp) {
             *yv = T::from_f64((xv.to_f64() - mean) * gc + bc);
         }
+        if let Some(a) = act {
+            let af = T::from_f64(a);
+            for yv in yp.iter_mut() {
+                *yv = act_fwd(*yv, af);
+            }
+        }
     });
     y
+}
+
+/// The gradient at the normalised output z (before `act`) from the gradient `dy` after
+/// it; z recomputed exactly as the forward computes it.
+fn dz_through_act<T: WithDType>(
+    x: &[T],
+    (g, bt): (&[T], &[T]),
+    dy: &[T],
+    (c, l): (usize, usize),
+    st: &[(f64, f64)],
+    a: f64,
+) -> Vec<T> {
+    let af = T::from_f64(a);
+    let mut dz = vec![T::zero(); x.len()];
+    dz.par_chunks_mut(l).enumerate().for_each(|(p, dp)| {
+        let ci = p % c;
+        let (mean, inv) = st[ci];
+        let (gc, bc) = (g[ci].to_f64() * inv, bt[ci].to_f64());
+        let o = p * l;
+        for (i, dv) in dp.iter_mut().enumerate() {
+            let z = T::from_f64((x[o + i].to_f64() - mean) * gc + bc);
+            *dv = act_bwd(z, dy[o + i], a, af);
+        }
+    });
+    dz
 }
 
 /// Returns (dx `[B, C, L]`, dγ `[C]`, dβ `[C]`).
@@ -144,13 +205,13 @@ impl FloatOp<3> for BnTrain {
         if l2.shape().elem_count() != dims.1 || l3.shape().elem_count() != dims.1 {
             candle_core::bail!("batch_norm: {} channels vs γ/β of {:?}", dims.1, l2.shape());
         }
-        let y = forward_stats(x, g, b, dims, self.eps, self.sink.as_deref(), &self.saved);
+        let y = forward_stats(x, g, b, dims, self.eps, self.sink.as_deref(), &self.saved, self.act);
         Ok((y, l1.shape().clone()))
     }
 
     fn bwd(
         &self,
-        [x, g, _]: [&Tensor; 3],
+        [x, g, bt]: [&Tensor; 3],
         _y: &Tensor,
         dy: &Tensor,
     ) -> Result<[Option<Tensor>; 3]> {
@@ -160,10 +221,12 @@ impl FloatOp<3> for BnTrain {
         let gshape = g.shape();
         let dy = dy.contiguous()?;
         let saved = self.saved.lock().map(|v| v.clone()).unwrap_or_default();
-        let (dx, dg, db) = with_host!("batch_norm", [x, g, dy], |T| {
+        let act = self.act;
+        let (dx, dg, db) = with_host!("batch_norm", [x, g, bt, dy], |T| {
             // the forward's statistics, or recomputed (same formula) if absent
             let st = if saved.len() == dims.1 { saved } else { stats(x, dims, self.eps) };
-            let (dx, dg, db) = backward(x, g, dy, dims, &st);
+            let dz = act.map(|a| dz_through_act(x, (g, bt), dy, (dims.1, dims.2), &st, a));
+            let (dx, dg, db) = backward(x, g, dz.as_deref().unwrap_or(dy), dims, &st);
             (
                 Tensor::from_vec(dx, xshape, dev)?,
                 Tensor::from_vec(dg, dims.1, dev)?,
@@ -181,20 +244,22 @@ pub fn batch_norm_train(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> 
     x.contiguous()?.apply_op3(
         &gamma.contiguous()?,
         &beta.contiguous()?,
-        Float(BnTrain { eps, sink: None, saved: Mutex::new(Vec::new()) }),
+        Float(BnTrain { eps, sink: None, saved: Mutex::new(Vec::new()), act: None }),
     )
 }
 
 /// As [`batch_norm_train`], also returning the batch's per-channel (mean, biased
-/// variance) in f64 (for the running statistics).
+/// variance) in f64 (for the running statistics), with an optional activation in the
+/// same op (`act`: LeakyReLU slope, 0 = ReLU; see `BnTrain::act`).
 pub fn batch_norm_train_stats(
     x: &Tensor,
     gamma: &Tensor,
     beta: &Tensor,
     eps: f64,
+    act: Option<f64>,
 ) -> Result<(Tensor, Vec<(f64, f64)>)> {
     let sink = Arc::new(Mutex::new(Vec::new()));
-    let op = Float(BnTrain { eps, sink: Some(sink.clone()), saved: Mutex::new(Vec::new()) });
+    let op = Float(BnTrain { eps, sink: Some(sink.clone()), saved: Mutex::new(Vec::new()), act });
     let y = x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)?;
     let st = sink.lock().map(|g| g.clone()).unwrap_or_default();
     Ok((y, st))

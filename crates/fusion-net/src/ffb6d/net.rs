@@ -87,18 +87,41 @@ impl Bn {
 
     /// `x` `[B, C, …]`; train: batch statistics over all but C (biased variance).
     pub(super) fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_act(x, train, Act::None)
+    }
+
+    /// [`Bn::forward`] then `act`; in training one op (normalisation and activation in
+    /// one pass, the same arithmetic as the two ops).
+    fn forward_act(&self, x: &Tensor, train: bool, act: Act) -> Result<Tensor> {
+        let slope = match act {
+            Act::None => None,
+            Act::Relu => Some(0.0),
+            Act::Leaky => Some(RANDLA_LEAKY),
+        };
+        if !train {
+            let y = self.forward_eval(x)?;
+            return match act {
+                Act::None => Ok(y),
+                Act::Relu => ops::relu(&y),
+                Act::Leaky => ops::leaky_relu(&y, RANDLA_LEAKY),
+            };
+        }
+        let dims = x.dims();
+        let n: usize = dims.iter().product::<usize>() / dims.get(1).copied().unwrap_or(1).max(1);
+        // One custom op on `x` as it is (no reshape nodes in the graph): statistics in
+        // f64 (PyTorch's CPU BatchNorm accumulates float32 statistics in double),
+        // analytic backward.
+        let (y, st) =
+            bn::batch_norm_train_stats(x, self.g.as_tensor(), self.b.as_tensor(), self.eps, slope)?;
+        self.update_running(&st, n)?;
+        Ok(y)
+    }
+
+    /// Eval mode: the running statistics.
+    fn forward_eval(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let (bs, c) = (dims[0], dims[1]);
         let l: usize = dims[2..].iter().product();
-        if train {
-            // One custom op on `x` as it is (no reshape nodes in the graph): statistics
-            // in f64 (PyTorch's CPU BatchNorm accumulates float32 statistics in
-            // double), analytic backward.
-            let (y, st) =
-                bn::batch_norm_train_stats(x, self.g.as_tensor(), self.b.as_tensor(), self.eps)?;
-            self.update_running(&st, bs * l)?;
-            return Ok(y);
-        }
         let x3 = x.reshape((bs, c, l))?;
         let g = self.g.as_tensor().reshape((1, c, 1))?;
         let b = self.b.as_tensor().reshape((1, c, 1))?;
@@ -242,12 +265,7 @@ impl ConvBnAct {
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.bn.forward(&self.pw.forward(x)?, train)?;
-        match self.act {
-            Act::None => Ok(y),
-            Act::Relu => ops::relu(&y),
-            Act::Leaky => ops::leaky_relu(&y, RANDLA_LEAKY),
-        }
+        self.bn.forward_act(&self.pw.forward(x)?, train, self.act)
     }
 }
 
@@ -284,7 +302,7 @@ impl BasicBlock {
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let _p = super::prof::scope("fwd.resnet_block");
-        let y = ops::relu(&self.bn1.forward(&self.conv1.forward(x)?, train)?)?;
+        let y = self.bn1.forward_act(&self.conv1.forward(x)?, train, Act::Relu)?;
         let y = self.bn2.forward(&self.conv2.forward(&y)?, train)?;
         let r = match &self.down {
             Some((pw, bn, s)) => {
