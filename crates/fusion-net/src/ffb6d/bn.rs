@@ -270,6 +270,39 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
+    /// BatchNorm + activation in one op equals BatchNorm then the activation op, bit for
+    /// bit, forward and all three gradients (ReLU and LeakyReLU).
+    #[test]
+    fn fused_activation_equals_the_two_ops() {
+        let dev = Device::Cpu;
+        let (b, c, l) = (2usize, 3usize, 7usize);
+        let xv: Vec<f64> = (0..b * c * l).map(|i| ((i as f64) * 0.61).sin() * 1.5).collect();
+        let wt: Vec<f64> = (0..b * c * l).map(|i| ((i as f64) * 0.29).cos()).collect();
+        let wt = Tensor::from_vec(wt, (b, c, l), &dev).unwrap();
+        for a in [0.0, 0.2] {
+            let x = Var::from_vec(xv.clone(), (b, c, l), &dev).unwrap();
+            let g = Var::from_vec(vec![0.7, -1.2, 1.5], c, &dev).unwrap();
+            let bt = Var::from_vec(vec![0.1, 0.0, -0.4], c, &dev).unwrap();
+            let (xt, gt, btt) = (x.as_tensor(), g.as_tensor(), bt.as_tensor());
+            let (fused, _) = batch_norm_train_stats(xt, gt, btt, 1e-5, Some(a)).unwrap();
+            let (z, _) = batch_norm_train_stats(xt, gt, btt, 1e-5, None).unwrap();
+            let two = if a == 0.0 {
+                super::super::fused::relu(&z).unwrap()
+            } else {
+                super::super::fused::leaky_relu(&z, a).unwrap()
+            };
+            let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            assert_eq!(v(&fused), v(&two), "forward, slope {a}");
+            assert!(v(&fused).iter().any(|&y| y == 0.0 || y < 0.0), "some inputs are clipped");
+            let gf = fused.mul(&wt).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = two.mul(&wt).unwrap().sum_all().unwrap().backward().unwrap();
+            for var in [&x, &g, &bt] {
+                let (p, q) = (gf.get(var).unwrap(), g2.get(var).unwrap());
+                assert_eq!(v(p), v(q), "gradient, slope {a}");
+            }
+        }
+    }
+
     /// Forward against the textbook formula; all three gradients against central
     /// finite differences (f64).
     #[test]
