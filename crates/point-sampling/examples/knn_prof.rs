@@ -3,7 +3,8 @@
 //! knn_prof -- <mode> [iterations] [per_cell] [sub|tile] [margin]`; modes: self16, r2p,
 //! grid3200, grid800, grid200, p2r3200, p2r800 (voxel index), self16ring, self16window,
 //! self16tiled,
-//! ring3200, ring800 (projected index), pyramid (the whole `IndexPyramid::build`), prepare
+//! ring3200, ring800 (projected index), r2porg, scatter3200, scatter800 (organised
+//! stride-2 grid: r2p_up_nei_idx2 and the pixel → point scatters), pyramid (the whole `IndexPyramid::build`), prepare
 //! (the whole `prepare_ffb6d`), calib.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // profiling tool on fixed files
@@ -55,6 +56,9 @@ fn main() {
         (0..gh * gw).map(|g| map[(g / gw) * s * 640 + (g % gw) * s]).collect()
     };
     let g2 = grid(2);
+    let proj = point_sampling::Projection::from_intrinsics(&k);
+    // Valid full-resolution area of the stride-2 grid (px²), for the scatter window.
+    let valid_area = (g2.iter().filter(|p| **p != [0.0; 3]).count() * 4) as f64;
     // The projected index of `pts` (built inside each timed call, like the other indices).
     let projected = |pts: &[[f32; 3]], per_cell: f64| {
         point_sampling::ProjectedIndex::new(
@@ -126,6 +130,19 @@ fn main() {
                 sub,
                 margin,
             ),
+            // The organised-grid searches of the pyramid (`point_sampling::organized`),
+            // the grid wrapped inside the timed call as in the pyramid.
+            "r2porg" => point_sampling::organized::OrganizedGrid::new(&g2, 320, 240, 2, proj)
+                .unwrap()
+                .knn_rows(&inp.xyz[..3200], 16)
+                .unwrap(),
+            "scatter3200" | "scatter800" => {
+                let n = if which == "scatter800" { 800 } else { 3200 };
+                let og =
+                    point_sampling::organized::OrganizedGrid::new(&g2, 320, 240, 2, proj).unwrap();
+                let w = 1.5 * (valid_area / n as f64).sqrt();
+                og.nn_of_points(&inp.xyz[..n], &projected(&inp.xyz[..n], 3.0), w)
+            }
             "ring3200" => {
                 point_sampling::grid_knn::knn_rows(&projected(&inp.xyz[..3200], 3.0), &g2, 1)
             }

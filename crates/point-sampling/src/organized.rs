@@ -35,6 +35,17 @@ use crate::kbest::{key_dist, key_rank, Candidates};
 /// to the general index.
 const MAX_WINDOW_PX: f64 = 96.0;
 
+/// Largest window (grid pixels) and number of windows per [`OrganizedGrid::knn_rows`]
+/// call searched directly beyond [`MAX_WINDOW_PX`] (isolated queries: on the
+/// YCB-Video frame about 10 of 3,200 at stride 2; building the general index instead
+/// costs more than 10 such windows).
+const BIG_WINDOW_PIXELS: f64 = 65_536.0;
+const BIG_WINDOWS: usize = 64;
+
+/// Queries per parallel chunk of [`OrganizedGrid::knn_rows`] (in tile order: each
+/// takes its guesses from its predecessor).
+const KNN_CHUNK: usize = 64;
+
 /// Projection data of one query for the window bound.
 #[derive(Debug, Clone, Copy)]
 struct QProj {
@@ -251,33 +262,75 @@ impl<'a> OrganizedGrid<'a> {
         }
         // Initial window: about 2·k pixels.
         let w0 = self.stride * ((2.0 * kk as f64).sqrt() * 0.5).ceil().max(1.0);
-        let mut out = vec![0u32; queries.len() * kk];
-        out.par_chunks_mut(kk * 32).zip(queries.par_chunks(32)).try_for_each(
+        // The queries in tiles of 8 × 8 grid pixels around their projection, so that
+        // each query's window and distance guesses come from a neighbour.
+        let (tw, th) = (self.gw.div_ceil(8), self.gh.div_ceil(8));
+        let n_tiles = tw * th;
+        let tile_of = |q: &[f32; 3]| -> usize {
+            let Some(qp) = QProj::new(&self.proj, q) else { return n_tiles };
+            let j = (qp.u / self.stride).round().clamp(0.0, (self.gw - 1) as f64) as usize;
+            let i = (qp.v / self.stride).round().clamp(0.0, (self.gh - 1) as f64) as usize;
+            (i / 8) * tw + j / 8
+        };
+        let tiles: Vec<u32> = queries.iter().map(|q| tile_of(q) as u32).collect();
+        let mut start = vec![0u32; n_tiles + 2];
+        for &t in &tiles {
+            start[t as usize + 1] += 1;
+        }
+        for t in 0..=n_tiles {
+            start[t + 1] += start[t];
+        }
+        let mut order = vec![0u32; queries.len()];
+        for (qi, &t) in tiles.iter().enumerate() {
+            order[start[t as usize] as usize] = qi as u32;
+            start[t as usize] += 1;
+        }
+        let big = std::sync::atomic::AtomicUsize::new(0);
+        let mut sorted = vec![0u32; queries.len() * kk];
+        sorted.par_chunks_mut(kk * KNN_CHUNK).zip(order.par_chunks(KNN_CHUNK)).try_for_each(
             |(o, qs)| -> Result<(), IndexError> {
                 let mut c = Candidates::default();
-                for (row, q) in o.chunks_mut(kk).zip(qs) {
-                    if !self.knn_direct(q, kk, w0, &mut c, row) {
-                        row.copy_from_slice(&self.index()?.knn(q, kk));
+                let (mut w, mut thr) = (w0, f64::INFINITY);
+                for (row, &qi) in o.chunks_mut(kk).zip(qs) {
+                    let q = &queries[qi as usize];
+                    match self.knn_direct(q, kk, w, thr, &big, &mut c, row) {
+                        Some((need, dk)) => {
+                            w = (need * 1.2).clamp(w0 * 0.5, MAX_WINDOW_PX);
+                            thr = dk * 1.5;
+                        }
+                        None => row.copy_from_slice(&self.index()?.knn(q, kk)),
                     }
                 }
                 Ok(())
             },
         )?;
+        let mut out = vec![0u32; queries.len() * kk];
+        for (j, &qi) in order.iter().enumerate() {
+            let qi = qi as usize;
+            out[qi * kk..(qi + 1) * kk].copy_from_slice(&sorted[j * kk..(j + 1) * kk]);
+        }
         Ok(out)
     }
 
-    /// k-NN of `q` by growing windows, written to `row` (`k` entries); false when the
-    /// general index must answer.
+    /// k-NN of `q` by growing windows (half-width `w0` pixels at first), written to
+    /// `row` (`k` entries). Only pixels within squared distance `thr` (m², a guess;
+    /// `+inf` for none) are ranked while the k-th is within it (exact: the others are
+    /// farther than the k-th), else the guess is dropped. Returns the half-width the
+    /// answer needed and its k-th squared distance, `None` when the general index
+    /// must answer.
     fn knn_direct(
         &self,
         q: &[f32; 3],
         k: usize,
         w0: f64,
+        thr: f64,
+        big: &std::sync::atomic::AtomicUsize,
         c: &mut Candidates,
         row: &mut [u32],
-    ) -> bool {
-        let Some(qp) = QProj::new(&self.proj, q) else { return false };
+    ) -> Option<(f64, f64)> {
+        let qp = QProj::new(&self.proj, q)?;
         let (mut wu, mut wv) = (w0, w0);
+        let mut thr = if thr >= 0.0 { thr } else { f64::INFINITY };
         let dh = dist2_f64(&[0.0; 3], q);
         let q64 = [q[0] as f64, q[1] as f64, q[2] as f64];
         loop {
@@ -292,7 +345,7 @@ impl<'a> OrganizedGrid<'a> {
                     // the threshold): they are the holes and `other`, added below.
                     c.extend_within(
                         pts.len(),
-                        f64::INFINITY,
+                        thr,
                         |j| {
                             let p = &pts[j];
                             let (dx, dy, dz) =
@@ -308,31 +361,51 @@ impl<'a> OrganizedGrid<'a> {
                 }
             }
             // Pixels that are not binned: holes (all at distance |q|², only the k
-            // lowest indices can enter) and the rest (checked one by one). Non-hole
-            // pixels with Z > 0 that are not finite cannot occur here (they would be
-            // in `other`).
-            for &h in self.holes.iter().take(k) {
-                c.push(dh, h + 1);
+            // lowest indices can enter; beyond the threshold like the others) and the
+            // rest (checked one by one). Non-hole pixels with Z > 0 that are not finite
+            // cannot occur here (they would be in `other`).
+            if dh <= thr {
+                for &h in self.holes.iter().take(k) {
+                    c.push(dh, h + 1);
+                }
             }
             for &o in &self.other {
                 let d = dist2_f64(&self.pts[o as usize], q);
                 if d.is_nan() {
-                    return false;
+                    return None;
                 }
                 c.push(d, o + 1);
             }
             if c.len() < k {
-                if wu >= MAX_WINDOW_PX && wv >= MAX_WINDOW_PX {
-                    return false;
+                if thr < f64::INFINITY {
+                    thr = f64::INFINITY;
+                    continue;
                 }
-                wu = (wu * 2.0).min(MAX_WINDOW_PX);
-                wv = (wv * 2.0).min(MAX_WINDOW_PX);
+                if wu >= MAX_WINDOW_PX && wv >= MAX_WINDOW_PX {
+                    if !self.big_window(2.0 * wu, 2.0 * wv, big) {
+                        return None;
+                    }
+                    (wu, wv) = (2.0 * wu, 2.0 * wv);
+                } else {
+                    wu = (wu * 2.0).min(MAX_WINDOW_PX);
+                    wv = (wv * 2.0).min(MAX_WINDOW_PX);
+                }
                 continue;
             }
             let best = c.select(k);
             let dk = best.last().map_or(f64::INFINITY, |&b| key_dist(b));
-            let Some((bu, bv)) = qp.bound(dk) else { return false };
-            let (nu, nv) = (bu + self.dev_u, bv + self.dev_v);
+            // Pixels left out by the threshold are farther than it: exact only when the
+            // k-th is within it.
+            if thr < f64::INFINITY && (dk > thr || dk.is_nan()) {
+                thr = f64::INFINITY;
+                continue;
+            }
+            let (nu, nv) = match qp.bound(dk) {
+                Some((bu, bv)) => (bu + self.dev_u, bv + self.dev_v),
+                // The k-th is as far as the camera (holes fill the list): only the
+                // whole grid covers it; the window doubles.
+                None => (2.0 * wu, 2.0 * wv),
+            };
             // Covered by the window, or the window spans the whole grid.
             let (u_max, v_max) =
                 (self.stride * (self.gw - 1) as f64, self.stride * (self.gh - 1) as f64);
@@ -342,16 +415,31 @@ impl<'a> OrganizedGrid<'a> {
                 for (o, &b) in row.iter_mut().zip(best) {
                     *o = key_rank(b) - 1;
                 }
-                return true;
-            }
-            if nu > MAX_WINDOW_PX || nv > MAX_WINDOW_PX {
-                return false;
+                return Some((nu.max(nv), dk));
             }
             // One more pass with the window of the current k-th distance: it holds
-            // every pixel nearer than that, so it is covered after the pass.
+            // every pixel nearer than that, so it is covered after the pass. A wide
+            // window (an isolated query) is searched directly a limited number of
+            // times per call (`big`), ranking only the pixels within that k-th
+            // distance; beyond, the general index answers.
+            if nu > MAX_WINDOW_PX || nv > MAX_WINDOW_PX {
+                if !self.big_window(nu, nv, big) {
+                    return None;
+                }
+                thr = thr.min(dk);
+            }
             wu = wu.max(nu * (1.0 + 1e-9) + 1e-6);
             wv = wv.max(nv * (1.0 + 1e-9) + 1e-6);
         }
+    }
+
+    /// Whether a window of half-widths `(wu, wv)` pixels beyond [`MAX_WINDOW_PX`] may
+    /// be searched directly (at most [`BIG_WINDOW_PIXELS`] grid pixels, and at most
+    /// [`BIG_WINDOWS`] such passes per call, counted in `big`).
+    fn big_window(&self, wu: f64, wv: f64, big: &std::sync::atomic::AtomicUsize) -> bool {
+        let area = (2.0 * wu / self.stride + 1.0) * (2.0 * wv / self.stride + 1.0);
+        area <= BIG_WINDOW_PIXELS
+            && big.fetch_add(1, std::sync::atomic::Ordering::Relaxed) < BIG_WINDOWS
     }
 
     /// [`PixCert`] of every pixel, in parallel.
@@ -528,6 +616,63 @@ mod tests {
             prop_assert_eq!(nn.len(), g.len());
             for (q, &i) in g.iter().zip(&nn) {
                 prop_assert_eq!(vec![i], knn_brute_force(&pts, q, 1, None));
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+        /// The k-NN rows with the queries' guesses (window, distance threshold) carried
+        /// from neighbour to neighbour: clustered queries with exact ties, queries
+        /// inside a large hole (wide windows, lists filled by holes) and off-surface
+        /// ones, pixels behind the camera, against brute force.
+        #[test]
+        fn knn_rows_with_carried_guesses_equal_brute_force(
+            seed in 0u64..10_000,
+            s in 1usize..3,
+            k in 1usize..24,
+            hole in 0usize..3,
+        ) {
+            use rand::{Rng, SeedableRng};
+            let (gw, gh) = (64 / s, 48 / s);
+            let mut g = grid(seed, gw, gh, s);
+            // A large hole: the left third, the upper half or nearly everything.
+            for (q, p) in g.iter_mut().enumerate() {
+                let (j, i) = (q % gw * s, q / gw * s);
+                let inside = match hole {
+                    0 => j < 22,
+                    1 => i < 24,
+                    _ => !(j > 56 && i > 40),
+                };
+                if inside {
+                    *p = [0.0; 3];
+                }
+            }
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xa11);
+            // Pixels behind the camera (not binned, always candidates).
+            for _ in 0..24 {
+                let q = rng.random_range(0..g.len());
+                g[q] = [rng.random_range(-0.2..0.2f32), rng.random_range(-0.2..0.2f32), -0.3];
+            }
+            let og = OrganizedGrid::new(&g, gw, gh, s, proj()).unwrap();
+            let full = grid(seed, 64, 48, 1);
+            let mut pts: Vec<[f32; 3]> = Vec::new();
+            for _ in 0..60 {
+                let p = full[rng.random_range(0..full.len())];
+                // Clusters of exact duplicates and near copies.
+                for _ in 0..rng.random_range(1..4) {
+                    let f = if rng.random::<f64>() < 0.5 { 1.0 } else { rng.random_range(0.9..1.1f32) };
+                    pts.push(p.map(|c| c * f));
+                }
+            }
+            for _ in 0..6 {
+                let z = rng.random_range(0.3..3.0f32);
+                pts.push([rng.random_range(-0.3..0.3f32) * z, rng.random_range(-0.3..0.3f32) * z, z]);
+            }
+            let rows = og.knn_rows(&pts, k).unwrap();
+            let kk = k.min(g.len());
+            for (q, row) in pts.iter().zip(rows.chunks(kk)) {
+                prop_assert_eq!(row.to_vec(), knn_brute_force(&g, q, kk, None));
             }
         }
     }
