@@ -101,13 +101,25 @@ struct TileScratch {
 struct WindowScratch {
     cand: Candidates,
     top: TopK,
+    /// Fast-path keys (truncated distance bits | list position) and their slots.
+    keys: Vec<u64>,
+    slots: Vec<u32>,
 }
 
 impl WindowScratch {
     fn new(k: usize) -> Self {
-        WindowScratch { cand: Candidates::default(), top: TopK::new(k) }
+        WindowScratch {
+            cand: Candidates::default(),
+            top: TopK::new(k),
+            keys: Vec::new(),
+            slots: Vec::new(),
+        }
     }
 }
+
+/// List-position bits of the fast window path's keys (lists up to `2^FAST_BITS`).
+const FAST_BITS: u32 = 10;
+const FAST_MASK: u64 = (1 << FAST_BITS) - 1;
 
 /// A query's projection data for the window bound (see [`ProjectedIndex::window`]).
 #[derive(Debug, Clone, Copy)]
@@ -466,6 +478,119 @@ impl ProjectedIndex {
             }
         }
         ring(sc, out)
+    }
+
+    /// The common case of [`ProjectedIndex::query_window`] (same arguments and
+    /// result, the query itself first by its distance 0): a set without unbinned
+    /// points, a query that uses the bins, and an answer without equal distances.
+    /// Each window's candidates within the threshold get one `u64` key, the
+    /// order-preserving bits of their (non-negative) f64 distance with the low
+    /// [`FAST_BITS`] replaced by their list position, and are sorted; the order is
+    /// exact unless two keys of the k best, or the k-th and a later one, agree in the
+    /// other bits, and then (or when more than `2^FAST_BITS` candidates are in a
+    /// window, or the window must grow past five passes) `None` is returned with
+    /// nothing written, and the general path answers. Accepted with the
+    /// certificate of [`ProjectedIndex::query_window`].
+    fn query_window_fast(
+        &self,
+        q: &[f32; 3],
+        kk: usize,
+        w_px: f64,
+        d_guess: f64,
+        sc: &mut WindowScratch,
+        out: &mut [u32],
+    ) -> Option<(f64, f64)> {
+        if kk == 0 || self.pts64.is_empty() || !self.holes.is_empty() || !self.other_pts.is_empty()
+        {
+            return None;
+        }
+        let qp = self.query_proj(q)?;
+        let (cw, ch) = (self.cw as i64, self.ch as i64);
+        let cell = self.cell;
+        let cell_u = |u: f64| floor_i64(((u - self.u0) / cell).clamp(-1.0, cw as f64));
+        let cell_v = |v: f64| floor_i64(((v - self.v0) / cell).clamp(-1.0, ch as f64));
+        let q64 = [q[0] as f64, q[1] as f64, q[2] as f64];
+        let mut w = if w_px.is_finite() { w_px.max(1e-3) } else { cell };
+        let mut thr = if d_guess >= 0.0 { d_guess } else { f64::INFINITY };
+        let WindowScratch { keys, slots, .. } = sc;
+        for _ in 0..5 {
+            let (cu0, cu1) = (cell_u(qp.uq - w).max(0), cell_u(qp.uq + w).min(cw - 1));
+            let (cv0, cv1) = (cell_v(qp.vq - w).max(0), cell_v(qp.vq + w).min(ch - 1));
+            let whole = cu0 == 0 && cv0 == 0 && cu1 == cw - 1 && cv1 == ch - 1;
+            let mut len = 0usize;
+            if cu0 <= cu1 {
+                for v in cv0..=cv1 {
+                    let row = (v * cw) as usize;
+                    let a = self.start[row + cu0 as usize] as usize;
+                    let b = self.start[row + cu1 as usize + 1] as usize;
+                    if len + (b - a) > 1 << FAST_BITS {
+                        return None;
+                    }
+                    if keys.len() < len + (b - a) {
+                        keys.resize(len + (b - a), 0);
+                        slots.resize(len + (b - a), 0);
+                    }
+                    for (s, p) in (a..b).zip(&self.pts64[a..b]) {
+                        let (dx, dy, dz) = (p[0] - q64[0], p[1] - q64[1], p[2] - q64[2]);
+                        let d = dx * dx + dy * dy + dz * dz;
+                        // d ≥ 0 and finite (finite f32 coordinates): its bits order.
+                        keys[len] = (d.to_bits() & !FAST_MASK) | len as u64;
+                        slots[len] = s as u32;
+                        len += usize::from(d <= thr);
+                    }
+                }
+            }
+            if len < kk {
+                if thr < f64::INFINITY {
+                    thr = f64::INFINITY;
+                    continue;
+                }
+                if !whole {
+                    w *= 2.0;
+                    continue;
+                }
+                return None;
+            }
+            let ks = &mut keys[..len];
+            if len <= 48 {
+                ks.sort_unstable();
+            } else {
+                ks.select_nth_unstable(kk - 1);
+                ks[..kk].sort_unstable();
+            }
+            let (top, rest) = ks.split_at(kk);
+            let t = |x: u64| x & !FAST_MASK;
+            let tk = t(top[kk - 1]);
+            if top.windows(2).any(|p| t(p[0]) == t(p[1])) || rest.iter().any(|&x| t(x) == tk) {
+                return None;
+            }
+            // All candidates are within `thr`, so is the k-th: exact for the window.
+            let pk = &self.pts64[slots[(top[kk - 1] & FAST_MASK) as usize] as usize];
+            let (dx, dy, dz) = (pk[0] - q64[0], pk[1] - q64[1], pk[2] - q64[2]);
+            let dk = dx * dx + dy * dy + dz * dz;
+            let r = dk.sqrt();
+            let need = if r < qp.z {
+                let f = r / (qp.z - r);
+                Some((f * qp.ku + qp.margin).max(f * qp.kv + qp.margin))
+            } else {
+                None
+            };
+            let covered = whole || {
+                let (a, b, c, d) = self.window(&qp, dk);
+                need.is_some() && a >= cu0 && b <= cu1 && c >= cv0 && d <= cv1
+            };
+            if covered {
+                for (o, &key) in out.iter_mut().zip(top) {
+                    *o = self.idx[slots[(key & FAST_MASK) as usize] as usize];
+                }
+                return Some((need.unwrap_or(w), dk));
+            }
+            match need {
+                Some(n) if n.is_finite() => w = w.max(n * (1.0 + 1e-9) + 1e-6),
+                _ => return None,
+            }
+        }
+        None
     }
 
     /// Points in cell order: `(binned slot order → point index)`; the unbinned points
@@ -963,7 +1088,12 @@ where
                     continue;
                 }
                 let si = self_query.then_some(qi);
-                if let Some((need, dk)) = index.query_window(&q, si, kk, w, dg, &mut sc, row) {
+                let fast = index.query_window_fast(&q, kk, w, dg, &mut sc, row);
+                let res = match fast {
+                    Some(r) => Some(r),
+                    None => index.query_window(&q, si, kk, w, dg, &mut sc, row),
+                };
+                if let Some((need, dk)) = res {
                     w = need * WINDOW_GUESS_GROWTH;
                     dg = dk * DIST_GUESS_GROWTH;
                 }
@@ -1179,6 +1309,25 @@ mod tests {
             let selfr = knn_rows_tiled(&idx, &[], true, k, tile, margin);
             for (i, row) in selfr.chunks(kk).enumerate() {
                 prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, &pts[i], kk, Some(i as u32)));
+            }
+        }
+
+        /// Sets without unbinned points (the fast window path): exact ties from the
+        /// quantised surface and duplicates, far outliers, correct and wrong
+        /// projections.
+        #[test]
+        fn window_fast_path_equals_brute_force(seed in 0u64..10_000, n in 1usize..400, k in 1usize..20, per_cell in 1.0f64..6.0, wrong in proptest::bool::ANY) {
+            let pts: Vec<[f32; 3]> = scene(seed, n).into_iter().filter(|p| p[2] > 0.0).collect();
+            prop_assume!(!pts.is_empty());
+            let queries: Vec<[f32; 3]> = scene(seed + 3, 40).into_iter().filter(|p| p[2] > 0.0).collect();
+            let p = if wrong { Projection { fx: 60.0, fy: 2000.0, cx: -30.0, cy: 90.0 } } else { proj() };
+            let idx = ProjectedIndex::new(&pts, p, per_cell).unwrap();
+            let kk = k.min(pts.len());
+            for (i, row) in knn_self_rows_window(&idx, k).chunks(kk).enumerate() {
+                prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, &pts[i], kk, Some(i as u32)));
+            }
+            for (q, row) in queries.iter().zip(knn_rows_window(&idx, &queries, k).chunks(kk)) {
+                prop_assert_eq!(row.to_vec(), knn_brute_force(&pts, q, kk, None));
             }
         }
 

@@ -235,12 +235,11 @@ impl IndexPyramid {
         };
         let r2p = |s: usize, pts: &[[f32; 3]]| -> Result<Vec<u32>, SampleError> {
             match grid_of(s).1 {
-                // The direct window search wins on the dense stride-2 grid (it also
-                // saves binning it); on coarser grids the binned ring search is faster
-                // (YCB-Video frame, `ffb6d_timing`: 3,200 × 16-NN at stride 2: 11 vs
-                // 8.5 + 5 binning CPU-ms, at stride 4: 11 vs 7.5 + 1.3).
-                GridIndex::Organized(o) if s <= 2 => o.knn_rows(pts, cfg.k).map_err(to_err),
-                GridIndex::Organized(o) => Ok(knn_rows(o.index().map_err(to_err)?, pts, cfg.k)),
+                // The direct window search (queries in tiles, guesses carried) is as
+                // fast as the binned window search on every grid and saves binning it
+                // (YCB-Video frame, `ffb6d_timing`, load ~6: 3,200 × 16-NN at stride 4:
+                // 5.5 vs 5.5 + 1.3 binning CPU-ms; at stride 2: 6.0 vs 9.5 + 2.5).
+                GridIndex::Organized(o) => o.knn_rows(pts, cfg.k).map_err(to_err),
                 GridIndex::Binned(b) => Ok(knn_rows(b, pts, cfg.k)),
             }
         };
