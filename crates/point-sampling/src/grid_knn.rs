@@ -364,6 +364,32 @@ impl ProjectedIndex {
         )
     }
 
+    /// The certificate of a window answer whose k-th squared distance is `dk`: the
+    /// half-width (pixels) a window needs to hold every binned point within `√dk`
+    /// (`None` when that is unbounded, `√dk ≥ Z`), and whether the searched cells
+    /// `(cu0, cu1, cv0, cv1)` (or the whole grid) already hold them.
+    #[inline(always)]
+    fn certify(
+        &self,
+        qp: &QueryProj,
+        dk: f64,
+        (cu0, cu1, cv0, cv1): (i64, i64, i64, i64),
+        whole: bool,
+    ) -> (Option<f64>, bool) {
+        let r = dk.sqrt();
+        let need = if r < qp.z {
+            let f = r / (qp.z - r);
+            Some((f * qp.ku + qp.margin).max(f * qp.kv + qp.margin))
+        } else {
+            None
+        };
+        let covered = whole || {
+            let (a, b, c, d) = self.window(qp, dk);
+            need.is_some() && a >= cu0 && b <= cu1 && c >= cv0 && d <= cv1
+        };
+        (need, covered)
+    }
+
     /// Exact k-NN of `q` (`kk = min(k, len)` results written to `out`) from one
     /// window of cells around its projection, of half-width `w_px` (pixels) at first.
     /// The window's points (plus the unbinned ones) are ranked exactly
@@ -455,17 +481,7 @@ impl ProjectedIndex {
                 thr = f64::INFINITY;
                 continue;
             }
-            let r = dk.sqrt();
-            let need = if r < qp.z {
-                let f = r / (qp.z - r);
-                Some((f * qp.ku + qp.margin).max(f * qp.kv + qp.margin))
-            } else {
-                None
-            };
-            let covered = whole || {
-                let (a, b, c, d) = self.window(&qp, dk);
-                need.is_some() && a >= cu0 && b <= cu1 && c >= cv0 && d <= cv1
-            };
+            let (need, covered) = self.certify(&qp, dk, (cu0, cu1, cv0, cv1), whole);
             if covered {
                 for (o, &b) in out.iter_mut().zip(best) {
                     *o = index_of(key_rank(b), si);
@@ -568,17 +584,7 @@ impl ProjectedIndex {
             let pk = &self.pts64[slots[(top[kk - 1] & FAST_MASK) as usize] as usize];
             let (dx, dy, dz) = (pk[0] - q64[0], pk[1] - q64[1], pk[2] - q64[2]);
             let dk = dx * dx + dy * dy + dz * dz;
-            let r = dk.sqrt();
-            let need = if r < qp.z {
-                let f = r / (qp.z - r);
-                Some((f * qp.ku + qp.margin).max(f * qp.kv + qp.margin))
-            } else {
-                None
-            };
-            let covered = whole || {
-                let (a, b, c, d) = self.window(&qp, dk);
-                need.is_some() && a >= cu0 && b <= cu1 && c >= cv0 && d <= cv1
-            };
+            let (need, covered) = self.certify(&qp, dk, (cu0, cu1, cv0, cv1), whole);
             if covered {
                 for (o, &key) in out.iter_mut().zip(top) {
                     *o = self.idx[slots[(key & FAST_MASK) as usize] as usize];
