@@ -293,7 +293,7 @@ mod tests {
             };
             let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f64>().unwrap();
             assert_eq!(v(&fused), v(&two), "forward, slope {a}");
-            assert!(v(&fused).iter().any(|&y| y == 0.0 || y < 0.0), "some inputs are clipped");
+            assert!(v(&fused).iter().any(|&y| y <= 0.0), "some inputs are clipped");
             let gf = fused.mul(&wt).unwrap().sum_all().unwrap().backward().unwrap();
             let g2 = two.mul(&wt).unwrap().sum_all().unwrap().backward().unwrap();
             for var in [&x, &g, &bt] {
