@@ -22,7 +22,7 @@
 use candle_core::{Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use super::gemm::{channel_sums, gemm_into, Grads, Mat};
+use super::gemm::{bias_filled, channel_sums, gemm_into, Grads, Mat};
 use crate::host::{with_host, Float, FloatOp};
 
 struct Conv2dOp {
@@ -158,14 +158,7 @@ fn conv_fwd<T: WithDType>(
     drop(p);
     let _p = super::prof::scope("op.conv.fwd.gemm");
     let hw = g.ho * g.wo;
-    let mut y = vec![T::zero(); g.b * o * hw];
-    if let Some(bias) = bias {
-        for yb in y.chunks_mut(o * hw) {
-            for (row, &v) in yb.chunks_mut(hw).zip(bias) {
-                row.fill(v);
-            }
-        }
-    }
+    let mut y = bias_filled(bias, g.b, o, hw);
     conv_gemm(&mut y, w, &col, g, o, bias.is_some())?;
     Ok(y)
 }

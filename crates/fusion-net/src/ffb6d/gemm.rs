@@ -131,6 +131,25 @@ pub(crate) fn gemm_into<T: WithDType>(
     Ok(())
 }
 
+/// A `[B, O, L]` output buffer: `bias[o]` in every row `(b, o)` (the start of an
+/// accumulating GEMM), zeros without a bias.
+pub(crate) fn bias_filled<T: WithDType>(
+    bias: Option<&[T]>,
+    b: usize,
+    o: usize,
+    l: usize,
+) -> Vec<T> {
+    let mut y = vec![T::zero(); b * o * l];
+    if let Some(bias) = bias {
+        for yb in y.chunks_mut(o * l) {
+            for (row, &v) in yb.chunks_mut(l.max(1)).zip(bias) {
+                row.fill(v);
+            }
+        }
+    }
+    y
+}
+
 /// `[B, C, L…]` and `[O, C, 1…]` (+ `[O]`) → (B, C, L, O).
 fn pw_dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize, usize)> {
     if x.len() < 2 || w.len() < 2 || w[2..].iter().any(|&d| d != 1) || w[1] != x[1] {
@@ -149,14 +168,7 @@ impl Pointwise {
         bias: Option<&[T]>,
         (b, c, l, o): (usize, usize, usize, usize),
     ) -> Result<Vec<T>> {
-        let mut y = vec![T::zero(); b * o * l];
-        if let Some(bias) = bias {
-            for yb in y.chunks_mut(o * l) {
-                for (row, &v) in yb.chunks_mut(l.max(1)).zip(bias) {
-                    row.fill(v);
-                }
-            }
-        }
+        let mut y = bias_filled(bias, b, o, l);
         let wm = Mat::rows(w, o, c, c)?;
         for (bi, yb) in y.chunks_mut(o * l).enumerate() {
             let xb = Mat::rows(&x[bi * c * l..(bi + 1) * c * l], c, l, l)?;
