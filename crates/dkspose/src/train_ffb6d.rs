@@ -434,7 +434,10 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
         fixed_batches(&frames, &val_ids, &objects, opts, k_n, &net_cfg, |_, _, fi| mix(fi as u64))?;
 
     write_json(&opts.out_dir.join("ffb6d_config.json"), &net_cfg)?;
-    write_json(&opts.out_dir.join("train_ffb6d.json"), opts)?;
+    // The options as run: the network config with the object set's class and
+    // keypoint counts filled in, not the preset's placeholders.
+    let as_run = Ffb6dTrainOptions { net: Some(net_cfg.clone()), ..opts.clone() };
+    write_json(&opts.out_dir.join("train_ffb6d.json"), &as_run)?;
 
     let cdir = CheckpointDir::new(&opts.out_dir.join("checkpoints"), opts.keep)?;
     let mut recalibrated = false;
@@ -856,6 +859,12 @@ mod tests {
         assert!(log.lines().last().unwrap().contains("bn_recalibrated_batches"));
         assert!(base.out_dir.join("loss.png").is_file());
         assert!(base.out_dir.join("ffb6d_config.json").is_file());
+        // The options file records the network as run (class count of the object set).
+        let saved: Ffb6dTrainOptions = serde_json::from_str(
+            &std::fs::read_to_string(base.out_dir.join("train_ffb6d.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(saved.net.map(|n| n.n_classes), Some(objects.n_classes()));
         let sj: Ffb6dTrainSummary = serde_json::from_str(
             &std::fs::read_to_string(base.out_dir.join("summary.json")).unwrap(),
         )

@@ -11,7 +11,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 
 use super::train::{Ffb6dBatch, Ffb6dSample, Ffb6dTrainConfig, Ffb6dTrainer, CKPT_KEY};
-use super::{Ffb6d, Ffb6dConfig, WeightSource};
+use super::{Ffb6d, Ffb6dConfig, Ffb6dInputs, WeightSource};
 use crate::{NetError, Prediction};
 
 fn candle(context: &'static str) -> impl Fn(candle_core::Error) -> NetError {
@@ -164,26 +164,8 @@ impl Ffb6dModel {
     /// 128-d feature (point-major `N × 128`).
     pub fn predict(&self, samples: &[Ffb6dSample]) -> Result<Vec<Prediction>, NetError> {
         let cfg = self.net.config();
-        // `from_samples` also stacks targets; inference samples get zero ones.
-        let filled: Vec<Ffb6dSample> = samples
-            .iter()
-            .map(|s| {
-                let n = s.choose.len();
-                let mut s = s.clone();
-                if s.labels.is_empty() {
-                    s.labels = vec![0; n];
-                }
-                if s.kp_targ_ofst.is_empty() {
-                    s.kp_targ_ofst = vec![0.0; n * cfg.n_kps * 3];
-                }
-                if s.ctr_targ_ofst.is_empty() {
-                    s.ctr_targ_ofst = vec![0.0; n * 3];
-                }
-                s
-            })
-            .collect();
-        let batch = Ffb6dBatch::from_samples(&filled, cfg)?;
-        let out = self.net.forward(&batch.inputs, false, false)?;
+        let inputs = Ffb6dInputs::from_samples(samples, cfg)?;
+        let out = self.net.forward(&inputs, false, false)?;
         let host = |t: &Tensor, what: &'static str| -> Result<Vec<f32>, NetError> {
             t.to_dtype(DType::F32)
                 .and_then(|t| t.contiguous())

@@ -80,17 +80,15 @@ pub struct Ffb6dBatch {
     pub loss_weights: Option<Vec<Vec<f32>>>,
 }
 
-impl Ffb6dBatch {
-    /// Stacks `samples` (B ≥ 1, equal sizes) for a network of config `cfg`. Errors name
-    /// the sample and field whose length is wrong.
+impl Ffb6dInputs {
+    /// Stacks the network inputs of `samples` (B ≥ 1, equal sizes) for a network of
+    /// config `cfg`; targets are neither read nor checked (inference). Errors name the
+    /// sample and field whose length is wrong.
     pub fn from_samples(samples: &[Ffb6dSample], cfg: &Ffb6dConfig) -> Result<Self, NetError> {
         let first = samples.first().ok_or_else(|| NetError::Batch("empty FFB6D batch".into()))?;
         let (h, w, n) = (first.height, first.width, first.choose.len());
         let b = samples.len();
-        let mut ni = vec![n];
-        for i in 0..4 {
-            ni.push(ni[i] / 4);
-        }
+        let ni = level_sizes(n);
         for (si, s) in samples.iter().enumerate() {
             let bad = |what: &str, got: usize, want: usize| NetError::Sample {
                 index: si,
@@ -126,9 +124,6 @@ impl Ffb6dBatch {
             for (what, got, want) in [
                 ("rgb", s.rgb.len(), 3 * h * w),
                 ("cld_rgb_nrm", s.cld_rgb_nrm.len(), cfg.in_c * n),
-                ("labels", s.labels.len(), n),
-                ("kp_targ_ofst", s.kp_targ_ofst.len(), n * cfg.n_kps * 3),
-                ("ctr_targ_ofst", s.ctr_targ_ofst.len(), n * 3),
             ] {
                 if got != want {
                     return Err(bad(what, got, want));
@@ -139,30 +134,13 @@ impl Ffb6dBatch {
                     return Err(bad(&format!("cld_xyz{i}"), s.cld_xyz[i].len(), ni[i] * 3));
                 }
             }
-            if let Some(&l) = s.labels.iter().find(|&&l| l as usize >= cfg.n_classes) {
-                return Err(NetError::Sample {
-                    index: si,
-                    reason: format!("label {l} outside 0..{}", cfg.n_classes),
-                });
-            }
         }
         // Shapes of the index tensors are checked by `Ffb6dInputs::validate`.
-        let dev = Device::Cpu;
-        let e = |source| NetError::Candle { context: "stacking an FFB6D batch", source };
-        let stack_f = |f: &dyn Fn(&Ffb6dSample) -> &Vec<f32>, shape: &[usize]| {
-            let v: Vec<f32> = samples.iter().flat_map(|s| f(s).iter().copied()).collect();
-            Tensor::from_vec(v, shape, &dev).map_err(e)
-        };
-        let stack_u = |f: &dyn Fn(&Ffb6dSample) -> &Vec<u32>, tail: usize| {
-            let v: Vec<u32> = samples.iter().flat_map(|s| f(s).iter().copied()).collect();
-            let rows = v.len() / (b * tail).max(1);
-            Tensor::from_vec(v, (b, rows, tail), &dev).map_err(e)
-        };
         let k = cfg.k_n;
         let mut inp = Ffb6dInputs {
-            rgb: stack_f(&|s| &s.rgb, &[b, 3, h, w])?,
-            cld_rgb_nrm: stack_f(&|s| &s.cld_rgb_nrm, &[b, cfg.in_c, n])?,
-            choose: stack_u(&|s| &s.choose, n)?,
+            rgb: stack_f(samples, |s| &s.rgb, &[b, 3, h, w])?,
+            cld_rgb_nrm: stack_f(samples, |s| &s.cld_rgb_nrm, &[b, cfg.in_c, n])?,
+            choose: stack_u(samples, |s| &s.choose, n)?,
             cld_xyz: Vec::new(),
             cld_nei_idx: Vec::new(),
             cld_sub_idx: Vec::new(),
@@ -173,24 +151,85 @@ impl Ffb6dBatch {
             p2r_up_nei_idx: Vec::new(),
         };
         for i in 0..4 {
-            inp.cld_xyz.push(stack_f(&|s| &s.cld_xyz[i], &[b, ni[i], 3])?);
-            inp.cld_nei_idx.push(stack_u(&|s| &s.cld_nei_idx[i], k)?);
-            inp.cld_sub_idx.push(stack_u(&|s| &s.cld_sub_idx[i], k)?);
-            inp.cld_interp_idx.push(stack_u(&|s| &s.cld_interp_idx[i], 1)?);
-            inp.r2p_ds_nei_idx.push(stack_u(&|s| &s.r2p_ds_nei_idx[i], k)?);
-            inp.p2r_ds_nei_idx.push(stack_u(&|s| &s.p2r_ds_nei_idx[i], 1)?);
+            inp.cld_xyz.push(stack_f(samples, |s| &s.cld_xyz[i], &[b, ni[i], 3])?);
+            inp.cld_nei_idx.push(stack_u(samples, |s| &s.cld_nei_idx[i], k)?);
+            inp.cld_sub_idx.push(stack_u(samples, |s| &s.cld_sub_idx[i], k)?);
+            inp.cld_interp_idx.push(stack_u(samples, |s| &s.cld_interp_idx[i], 1)?);
+            inp.r2p_ds_nei_idx.push(stack_u(samples, |s| &s.r2p_ds_nei_idx[i], k)?);
+            inp.p2r_ds_nei_idx.push(stack_u(samples, |s| &s.p2r_ds_nei_idx[i], 1)?);
         }
         for j in 0..3 {
-            inp.r2p_up_nei_idx.push(stack_u(&|s| &s.r2p_up_nei_idx[j], k)?);
-            inp.p2r_up_nei_idx.push(stack_u(&|s| &s.p2r_up_nei_idx[j], 1)?);
+            inp.r2p_up_nei_idx.push(stack_u(samples, |s| &s.r2p_up_nei_idx[j], k)?);
+            inp.p2r_up_nei_idx.push(stack_u(samples, |s| &s.p2r_up_nei_idx[j], 1)?);
         }
         inp.validate(cfg)?;
+        Ok(inp)
+    }
+}
+
+/// `N_0 … N_4` of FFB6D's four ratio-4 levels.
+fn level_sizes(n: usize) -> [usize; 5] {
+    [n, n / 4, n / 16, n / 64, n / 256]
+}
+
+fn stack_err(source: candle_core::Error) -> NetError {
+    NetError::Candle { context: "stacking an FFB6D batch", source }
+}
+
+/// One f32 field of every sample, concatenated into a tensor of `shape`.
+fn stack_f(
+    samples: &[Ffb6dSample],
+    f: impl Fn(&Ffb6dSample) -> &Vec<f32>,
+    shape: &[usize],
+) -> Result<Tensor, NetError> {
+    let v: Vec<f32> = samples.iter().flat_map(|s| f(s).iter().copied()).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).map_err(stack_err)
+}
+
+/// One u32 index field of every sample as `[B, rows, tail]`.
+fn stack_u(
+    samples: &[Ffb6dSample],
+    f: impl Fn(&Ffb6dSample) -> &Vec<u32>,
+    tail: usize,
+) -> Result<Tensor, NetError> {
+    let b = samples.len();
+    let v: Vec<u32> = samples.iter().flat_map(|s| f(s).iter().copied()).collect();
+    let rows = v.len() / (b * tail).max(1);
+    Tensor::from_vec(v, (b, rows, tail), &Device::Cpu).map_err(stack_err)
+}
+
+impl Ffb6dBatch {
+    /// Stacks `samples` (B ≥ 1, equal sizes) with their targets for a network of config
+    /// `cfg`. Errors name the sample and field whose length is wrong.
+    pub fn from_samples(samples: &[Ffb6dSample], cfg: &Ffb6dConfig) -> Result<Self, NetError> {
+        let inputs = Ffb6dInputs::from_samples(samples, cfg)?;
+        let (b, n) = (samples.len(), samples[0].choose.len());
+        for (si, s) in samples.iter().enumerate() {
+            for (what, got, want) in [
+                ("labels", s.labels.len(), n),
+                ("kp_targ_ofst", s.kp_targ_ofst.len(), n * cfg.n_kps * 3),
+                ("ctr_targ_ofst", s.ctr_targ_ofst.len(), n * 3),
+            ] {
+                if got != want {
+                    return Err(NetError::Sample {
+                        index: si,
+                        reason: format!("FFB6D sample: {what} has {got} entries, expected {want}"),
+                    });
+                }
+            }
+            if let Some(&l) = s.labels.iter().find(|&&l| l as usize >= cfg.n_classes) {
+                return Err(NetError::Sample {
+                    index: si,
+                    reason: format!("label {l} outside 0..{}", cfg.n_classes),
+                });
+            }
+        }
         let labels: Vec<u32> = samples.iter().flat_map(|s| s.labels.iter().copied()).collect();
         Ok(Self {
-            inputs: inp,
-            labels: Tensor::from_vec(labels, (b, n), &dev).map_err(e)?,
-            kp_targ_ofst: stack_f(&|s| &s.kp_targ_ofst, &[b, n, cfg.n_kps, 3])?,
-            ctr_targ_ofst: stack_f(&|s| &s.ctr_targ_ofst, &[b, n, 3])?,
+            inputs,
+            labels: Tensor::from_vec(labels, (b, n), &Device::Cpu).map_err(stack_err)?,
+            kp_targ_ofst: stack_f(samples, |s| &s.kp_targ_ofst, &[b, n, cfg.n_kps, 3])?,
+            ctr_targ_ofst: stack_f(samples, |s| &s.ctr_targ_ofst, &[b, n, 3])?,
             host_labels: samples.iter().map(|s| s.labels.clone()).collect(),
             loss_weights: None,
         })
