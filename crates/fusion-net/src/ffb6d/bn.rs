@@ -265,6 +265,107 @@ pub fn batch_norm_train_stats(
     Ok((y, st))
 }
 
+/// Eval-mode BatchNorm with the running statistics folded into per-channel `α`, `β`
+/// (`α = γ/√(var + eps)`, `β = b − mean·α`, computed by the caller) and an optional
+/// activation, in one pass: `y = act(x·α_c + β_c)`, each product and sum rounded in
+/// the dtype — the arithmetic of `x.broadcast_mul(α).broadcast_add(β)` followed by
+/// `fused::relu` / `fused::leaky_relu`, without their intermediate tensors.
+struct BnEval {
+    act: Option<f64>,
+}
+
+/// `z = x·α_c + β_c` of element `i` of channel-plane `p` (`p % c` is the channel).
+fn eval_z<T: WithDType>(xv: T, a: T, b: T) -> T {
+    xv * a + b
+}
+
+impl FloatOp<3> for BnEval {
+    const NAME: &'static str = "ffb6d-batch-norm-eval";
+
+    fn fwd<T: WithDType>(
+        &self,
+        [x, a, b]: [&[T]; 3],
+        [l1, l2, l3]: [&Layout; 3],
+    ) -> Result<(Vec<T>, Shape)> {
+        let (_, c, l) = bcl(l1.dims())?;
+        if l2.shape().elem_count() != c || l3.shape().elem_count() != c {
+            candle_core::bail!("batch_norm_eval: {c} channels vs α/β of {:?}", l2.shape());
+        }
+        let mut y = vec![T::zero(); x.len()];
+        let act = self.act.map(T::from_f64);
+        y.par_chunks_mut(l.max(1)).zip(x.par_chunks(l.max(1))).enumerate().for_each(
+            |(p, (yp, xp))| {
+                let (ac, bc) = (a[p % c], b[p % c]);
+                for (yv, &xv) in yp.iter_mut().zip(xp) {
+                    let z = eval_z(xv, ac, bc);
+                    *yv = match act {
+                        Some(af) => act_fwd(z, af),
+                        None => z,
+                    };
+                }
+            },
+        );
+        Ok((y, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        [x, a, b]: [&Tensor; 3],
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<[Option<Tensor>; 3]> {
+        let (_, c, l) = bcl(x.dims())?;
+        let (dev, xshape, ashape) = (x.device(), x.shape(), a.shape());
+        let dy = dy.contiguous()?;
+        let slope = self.act;
+        let (dx, da, db) = with_host!("batch_norm_eval", [x, a, b, dy], |T| {
+            let l = l.max(1);
+            // dz = dy through the activation at z (recomputed as the forward does).
+            let dz: Vec<T> = match slope {
+                None => dy.to_vec(),
+                Some(s) => {
+                    let af = T::from_f64(s);
+                    x.iter()
+                        .zip(dy)
+                        .enumerate()
+                        .map(|(i, (&xv, &g))| {
+                            let ch = (i / l) % c;
+                            act_bwd(eval_z(xv, a[ch], b[ch]), g, s, af)
+                        })
+                        .collect()
+                }
+            };
+            let dx: Vec<T> = dz.iter().enumerate().map(|(i, &g)| g * a[(i / l) % c]).collect();
+            let (mut da, mut db) = (vec![0f64; c], vec![0f64; c]);
+            for (p, (gp, xp)) in dz.chunks(l).zip(x.chunks(l)).enumerate() {
+                for (&g, &xv) in gp.iter().zip(xp) {
+                    da[p % c] += g.to_f64() * xv.to_f64();
+                    db[p % c] += g.to_f64();
+                }
+            }
+            let cast = |v: Vec<f64>| v.into_iter().map(T::from_f64).collect::<Vec<T>>();
+            (
+                Tensor::from_vec(dx, xshape, dev)?,
+                Tensor::from_vec(cast(da), c, dev)?,
+                Tensor::from_vec(cast(db), c, dev)?,
+            )
+        });
+        Ok([Some(dx), Some(da.reshape(ashape)?), Some(db.reshape(ashape)?)])
+    }
+}
+
+/// Eval-mode BatchNorm of `x` `[B, C, L…]` with folded per-channel `alpha`, `beta`
+/// (`[C]`, `x`'s dtype) and an optional activation (LeakyReLU slope, 0 = ReLU; see
+/// [`BnEval`]), as one op with a backward.
+pub fn batch_norm_eval(
+    x: &Tensor,
+    alpha: &Tensor,
+    beta: &Tensor,
+    act: Option<f64>,
+) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(&alpha.contiguous()?, &beta.contiguous()?, Float(BnEval { act }))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -299,6 +400,63 @@ mod tests {
             for var in [&x, &g, &bt] {
                 let (p, q) = (gf.get(var).unwrap(), g2.get(var).unwrap());
                 assert_eq!(v(p), v(q), "gradient, slope {a}");
+            }
+        }
+    }
+
+    /// The eval op equals `x·α + β` by broadcast ops then the activation op, bit for bit
+    /// (f32 and f64); its gradients equal the composition's to 1e-12.
+    #[test]
+    fn eval_op_equals_the_composed_ops() {
+        let dev = Device::Cpu;
+        let (b, c, l) = (2usize, 3usize, 7usize);
+        let xv: Vec<f64> = (0..b * c * l).map(|i| ((i as f64) * 0.61).sin() * 1.5).collect();
+        let wt: Vec<f64> = (0..b * c * l).map(|i| ((i as f64) * 0.29).cos()).collect();
+        let wt = Tensor::from_vec(wt, (b, c, l), &dev).unwrap();
+        for dt in [candle_core::DType::F32, candle_core::DType::F64] {
+            for act in [None, Some(0.0), Some(0.2)] {
+                let x = Var::from_vec(xv.clone(), (b, c, l), &dev).unwrap();
+                let a = Var::from_vec(vec![0.7, -1.2, 1.5], c, &dev).unwrap();
+                let bt = Var::from_vec(vec![0.1, 0.0, -0.4], c, &dev).unwrap();
+                let cast = |t: &Tensor| t.to_dtype(dt).unwrap();
+                let (xt, at, btt) =
+                    (cast(x.as_tensor()), cast(a.as_tensor()), cast(bt.as_tensor()));
+                let fused = batch_norm_eval(&xt, &at, &btt, act).unwrap();
+                let z = xt
+                    .broadcast_mul(&at.reshape((1, c, 1)).unwrap())
+                    .unwrap()
+                    .broadcast_add(&btt.reshape((1, c, 1)).unwrap())
+                    .unwrap();
+                let two = match act {
+                    None => z,
+                    Some(0.0) => super::super::fused::relu(&z).unwrap(),
+                    Some(s) => super::super::fused::leaky_relu(&z, s).unwrap(),
+                };
+                let v = |t: &Tensor| {
+                    t.to_dtype(candle_core::DType::F64)
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f64>()
+                        .unwrap()
+                };
+                assert_eq!(v(&fused), v(&two), "forward, {dt:?}, act {act:?}");
+                if act.is_some() {
+                    assert!(v(&fused).iter().any(|&y| y <= 0.0), "some inputs are clipped");
+                }
+                let wtd = cast(&wt);
+                let gf = fused.mul(&wtd).unwrap().sum_all().unwrap().backward().unwrap();
+                let g2 = two.mul(&wtd).unwrap().sum_all().unwrap().backward().unwrap();
+                let tol = if dt == candle_core::DType::F64 { 1e-12 } else { 1e-5 };
+                for var in [&x, &a, &bt] {
+                    let (p, q) = (v(gf.get(var).unwrap()), v(g2.get(var).unwrap()));
+                    for (pi, qi) in p.iter().zip(&q) {
+                        assert!(
+                            (pi - qi).abs() <= tol * (1.0 + qi.abs()),
+                            "gradient {pi} vs {qi}, {dt:?}, act {act:?}"
+                        );
+                    }
+                }
             }
         }
     }

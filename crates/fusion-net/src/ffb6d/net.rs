@@ -99,12 +99,8 @@ impl Bn {
             Act::Leaky => Some(RANDLA_LEAKY),
         };
         if !train {
-            let y = self.forward_eval(x)?;
-            return match act {
-                Act::None => Ok(y),
-                Act::Relu => ops::relu(&y),
-                Act::Leaky => ops::leaky_relu(&y, RANDLA_LEAKY),
-            };
+            let _s = super::prof::scope("op.bn.eval");
+            return self.forward_eval(x, slope);
         }
         let dims = x.dims();
         let n: usize = dims.iter().product::<usize>() / dims.get(1).copied().unwrap_or(1).max(1);
@@ -117,21 +113,14 @@ impl Bn {
         Ok(y)
     }
 
-    /// Eval mode: the running statistics.
-    fn forward_eval(&self, x: &Tensor) -> Result<Tensor> {
-        let dims = x.dims().to_vec();
-        let (bs, c) = (dims[0], dims[1]);
-        let l: usize = dims[2..].iter().product();
-        let x3 = x.reshape((bs, c, l))?;
-        let g = self.g.as_tensor().reshape((1, c, 1))?;
-        let b = self.b.as_tensor().reshape((1, c, 1))?;
-        let y = {
-            let inv = (self.rv.as_tensor().reshape((1, c, 1))? + self.eps)?.sqrt()?.recip()?;
-            let alpha = g.broadcast_mul(&inv)?;
-            let beta = b.sub(&self.rm.as_tensor().reshape((1, c, 1))?.broadcast_mul(&alpha)?)?;
-            x3.broadcast_mul(&alpha)?.broadcast_add(&beta)?
-        };
-        y.reshape(dims)
+    /// Eval mode: the running statistics folded into `α = γ/√(var + eps)`,
+    /// `β = b − mean·α` (`[C]`), then one op `act(x·α + β)` (`act`: LeakyReLU slope,
+    /// 0 = ReLU).
+    fn forward_eval(&self, x: &Tensor, act: Option<f64>) -> Result<Tensor> {
+        let inv = (self.rv.as_tensor() + self.eps)?.sqrt()?.recip()?;
+        let alpha = self.g.as_tensor().mul(&inv)?;
+        let beta = self.b.as_tensor().sub(&self.rm.as_tensor().mul(&alpha)?)?;
+        bn::batch_norm_eval(x, &alpha, &beta, act)
     }
 }
 
