@@ -12,6 +12,16 @@
 //!   `dX = col2im(Wᵀ · dY)`, two GEMMs plus the exact adjoint scatter; any stride, any
 //!   output parity.
 //!
+//! Stride-1 convolutions skip im2col: on a zero-padded copy `Xp` `[C, Hp·Wp]` of each
+//! sample, the input of kernel offset `(ky, kx)` for output `(oy, ox)` is column
+//! `oy·Wp + ox + ky·Wp + kx`, so with the output laid out at the padded width
+//! (`[O, Ho·Wp]`, the last `Wp − Wo` columns of each row unused) the convolution is
+//! `Σ_(ky,kx) W_(ky,kx) · Xp[:, ky·Wp + kx ..]`: k² GEMMs on shifted views of one
+//! buffer ([`conv_fwd_shifted`]). The backward is the same on the views: `dW_(ky,kx) =
+//! dYw · Xp[:, shift]ᵀ` and `dXp[:, shift] += W_(ky,kx)ᵀ · dYw`, with `dYw` the output
+//! gradient at the padded width and zeros in the unused columns. Summation order
+//! differs from im2col's single product by rounding only.
+//!
 //! The GEMMs read and write the host buffers in place ([`super::gemm::gemm_into`],
 //! one product per sample), so no operand is copied into a candle tensor and no result
 //! is transposed. [`conv2d_bias`] adds an optional bias inside the same op.
@@ -29,6 +39,14 @@ struct Conv2dOp {
     pad: usize,
     stride: usize,
 }
+
+/// Output size from which the shifted GEMMs beat im2col + one GEMM. Measured with the
+/// `gemm` crate on this project's 2-core CPU, 3×3 kernels, per sample (time shifted /
+/// im2col, 1 and 2 threads): 64 → 64 channels at 120×160 0.75 / 0.57, at 30×40 0.83 /
+/// 0.87; 256 → 256 at 30×40 1.00 / 0.74, at 15×20 1.47 / 0.97; 512 → 512 at 15×20
+/// 1.37 / 1.28. Small maps with many channels re-read the output k² times for little
+/// work per pass.
+const SHIFTED_MIN_PIXELS: usize = 1024;
 
 /// Geometry of one convolution: input `[B, C, H, W]`, square kernel `k`, output `Ho × Wo`.
 #[derive(Clone, Copy)]
@@ -54,6 +72,24 @@ impl Geo {
         let ho = (h + 2 * pad - k) / stride + 1;
         let wo = (w + 2 * pad - k) / stride + 1;
         Ok(Self { b, c, h, w, k, pad, stride, ho, wo })
+    }
+
+    /// Stride-1 convolutions with a kernel larger than 1 and at least
+    /// [`SHIFTED_MIN_PIXELS`] output pixels run as shifted GEMMs.
+    fn shifted(&self) -> bool {
+        self.stride == 1 && self.k > 1 && self.ho * self.wo >= SHIFTED_MIN_PIXELS
+    }
+
+    /// Padded input size `(Hp, Wp)`.
+    fn padded(&self) -> (usize, usize) {
+        (self.h + 2 * self.pad, self.w + 2 * self.pad)
+    }
+
+    /// Columns of one sample's shifted views: `(Ho − 1)·Wp + Wo` (the last output
+    /// row needs no unused tail).
+    fn shifted_cols(&self) -> usize {
+        let (_, wp) = self.padded();
+        (self.ho - 1) * wp + self.wo
     }
 
     /// For kernel offset `d` along an axis of input length `n` and output length `no`:
@@ -153,6 +189,21 @@ fn conv_fwd<T: WithDType>(
     g: Geo,
     o: usize,
 ) -> Result<Vec<T>> {
+    if g.shifted() {
+        conv_fwd_shifted(x, w, bias, g, o)
+    } else {
+        conv_fwd_im2col(x, w, bias, g, o)
+    }
+}
+
+/// [`conv_fwd`] as im2col + one GEMM per sample (any stride).
+fn conv_fwd_im2col<T: WithDType>(
+    x: &[T],
+    w: &[T],
+    bias: Option<&[T]>,
+    g: Geo,
+    o: usize,
+) -> Result<Vec<T>> {
     let p = super::prof::scope("op.conv.fwd.im2col");
     let col = im2col(x, g);
     drop(p);
@@ -166,6 +217,22 @@ fn conv_fwd<T: WithDType>(
 /// Backward: `(dx, dw, dbias)` from the output gradient `gy` `[B, O, Ho·Wo]`; `dx`
 /// only when `need_dx`, `dbias` only when `need_db`.
 fn conv_bwd<T: WithDType>(
+    x: &[T],
+    w: &[T],
+    gy: &[T],
+    (g, o): (Geo, usize),
+    need_dx: bool,
+    need_db: bool,
+) -> Result<Grads<T>> {
+    if g.shifted() {
+        conv_bwd_shifted(x, w, gy, (g, o), need_dx, need_db)
+    } else {
+        conv_bwd_im2col(x, w, gy, (g, o), need_dx, need_db)
+    }
+}
+
+/// [`conv_bwd`] with im2col / col2im (any stride).
+fn conv_bwd_im2col<T: WithDType>(
     x: &[T],
     w: &[T],
     gy: &[T],
@@ -199,6 +266,126 @@ fn conv_bwd<T: WithDType>(
     drop(p);
     let _p = super::prof::scope("op.conv.bwd.col2im");
     Ok((Some(col2im(&gcol, g)), dw, db))
+}
+
+/// Zero-padded copy `[B, C, Hp, Wp]` of `x` `[B, C, H, W]` (the padding of `g`).
+fn pad_input<T: WithDType>(x: &[T], g: Geo) -> Vec<T> {
+    let (hp, wp) = g.padded();
+    let mut xp = vec![T::zero(); g.b * g.c * hp * wp];
+    xp.par_chunks_mut(hp * wp).zip(x.par_chunks(g.h * g.w)).for_each(|(dst, src)| {
+        for (iy, row) in src.chunks(g.w).enumerate() {
+            let at = (iy + g.pad) * wp + g.pad;
+            dst[at..at + g.w].copy_from_slice(row);
+        }
+    });
+    xp
+}
+
+/// `W_(ky,kx)` as an `[O × C]` view of `w` `[O, C, k, k]`.
+fn kernel_tap<T>(w: &[T], g: Geo, o: usize, tap: usize) -> Result<Mat<'_, T>> {
+    let kk = g.k * g.k;
+    Mat::new(&w[tap..], o, g.c, g.c * kk, kk)
+}
+
+/// Sample `b`'s shifted view `Xp[:, ky·Wp + kx ..]`, `[C × shifted_cols]`.
+fn input_tap<T>(xp: &[T], g: Geo, b: usize, tap: usize) -> Result<Mat<'_, T>> {
+    let (hp, wp) = g.padded();
+    let off = b * g.c * hp * wp + (tap / g.k) * wp + tap % g.k;
+    Mat::rows(&xp[off..], g.c, g.shifted_cols(), hp * wp)
+}
+
+/// Stride-1 forward as k² shifted GEMMs per sample (see the module docs).
+fn conv_fwd_shifted<T: WithDType>(
+    x: &[T],
+    w: &[T],
+    bias: Option<&[T]>,
+    g: Geo,
+    o: usize,
+) -> Result<Vec<T>> {
+    let p = super::prof::scope("op.conv.fwd.pad");
+    let xp = pad_input(x, g);
+    drop(p);
+    let _p = super::prof::scope("op.conv.fwd.gemm");
+    let (_, wp) = g.padded();
+    let (hw, hwp) = (g.ho * g.wo, g.ho * wp);
+    let mut y = vec![T::zero(); g.b * o * hw];
+    let mut yw = vec![T::zero(); o * hwp];
+    for (b, yb) in y.chunks_mut(o * hw).enumerate() {
+        for (oc, row) in yw.chunks_mut(hwp).enumerate() {
+            row.fill(bias.map_or(T::zero(), |bs| bs[oc]));
+        }
+        for tap in 0..g.k * g.k {
+            gemm_into(&mut yw, hwp, kernel_tap(w, g, o, tap)?, input_tap(&xp, g, b, tap)?, true)?;
+        }
+        yb.par_chunks_mut(hw).zip(yw.par_chunks(hwp)).for_each(|(dst, src)| {
+            for (drow, srow) in dst.chunks_mut(g.wo).zip(src.chunks(wp)) {
+                drow.copy_from_slice(&srow[..g.wo]);
+            }
+        });
+    }
+    Ok(y)
+}
+
+/// Stride-1 backward on the shifted views (see the module docs).
+fn conv_bwd_shifted<T: WithDType>(
+    x: &[T],
+    w: &[T],
+    gy: &[T],
+    (g, o): (Geo, usize),
+    need_dx: bool,
+    need_db: bool,
+) -> Result<Grads<T>> {
+    let (hp, wp) = g.padded();
+    let (hw, hwp, kk) = (g.ho * g.wo, g.ho * wp, g.k * g.k);
+    let p = super::prof::scope("op.conv.bwd.pad");
+    let xp = pad_input(x, g);
+    drop(p);
+    let mut dxp = if need_dx { vec![T::zero(); g.b * g.c * hp * wp] } else { Vec::new() };
+    // dW by tap, `[k·k, O, C]`, permuted to `[O, C, k, k]` at the end.
+    let mut dwt = vec![T::zero(); kk * o * g.c];
+    let mut gyw = vec![T::zero(); o * hwp];
+    let ncols = g.shifted_cols();
+    for b in 0..g.b {
+        gyw.par_chunks_mut(hwp).zip(gy[b * o * hw..(b + 1) * o * hw].par_chunks(hw)).for_each(
+            |(dst, src)| {
+                for (drow, srow) in dst.chunks_mut(wp).zip(src.chunks(g.wo)) {
+                    drow[..g.wo].copy_from_slice(srow);
+                }
+            },
+        );
+        let gm = Mat::rows(&gyw, o, ncols, hwp)?;
+        let p = super::prof::scope("op.conv.bwd.gw");
+        for tap in 0..kk {
+            let xt = input_tap(&xp, g, b, tap)?.t();
+            gemm_into(&mut dwt[tap * o * g.c..(tap + 1) * o * g.c], g.c, gm, xt, b > 0)?;
+        }
+        drop(p);
+        if need_dx {
+            let _p = super::prof::scope("op.conv.bwd.gcol");
+            for tap in 0..kk {
+                let off = b * g.c * hp * wp + (tap / g.k) * wp + tap % g.k;
+                let wt = kernel_tap(w, g, o, tap)?.t();
+                gemm_into(&mut dxp[off..], hp * wp, wt, gm, true)?;
+            }
+        }
+    }
+    let mut dw = vec![T::zero(); o * g.c * kk];
+    for (i, v) in dw.iter_mut().enumerate() {
+        let tap = i % kk;
+        *v = dwt[tap * o * g.c + i / kk];
+    }
+    let db = if need_db { Some(channel_sums(gy, g.b, o, hw)) } else { None };
+    let dx = need_dx.then(|| {
+        let mut dx = vec![T::zero(); g.b * g.c * g.h * g.w];
+        dx.par_chunks_mut(g.h * g.w).zip(dxp.par_chunks(hp * wp)).for_each(|(dst, src)| {
+            for (iy, drow) in dst.chunks_mut(g.w).enumerate() {
+                let at = (iy + g.pad) * wp + g.pad;
+                drow.copy_from_slice(&src[at..at + g.w]);
+            }
+        });
+        dx
+    });
+    Ok((dx, dw, db))
 }
 
 /// Geometry and output shape of `x` `[B, C, H, W]` ⊛ `w` `[O, C, k, k]`.
@@ -376,6 +563,52 @@ mod tests {
     #[test]
     fn stride1_3x3_matches_native_and_finite_differences() {
         check(5, 7, 3, 1, 1, true);
+    }
+
+    #[test]
+    fn stride1_other_kernels_and_paddings_match_native_and_finite_differences() {
+        check(6, 5, 3, 0, 1, true); // no padding
+        check(7, 6, 5, 2, 1, true);
+        check(4, 9, 3, 2, 1, true); // p = k − 1: output larger than the input
+    }
+
+    /// The stride-1 shifted-GEMM path equals im2col + GEMM: forward and all three
+    /// gradients to 1e-12 (f64), with and without bias, at several sizes.
+    #[test]
+    fn shifted_gemm_path_equals_im2col() {
+        for &(b, c, h, w, o, k, pad) in &[
+            (2, 3, 5, 7, 4, 3, 1),
+            (1, 5, 6, 4, 3, 3, 0),
+            (3, 2, 8, 9, 5, 5, 2),
+            (2, 4, 3, 3, 2, 3, 2),
+            (2, 2, 32, 36, 3, 3, 1), // large enough for the op to take this path
+        ] {
+            let g = Geo::new(&[b, c, h, w], k, pad, 1).unwrap();
+            assert_eq!(g.shifted(), h * w >= SHIFTED_MIN_PIXELS);
+            let x = seq(b * c * h * w, 0.37);
+            let wt = seq(o * c * k * k, 0.71);
+            let bias = seq(o, 1.3);
+            let gy = seq(b * o * g.ho * g.wo, 0.23);
+            let close = |a: &[f64], r: &[f64], what: &str| {
+                assert_eq!(a.len(), r.len(), "{what}");
+                for (p, q) in a.iter().zip(r) {
+                    assert!((p - q).abs() < 1e-12, "{what}: {p} vs {q}");
+                }
+            };
+            for bs in [None, Some(&bias[..])] {
+                let y1 = conv_fwd_shifted(&x, &wt, bs, g, o).unwrap();
+                let y2 = conv_fwd_im2col(&x, &wt, bs, g, o).unwrap();
+                close(&y1, &y2, "forward");
+            }
+            let (dx1, dw1, db1) = conv_bwd_shifted(&x, &wt, &gy, (g, o), true, true).unwrap();
+            let (dx2, dw2, db2) = conv_bwd_im2col(&x, &wt, &gy, (g, o), true, true).unwrap();
+            close(&dx1.unwrap(), &dx2.unwrap(), "dx");
+            close(&dw1, &dw2, "dw");
+            close(&db1.unwrap(), &db2.unwrap(), "db");
+            let (dx3, dw3, db3) = conv_bwd_shifted(&x, &wt, &gy, (g, o), false, false).unwrap();
+            assert!(dx3.is_none() && db3.is_none());
+            close(&dw3, &dw2, "dw without dx");
+        }
     }
 
     #[test]
