@@ -155,17 +155,19 @@ pub fn run_cli(a: &Ffb6dTrainArgs) -> Result<()> {
     o.max_frames = a.max_frames;
     o.augment = !a.no_augment;
     let s = train_ffb6d(&o).with_context(|| format!("training FFB6D into {}", a.out.display()))?;
+    let num =
+        |v: Option<f64>| v.filter(|x| x.is_finite()).map_or("—".into(), |x| format!("{x:.4}"));
+    let last = if s.new_steps > 0 { num(Some(s.final_loss)) } else { "— (no new steps)".into() };
     println!(
-        "train-ffb6d: {} steps ({} new, {:.3} s/step), {} train / {} val frames, final loss {:.4}, \
-         val {:?}, best val {:?}, {} parameters → {}",
+        "train-ffb6d: {} steps ({} new, {:.3} s/step), {} train / {} val frames, final loss {last}, \
+         val {}, best val {}, {} parameters → {}",
         s.steps,
         s.new_steps,
         s.s_per_step,
         s.n_train,
         s.n_val,
-        s.final_loss,
-        s.val_loss,
-        s.best_val_loss,
+        num(s.val_loss),
+        num(s.best_val_loss),
         s.n_params,
         s.checkpoint.display()
     );

@@ -228,6 +228,26 @@ fn ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
     out
 }
 
+/// Ticks of a log10 axis spanning `[lo, hi]` (in log10 units) as (position in log10
+/// units, label of the value): whole decades when the span covers more than 1.5 of
+/// them, else "nice" linear ticks of the values themselves (a loss between 7 and 11
+/// gets 7, 8, 9, 10, 11, not exponents).
+fn log_ticks(lo: f64, hi: f64, n: usize) -> Vec<(f64, String)> {
+    if hi - lo > 1.5 {
+        return (lo.ceil() as i64..=hi.floor() as i64)
+            .map(|k| {
+                let v = 10f64.powi(k as i32);
+                let decimals = if k < 0 { (-k) as usize } else { 0 };
+                (k as f64, format!("{v:.decimals$}"))
+            })
+            .collect();
+    }
+    let (a, b) = (10f64.powf(lo), 10f64.powf(hi));
+    let t = ticks(a, b, n);
+    let step = if t.len() > 1 { t[1] - t[0] } else { a.max(1e-12) };
+    t.into_iter().filter(|&v| v > 0.0).map(|v| (v.log10(), fmt_tick(v, step))).collect()
+}
+
 fn fmt_tick(v: f64, step: f64) -> String {
     let decimals = if step >= 1.0 { 0 } else { (-step.log10()).ceil() as usize };
     format!("{v:.decimals$}")
@@ -276,21 +296,24 @@ impl LineChart {
         let grid = [230, 230, 230];
         let axis = [40, 40, 40];
         let xt = ticks(x0, x1, 8);
-        let yt = ticks(y0, y1, 6);
         let xstep = if xt.len() > 1 { xt[1] - xt[0] } else { 1.0 };
-        let ystep = if yt.len() > 1 { yt[1] - yt[0] } else { 1.0 };
+        let yt: Vec<(f64, String)> = if self.log_y {
+            log_ticks(y0, y1, 6)
+        } else {
+            let t = ticks(y0, y1, 6);
+            let ystep = if t.len() > 1 { t[1] - t[0] } else { 1.0 };
+            t.into_iter().map(|v| (v, fmt_tick(v, ystep))).collect()
+        };
         for &t in &xt {
             let (px, _) = map(t, y0);
             cv.line((px, top as f64), (px, (top + ph) as f64), grid, 1);
             let label = fmt_tick(t, xstep);
             cv.text(px as i64 - text_width(&label, scale) / 2, top + ph + 8, &label, axis, scale);
         }
-        for &t in &yt {
-            let (_, py) = map(x0, t);
+        for (t, label) in &yt {
+            let (_, py) = map(x0, *t);
             cv.line((left as f64, py), ((left + pw) as f64, py), grid, 1);
-            let label =
-                if self.log_y { format!("1E{}", fmt_tick(t, ystep)) } else { fmt_tick(t, ystep) };
-            cv.text(left - 8 - text_width(&label, scale), py as i64 - 7, &label, axis, scale);
+            cv.text(left - 8 - text_width(label, scale), py as i64 - 7, label, axis, scale);
         }
         cv.line((left as f64, top as f64), (left as f64, (top + ph) as f64), axis, 2);
         cv.line((left as f64, (top + ph) as f64), ((left + pw) as f64, (top + ph) as f64), axis, 2);
@@ -408,6 +431,20 @@ mod tests {
             img.data[i..i + 3] == [255, 0, 0]
         });
         assert!(near, "no red near the centre of the plot");
+    }
+
+    #[test]
+    fn log_axis_labels_are_values() {
+        // Within a decade: linear ticks of the values, at their log10 positions.
+        let t = log_ticks(7f64.log10(), 11f64.log10(), 6);
+        let labels: Vec<&str> = t.iter().map(|(_, l)| l.as_str()).collect();
+        assert_eq!(labels, ["7", "8", "9", "10", "11"]);
+        assert!((t[3].0 - 1.0).abs() < 1e-12);
+        // Over several decades: one tick per decade.
+        let t = log_ticks(-2.5, 1.2, 6);
+        let labels: Vec<&str> = t.iter().map(|(_, l)| l.as_str()).collect();
+        assert_eq!(labels, ["0.01", "0.1", "1", "10"]);
+        assert_eq!(t[0].0, -2.0);
     }
 
     #[test]
