@@ -274,7 +274,7 @@ struct BnEval {
     act: Option<f64>,
 }
 
-/// `z = x·α_c + β_c` of element `i` of channel-plane `p` (`p % c` is the channel).
+/// `z = x·α_c + β_c` for one element `x` of channel `c` (rounded after each operation).
 fn eval_z<T: WithDType>(xv: T, a: T, b: T) -> T {
     xv * a + b
 }

@@ -287,11 +287,17 @@ fn kernel_tap<T>(w: &[T], g: Geo, o: usize, tap: usize) -> Result<Mat<'_, T>> {
     Mat::new(&w[tap..], o, g.c, g.c * kk, kk)
 }
 
+/// Offset in a padded `[B, C, Hp, Wp]` buffer of sample `b`'s shifted view for kernel
+/// tap `tap = ky·k + kx`: `b·C·Hp·Wp + ky·Wp + kx`.
+fn tap_offset(g: Geo, b: usize, tap: usize) -> usize {
+    let (hp, wp) = g.padded();
+    b * g.c * hp * wp + (tap / g.k) * wp + tap % g.k
+}
+
 /// Sample `b`'s shifted view `Xp[:, ky·Wp + kx ..]`, `[C × shifted_cols]`.
 fn input_tap<T>(xp: &[T], g: Geo, b: usize, tap: usize) -> Result<Mat<'_, T>> {
     let (hp, wp) = g.padded();
-    let off = b * g.c * hp * wp + (tap / g.k) * wp + tap % g.k;
-    Mat::rows(&xp[off..], g.c, g.shifted_cols(), hp * wp)
+    Mat::rows(&xp[tap_offset(g, b, tap)..], g.c, g.shifted_cols(), hp * wp)
 }
 
 /// Stride-1 forward as k² shifted GEMMs per sample (see the module docs).
@@ -309,10 +315,12 @@ fn conv_fwd_shifted<T: WithDType>(
     let (_, wp) = g.padded();
     let (hw, hwp) = (g.ho * g.wo, g.ho * wp);
     let mut y = vec![T::zero(); g.b * o * hw];
-    let mut yw = vec![T::zero(); o * hwp];
+    // Each sample's padded-width output starts as the bias (or zeros).
+    let start = bias_filled(bias, 1, o, hwp);
+    let mut yw = start.clone();
     for (b, yb) in y.chunks_mut(o * hw).enumerate() {
-        for (oc, row) in yw.chunks_mut(hwp).enumerate() {
-            row.fill(bias.map_or(T::zero(), |bs| bs[oc]));
+        if b > 0 {
+            yw.copy_from_slice(&start);
         }
         for tap in 0..g.k * g.k {
             gemm_into(&mut yw, hwp, kernel_tap(w, g, o, tap)?, input_tap(&xp, g, b, tap)?, true)?;
@@ -363,9 +371,8 @@ fn conv_bwd_shifted<T: WithDType>(
         if need_dx {
             let _p = super::prof::scope("op.conv.bwd.gcol");
             for tap in 0..kk {
-                let off = b * g.c * hp * wp + (tap / g.k) * wp + tap % g.k;
                 let wt = kernel_tap(w, g, o, tap)?.t();
-                gemm_into(&mut dxp[off..], hp * wp, wt, gm, true)?;
+                gemm_into(&mut dxp[tap_offset(g, b, tap)..], hp * wp, wt, gm, true)?;
             }
         }
     }

@@ -260,10 +260,7 @@ impl Ffb6dInputs {
         {
             return bad("need 4 levels of cld_*/ds indices and 3 of up indices".into());
         }
-        let mut ni = vec![n];
-        for i in 0..4 {
-            ni.push(ni[i] / 4);
-        }
+        let ni = level_sizes(n);
         let check =
             |name: String, t: &Tensor, shape: &[usize], bound: usize| -> Result<(), NetError> {
                 if t.dims() != shape {
@@ -337,4 +334,9 @@ pub struct Ffb6dOutputs {
     /// `<module>.in` / `<module>.out` activations in PyTorch layouts (trailing size-1
     /// dimensions of point tensors dropped), when recorded.
     pub activations: BTreeMap<String, Tensor>,
+}
+
+/// `N_0 … N_4` of FFB6D's four ratio-4 point levels for `N_0 = n` points.
+pub(crate) fn level_sizes(n: usize) -> [usize; 5] {
+    [n, n / 4, n / 16, n / 64, n / 256]
 }

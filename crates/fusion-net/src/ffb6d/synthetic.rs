@@ -27,10 +27,7 @@ pub fn random_sample(
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let k = cfg.k_n;
-    let mut ni = vec![n];
-    for i in 0..4 {
-        ni.push(ni[i] / 4);
-    }
+    let ni = super::level_sizes(n);
     let mut idx = |len: usize, bound: usize| -> Vec<u32> {
         (0..len).map(|_| rng.random_range(0..bound as u32)).collect()
     };

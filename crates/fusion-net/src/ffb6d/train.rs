@@ -88,7 +88,7 @@ impl Ffb6dInputs {
         let first = samples.first().ok_or_else(|| NetError::Batch("empty FFB6D batch".into()))?;
         let (h, w, n) = (first.height, first.width, first.choose.len());
         let b = samples.len();
-        let ni = level_sizes(n);
+        let ni = super::level_sizes(n);
         for (si, s) in samples.iter().enumerate() {
             let bad = |what: &str, got: usize, want: usize| NetError::Sample {
                 index: si,
@@ -165,11 +165,6 @@ impl Ffb6dInputs {
         inp.validate(cfg)?;
         Ok(inp)
     }
-}
-
-/// `N_0 … N_4` of FFB6D's four ratio-4 levels.
-fn level_sizes(n: usize) -> [usize; 5] {
-    [n, n / 4, n / 16, n / 64, n / 256]
 }
 
 fn stack_err(source: candle_core::Error) -> NetError {
