@@ -51,6 +51,13 @@ fn bench(c: &mut Criterion) {
     c.bench_function("ffb6d_prep_480x640_12800pts_full_pyramid", |b| {
         b.iter(|| prepare_ffb6d(&depth, &rgb, &k, &cfg, 7).unwrap())
     });
+    // The same on one thread: its CPU cost, which other processes on the machine
+    // disturb less than the two-thread wall time (a shared 2-core VM spreads the
+    // latter over ±15 %).
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    c.bench_function("ffb6d_prep_480x640_12800pts_full_pyramid_1thread", |b| {
+        b.iter(|| one.install(|| prepare_ffb6d(&depth, &rgb, &k, &cfg, 7).unwrap()))
+    });
     // Stages, for profiling.
     c.bench_function("stage_normal_map_full", |b| {
         b.iter(|| point_sampling::normal_map_ffb6d(&depth, &k, &cfg.normals).unwrap())

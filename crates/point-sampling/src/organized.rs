@@ -117,6 +117,9 @@ pub struct OrganizedGrid<'a> {
     index: OnceLock<Result<ProjectedIndex, IndexError>>,
     /// Per-pixel data of the scatter certificate, built on first need.
     cert: OnceLock<Vec<PixCert>>,
+    /// The pixels' coordinates as three f64 planes (x, y, z; m), built on first need:
+    /// the scatter's inner loop runs on them in SIMD lanes.
+    planes: OnceLock<[Vec<f64>; 3]>,
 }
 
 /// Per-pixel data of the certificate of [`OrganizedGrid::nn_of_points`]: the pixel's
@@ -207,6 +210,7 @@ impl<'a> OrganizedGrid<'a> {
             other: Vec::new(),
             index: OnceLock::new(),
             cert: OnceLock::new(),
+            planes: OnceLock::new(),
         };
         for (du, dv, h, o) in parts {
             grid.dev_u = grid.dev_u.max(du);
@@ -293,10 +297,11 @@ impl<'a> OrganizedGrid<'a> {
         sorted.par_chunks_mut(kk * KNN_CHUNK).zip(order.par_chunks(KNN_CHUNK)).try_for_each(
             |(o, qs)| -> Result<(), IndexError> {
                 let mut c = Candidates::default();
+                let mut buf = Vec::new();
                 let (mut w, mut thr) = (w0, f64::INFINITY);
                 for (row, &qi) in o.chunks_mut(kk).zip(qs) {
                     let q = &queries[qi as usize];
-                    match self.knn_direct(q, kk, w, thr, &big, &mut c, row) {
+                    match self.knn_direct(q, kk, w, thr, &big, &mut c, &mut buf, row) {
                         Some((need, dk)) => {
                             w = (need * 1.2).clamp(w0 * 0.5, MAX_WINDOW_PX);
                             thr = dk * 1.5;
@@ -315,6 +320,13 @@ impl<'a> OrganizedGrid<'a> {
         Ok(out)
     }
 
+    /// The pixels' coordinates as f64 planes (built on first call).
+    fn planes(&self) -> &[Vec<f64>; 3] {
+        self.planes.get_or_init(|| {
+            [0, 1, 2].map(|c| self.pts.par_iter().map(|q| f64::from(q[c])).collect())
+        })
+    }
+
     /// k-NN of `q` by growing windows (half-width `w0` pixels at first), written to
     /// `row` (`k` entries). Only pixels within squared distance `thr` (m², a guess;
     /// `+inf` for none) are ranked while the k-th is within it (exact: the others are
@@ -329,9 +341,11 @@ impl<'a> OrganizedGrid<'a> {
         thr: f64,
         big: &std::sync::atomic::AtomicUsize,
         c: &mut Candidates,
+        buf: &mut Vec<f64>,
         row: &mut [u32],
     ) -> Option<(f64, f64)> {
         let qp = QProj::new(&self.proj, q)?;
+        let [xs, ys, zs] = self.planes();
         let (mut wu, mut wv) = (w0, w0);
         let mut thr = if thr >= 0.0 { thr } else { f64::INFINITY };
         let dh = dist2_f64(&[0.0; 3], q);
@@ -342,25 +356,16 @@ impl<'a> OrganizedGrid<'a> {
                 (self.range(qp.u, wu, self.gw), self.range(qp.v, wv, self.gh))
             {
                 for i in i0..=i1 {
-                    let base = i * self.gw + j0;
-                    let pts = &self.pts[base..=i * self.gw + j1];
+                    let (base, n) = (i * self.gw + j0, j1 + 1 - j0);
                     // Pixels with Z ≤ 0 are not candidates here (NaN is never within
                     // the threshold): they are the holes and `other`, added below.
-                    c.extend_within(
-                        pts.len(),
-                        thr,
-                        |j| {
-                            let p = &pts[j];
-                            let (dx, dy, dz) =
-                                (p[0] as f64 - q64[0], p[1] as f64 - q64[1], p[2] as f64 - q64[2]);
-                            if p[2] > 0.0 {
-                                dx * dx + dy * dy + dz * dz
-                            } else {
-                                f64::NAN
-                            }
-                        },
-                        |j| (base + j) as u32 + 1,
+                    buf.resize(n, 0.0);
+                    dist_row(
+                        &q64,
+                        [&xs[base..base + n], &ys[base..base + n], &zs[base..base + n]],
+                        buf,
                     );
+                    c.extend_within(n, thr, |j| buf[j], |j| (base + j) as u32 + 1);
                 }
             }
             // Pixels that are not binned: holes (all at distance |q|², only the k
@@ -488,6 +493,7 @@ impl<'a> OrganizedGrid<'a> {
         }
         proj_pts.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
         let cert = self.cert.get_or_init(|| self.pixel_certs());
+        let [xs, ys, zs] = self.planes();
         let origin_nn = OnceLock::new();
         let gw = self.gw;
         let band = 8usize;
@@ -504,19 +510,17 @@ impl<'a> OrganizedGrid<'a> {
                 else {
                     continue;
                 };
-                let p = &points[pi as usize];
+                let p = points[pi as usize].map(f64::from);
                 for i in r0.max(i_lo)..=r1.min(i_hi) {
                     let base = (i - i_lo) * gw;
-                    let row = &self.pts[i * gw + c0..=i * gw + c1];
-                    let bdr = &mut bd[base + c0..=base + c1];
-                    let bir = &mut bi[base + c0..=base + c1];
-                    // Branch-free update (the winner changes unpredictably).
-                    for ((q, bd), bi) in row.iter().zip(bdr).zip(bir) {
-                        let d = dist2_f64(p, q);
-                        let better = (d < *bd) | ((d == *bd) & (pi < *bi));
-                        *bd = if better { d } else { *bd };
-                        *bi = if better { pi } else { *bi };
-                    }
+                    let (g0, g1) = (i * gw + c0, i * gw + c1 + 1);
+                    scatter_row(
+                        &p,
+                        pi,
+                        [&xs[g0..g1], &ys[g0..g1], &zs[g0..g1]],
+                        &mut bd[base + c0..=base + c1],
+                        &mut bi[base + c0..=base + c1],
+                    );
                 }
             }
             let cert = &cert[i_lo * gw..];
@@ -542,6 +546,44 @@ impl<'a> OrganizedGrid<'a> {
             }
         });
         out
+    }
+}
+
+/// Squared distances (m²) from `q` to the pixels `x[j]`, `y[j]`, `z[j]` (m) into
+/// `out[j]`, NaN for pixels with `z ≤ 0` (never within a threshold). The same
+/// expression as [`dist2_f64`], compiled for AVX2 and AVX-512 as well (see
+/// [`scatter_row`]).
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx2", "x86_64+avx512f+avx512vl+avx512bw"))]
+fn dist_row(q: &[f64; 3], [x, y, z]: [&[f64]; 3], out: &mut [f64]) {
+    let n = out.len().min(x.len()).min(y.len()).min(z.len());
+    let (x, y, z, out) = (&x[..n], &y[..n], &z[..n], &mut out[..n]);
+    for j in 0..n {
+        let (dx, dy, dz) = (x[j] - q[0], y[j] - q[1], z[j] - q[2]);
+        let d = dx * dx + dy * dy + dz * dz;
+        out[j] = if z[j] > 0.0 { d } else { f64::NAN };
+    }
+}
+
+/// One row of the scatter of [`OrganizedGrid::nn_of_points`]: for every pixel `j` of
+/// the row (coordinates `x[j]`, `y[j]`, `z[j]`, m), point `pi` at `p` replaces the
+/// best so far (`bd[j]`, squared m; `bi[j]`) when it is nearer, or as near with a
+/// lower index. Branch-free (the winner changes unpredictably) and on equal-length
+/// slices, so the compiler runs it in SIMD lanes; compiled for AVX2 and AVX-512 as
+/// well and picked at run time (`multiversion`; its dispatch is the only `unsafe`).
+/// Results are identical on every path: Rust never fuses `a·b + c` into an FMA.
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx2", "x86_64+avx512f+avx512vl+avx512bw"))]
+fn scatter_row(p: &[f64; 3], pi: u32, [x, y, z]: [&[f64]; 3], bd: &mut [f64], bi: &mut [u32]) {
+    let n = bd.len().min(bi.len()).min(x.len()).min(y.len()).min(z.len());
+    let (x, y, z, bd, bi) = (&x[..n], &y[..n], &z[..n], &mut bd[..n], &mut bi[..n]);
+    for j in 0..n {
+        let (dx, dy, dz) = (p[0] - x[j], p[1] - y[j], p[2] - z[j]);
+        let d = dx * dx + dy * dy + dz * dz;
+        let better = (d < bd[j]) | ((d == bd[j]) & (pi < bi[j]));
+        // `min` rather than a select keeps the store unconditional (d is never NaN).
+        bd[j] = bd[j].min(d);
+        bi[j] = if better { pi } else { bi[j] };
     }
 }
 
@@ -717,5 +759,56 @@ mod tests {
         assert!(OrganizedGrid::new(&g, 20, 15, 3, proj()).is_none());
         let bad = Projection { fx: -1.0, ..proj() };
         assert!(OrganizedGrid::new(&g, 20, 15, 1, bad).is_none());
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        /// The SIMD row kernels (whichever CPU path runs) give bit for bit what the
+        /// scalar `dist2_f64` and the one-pixel update give, ties and holes included.
+        #[test]
+        fn row_kernels_equal_the_scalar_expressions(
+            seed in 0u64..10_000,
+            n in 0usize..70,
+            pi in 0u32..50,
+        ) {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let pts: Vec<[f32; 3]> = (0..n)
+                .map(|_| match rng.random_range(0..6) {
+                    0 => [0.0; 3],
+                    1 => [0.1, -0.2, -0.5],
+                    _ => [0, 1, 2].map(|_| (rng.random_range(-300..300) as f32) / 256.0),
+                })
+                .collect();
+            let q: [f32; 3] = pts.first().copied().unwrap_or([0.25, 0.5, 0.75]);
+            let planes: [Vec<f64>; 3] =
+                [0, 1, 2].map(|c| pts.iter().map(|p| f64::from(p[c])).collect());
+            let [x, y, z] = &planes;
+            let q64 = q.map(f64::from);
+            let mut d = vec![0.0; n];
+            dist_row(&q64, [x, y, z], &mut d);
+            for (p, &dj) in pts.iter().zip(&d) {
+                if p[2] > 0.0 {
+                    prop_assert_eq!(dj.to_bits(), dist2_f64(p, &q).to_bits());
+                } else {
+                    prop_assert!(dj.is_nan());
+                }
+            }
+            let mut bd: Vec<f64> = (0..n)
+                .map(|j| if j % 3 == 0 { f64::INFINITY } else { dist2_f64(&pts[j], &q) })
+                .collect();
+            let mut bi: Vec<u32> = (0..n).map(|_| rng.random_range(0..100)).collect();
+            let (mut bd_ref, mut bi_ref) = (bd.clone(), bi.clone());
+            for j in 0..n {
+                let dj = dist2_f64(&q, &pts[j]);
+                if dj < bd_ref[j] || (dj == bd_ref[j] && pi < bi_ref[j]) {
+                    (bd_ref[j], bi_ref[j]) = (dj, pi);
+                }
+            }
+            scatter_row(&q64, pi, [x, y, z], &mut bd, &mut bi);
+            prop_assert_eq!(bd.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                bd_ref.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+            prop_assert_eq!(bi, bi_ref);
+        }
     }
 }

@@ -331,6 +331,7 @@ impl IndexPyramid {
 }
 
 /// The search structure of one fusion grid.
+#[allow(clippy::large_enum_variant)] // one per fusion stride and pyramid, never in bulk
 enum GridIndex<'a> {
     Organized(OrganizedGrid<'a>),
     Binned(ProjectedIndex),
