@@ -301,8 +301,27 @@ impl ProjectedIndex {
         }
     }
 
+    /// The exact nearest point of `q` (lowest index among equal distances), given
+    /// one candidate: point `i0` at squared distance `d0` (m², exactly
+    /// `dist2_f64(point i0, q)`). The search starts with it as its bound, which
+    /// saves the rings that would first find any point.
+    pub fn nn_seeded(&self, q: &[f32; 3], d0: f64, i0: u32) -> u32 {
+        let mut top = TopK::new(1);
+        top.push(d0, i0 as u64 + 1);
+        self.query_from(q, None, &mut top);
+        let mut out = [i0];
+        top.write(&mut out, 0);
+        out[0]
+    }
+
     fn query(&self, q: &[f32; 3], self_idx: Option<u32>, top: &mut TopK) {
         top.clear();
+        self.query_from(q, self_idx, top);
+    }
+
+    /// [`ProjectedIndex::query`] into a list that may already hold candidates of
+    /// this index (each at its exact distance).
+    fn query_from(&self, q: &[f32; 3], self_idx: Option<u32>, top: &mut TopK) {
         if !self.query_binned(q, self_idx, top) {
             return; // answered by brute force over all points
         }

@@ -535,6 +535,10 @@ impl<'a> OrganizedGrid<'a> {
                             }
                         }
                         i0
+                    } else if bi[g] != u32::MAX {
+                        // The window's best bounds the search (≈ 3 % of the pixels
+                        // of the YCB-Video frame's stride-2 grid come here).
+                        index.nn_seeded(q, bd[g], bi[g])
                     } else {
                         index.knn(q, 1).first().copied().unwrap_or(0)
                     }
