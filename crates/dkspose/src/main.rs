@@ -16,6 +16,13 @@ use dkspose::{overlay, ObjectSet, Predictor, PredictorConfig};
 
 mod cli_ffb6d;
 
+/// mimalloc rather than glibc's malloc: glibc's per-thread arenas return the rayon
+/// workers' freed memory to the kernel between frames, and re-faulting it costs the
+/// two-thread FFB6D preprocessing about a fifth of its time (docs/results.md,
+/// session 10).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser, Debug)]
 #[command(name = "dkspose", version, about = "DKS-Net 6DoF pose estimation from RGB-D images")]
 struct Cli {

@@ -259,28 +259,70 @@ impl IndexPyramid {
         };
         let base: Vec<(usize, usize)> =
             pairs.iter().filter(|p| base_of(p).is_none()).copied().collect();
-        let base_nn: Vec<Vec<u32>> = base
-            .par_iter()
-            .map(|&(l, s)| {
-                let (grid, gidx) = grid_of(s);
-                if let GridIndex::Organized(o) = gidx {
-                    // Scatter window: 1.5× the mean point spacing over the valid
-                    // pixels (only the speed depends on it).
-                    let area = (grid.len() - o.n_holes()) as f64 * (s * s) as f64;
-                    let w = P2R_WINDOW_FACTOR * (area / n_points[l] as f64).sqrt();
-                    return Ok(o.nn_of_points(&cloud[..n_points[l]], &level_idx[l], w));
+        // One scatter (pixel → point 1-NN of a base pair).
+        let scatter = |l: usize, s: usize| -> Result<Vec<u32>, SampleError> {
+            let (grid, gidx) = grid_of(s);
+            if let GridIndex::Organized(o) = gidx {
+                // Scatter window: 1.5× the mean point spacing over the valid
+                // pixels (only the speed depends on it).
+                let area = (grid.len() - o.n_holes()) as f64 * (s * s) as f64;
+                let w = P2R_WINDOW_FACTOR * (area / n_points[l] as f64).sqrt();
+                return Ok(o.nn_of_points(&cloud[..n_points[l]], &level_idx[l], w));
+            }
+            // The image quadtree wins with many pixels per point (on the YCB-Video
+            // frame: 96 per point, 1.4× faster; at 24 per point the projected ring
+            // search is as fast or faster, `ffb6d_timing`).
+            if grid.len() < 50 * n_points[l] {
+                return Ok(knn_rows(&level_idx[l], grid, 1));
+            }
+            let vi = VoxelIndex::new(&cloud[..n_points[l]], 2.0)
+                .map_err(|e| SampleError::InvalidPyramid(e.to_string()))?;
+            Ok(nn_of_grid(&vi, grid, width / s, height / s))
+        };
+        // Every search of the pyramid is independent of the others once the indices
+        // exist: all of them are tasks of one scope, a single barrier for the whole
+        // frame (on the YCB-Video frame both cores stay busy to within ~0.5 ms of its
+        // end; as fast as the former one barrier per kind of search, session 10).
+        type Slot<T> = Option<Result<T, SampleError>>;
+        let mut nei_interp: Vec<Option<(Vec<u32>, Vec<u32>)>> =
+            (0..n_levels).map(|_| None).collect();
+        let mut r2p_ds: Vec<Slot<Vec<u32>>> = (0..n_levels).map(|_| None).collect();
+        let mut r2p_up: Vec<Slot<Vec<u32>>> = cfg.up_strides.iter().map(|_| None).collect();
+        let mut base_slots: Vec<Slot<Vec<u32>>> = base.iter().map(|_| None).collect();
+        {
+            let (r2p, scatter, level_idx, np) = (&r2p, &scatter, &level_idx, &n_points);
+            rayon::scope(|sc| {
+                for (i, slot) in nei_interp.iter_mut().enumerate() {
+                    sc.spawn(move |_| {
+                        let nei_idx = knn_self_rows(&level_idx[i], kk);
+                        let interp_idx = interp_from_nei(
+                            &cloud[..np[i]],
+                            &nei_idx,
+                            kk,
+                            np[i + 1],
+                            &level_idx[i + 1],
+                        );
+                        *slot = Some((nei_idx, interp_idx));
+                    });
                 }
-                // The image quadtree wins with many pixels per point (on the YCB-Video
-                // frame: 96 per point, 1.4× faster; at 24 per point the projected ring
-                // search is as fast or faster, `ffb6d_timing`).
-                if grid.len() < 50 * n_points[l] {
-                    return Ok(knn_rows(&level_idx[l], grid, 1));
+                for (slot, &(l, s)) in base_slots.iter_mut().zip(&base) {
+                    sc.spawn(move |_| *slot = Some(scatter(l, s)));
                 }
-                let vi = VoxelIndex::new(&cloud[..n_points[l]], 2.0).map_err(|e| e.to_string())?;
-                Ok(nn_of_grid(&vi, grid, width / s, height / s))
-            })
-            .collect::<Result<_, String>>()
-            .map_err(SampleError::InvalidPyramid)?;
+                for (j, slot) in r2p_up.iter_mut().enumerate() {
+                    let (level, s) = (n_levels - 1 - j, cfg.up_strides[j]);
+                    sc.spawn(move |_| *slot = Some(r2p(s, &cloud[..np[level]])));
+                }
+                for (i, slot) in r2p_ds.iter_mut().enumerate() {
+                    let s = cfg.ds_strides[i];
+                    sc.spawn(move |_| *slot = Some(r2p(s, &cloud[..np[i + 1]])));
+                }
+            });
+        }
+        // A scope runs all its tasks before it returns: an empty slot cannot occur,
+        // and is an error rather than a panic all the same.
+        let not_run = || SampleError::InvalidPyramid("a pyramid search did not run".into());
+        let taken = |slot: Slot<Vec<u32>>| slot.unwrap_or_else(|| Err(not_run()));
+        let base_nn: Vec<Vec<u32>> = base_slots.into_iter().map(taken).collect::<Result<_, _>>()?;
         let p2r_of = |l: usize, s: usize| -> Vec<u32> {
             if let Some(b) = base.iter().position(|&p| p == (l, s)) {
                 return base_nn[b].clone();
@@ -291,41 +333,29 @@ impl IndexPyramid {
             let (gh, gw) = (height / s, width / s);
             (0..gh * gw).map(|g| base_nn[b][(g / gw) * m * gw_b + (g % gw) * m]).collect()
         };
-        let ds: Vec<DsLevel> = (0..n_levels)
-            .into_par_iter()
-            .map(|i| {
-                let s = cfg.ds_strides[i];
-                let sub_pts = &cloud[..n_points[i + 1]];
-                let (nei_idx, r2p_idx) =
-                    rayon::join(|| knn_self_rows(&level_idx[i], kk), || r2p(s, sub_pts));
-                let r2p_idx = r2p_idx?;
-                let interp_idx = interp_from_nei(
-                    &cloud[..n_points[i]],
-                    &nei_idx,
-                    kk,
-                    n_points[i + 1],
-                    &level_idx[i + 1],
-                );
-                let p2r_idx = p2r_of(i + 1, s);
-                Ok(DsLevel {
-                    n_points: n_points[i],
-                    nei_idx,
-                    interp_idx,
-                    stride: s,
-                    r2p_idx,
-                    p2r_idx,
-                })
-            })
-            .collect::<Result<_, SampleError>>()?;
-        let up: Vec<UpLevel> = (0..cfg.up_strides.len())
-            .into_par_iter()
-            .map(|j| {
-                let level = n_levels - 1 - j;
-                let s = cfg.up_strides[j];
-                let r2p_idx = r2p(s, &cloud[..n_points[level]])?;
-                Ok(UpLevel { level, stride: s, r2p_idx, p2r_idx: p2r_of(level, s) })
-            })
-            .collect::<Result<_, SampleError>>()?;
+        let mut ds = Vec::with_capacity(n_levels);
+        for (i, (ni, r2p_idx)) in nei_interp.into_iter().zip(r2p_ds).enumerate() {
+            let (nei_idx, interp_idx) = ni.ok_or_else(not_run)?;
+            let s = cfg.ds_strides[i];
+            ds.push(DsLevel {
+                n_points: n_points[i],
+                nei_idx,
+                interp_idx,
+                stride: s,
+                r2p_idx: taken(r2p_idx)?,
+                p2r_idx: p2r_of(i + 1, s),
+            });
+        }
+        let mut up = Vec::with_capacity(cfg.up_strides.len());
+        for (j, r2p_idx) in r2p_up.into_iter().enumerate() {
+            let (level, s) = (n_levels - 1 - j, cfg.up_strides[j]);
+            up.push(UpLevel {
+                level,
+                stride: s,
+                r2p_idx: taken(r2p_idx)?,
+                p2r_idx: p2r_of(level, s),
+            });
+        }
         Ok(IndexPyramid { k: kk, width, height, n_points, ds, up })
     }
 }

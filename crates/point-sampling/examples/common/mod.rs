@@ -1,5 +1,5 @@
-//! The real YCB-Video frame 0000/000001 the profiling examples run on (shared by
-//! `ffb6d_timing`, `knn_prof` and `prep_repeat`; not an example itself).
+//! The real YCB-Video frame 0000/000001 the profiling examples and the `ffb6d_prep`
+//! benches run on (not an example itself).
 
 use std::path::PathBuf;
 
