@@ -60,25 +60,32 @@ impl Default for NormalSpeedParams {
 /// the millimetre value. Invalid depth (0, negative, NaN, ∞) gives 0; values above
 /// 65535 mm saturate. Row-major `H × W`.
 pub fn depth_to_mm_ffb6d(depth: &DepthMap) -> Vec<u16> {
-    depth
-        .data
-        .par_iter()
-        .map(|&z| {
-            if !DepthMap::is_valid_value(z) {
-                return 0;
-            }
-            // `round(x)` (half away from zero) and `floor(raw / 10)` in integers, exact
-            // for 0 < x < 655360 (beyond, the result saturates anyway); avoids a libm
-            // `round` call per pixel on baseline x86-64.
-            let x = z as f64 * 10000.0;
-            if x >= 655_360.0 {
-                return 65535;
-            }
-            let t = x as u32;
-            let raw = if x - t as f64 >= 0.5 { t + 1 } else { t };
-            (raw / 10).min(65535) as u16
-        })
-        .collect()
+    let mut out = vec![0u16; depth.data.len()];
+    out.par_chunks_mut(16_384)
+        .zip(depth.data.par_chunks(16_384))
+        .for_each(|(o, z)| depth_to_mm_row(z, o));
+    out
+}
+
+/// [`depth_to_mm_ffb6d`] of one run of pixels, branch-free: `round(x)` (half away
+/// from zero) of `x = z·10⁴` and `floor(raw / 10)` in integers, exact for
+/// `0 < x < 655360`; larger `x` is clamped first (the result saturates at 65535
+/// either way), invalid depth gives 0. Avoids a libm `round` call per pixel on
+/// baseline x86-64 and runs in SIMD lanes (compiled for AVX2 as well and picked at run
+/// time, `multiversion`; its dispatch is the only `unsafe`).
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn depth_to_mm_row(z: &[f32], out: &mut [u16]) {
+    let n = z.len().min(out.len());
+    for (o, &z) in out[..n].iter_mut().zip(&z[..n]) {
+        // `is_valid_value`: finite and > 0.
+        let valid = z > 0.0 && z < f32::INFINITY;
+        let x = (z as f64 * 10000.0).min(655_359.0);
+        let t = x as i32;
+        let raw = t as u32 + u32::from(x - t as f64 >= 0.5);
+        let mm = (raw / 10).min(65535) as u16;
+        *o = if valid { mm } else { 0 };
+    }
 }
 
 /// normalSpeed's raw (un-blurred) normal map of integer-mm depth `depth_mm`
@@ -166,6 +173,95 @@ fn raw_at(
     } else {
         [0.0; 3]
     }
+}
+
+/// Whether [`raw_block`]'s i32 lanes hold every intermediate of `p` exactly: with
+/// `A = 8·r²` (the largest `|a_ij|`) and `B = 8·r·t` (the largest `|b_i|`, `t` the
+/// difference threshold), `2·A·B` (`ddx`, `ddy`) and `A²·D` (`det·d`, `D` the
+/// distance threshold, at most 65536) stay below `2³¹`.
+fn block_fits_i32(p: &NormalSpeedParams) -> bool {
+    let r = p.kernel_size as i64;
+    if !(1..=1000).contains(&r) {
+        return false;
+    }
+    let a = 8 * r * r;
+    let b = 8 * r * p.difference_threshold_mm.clamp(0, 1 << 16);
+    let d = p.distance_threshold_mm.clamp(0, 1 << 16);
+    2 * a * b < i32::MAX as i64 && a * a * d.max(1) < i32::MAX as i64
+}
+
+/// Lanes of [`raw_block`]: the 9 pixels of a 3×3 block, padded to a whole number of
+/// AVX2 vectors.
+const BLOCK_LANES: usize = 16;
+
+/// normalSpeed's raw normals ([`raw_at`], the same values) of the 3×3 block of pixels
+/// centred at `(u, v)`, row-major; every one of them must be processable, and `p` must
+/// pass [`block_fits_i32`]. The 9 pixels are SIMD lanes: the neighbour sums run in
+/// i32 (exact under [`block_fits_i32`]; `raw_at` uses i64), the normalisation in f32
+/// with the same operations as `raw_at` (IEEE `sqrt` and division are correctly
+/// rounded in every lane). Compiled for AVX2 as well and picked at run time
+/// (`multiversion`; its dispatch is the only `unsafe`).
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn raw_block(
+    d: &[u16],
+    w: usize,
+    u: usize,
+    v: usize,
+    fx: f32,
+    fy: f32,
+    p: &NormalSpeedParams,
+) -> [[f32; 3]; 9] {
+    const L: usize = BLOCK_LANES;
+    let r = p.kernel_size as isize;
+    let ri = r as i32;
+    let thr = p.difference_threshold_mm.clamp(0, 1 << 16) as i32;
+    let dthr = p.distance_threshold_mm.clamp(-1, 1 << 17) as i32;
+    let c0 = (v - 1) * w + (u - 1);
+    let cs: [usize; 9] = std::array::from_fn(|l| c0 + (l / 3) * w + l % 3);
+    let mut ld = [0i32; L];
+    for l in 0..9 {
+        ld[l] = i32::from(d[cs[l]]);
+    }
+    let (mut a0, mut a1, mut a3, mut b0, mut b1) =
+        ([0i32; L], [0i32; L], [0i32; L], [0i32; L], [0i32; L]);
+    let wi = w as isize;
+    for (i, j) in [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
+        let off = (j * wi + i) * r;
+        let (i, j) = (i as i32 * ri, j as i32 * ri);
+        let mut nb = [0i32; L];
+        for l in 0..9 {
+            nb[l] = i32::from(d[cs[l].wrapping_add_signed(off)]);
+        }
+        for l in 0..L {
+            let delta = nb[l] - ld[l];
+            let f = i32::from(delta.abs() < thr);
+            let (fi, fj) = (f * i, f * j);
+            a0[l] += fi * i;
+            a1[l] += fi * j;
+            a3[l] += fj * j;
+            b0[l] += fi * delta;
+            b1[l] += fj * delta;
+        }
+    }
+    let (mut nx, mut ny, mut nz) = ([0f32; L], [0f32; L], [0f32; L]);
+    for l in 0..L {
+        let det = a0[l] * a3[l] - a1[l] * a1[l];
+        let ddx = a3[l] * b0[l] - a1[l] * b1[l];
+        let ddy = -a1[l] * b0[l] + a0[l] * b1[l];
+        let (x, y, z) = (fx * ddx as f32, fy * ddy as f32, (-det * ld[l]) as f32);
+        let flip = z < 0.0 && p.point_into_face;
+        (nx[l], ny[l], nz[l]) = if flip { (-x, -y, -z) } else { (x, y, z) };
+    }
+    let mut out = [[0f32; 3]; 9];
+    for (l, o) in out.iter_mut().enumerate() {
+        let s = (nx[l] * nx[l] + ny[l] * ny[l] + nz[l] * nz[l]).sqrt();
+        if ld[l] < dthr && s > 0.0 {
+            let inv = 1.0f32 / s;
+            *o = [nx[l] * inv, ny[l] * inv, nz[l] * inv];
+        }
+    }
+    out
 }
 
 fn check_len(len: usize, width: usize, height: usize) -> Result<(), SampleError> {
@@ -288,11 +384,17 @@ pub fn normals_at_mm(
     let r = params.kernel_size;
     let processable =
         |u: usize, v: usize| u >= r && v >= r && u + r + 1 < width && v + r + 1 < height;
+    let blocks = block_fits_i32(params);
     Ok(pixels
         .par_iter()
         .with_min_len(256)
         .map(|&pix| {
             let (u, v) = (pix as usize % width, pix as usize / width);
+            if blocks && u >= 1 && v >= 1 && processable(u - 1, v - 1) && processable(u + 1, v + 1)
+            {
+                let raw = raw_block(depth_mm, width, u, v, fx, fy, params);
+                return [0, 1, 2].map(|c| median9(raw.map(|n| n[c])));
+            }
             let us = [u.saturating_sub(1), u, (u + 1).min(width - 1)];
             let vs = [v.saturating_sub(1), v, (v + 1).min(height - 1)];
             let mut raw = [[0f32; 3]; 9];
@@ -395,6 +497,21 @@ mod tests {
         let mut mm = DepthMap::new(2, 1);
         mm.data = vec![0.799, 1.001];
         assert_eq!(depth_to_mm_ffb6d(&mm), vec![799, 1001]);
+        // Invalid, tiny and saturating values; 65.5355 m is the last unsaturated step.
+        let mut e = DepthMap::new(10, 1);
+        e.data = vec![
+            -1.0,
+            -0.0,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1e-30,
+            0.00005,
+            65.5349,
+            65.5355,
+            70.0,
+            f32::MAX,
+        ];
+        assert_eq!(depth_to_mm_ffb6d(&e), vec![0, 0, 0, 0, 0, 0, 65534, 65535, 65535, 65535]);
     }
 
     #[test]
@@ -444,6 +561,49 @@ mod tests {
             let mut s = v;
             s.sort_by(f32::total_cmp);
             prop_assert_eq!(median9(v), s[4]);
+        }
+
+        #[test]
+        fn raw_block_equals_raw_at(
+            seed in 0u64..10_000,
+            r in 1usize..7,
+            diff in 0i64..120,
+            dist in 0i64..70_000,
+            into in proptest::bool::ANY,
+        ) {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let (w, h) = (2 * r + 12, 2 * r + 9);
+            // Smooth depth with noise, steps, holes and far values (mm).
+            let base = rng.random_range(300..3000) as i64;
+            let d: Vec<u16> = (0..w * h)
+                .map(|i| {
+                    let (u, v) = ((i % w) as i64, (i / w) as i64);
+                    match rng.random_range(0..20) {
+                        0 => 0,
+                        1 => rng.random_range(0..=u16::MAX),
+                        2 => (base + 400).min(65535) as u16,
+                        _ => (base + 3 * u - 2 * v + rng.random_range(-8..9)).clamp(0, 65535) as u16,
+                    }
+                })
+                .collect();
+            let p = NormalSpeedParams {
+                kernel_size: r,
+                distance_threshold_mm: dist,
+                difference_threshold_mm: diff,
+                point_into_face: into,
+            };
+            prop_assume!(block_fits_i32(&p));
+            let (fx, fy) = (rng.random_range(100.0..2000.0f32), rng.random_range(100.0..2000.0f32));
+            for v in r + 1..h - r - 2 {
+                for u in r + 1..w - r - 2 {
+                    let b = raw_block(&d, w, u, v, fx, fy, &p);
+                    for (l, got) in b.iter().enumerate() {
+                        let want = raw_at(&d, w, u + l % 3 - 1, v + l / 3 - 1, fx, fy, &p);
+                        prop_assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits), "({}, {}) lane {}", u, v, l);
+                    }
+                }
+            }
         }
 
         #[test]
