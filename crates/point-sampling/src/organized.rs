@@ -320,6 +320,21 @@ impl<'a> OrganizedGrid<'a> {
         Ok(out)
     }
 
+    /// Builds the coordinate planes and the scatter certificates now (in parallel)
+    /// rather than on first need. Both are built behind a `OnceLock`, and a thread that
+    /// needs one while another builds it waits outside rayon. So a caller that starts
+    /// several searches on one grid at once (the index pyramid) builds them first.
+    pub fn prepare(&self) {
+        rayon::join(
+            || {
+                self.planes();
+            },
+            || {
+                self.cert.get_or_init(|| self.pixel_certs());
+            },
+        );
+    }
+
     /// The pixels' coordinates as f64 planes (built on first call).
     fn planes(&self) -> &[Vec<f64>; 3] {
         self.planes.get_or_init(|| {

@@ -224,7 +224,11 @@ impl IndexPyramid {
         let grid_idx: Vec<GridIndex> = grids
             .par_iter()
             .map(|(s, g)| match OrganizedGrid::new(g, width / s, height / s, *s, proj) {
-                Some(o) => Ok(GridIndex::Organized(o)),
+                Some(o) => {
+                    // Several searches run on each grid at once below.
+                    o.prepare();
+                    Ok(GridIndex::Organized(o))
+                }
                 None => ProjectedIndex::new(g, proj, 4.0).map(GridIndex::Binned),
             })
             .collect::<Result<_, _>>()
