@@ -76,7 +76,7 @@ pub fn dist2_f64(a: &[f32; 3], b: &[f32; 3]) -> f64 {
 /// `x.floor() as i64` for `x` within ±2⁵³ (without a libm call on plain x86-64); NaN
 /// gives 0 like the cast.
 #[inline(always)]
-fn floor_i64(x: f64) -> i64 {
+pub(crate) fn floor_i64(x: f64) -> i64 {
     let t = x as i64;
     if (t as f64) > x {
         t - 1
@@ -892,12 +892,11 @@ impl ProjectedIndex {
         let ku = self.proj.fx * (x * x + z * z).sqrt() / z;
         let kv = self.proj.fy * (y * y + z * z).sqrt() / z;
         let cell = self.cell;
-        let fu = ((uq - self.u0) / cell).floor();
-        let fv = ((vq - self.v0) / cell).floor();
-        // Query cell (may lie outside the grid), clamped to a sane range.
+        // Query cell (may lie outside the grid), clamped to a sane range (the floor of
+        // the clamped value: the bounds are integers).
         let lim = (self.cw.max(self.ch) + 2) as f64;
-        let qcu = fu.clamp(-lim, lim) as i64;
-        let qcv = fv.clamp(-lim, lim) as i64;
+        let qcu = floor_i64(((uq - self.u0) / cell).clamp(-lim, lim));
+        let qcv = floor_i64(((vq - self.v0) / cell).clamp(-lim, lim));
         let (cw, ch) = (self.cw as i64, self.ch as i64);
         let r_max = [qcu, cw - 1 - qcu, qcv, ch - 1 - qcv].into_iter().map(i64::abs).max();
         let r_max = r_max.unwrap_or(0) + 1;
@@ -917,8 +916,8 @@ impl ProjectedIndex {
         // Phase 2: every point within the current k-th distance r lies in the
         // projected window uq ± B_u, vq ± B_v. Visit further rings, clipped to the
         // window (which shrinks as r does), until the window is covered.
-        let cell_u = |u: f64| (((u - self.u0) / cell).floor().clamp(-1.0, cw as f64)) as i64;
-        let cell_v = |v: f64| (((v - self.v0) / cell).floor().clamp(-1.0, ch as f64)) as i64;
+        let cell_u = |u: f64| floor_i64(((u - self.u0) / cell).clamp(-1.0, cw as f64));
+        let cell_v = |v: f64| floor_i64(((v - self.v0) / cell).clamp(-1.0, ch as f64));
         loop {
             let r = top.worst().sqrt();
             let (cu_lo, cu_hi, cv_lo, cv_hi) = if r < z {

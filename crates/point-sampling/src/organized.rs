@@ -31,7 +31,7 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-use crate::grid_knn::{dist2_f64, IndexError, ProjectedIndex, Projection};
+use crate::grid_knn::{dist2_f64, floor_i64, IndexError, ProjectedIndex, Projection};
 use crate::kbest::{key_dist, key_rank, Candidates};
 
 /// Widest window half-width (pixels) the direct searches try before handing the query
@@ -251,8 +251,11 @@ impl<'a> OrganizedGrid<'a> {
     /// `[c − w, c + w]`, clamped to `0..n`; `None` when empty.
     #[inline(always)]
     fn range(&self, c: f64, w: f64, n: usize) -> Option<(usize, usize)> {
-        let lo = ((c - w) / self.stride).ceil().max(0.0);
-        let hi = ((c + w) / self.stride).floor().min(n as f64 - 1.0);
+        // `ceil(a).max(0)` and `floor(b).min(n − 1)` (NaN: 0 and n − 1, as `max` / `min`
+        // give) without libm calls; beyond ±10¹⁵ the range is empty or whole either way.
+        let (a, b, last) = ((c - w) / self.stride, (c + w) / self.stride, n as f64 - 1.0);
+        let lo = if a > 0.0 { -(floor_i64(-a.min(1e15)) as f64) } else { 0.0 };
+        let hi = if b < last { floor_i64(b.max(-1e15)) as f64 } else { last };
         (lo <= hi).then_some((lo as usize, hi as usize))
     }
 
