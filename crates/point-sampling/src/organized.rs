@@ -323,17 +323,21 @@ impl<'a> OrganizedGrid<'a> {
         Ok(out)
     }
 
-    /// Builds the coordinate planes and the scatter certificates now (in parallel)
-    /// rather than on first need. Both are built behind a `OnceLock`, and a thread that
-    /// needs one while another builds it waits outside rayon. So a caller that starts
-    /// several searches on one grid at once (the index pyramid) builds them first.
-    pub fn prepare(&self) {
+    /// Builds the coordinate planes (every search uses them) and, with
+    /// `certificates`, the certificates of [`OrganizedGrid::nn_of_points`] now (in
+    /// parallel) rather than on first need. Both are built behind a `OnceLock`, and a
+    /// thread that needs one while another builds it waits outside rayon. So a caller
+    /// that starts several searches on one grid at once (the index pyramid) builds
+    /// them first.
+    pub fn prepare(&self, certificates: bool) {
         rayon::join(
             || {
                 self.planes();
             },
             || {
-                self.cert.get_or_init(|| self.pixel_certs());
+                if certificates {
+                    self.cert.get_or_init(|| self.pixel_certs());
+                }
             },
         );
     }

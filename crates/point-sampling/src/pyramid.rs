@@ -219,14 +219,30 @@ impl IndexPyramid {
             .map(|i| ProjectedIndex::new(&cloud[..n_points[i]], proj, 3.0))
             .collect::<Result<_, _>>()
             .map_err(to_err)?;
+        // Pixel → point 1-NN of every (level, stride) pair the pyramid needs. A pair
+        // whose stride is a multiple of another needed stride of the same level is a
+        // sub-grid of that one's result (pixel (i, j) of the stride-s grid is pixel
+        // (i·s/s', j·s/s') of the stride-s' grid) and is not searched again.
+        let mut pairs: Vec<(usize, usize)> = (0..n_levels)
+            .map(|i| (i + 1, cfg.ds_strides[i]))
+            .chain((0..cfg.up_strides.len()).map(|j| (n_levels - 1 - j, cfg.up_strides[j])))
+            .collect();
+        pairs.sort_unstable();
+        pairs.dedup();
+        let base_of = |&(l, s): &(usize, usize)| {
+            pairs.iter().copied().filter(|&(l2, s2)| l2 == l && s2 < s && s % s2 == 0).min()
+        };
+        let base: Vec<(usize, usize)> =
+            pairs.iter().filter(|p| base_of(p).is_none()).copied().collect();
         // Each grid is searched directly when it is organised (it is when it comes
         // from a depth map, see `crate::organized`), else through a binned index.
         let grid_idx: Vec<GridIndex> = grids
             .par_iter()
             .map(|(s, g)| match OrganizedGrid::new(g, width / s, height / s, *s, proj) {
                 Some(o) => {
-                    // Several searches run on each grid at once below.
-                    o.prepare();
+                    // Several searches run on each grid at once below; the scatter
+                    // certificates only where a base pair scatters to this grid.
+                    o.prepare(base.iter().any(|&(_, bs)| bs == *s));
                     Ok(GridIndex::Organized(o))
                 }
                 None => ProjectedIndex::new(g, proj, 4.0).map(GridIndex::Binned),
@@ -248,21 +264,6 @@ impl IndexPyramid {
             }
         };
         let kk = cfg.k;
-        // Pixel → point 1-NN of every (level, stride) pair the pyramid needs. A pair
-        // whose stride is a multiple of another needed stride of the same level is a
-        // sub-grid of that one's result (pixel (i, j) of the stride-s grid is pixel
-        // (i·s/s', j·s/s') of the stride-s' grid) and is not searched again.
-        let mut pairs: Vec<(usize, usize)> = (0..n_levels)
-            .map(|i| (i + 1, cfg.ds_strides[i]))
-            .chain((0..cfg.up_strides.len()).map(|j| (n_levels - 1 - j, cfg.up_strides[j])))
-            .collect();
-        pairs.sort_unstable();
-        pairs.dedup();
-        let base_of = |&(l, s): &(usize, usize)| {
-            pairs.iter().copied().filter(|&(l2, s2)| l2 == l && s2 < s && s % s2 == 0).min()
-        };
-        let base: Vec<(usize, usize)> =
-            pairs.iter().filter(|p| base_of(p).is_none()).copied().collect();
         // One scatter (pixel → point 1-NN of a base pair).
         let scatter = |l: usize, s: usize| -> Result<Vec<u32>, SampleError> {
             let (grid, gidx) = grid_of(s);
