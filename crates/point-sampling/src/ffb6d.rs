@@ -173,16 +173,17 @@ pub fn prepare_ffb6d_from_choose(
     }
     // Back-projection exactly as `backproject_depth`, but only where needed (the
     // sampled pixels and the fusion grids).
-    let pixel_xyz = |p: usize| {
-        let z = depth.data[p];
+    let pixel_xyz = |u: usize, v: usize| {
+        let z = depth.data[v * w + u];
         if DepthMap::is_valid_value(z) {
-            let q = k.backproject((p % w) as f64, (p / w) as f64, z as f64);
+            let q = k.backproject(u as f64, v as f64, z as f64);
             [q.x as f32, q.y as f32, q.z as f32]
         } else {
             [0.0; 3]
         }
     };
-    let xyz: Vec<[f32; 3]> = choose.iter().map(|&c| pixel_xyz(c as usize)).collect();
+    let xyz: Vec<[f32; 3]> =
+        choose.iter().map(|&c| pixel_xyz(c as usize % w, c as usize / w)).collect();
     let (normals, pyramid) = rayon::join(
         || {
             let mm = depth_to_mm_ffb6d(depth);

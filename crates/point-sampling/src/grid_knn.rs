@@ -37,6 +37,7 @@
 //! * when the set has fewer than `k` points the result holds all of them.
 
 use crate::kbest::{index_of, key_dist, key_rank, rank_of, Candidates, TopK};
+use crate::pack::{pack_within, smallest_sorted, PackSpec, PACK_SLACK};
 
 /// Pinhole projection used to bin points: `u = fx·X/Z + cx`, `v = fy·Y/Z + cy`
 /// (pixels). `fx`, `fy` must be finite and positive.
@@ -104,6 +105,8 @@ struct WindowScratch {
     /// Fast-path keys (truncated distance bits | list position) and their slots.
     keys: Vec<u64>,
     slots: Vec<u32>,
+    /// The k best keys when ranked ([`smallest_sorted`]).
+    ranked: Vec<u64>,
 }
 
 impl WindowScratch {
@@ -113,6 +116,7 @@ impl WindowScratch {
             top: TopK::new(k),
             keys: Vec::new(),
             slots: Vec::new(),
+            ranked: Vec::new(),
         }
     }
 }
@@ -149,6 +153,8 @@ pub struct ProjectedIndex {
     start: Vec<u32>,
     /// Binned points in cell order (within a cell by ascending index), as f64.
     pts64: Vec<[f64; 3]>,
+    /// The same as three coordinate planes (x, y, z), for the window kernel.
+    planes: [Vec<f64>; 3],
     idx: Vec<u32>,
     /// Indices of the points exactly at the origin (hole pixels), ascending.
     holes: Vec<u32>,
@@ -248,6 +254,7 @@ impl ProjectedIndex {
             pts64[slot] = [p[0] as f64, p[1] as f64, p[2] as f64];
             idx[slot] = i;
         }
+        let planes = [0, 1, 2].map(|c| pts64.iter().map(|p| p[c]).collect());
         Ok(ProjectedIndex {
             proj,
             n: points.len(),
@@ -258,6 +265,7 @@ impl ProjectedIndex {
             ch,
             start,
             pts64,
+            planes,
             idx,
             holes,
             other_pts,
@@ -547,7 +555,10 @@ impl ProjectedIndex {
         let q64 = [q[0] as f64, q[1] as f64, q[2] as f64];
         let mut w = if w_px.is_finite() { w_px.max(1e-3) } else { cell };
         let mut thr = if d_guess >= 0.0 { d_guess } else { f64::INFINITY };
-        let WindowScratch { keys, slots, .. } = sc;
+        let WindowScratch { keys, slots, ranked, .. } = sc;
+        if ranked.len() < kk {
+            ranked.resize(kk, 0);
+        }
         for _ in 0..5 {
             let (cu0, cu1) = (cell_u(qp.uq - w).max(0), cell_u(qp.uq + w).min(cw - 1));
             let (cv0, cv1) = (cell_v(qp.vq - w).max(0), cell_v(qp.vq + w).min(ch - 1));
@@ -561,18 +572,17 @@ impl ProjectedIndex {
                     if len + (b - a) > 1 << FAST_BITS {
                         return None;
                     }
-                    if keys.len() < len + (b - a) {
-                        keys.resize(len + (b - a), 0);
-                        slots.resize(len + (b - a), 0);
+                    if keys.len() < len + (b - a) + PACK_SLACK {
+                        keys.resize(len + (b - a) + PACK_SLACK, 0);
+                        slots.resize(len + (b - a) + PACK_SLACK, 0);
                     }
-                    for (s, p) in (a..b).zip(&self.pts64[a..b]) {
-                        let (dx, dy, dz) = (p[0] - q64[0], p[1] - q64[1], p[2] - q64[2]);
-                        let d = dx * dx + dy * dy + dz * dz;
-                        // d ≥ 0 and finite (finite f32 coordinates): its bits order.
-                        keys[len] = (d.to_bits() & !FAST_MASK) | len as u64;
-                        slots[len] = s as u32;
-                        len += usize::from(d <= thr);
-                    }
+                    // Keys: the distance's bits (d ≥ 0 and finite, from finite f32
+                    // coordinates: its bits order) with the list position in the low
+                    // bits; ids: the slots.
+                    let spec = PackSpec { and: !FAST_MASK, or: 0, base: a as u32 };
+                    let [xs, ys, zs] = &self.planes;
+                    let planes = [&xs[a..b], &ys[a..b], &zs[a..b]];
+                    len = pack_within::<true, false>(&q64, planes, thr, spec, keys, slots, len)?;
                 }
             }
             if len < kk {
@@ -587,16 +597,26 @@ impl ProjectedIndex {
                 return None;
             }
             let ks = &mut keys[..len];
-            if len <= 48 {
-                ks.sort_unstable();
-            } else {
-                ks.select_nth_unstable(kk - 1);
-                ks[..kk].sort_unstable();
-            }
-            let (top, rest) = ks.split_at(kk);
             let t = |x: u64| x & !FAST_MASK;
+            // The k best, sorted: ranked in SIMD lanes where that applies, else sorted
+            // (short lists: one sort, branch-free small sorts, beats selecting first).
+            let top: &[u64] = if smallest_sorted(ks, kk, ranked) {
+                &ranked[..kk]
+            } else {
+                if len <= 48 {
+                    ks.sort_unstable();
+                } else {
+                    ks.select_nth_unstable(kk - 1);
+                    ks[..kk].sort_unstable();
+                }
+                &ks[..kk]
+            };
+            // Exact unless a truncated distance is shared inside the k best or with
+            // the k-th (the k-th itself counts once).
             let tk = t(top[kk - 1]);
-            if top.windows(2).any(|p| t(p[0]) == t(p[1])) || rest.iter().any(|&x| t(x) == tk) {
+            if top.windows(2).any(|p| t(p[0]) == t(p[1]))
+                || ks.iter().filter(|&&x| t(x) == tk).count() > 1
+            {
                 return None;
             }
             // All candidates are within `thr`, so is the k-th: exact for the window.

@@ -10,6 +10,8 @@
 //! `f64::total_cmp` on the distance, then the rank (the brute-force reference's
 //! order, NaN of either sign included).
 
+use crate::pack::{pack_within, smallest_sorted, PackSpec, PACK_SLACK};
+
 /// Rank of point `i` (`0` for the query itself, else `i + 1`; fits `u32` for the at
 /// most `u32::MAX` points an index holds, whose indices are `< u32::MAX`).
 #[inline(always)]
@@ -45,6 +47,8 @@ pub(crate) struct Candidates {
     m: Vec<u64>,
     r: Vec<u32>,
     keys: Vec<u64>,
+    /// The k best keys when ranked ([`smallest_sorted`]).
+    ranked: Vec<u64>,
     wide: Vec<u128>,
     best: Vec<u128>,
 }
@@ -96,6 +100,31 @@ impl Candidates {
         self.r.truncate(len);
     }
 
+    /// Adds the points `j` of the coordinate planes with `z[j] > 0` whose squared
+    /// distance to `q` ([`crate::grid_knn::dist2_f64`]'s expression) is `≤ thr`, with
+    /// rank `rank0 + j` ([`crate::pack`]'s kernel).
+    #[inline(always)]
+    pub(crate) fn extend_planes(
+        &mut self,
+        q: &[f64; 3],
+        planes: [&[f64]; 3],
+        thr: f64,
+        rank0: u32,
+    ) {
+        let len = self.m.len();
+        let n = planes.iter().map(|p| p.len()).min().unwrap_or(0);
+        self.m.resize(len + n + PACK_SLACK, 0);
+        self.r.resize(len + n + PACK_SLACK, 0);
+        // The kept distances are ≥ +0 and not NaN: their `dist_bits` is the bits with
+        // the sign bit set.
+        let spec = PackSpec { and: !0, or: 1 << 63, base: rank0 };
+        let new_len =
+            pack_within::<false, true>(q, planes, thr, spec, &mut self.m, &mut self.r, len)
+                .unwrap_or(len);
+        self.m.truncate(new_len);
+        self.r.truncate(new_len);
+    }
+
     /// The `min(k, len)` best candidates as keys ([`key`]), sorted.
     pub(crate) fn select(&mut self, k: usize) -> &[u128] {
         let n = self.m.len();
@@ -123,17 +152,30 @@ impl Candidates {
         let n = self.m.len();
         self.keys.clear();
         self.keys.extend(self.m.iter().enumerate().map(|(j, &m)| (m & !SLOT_MASK) | j as u64));
-        // Short lists: one sort (branch-free small sorts) beats selecting first.
-        if n <= 48 {
-            self.keys.sort_unstable();
-        } else if n > k {
-            self.keys.select_nth_unstable(k - 1);
-            self.keys[..k].sort_unstable();
+        if self.ranked.len() < k {
+            self.ranked.resize(k, 0);
         }
-        let (top, rest) = self.keys.split_at_mut(k);
+        // The k best, sorted: ranked in SIMD lanes where that applies (the keys are
+        // distinct: slots), else sorted (short lists: one sort, branch-free small
+        // sorts, beats selecting first).
+        let top: &[u64] = if smallest_sorted(&self.keys, k, &mut self.ranked) {
+            &self.ranked[..k]
+        } else {
+            if n <= 48 {
+                self.keys.sort_unstable();
+            } else if n > k {
+                self.keys.select_nth_unstable(k - 1);
+                self.keys[..k].sort_unstable();
+            }
+            &self.keys[..k]
+        };
         let t = |x: u64| x & !SLOT_MASK;
+        // Exact unless a truncated distance is shared inside the k best or with the
+        // k-th (the k-th itself counts once).
         let tk = t(top[k - 1]);
-        if top.windows(2).any(|w| t(w[0]) == t(w[1])) || rest.iter().any(|&x| t(x) == tk) {
+        if top.windows(2).any(|w| t(w[0]) == t(w[1]))
+            || self.keys.iter().filter(|&&x| t(x) == tk).count() > 1
+        {
             return false;
         }
         self.best.extend(top.iter().map(|&x| {

@@ -12,6 +12,7 @@ pub mod grid_knn;
 mod kbest;
 pub mod normalspeed;
 pub mod organized;
+mod pack;
 pub mod pyramid;
 pub mod voxel_knn;
 

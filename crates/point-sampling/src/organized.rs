@@ -116,41 +116,45 @@ pub struct OrganizedGrid<'a> {
     /// The general index over all pixels, built on first need (fallback queries).
     index: OnceLock<Result<ProjectedIndex, IndexError>>,
     /// Per-pixel data of the scatter certificate, built on first need.
-    cert: OnceLock<Vec<PixCert>>,
-    /// The pixels' coordinates as three f64 planes (x, y, z; m), built on first need:
-    /// the scatter's inner loop runs on them in SIMD lanes.
-    planes: OnceLock<[Vec<f64>; 3]>,
+    cert: OnceLock<PixCerts>,
+    /// The pixels' coordinates as three f64 planes (x, y, z; m): the searches' inner
+    /// loops run on them in SIMD lanes.
+    planes: [Vec<f64>; 3],
 }
 
-/// Per-pixel data of the certificate of [`OrganizedGrid::nn_of_points`]: the pixel's
-/// `Z`, its re-projection's offsets `|u − s·j|`, `|v − s·i|` (pixels) from the
-/// nominal position, `1/k_u`, `1/k_v` and the margin of [`QProj`]; `z = 0` for a
-/// pixel that does not project.
-#[derive(Debug, Clone, Copy)]
-struct PixCert {
-    z: f64,
-    du: f64,
-    dv: f64,
-    iku: f64,
-    ikv: f64,
-    margin: f64,
+/// Per-pixel data of the certificate of [`OrganizedGrid::nn_of_points`], one plane
+/// per field (row-major like the grid): the pixel's `Z`, its re-projection's offsets
+/// `|u − s·j|`, `|v − s·i|` (pixels) from the nominal position, `1/k_u`, `1/k_v` and
+/// the margin of [`QProj`]; `z = 0` (and all other fields 0) for a pixel that does
+/// not project.
+#[derive(Debug, Clone, Default)]
+struct PixCerts {
+    z: Vec<f64>,
+    du: Vec<f64>,
+    dv: Vec<f64>,
+    iku: Vec<f64>,
+    ikv: Vec<f64>,
+    margin: Vec<f64>,
 }
 
-impl PixCert {
-    /// True when every point within squared distance `d2` of the pixel projects
+impl PixCerts {
+    /// True when every point within squared distance `d2` of pixel `g` projects
     /// within `w` pixels (Chebyshev) of its nominal position: the test
     /// `B_a(r) + d_a ≤ w` of both axes ([`QProj::bound`], `B = f·k + margin`,
     /// `f = r/(Z − r)`) solved for `r`: `f ≤ F = min_a (w − margin − d_a)/k_a`, i.e.
     /// `r ≤ F·Z/(1 + F)` (which implies `r < Z`), shrunk by a relative `10⁻¹²`
     /// against rounding (the margin of the bound is far larger).
     #[inline(always)]
-    fn covers(&self, d2: f64, w: f64) -> bool {
-        let f =
-            ((w - self.margin - self.du) * self.iku).min((w - self.margin - self.dv) * self.ikv);
-        let t = f * self.z / (1.0 + f);
-        self.z > 0.0 && f >= 0.0 && d2 <= t * t * (1.0 - 1e-12)
+    fn covers(&self, g: usize, d2: f64, w: f64) -> bool {
+        let (z, m) = (self.z[g], self.margin[g]);
+        let f = ((w - m - self.du[g]) * self.iku[g]).min((w - m - self.dv[g]) * self.ikv[g]);
+        let t = f * z / (1.0 + f);
+        z > 0.0 && f >= 0.0 && d2 <= t * t * (1.0 - 1e-12)
     }
 }
+
+/// Grid rows per parallel task of the per-pixel passes of [`OrganizedGrid`].
+const ROWS_PER_TASK: usize = 16;
 
 impl<'a> OrganizedGrid<'a> {
     /// Wraps the row-major `gh × gw` grid `pts` of stride `stride` (pixel `(i, j)` is
@@ -176,23 +180,40 @@ impl<'a> OrganizedGrid<'a> {
             return None;
         }
         let s = stride as f64;
-        // (dev_u, dev_v, holes, other) per chunk of rows.
+        // The coordinate planes and, per chunk of rows, (dev_u, dev_v, holes, other).
         type Part = (f64, f64, Vec<u32>, Vec<u32>);
+        let n = pts.len();
+        let mut planes = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+        let chunk = gw.max(1) * ROWS_PER_TASK;
+        let [xs, ys, zs] = &mut planes;
         let parts: Vec<Part> = pts
-            .par_chunks(gw.max(1) * 16)
+            .par_chunks(chunk)
+            .zip(xs.par_chunks_mut(chunk))
+            .zip(ys.par_chunks_mut(chunk))
+            .zip(zs.par_chunks_mut(chunk))
             .enumerate()
-            .map(|(c, chunk)| {
+            .map(|(c, (((p, x), y), z))| {
                 let mut part: Part = (0.0, 0.0, Vec::new(), Vec::new());
-                for (o, q) in chunk.iter().enumerate() {
-                    let g = c * gw * 16 + o;
-                    match QProj::new(&proj, q) {
-                        Some(qp) => {
-                            let (i, j) = ((g / gw) as f64, (g % gw) as f64);
-                            part.0 = part.0.max((qp.u - s * j).abs());
-                            part.1 = part.1.max((qp.v - s * i).abs());
+                let mut ok = vec![false; gw];
+                let rows = p.chunks(gw).zip(x.chunks_mut(gw)).zip(y.chunks_mut(gw));
+                for (r, (((p, x), y), z)) in rows.zip(z.chunks_mut(gw)).enumerate() {
+                    let i = c * ROWS_PER_TASK + r;
+                    let (du, dv, n_ok) =
+                        row_planes_dev(&proj, s, s * i as f64, p, [x, y, z], &mut ok);
+                    part.0 = part.0.max(du);
+                    part.1 = part.1.max(dv);
+                    if n_ok == p.len() {
+                        continue;
+                    }
+                    for (j, (q, &ok)) in p.iter().zip(&ok).enumerate() {
+                        if !ok {
+                            let g = (i * gw + j) as u32;
+                            if *q == [0.0; 3] {
+                                part.2.push(g);
+                            } else {
+                                part.3.push(g);
+                            }
                         }
-                        None if *q == [0.0; 3] => part.2.push(g as u32),
-                        None => part.3.push(g as u32),
                     }
                 }
                 part
@@ -210,7 +231,7 @@ impl<'a> OrganizedGrid<'a> {
             other: Vec::new(),
             index: OnceLock::new(),
             cert: OnceLock::new(),
-            planes: OnceLock::new(),
+            planes,
         };
         for (du, dv, h, o) in parts {
             grid.dev_u = grid.dev_u.max(du);
@@ -300,11 +321,10 @@ impl<'a> OrganizedGrid<'a> {
         sorted.par_chunks_mut(kk * KNN_CHUNK).zip(order.par_chunks(KNN_CHUNK)).try_for_each(
             |(o, qs)| -> Result<(), IndexError> {
                 let mut c = Candidates::default();
-                let mut buf = Vec::new();
                 let (mut w, mut thr) = (w0, f64::INFINITY);
                 for (row, &qi) in o.chunks_mut(kk).zip(qs) {
                     let q = &queries[qi as usize];
-                    match self.knn_direct(q, kk, w, thr, &big, &mut c, &mut buf, row) {
+                    match self.knn_direct(q, kk, w, thr, &big, &mut c, row) {
                         Some((need, dk)) => {
                             w = (need * 1.2).clamp(w0 * 0.5, MAX_WINDOW_PX);
                             thr = dk * 1.5;
@@ -323,30 +343,13 @@ impl<'a> OrganizedGrid<'a> {
         Ok(out)
     }
 
-    /// Builds the coordinate planes (every search uses them) and, with
-    /// `certificates`, the certificates of [`OrganizedGrid::nn_of_points`] now (in
-    /// parallel) rather than on first need. Both are built behind a `OnceLock`, and a
-    /// thread that needs one while another builds it waits outside rayon. So a caller
-    /// that starts several searches on one grid at once (the index pyramid) builds
-    /// them first.
-    pub fn prepare(&self, certificates: bool) {
-        rayon::join(
-            || {
-                self.planes();
-            },
-            || {
-                if certificates {
-                    self.cert.get_or_init(|| self.pixel_certs());
-                }
-            },
-        );
-    }
-
-    /// The pixels' coordinates as f64 planes (built on first call).
-    fn planes(&self) -> &[Vec<f64>; 3] {
-        self.planes.get_or_init(|| {
-            [0, 1, 2].map(|c| self.pts.par_iter().map(|q| f64::from(q[c])).collect())
-        })
+    /// Builds the certificates of [`OrganizedGrid::nn_of_points`] now (in parallel)
+    /// rather than on first need. They are built behind a `OnceLock`, and a thread
+    /// that needs them while another builds them waits outside rayon. So a caller that
+    /// starts several scatters on one grid at once (the index pyramid) builds them
+    /// first.
+    pub fn prepare_scatter(&self) {
+        self.cert.get_or_init(|| self.pixel_certs());
     }
 
     /// k-NN of `q` by growing windows (half-width `w0` pixels at first), written to
@@ -363,11 +366,10 @@ impl<'a> OrganizedGrid<'a> {
         thr: f64,
         big: &std::sync::atomic::AtomicUsize,
         c: &mut Candidates,
-        buf: &mut Vec<f64>,
         row: &mut [u32],
     ) -> Option<(f64, f64)> {
         let qp = QProj::new(&self.proj, q)?;
-        let [xs, ys, zs] = self.planes();
+        let [xs, ys, zs] = &self.planes;
         let (mut wu, mut wv) = (w0, w0);
         let mut thr = if thr >= 0.0 { thr } else { f64::INFINITY };
         let dh = dist2_f64(&[0.0; 3], q);
@@ -379,15 +381,10 @@ impl<'a> OrganizedGrid<'a> {
             {
                 for i in i0..=i1 {
                     let (base, n) = (i * self.gw + j0, j1 + 1 - j0);
-                    // Pixels with Z ≤ 0 are not candidates here (NaN is never within
-                    // the threshold): they are the holes and `other`, added below.
-                    buf.resize(n, 0.0);
-                    dist_row(
-                        &q64,
-                        [&xs[base..base + n], &ys[base..base + n], &zs[base..base + n]],
-                        buf,
-                    );
-                    c.extend_within(n, thr, |j| buf[j], |j| (base + j) as u32 + 1);
+                    // Pixels with Z ≤ 0 are not candidates here: they are the holes
+                    // and `other`, added below.
+                    let planes = [&xs[base..base + n], &ys[base..base + n], &zs[base..base + n]];
+                    c.extend_planes(&q64, planes, thr, base as u32 + 1);
                 }
             }
             // Pixels that are not binned: holes (all at distance |q|², only the k
@@ -472,25 +469,49 @@ impl<'a> OrganizedGrid<'a> {
             && big.fetch_add(1, std::sync::atomic::Ordering::Relaxed) < BIG_WINDOWS
     }
 
-    /// [`PixCert`] of every pixel, in parallel.
-    fn pixel_certs(&self) -> Vec<PixCert> {
-        let (gw, s) = (self.gw, self.stride);
-        self.pts
-            .par_iter()
-            .with_min_len(2048)
-            .enumerate()
-            .map(|(g, q)| match QProj::new(&self.proj, q) {
-                Some(qp) => PixCert {
-                    z: qp.z,
-                    du: (qp.u - s * (g % gw) as f64).abs(),
-                    dv: (qp.v - s * (g / gw) as f64).abs(),
-                    iku: 1.0 / qp.ku,
-                    ikv: 1.0 / qp.kv,
-                    margin: qp.margin,
-                },
-                None => PixCert { z: 0.0, du: 0.0, dv: 0.0, iku: 0.0, ikv: 0.0, margin: 0.0 },
-            })
-            .collect()
+    /// [`PixCerts`] of every pixel, in parallel.
+    fn pixel_certs(&self) -> PixCerts {
+        let n = self.pts.len();
+        let mut c = PixCerts {
+            z: vec![0.0; n],
+            du: vec![0.0; n],
+            dv: vec![0.0; n],
+            iku: vec![0.0; n],
+            ikv: vec![0.0; n],
+            margin: vec![0.0; n],
+        };
+        let (gw, s, chunk) = (self.gw, self.stride, self.gw.max(1) * ROWS_PER_TASK);
+        let [xs, ys, zs] = &self.planes;
+        let PixCerts { z, du, dv, iku, ikv, margin } = &mut c;
+        let outs = z
+            .par_chunks_mut(chunk)
+            .zip(du.par_chunks_mut(chunk))
+            .zip(dv.par_chunks_mut(chunk))
+            .zip(iku.par_chunks_mut(chunk))
+            .zip(ikv.par_chunks_mut(chunk))
+            .zip(margin.par_chunks_mut(chunk));
+        outs.enumerate().for_each(|(c, (((((z, du), dv), iku), ikv), margin))| {
+            for (r, o) in z.chunks_mut(gw).enumerate() {
+                let i = c * ROWS_PER_TASK + r;
+                let (a, b) = (i * gw, i * gw + o.len());
+                let ro = r * gw..r * gw + o.len();
+                cert_row(
+                    &self.proj,
+                    s,
+                    s * i as f64,
+                    [&xs[a..b], &ys[a..b], &zs[a..b]],
+                    [
+                        o,
+                        &mut du[ro.clone()],
+                        &mut dv[ro.clone()],
+                        &mut iku[ro.clone()],
+                        &mut ikv[ro.clone()],
+                        &mut margin[ro],
+                    ],
+                );
+            }
+        });
+        c
     }
 
     /// The nearest of `points` (ties: lowest index) of every grid pixel, `gw·gh`
@@ -515,7 +536,7 @@ impl<'a> OrganizedGrid<'a> {
         }
         proj_pts.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
         let cert = self.cert.get_or_init(|| self.pixel_certs());
-        let [xs, ys, zs] = self.planes();
+        let [xs, ys, zs] = &self.planes;
         let origin_nn = OnceLock::new();
         let gw = self.gw;
         let band = 8usize;
@@ -545,10 +566,10 @@ impl<'a> OrganizedGrid<'a> {
                     );
                 }
             }
-            let cert = &cert[i_lo * gw..];
-            for (o_g, (g, q)) in o.iter_mut().zip(self.pts[i_lo * gw..].iter().enumerate()) {
-                *o_g = if cert[g].z > 0.0 {
-                    if bi[g] != u32::MAX && cert[g].covers(bd[g], w) {
+            let g0 = i_lo * gw;
+            for (o_g, (g, q)) in o.iter_mut().zip(self.pts[g0..].iter().enumerate()) {
+                *o_g = if cert.z[g0 + g] > 0.0 {
+                    if bi[g] != u32::MAX && cert.covers(g0 + g, bd[g], w) {
                         let (mut d0, mut i0) = (bd[g], bi[g]);
                         for &e in &extra {
                             let d = dist2_f64(&points[e as usize], q);
@@ -575,19 +596,92 @@ impl<'a> OrganizedGrid<'a> {
     }
 }
 
-/// Squared distances (m²) from `q` to the pixels `x[j]`, `y[j]`, `z[j]` (m) into
-/// `out[j]`, NaN for pixels with `z ≤ 0` (never within a threshold). The same
-/// expression as [`dist2_f64`], compiled for AVX2 and AVX-512 as well (see
-/// [`scatter_row`]).
+/// One grid row of [`OrganizedGrid::new`]: the f64 coordinate planes of the row's
+/// pixels `p` (nominal `u = s·j`, `v = v_nom`) into `x`, `y`, `z`, and the largest
+/// `|u − s·j|`, `|v − v_nom|` (pixels) of their re-projections ([`QProj`]'s
+/// formulas) over the pixels that project; `ok[j]`: whether pixel `j` projects, and
+/// their number. Without branches, so the divisions run two per instruction.
 #[allow(unsafe_code)]
-#[multiversion::multiversion(targets("x86_64+avx2", "x86_64+avx512f+avx512vl+avx512bw"))]
-fn dist_row(q: &[f64; 3], [x, y, z]: [&[f64]; 3], out: &mut [f64]) {
-    let n = out.len().min(x.len()).min(y.len()).min(z.len());
-    let (x, y, z, out) = (&x[..n], &y[..n], &z[..n], &mut out[..n]);
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn row_planes_dev(
+    proj: &Projection,
+    s: f64,
+    v_nom: f64,
+    p: &[[f32; 3]],
+    [x, y, z]: [&mut [f64]; 3],
+    ok_out: &mut [bool],
+) -> (f64, f64, usize) {
+    let n = p.len().min(x.len()).min(y.len()).min(z.len()).min(ok_out.len());
+    let (p, x, y, z) = (&p[..n], &mut x[..n], &mut y[..n], &mut z[..n]);
+    let ok_out = &mut ok_out[..n];
+    let (mut du, mut dv, mut n_ok) = (0.0f64, 0.0f64, 0usize);
     for j in 0..n {
-        let (dx, dy, dz) = (x[j] - q[0], y[j] - q[1], z[j] - q[2]);
-        let d = dx * dx + dy * dy + dz * dz;
-        out[j] = if z[j] > 0.0 { d } else { f64::NAN };
+        let (xj, yj, zj) = (f64::from(p[j][0]), f64::from(p[j][1]), f64::from(p[j][2]));
+        (x[j], y[j], z[j]) = (xj, yj, zj);
+        // One division: `x·(1/z)` rounds a few ulp off `QProj`'s `x/z`, far inside
+        // the bounds' margin (≥ 10⁻³ pixels).
+        let rz = 1.0 / zj;
+        let u = proj.fx * xj * rz + proj.cx;
+        let v = proj.fy * yj * rz + proj.cy;
+        // `&`, not `&&`: no branches.
+        let ok = (xj.abs() < f64::INFINITY)
+            & (yj.abs() < f64::INFINITY)
+            & (zj < f64::INFINITY)
+            & (zj > 0.0)
+            & (u.abs() < f64::INFINITY)
+            & (v.abs() < f64::INFINITY);
+        let (eu, ev) = ((u - s * j as f64).abs(), (v - v_nom).abs());
+        du = if ok && eu > du { eu } else { du };
+        dv = if ok && ev > dv { ev } else { dv };
+        ok_out[j] = ok;
+        n_ok += usize::from(ok);
+    }
+    (du, dv, n_ok)
+}
+
+/// One grid row of [`OrganizedGrid::pixel_certs`] from the row's coordinate planes
+/// (nominal `u = s·j`, `v = v_nom`): `[z, du, dv, iku, ikv, margin]` of
+/// [`PixCerts`], all 0 for a pixel that does not project. [`QProj`]'s formulas,
+/// without branches.
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn cert_row(
+    proj: &Projection,
+    s: f64,
+    v_nom: f64,
+    [x, y, z]: [&[f64]; 3],
+    [oz, odu, odv, oiku, oikv, om]: [&mut [f64]; 6],
+) {
+    let n = x.len().min(y.len()).min(z.len()).min(oz.len()).min(odu.len()).min(odv.len());
+    let n = n.min(oiku.len()).min(oikv.len()).min(om.len());
+    let (x, y, z) = (&x[..n], &y[..n], &z[..n]);
+    let (oz, odu, odv) = (&mut oz[..n], &mut odu[..n], &mut odv[..n]);
+    let (oiku, oikv, om) = (&mut oiku[..n], &mut oikv[..n], &mut om[..n]);
+    for j in 0..n {
+        let (xj, yj, zj) = (x[j], y[j], z[j]);
+        // One division: `x·(1/z)` rounds a few ulp off `QProj`'s `x/z`, far inside
+        // the bounds' margin (≥ 10⁻³ pixels).
+        let rz = 1.0 / zj;
+        let u = proj.fx * xj * rz + proj.cx;
+        let v = proj.fy * yj * rz + proj.cy;
+        // `&`, not `&&`: no branches.
+        let ok = (xj.abs() < f64::INFINITY)
+            & (yj.abs() < f64::INFINITY)
+            & (zj < f64::INFINITY)
+            & (zj > 0.0)
+            & (u.abs() < f64::INFINITY)
+            & (v.abs() < f64::INFINITY);
+        // `1/k_u = Z / (f_x·√(X² + Z²))` in one division (a few ulp off `1/QProj::ku`,
+        // as above).
+        let iku = zj / (proj.fx * (xj * xj + zj * zj).sqrt());
+        let ikv = zj / (proj.fy * (yj * yj + zj * zj).sqrt());
+        let sel = |a: f64| if ok { a } else { 0.0 };
+        oz[j] = sel(zj);
+        odu[j] = sel((u - s * j as f64).abs());
+        odv[j] = sel((v - v_nom).abs());
+        oiku[j] = sel(iku);
+        oikv[j] = sel(ikv);
+        om[j] = sel(1e-3 + 1e-9 * (u.abs() + v.abs()));
     }
 }
 
@@ -789,10 +883,82 @@ mod tests {
 
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(64))]
-        /// The SIMD row kernels (whichever CPU path runs) give bit for bit what the
-        /// scalar `dist2_f64` and the one-pixel update give, ties and holes included.
+        /// The per-pixel kernels of `new` and of the certificates (whichever CPU path
+        /// runs) against `QProj`: the same pixels project, `1/k` and the margins agree
+        /// to a relative 10⁻¹⁴ and the offsets to 10⁻¹² of the pixel coordinates (one
+        /// division instead of two rounds a few ulp apart; the bounds' margin is
+        /// ≥ 10⁻³ pixels), on pixels with holes, NaN, ±∞, `Z ≤ 0` and tiny `Z`.
         #[test]
-        fn row_kernels_equal_the_scalar_expressions(
+        fn pixel_kernels_match_qproj(seed in 0u64..10_000, n in 0usize..70, s in 1usize..5) {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let p = proj();
+            let v_nom = (s * rng.random_range(0..40)) as f64;
+            let pts: Vec<[f32; 3]> = (0..n)
+                .map(|j| match rng.random_range(0..12) {
+                    0 => [0.0; 3],
+                    1 => [0.1, -0.2, -0.5],
+                    2 => [f32::NAN, 0.1, 1.0],
+                    3 => [0.1, f32::INFINITY, 1.0],
+                    4 => [0.1, 0.2, f32::INFINITY],
+                    5 => [1e30, 0.2, 1e-30],
+                    _ => {
+                        let z = rng.random_range(0.2..3.0f64);
+                        let (u, v) = ((s * j) as f64 + rng.random_range(-0.5..0.5), v_nom);
+                        [((u - p.cx) * z / p.fx) as f32, ((v - p.cy) * z / p.fy) as f32, z as f32]
+                    }
+                })
+                .collect();
+            let mut planes = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+            let mut ok = vec![false; n];
+            let [x, y, z] = &mut planes;
+            let (du, dv, n_ok) =
+                row_planes_dev(&p, s as f64, v_nom, &pts, [x, y, z], &mut ok);
+            let mut certs = [0, 1, 2, 3, 4, 5].map(|_| vec![f64::NAN; n]);
+            {
+                let [cz, cdu, cdv, ciku, cikv, cm] = &mut certs;
+                let [x, y, z] = &planes;
+                cert_row(&p, s as f64, v_nom, [x, y, z], [cz, cdu, cdv, ciku, cikv, cm]);
+            }
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-14 * a.abs().max(b.abs()).max(1.0);
+            let near = |a: f64, b: f64, px: f64| (a - b).abs() <= 1e-12 * (1.0 + px);
+            let (mut du_ref, mut dv_ref, mut px_max) = (0.0f64, 0.0f64, 0.0f64);
+            for (j, q) in pts.iter().enumerate() {
+                prop_assert_eq!(planes[0][j].to_bits(), f64::from(q[0]).to_bits());
+                prop_assert_eq!(planes[2][j].to_bits(), f64::from(q[2]).to_bits());
+                let qp = QProj::new(&p, q);
+                prop_assert_eq!(ok[j], qp.is_some(), "pixel {:?}", q);
+                match qp {
+                    Some(qp) => {
+                        let (eu, ev) = ((qp.u - (s * j) as f64).abs(), (qp.v - v_nom).abs());
+                        du_ref = du_ref.max(eu);
+                        dv_ref = dv_ref.max(ev);
+                        let px = qp.u.abs() + qp.v.abs();
+                        px_max = px_max.max(px);
+                        prop_assert_eq!(certs[0][j], qp.z);
+                        prop_assert!(near(certs[1][j], eu, px) && near(certs[2][j], ev, px));
+                        prop_assert!(close(certs[3][j], 1.0 / qp.ku));
+                        prop_assert!(close(certs[4][j], 1.0 / qp.kv));
+                        prop_assert!(close(certs[5][j], qp.margin));
+                    }
+                    None => {
+                        for c in &certs {
+                            prop_assert_eq!(c[j], 0.0);
+                        }
+                    }
+                }
+            }
+            prop_assert_eq!(n_ok, ok.iter().filter(|&&o| o).count());
+            prop_assert!(near(du, du_ref, px_max) && near(dv, dv_ref, px_max));
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        /// The scatter's SIMD row kernel (whichever CPU path runs) gives bit for bit
+        /// what the scalar one-pixel update gives, ties and holes included.
+        #[test]
+        fn scatter_row_equals_the_scalar_update(
             seed in 0u64..10_000,
             n in 0usize..70,
             pi in 0u32..50,
@@ -811,15 +977,6 @@ mod tests {
                 [0, 1, 2].map(|c| pts.iter().map(|p| f64::from(p[c])).collect());
             let [x, y, z] = &planes;
             let q64 = q.map(f64::from);
-            let mut d = vec![0.0; n];
-            dist_row(&q64, [x, y, z], &mut d);
-            for (p, &dj) in pts.iter().zip(&d) {
-                if p[2] > 0.0 {
-                    prop_assert_eq!(dj.to_bits(), dist2_f64(p, &q).to_bits());
-                } else {
-                    prop_assert!(dj.is_nan());
-                }
-            }
             let mut bd: Vec<f64> = (0..n)
                 .map(|j| if j % 3 == 0 { f64::INFINITY } else { dist2_f64(&pts[j], &q) })
                 .collect();

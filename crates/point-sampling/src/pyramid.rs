@@ -145,11 +145,12 @@ impl IndexPyramid {
                 got: xyz_map.len(),
             });
         }
-        Self::build_with(cloud, width, height, k, cfg, |p| xyz_map[p])
+        Self::build_with(cloud, width, height, k, cfg, |u, v| xyz_map[v * width + u])
     }
 
-    /// As [`IndexPyramid::build`], with the full-resolution xyz of pixel `v·W + u`
-    /// given by `pixel_xyz` (called only for the grid pixels, each `< W·H`).
+    /// As [`IndexPyramid::build`], with the full-resolution xyz of pixel `(u, v)`
+    /// (column, row) given by `pixel_xyz(u, v)` (called only for grid pixels, `u < W`,
+    /// `v < H`).
     pub fn build_with<F>(
         cloud: &[[f32; 3]],
         width: usize,
@@ -159,7 +160,7 @@ impl IndexPyramid {
         pixel_xyz: F,
     ) -> Result<Self, SampleError>
     where
-        F: Fn(usize) -> [f32; 3] + Sync,
+        F: Fn(usize, usize) -> [f32; 3] + Sync,
     {
         if cfg.sub_ratio == 0 || cfg.ds_strides.contains(&0) || cfg.up_strides.contains(&0) {
             return Err(SampleError::InvalidPyramid("zero stride or sub-sampling ratio".into()));
@@ -190,18 +191,35 @@ impl IndexPyramid {
             cfg.ds_strides.iter().chain(&cfg.up_strides).copied().collect();
         strides.sort_unstable();
         strides.dedup();
-        let grids: Vec<(usize, Vec<[f32; 3]>)> = strides
-            .par_iter()
-            .map(|&s| {
-                let (gh, gw) = (height / s, width / s);
-                let g: Vec<[f32; 3]> = (0..gh * gw)
-                    .into_par_iter()
-                    .with_min_len(1024)
-                    .map(|gi| pixel_xyz((gi / gw) * s * width + (gi % gw) * s))
-                    .collect();
-                (s, g)
-            })
-            .collect();
+        // A grid whose stride is a multiple of a smaller one's is that grid's sub-grid
+        // (pixel (i, j) of the stride-s grid is pixel (i·s/s', j·s/s') of the
+        // stride-s' grid): copied, not back-projected again.
+        let mut grids: Vec<(usize, Vec<[f32; 3]>)> = Vec::with_capacity(strides.len());
+        for &s in &strides {
+            let (gh, gw) = (height / s, width / s);
+            let mut g = vec![[0.0f32; 3]; gh * gw];
+            let finer = grids.iter().find(|(f, _)| s % f == 0);
+            g.par_chunks_mut(gw.max(1) * 8).enumerate().for_each(|(c, rows)| {
+                for (r, row) in rows.chunks_mut(gw.max(1)).enumerate() {
+                    let i = c * 8 + r;
+                    match finer {
+                        Some((f, fg)) => {
+                            let (m, fw) = (s / f, width / f);
+                            let frow = &fg[i * m * fw..];
+                            for (j, o) in row.iter_mut().enumerate() {
+                                *o = frow[j * m];
+                            }
+                        }
+                        None => {
+                            for (j, o) in row.iter_mut().enumerate() {
+                                *o = pixel_xyz(j * s, i * s);
+                            }
+                        }
+                    }
+                }
+            });
+            grids.push((s, g));
+        }
         for (s, g) in &grids {
             if g.len() < cfg.k.max(1) {
                 return Err(SampleError::InvalidPyramid(format!(
@@ -240,9 +258,11 @@ impl IndexPyramid {
             .par_iter()
             .map(|(s, g)| match OrganizedGrid::new(g, width / s, height / s, *s, proj) {
                 Some(o) => {
-                    // Several searches run on each grid at once below; the scatter
-                    // certificates only where a base pair scatters to this grid.
-                    o.prepare(base.iter().any(|&(_, bs)| bs == *s));
+                    // Several scatters may run on one grid at once below: their
+                    // certificates first, where a base pair scatters to this grid.
+                    if base.iter().any(|&(_, bs)| bs == *s) {
+                        o.prepare_scatter();
+                    }
                     Ok(GridIndex::Organized(o))
                 }
                 None => ProjectedIndex::new(g, proj, 4.0).map(GridIndex::Binned),

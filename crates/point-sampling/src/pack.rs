@@ -1,0 +1,390 @@
+//! The candidate kernel of the window searches: squared distances from a query to a
+//! run of points held as f64 coordinate planes, and a left-pack of the candidates
+//! within a threshold into a list (one entry per kept candidate, in point order).
+//!
+//! [`pack_within`] is the one entry point. It runs the AVX-512 copy
+//! (`pack_within_avx512`: eight candidates per step, `vcompress` for the pack) when
+//! the CPU has AVX-512F/VL, else the scalar loop (`pack_within_scalar`, the
+//! reference). Both give the same list bit for bit: the distance is
+//! `(dx² + dy²) + dz²` with separate multiplies and adds in that order (Rust never
+//! fuses them into an FMA, and neither do these intrinsics), and the same candidates
+//! pass. The property test below holds the two equal.
+
+/// What [`pack_within`] writes for a kept candidate `j` (distance `d`, list position
+/// `p`): `key = (d.to_bits() & and) | or`, plus `p` when `POS`; `id = base + j`.
+/// With `ZPOS` only points with `z > 0` are candidates.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct PackSpec {
+    pub and: u64,
+    pub or: u64,
+    pub base: u32,
+}
+
+/// Slack [`pack_within`] needs beyond `len + n` in both output lists (the vector
+/// copy stores whole registers).
+pub(crate) const PACK_SLACK: usize = 8;
+
+/// Appends the candidates `j < n` (`n` = the planes' common length) of the points
+/// `(x[j], y[j], z[j])` whose squared distance `d` to `q` is `≤ thr` (NaN never is) to
+/// the lists `keys` / `ids` from position `len` on, as [`PackSpec`] says; returns
+/// the new length. Entries from the new length on are scratch.
+///
+/// `keys` and `ids` must hold at least `len + n + PACK_SLACK` entries; with fewer
+/// nothing is written and `None` is returned.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn pack_within<const POS: bool, const ZPOS: bool>(
+    q: &[f64; 3],
+    [x, y, z]: [&[f64]; 3],
+    thr: f64,
+    spec: PackSpec,
+    keys: &mut [u64],
+    ids: &mut [u32],
+    len: usize,
+) -> Option<usize> {
+    let n = x.len().min(y.len()).min(z.len());
+    let need = len.checked_add(n)?.checked_add(PACK_SLACK)?;
+    if keys.len() < need || ids.len() < need || u32::try_from(n).is_err() {
+        return None;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        // SAFETY: the CPU has AVX-512F and AVX-512VL (checked at run time), and the
+        // lists hold `len + n + PACK_SLACK` entries (checked above), all the kernel
+        // writes.
+        #[allow(unsafe_code)]
+        return Some(unsafe {
+            pack_within_avx512::<POS, ZPOS>(
+                q,
+                [&x[..n], &y[..n], &z[..n]],
+                thr,
+                spec,
+                keys,
+                ids,
+                len,
+            )
+        });
+    }
+    Some(pack_within_scalar::<POS, ZPOS>(q, [&x[..n], &y[..n], &z[..n]], thr, spec, keys, ids, len))
+}
+
+/// Whether the AVX-512 copy runs (`std`'s detection caches the answer).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512vl")
+}
+
+/// The scalar loop of [`pack_within`] (the reference, and the path of CPUs without
+/// AVX-512). Branch-free: every candidate is written, the length grows when it
+/// passes.
+#[inline(always)]
+fn pack_within_scalar<const POS: bool, const ZPOS: bool>(
+    q: &[f64; 3],
+    [x, y, z]: [&[f64]; 3],
+    thr: f64,
+    spec: PackSpec,
+    keys: &mut [u64],
+    ids: &mut [u32],
+    mut len: usize,
+) -> usize {
+    let n = x.len().min(y.len()).min(z.len());
+    for j in 0..n {
+        let (dx, dy, dz) = (x[j] - q[0], y[j] - q[1], z[j] - q[2]);
+        let d = dx * dx + dy * dy + dz * dz;
+        let pos = if POS { len as u64 } else { 0 };
+        keys[len] = (d.to_bits() & spec.and) | spec.or | pos;
+        ids[len] = spec.base + j as u32;
+        let keep = (d <= thr) & (!ZPOS | (z[j] > 0.0));
+        len += usize::from(keep);
+    }
+    len
+}
+
+/// The AVX-512 copy of [`pack_within`]: eight candidates per step (the last step
+/// masked), compared, and the kept ones compressed to the front of a register that
+/// is stored whole at the list's end.
+///
+/// # Safety
+/// The CPU must support AVX-512F and AVX-512VL; `keys` and `ids` must hold at least
+/// `len + n + PACK_SLACK` entries, `n` the planes' common length (`< 2³²`).
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+#[target_feature(enable = "avx512f,avx512vl")]
+unsafe fn pack_within_avx512<const POS: bool, const ZPOS: bool>(
+    q: &[f64; 3],
+    [x, y, z]: [&[f64]; 3],
+    thr: f64,
+    spec: PackSpec,
+    keys: &mut [u64],
+    ids: &mut [u32],
+    mut len: usize,
+) -> usize {
+    use std::arch::x86_64::*;
+    let n = x.len().min(y.len()).min(z.len());
+    let (qx, qy, qz) = (_mm512_set1_pd(q[0]), _mm512_set1_pd(q[1]), _mm512_set1_pd(q[2]));
+    let thr_v = _mm512_set1_pd(thr);
+    let zero = _mm512_setzero_pd();
+    let and_v = _mm512_set1_epi64(spec.and as i64);
+    let or_v = _mm512_set1_epi64(spec.or as i64);
+    let iota64 = _mm512_set_epi64(7, 6, 5, 4, 3, 2, 1, 0);
+    let iota32 = _mm256_set_epi32(7, 6, 5, 4, 3, 2, 1, 0);
+    let (kp, ip) = (keys.as_mut_ptr(), ids.as_mut_ptr());
+    let mut c = 0usize;
+    while c < n {
+        let rem = n - c;
+        let m_in: __mmask8 = if rem >= 8 { 0xff } else { (1u8 << rem) - 1 };
+        // SAFETY (all pointer use below): lanes outside `m_in` are neither read nor
+        // faulted; the stores write 8 entries from `len ≤ len₀ + c`, i.e. up to
+        // `len₀ + n + 7 < len₀ + n + PACK_SLACK` (the caller's guarantee).
+        let xv = _mm512_maskz_loadu_pd(m_in, x.as_ptr().add(c));
+        let yv = _mm512_maskz_loadu_pd(m_in, y.as_ptr().add(c));
+        let zv = _mm512_maskz_loadu_pd(m_in, z.as_ptr().add(c));
+        let (dx, dy, dz) = (_mm512_sub_pd(xv, qx), _mm512_sub_pd(yv, qy), _mm512_sub_pd(zv, qz));
+        let d = _mm512_add_pd(
+            _mm512_add_pd(_mm512_mul_pd(dx, dx), _mm512_mul_pd(dy, dy)),
+            _mm512_mul_pd(dz, dz),
+        );
+        let mut m = _mm512_mask_cmp_pd_mask::<_CMP_LE_OQ>(m_in, d, thr_v);
+        if ZPOS {
+            m &= _mm512_mask_cmp_pd_mask::<_CMP_GT_OQ>(m_in, zv, zero);
+        }
+        let bits = _mm512_or_si512(_mm512_and_si512(_mm512_castpd_si512(d), and_v), or_v);
+        let mut packed = _mm512_maskz_compress_epi64(m, bits);
+        if POS {
+            packed =
+                _mm512_or_si512(packed, _mm512_add_epi64(_mm512_set1_epi64(len as i64), iota64));
+        }
+        _mm512_storeu_si512(kp.add(len).cast(), packed);
+        let idv =
+            _mm256_add_epi32(_mm256_set1_epi32(spec.base.wrapping_add(c as u32) as i32), iota32);
+        _mm256_storeu_si256(ip.add(len).cast(), _mm256_maskz_compress_epi32(m, idv));
+        len += m.count_ones() as usize;
+        c += 8;
+    }
+    len
+}
+
+/// Longest list [`smallest_sorted`] ranks.
+pub(crate) const RANK_MAX: usize = 64;
+
+/// The `k` smallest of `keys` in ascending order (as a sort's first `k`), written
+/// to `out[..k]`, by counting for every key how many keys are smaller (its rank) and
+/// storing it at that rank: the AVX-512 copy only (eight ranks per compare), for
+/// `k ≤ keys.len() ≤ RANK_MAX`. Returns false, with `out[..k]` unspecified, when it
+/// does not apply (another CPU, a longer list, `out` too short, a key equal to
+/// `u64::MAX`) or when equal keys leave a rank below `k − 1` empty; the caller then
+/// sorts. (The window searches' keys are distinct by construction.)
+#[inline(always)]
+pub(crate) fn smallest_sorted(keys: &[u64], k: usize, out: &mut [u64]) -> bool {
+    let n = keys.len();
+    if k == 0 || k > n || n > RANK_MAX || out.len() < k {
+        return false;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        // SAFETY: the CPU has AVX-512F/VL (checked at run time); `n ≤ RANK_MAX` and
+        // `out` holds `k` entries, the only ones written (ranks < k).
+        #[allow(unsafe_code)]
+        return unsafe {
+            match n.div_ceil(8) {
+                1 => ranks_avx512::<1>(keys, k, out),
+                2 => ranks_avx512::<2>(keys, k, out),
+                3 => ranks_avx512::<3>(keys, k, out),
+                4 => ranks_avx512::<4>(keys, k, out),
+                5 => ranks_avx512::<5>(keys, k, out),
+                6 => ranks_avx512::<6>(keys, k, out),
+                7 => ranks_avx512::<7>(keys, k, out),
+                _ => ranks_avx512::<8>(keys, k, out),
+            }
+        };
+    }
+    false
+}
+
+/// The AVX-512 copy of [`smallest_sorted`] for `8·(NV − 1) < n ≤ 8·NV` keys: the
+/// keys in `NV` registers, one rank counter per key, every key compared with all
+/// of them; keys of rank `< k` are scattered to `out[rank]`, which was filled with
+/// `u64::MAX` first. Every slot is written when the keys are distinct; equal keys
+/// share a rank and leave the next ones empty, which shows as a `u64::MAX` left in
+/// `out[..k]` unless the shared rank is `k − 1` (then the result is right as it
+/// is). A key equal to `u64::MAX` would hide that: such lists are refused.
+///
+/// # Safety
+/// The CPU must support AVX-512F and AVX-512VL; `keys.len() ≤ 8·NV`, `out.len() ≥ k`.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+#[target_feature(enable = "avx512f,avx512vl")]
+unsafe fn ranks_avx512<const NV: usize>(keys: &[u64], k: usize, out: &mut [u64]) -> bool {
+    use std::arch::x86_64::*;
+    let n = keys.len().min(8 * NV);
+    let out = &mut out[..k];
+    out.fill(u64::MAX);
+    let one = _mm512_set1_epi64(1);
+    let max = _mm512_set1_epi64(-1);
+    let mut v = [_mm512_setzero_si512(); NV];
+    let mut rank = [_mm512_setzero_si512(); NV];
+    let mut valid = [0 as __mmask8; NV];
+    for (r, (vr, m)) in v.iter_mut().zip(valid.iter_mut()).enumerate() {
+        let rem = n.saturating_sub(8 * r);
+        *m = if rem >= 8 { 0xff } else { ((1u16 << rem) - 1) as u8 };
+        // SAFETY: only the lanes of `m` (inside `keys`) are read.
+        *vr = _mm512_maskz_loadu_epi64(*m, keys.as_ptr().add(8 * r).cast());
+        if _mm512_mask_cmpeq_epu64_mask(*m, *vr, max) != 0 {
+            return false;
+        }
+    }
+    for &key in &keys[..n] {
+        let b = _mm512_set1_epi64(key as i64);
+        for r in 0..NV {
+            // Lanes whose key is greater than `key` count it.
+            let gt = _mm512_cmpgt_epu64_mask(v[r], b);
+            rank[r] = _mm512_mask_add_epi64(rank[r], gt, rank[r], one);
+        }
+    }
+    let kv = _mm512_set1_epi64(k as i64);
+    for r in 0..NV {
+        let m = valid[r] & _mm512_cmplt_epu64_mask(rank[r], kv);
+        // SAFETY: the scattered lanes have ranks `< k ≤ out.len()`.
+        _mm512_mask_i64scatter_epi64::<8>(out.as_mut_ptr().cast(), m, rank[r], v[r]);
+    }
+    !out.contains(&u64::MAX)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+        /// Whichever copy runs gives the scalar reference's list bit for bit (keys,
+        /// ids, length), with exact ties, zero distances, NaN and `z ≤ 0` points,
+        /// every tail length and both kinds of key.
+        #[test]
+        fn pack_equals_scalar(
+            seed in 0u64..100_000,
+            n in 0usize..40,
+            len in 0usize..20,
+            thr_q in 0usize..7,
+            pos in any::<bool>(),
+            zpos in any::<bool>(),
+        ) {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let pts: Vec<[f64; 3]> = (0..n)
+                .map(|_| match rng.random_range(0..8) {
+                    0 => [0.0; 3],
+                    1 => [0.1, -0.2, -0.5],
+                    2 => [f64::NAN, 0.1, 0.5],
+                    3 => [0.25, -0.5, 0.75],
+                    _ => [0, 1, 2].map(|_| f64::from(rng.random_range(-300i32..300)) / 256.0),
+                })
+                .collect();
+            let q = [0.25, -0.5, 0.75];
+            // Thresholds: fixed ones, and one exactly at a candidate's distance (a tie).
+            let d_of = |p: &[f64; 3]| {
+                let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+                dx * dx + dy * dy + dz * dz
+            };
+            let tie = pts.last().map_or(0.5, d_of);
+            let thr = [0.0, 0.1, 0.5, 1.0, 3.0, f64::INFINITY, tie][thr_q];
+            let planes: [Vec<f64>; 3] = [0, 1, 2].map(|c| pts.iter().map(|p| p[c]).collect());
+            let [x, y, z] = &planes;
+            let spec = if pos {
+                PackSpec { and: !1023, or: 0, base: 17 }
+            } else {
+                PackSpec { and: !0, or: 1 << 63, base: 5 }
+            };
+            let size = len + n + PACK_SLACK;
+            let run = |f: &dyn Fn(&mut [u64], &mut [u32]) -> usize| {
+                let (mut k, mut i) = (vec![7u64; size], vec![9u32; size]);
+                let l = f(&mut k, &mut i);
+                (k[..l].to_vec(), i[..l].to_vec(), l)
+            };
+            let got = run(&|k, i| match (pos, zpos) {
+                (true, true) => pack_within::<true, true>(&q, [x, y, z], thr, spec, k, i, len),
+                (true, false) => pack_within::<true, false>(&q, [x, y, z], thr, spec, k, i, len),
+                (false, true) => pack_within::<false, true>(&q, [x, y, z], thr, spec, k, i, len),
+                (false, false) => pack_within::<false, false>(&q, [x, y, z], thr, spec, k, i, len),
+            }
+            .unwrap_or(usize::MAX));
+            let want = run(&|k, i| match (pos, zpos) {
+                (true, true) => pack_within_scalar::<true, true>(&q, [x, y, z], thr, spec, k, i, len),
+                (true, false) => pack_within_scalar::<true, false>(&q, [x, y, z], thr, spec, k, i, len),
+                (false, true) => pack_within_scalar::<false, true>(&q, [x, y, z], thr, spec, k, i, len),
+                (false, false) => pack_within_scalar::<false, false>(&q, [x, y, z], thr, spec, k, i, len),
+            });
+            prop_assert_eq!(&got, &want);
+            // And the reference itself against the plain definition.
+            let mut l = len;
+            for (j, p) in pts.iter().enumerate() {
+                let d = d_of(p);
+                if d <= thr && (!zpos || p[2] > 0.0) {
+                    let key = (d.to_bits() & spec.and) | spec.or | if pos { l as u64 } else { 0 };
+                    prop_assert_eq!(want.0[l], key);
+                    prop_assert_eq!(want.1[l], spec.base + j as u32);
+                    l += 1;
+                }
+            }
+            prop_assert_eq!(l, want.2);
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+        /// The ranked k smallest equal a sort's, for every list length up to
+        /// `RANK_MAX` and every k; lists with equal keys are refused.
+        #[test]
+        fn smallest_sorted_equals_sort(seed in 0u64..100_000, n in 1usize..70, kf in 0.0f64..1.0) {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let k = ((n as f64 * kf) as usize).max(1);
+            // Distinct keys: random high bits (few values, so many share them), the
+            // position in the low bits, as the window searches build them.
+            let keys: Vec<u64> = (0..n)
+                .map(|j| (rng.random_range(0..8u64) << 62) | (rng.random_range(0..4u64) << 20) | j as u64)
+                .collect();
+            let mut out = vec![0u64; k];
+            let done = smallest_sorted(&keys, k, &mut out);
+            let mut want = keys.clone();
+            want.sort_unstable();
+            if done {
+                prop_assert_eq!(&out[..], &want[..k]);
+            } else {
+                prop_assert!(n > RANK_MAX || !cfg!(target_arch = "x86_64") || !has_avx512());
+            }
+            // With equal keys the answer is a sort's or refused, never wrong.
+            for (a, b) in [(0, n - 1), (n / 2, n / 2 + 1), (0, 1)] {
+                if b >= n || a == b {
+                    continue;
+                }
+                let mut dup = keys.clone();
+                dup[b] = dup[a];
+                let mut out = vec![0u64; k];
+                let mut want = dup.clone();
+                want.sort_unstable();
+                if smallest_sorted(&dup, k, &mut out) {
+                    prop_assert_eq!(&out[..], &want[..k]);
+                }
+            }
+            let mut with_max = keys.clone();
+            with_max[n / 2] = u64::MAX;
+            prop_assert!(!smallest_sorted(&with_max, k, &mut out));
+        }
+    }
+
+    #[test]
+    fn short_lists_are_refused() {
+        let p = [vec![0.0; 4], vec![0.0; 4], vec![1.0; 4]];
+        let [x, y, z] = &p;
+        let spec = PackSpec { and: !0, or: 0, base: 0 };
+        let (mut k, mut i) = (vec![0u64; 4 + PACK_SLACK - 1], vec![0u32; 4 + PACK_SLACK]);
+        let r = pack_within::<false, false>(&[0.0; 3], [x, y, z], 1.0, spec, &mut k, &mut i, 0);
+        assert_eq!(r, None);
+        k.push(0);
+        let r = pack_within::<false, false>(&[0.0; 3], [x, y, z], 1.0, spec, &mut k, &mut i, 0);
+        assert_eq!(r, Some(4));
+    }
+}
