@@ -43,7 +43,11 @@ pub(crate) fn index_of(rank: u32, self_idx: u32) -> u32 {
 /// selected k, all candidates are ranked again by the full `u128` key.
 #[derive(Debug, Default, Clone)]
 pub(crate) struct Candidates {
-    /// Order-preserving distance bits ([`dist_bits`]) and rank of each candidate.
+    /// Number of candidates.
+    n: usize,
+    /// Order-preserving distance bits ([`dist_bits`]) and rank of each candidate
+    /// (the first `n` entries; the rest is scratch the lists keep, so that adding
+    /// candidates does not zero-fill).
     m: Vec<u64>,
     r: Vec<u32>,
     keys: Vec<u64>,
@@ -60,20 +64,32 @@ const SLOT_MASK: u64 = (1 << SLOT_BITS) - 1;
 impl Candidates {
     #[inline(always)]
     pub(crate) fn clear(&mut self) {
-        self.m.clear();
-        self.r.clear();
+        self.n = 0;
     }
 
     #[inline(always)]
     pub(crate) fn len(&self) -> usize {
-        self.m.len()
+        self.n
+    }
+
+    /// Makes room for `extra` more entries after the candidates.
+    #[inline(always)]
+    fn reserve(&mut self, extra: usize) {
+        let need = self.n + extra;
+        if self.m.len() < need {
+            let size = need.max(2 * self.m.len()).max(64);
+            self.m.resize(size, 0);
+            self.r.resize(size, 0);
+        }
     }
 
     /// Adds a candidate.
     #[inline(always)]
     pub(crate) fn push(&mut self, d: f64, rank: u32) {
-        self.m.push(dist_bits(d));
-        self.r.push(rank);
+        self.reserve(1);
+        self.m[self.n] = dist_bits(d);
+        self.r[self.n] = rank;
+        self.n += 1;
     }
 
     /// Adds the candidates `(d(j), rank(j))`, `j = 0..n`, whose distance is `≤ thr`,
@@ -86,9 +102,8 @@ impl Candidates {
         mut d: impl FnMut(usize) -> f64,
         mut rank: impl FnMut(usize) -> u32,
     ) {
-        let mut len = self.m.len();
-        self.m.resize(len + n, 0);
-        self.r.resize(len + n, 0);
+        self.reserve(n);
+        let mut len = self.n;
         let (m, r) = (&mut self.m[..len + n], &mut self.r[..len + n]);
         for j in 0..n {
             let dj = d(j);
@@ -96,8 +111,7 @@ impl Candidates {
             r[len] = rank(j);
             len += usize::from(dj <= thr);
         }
-        self.m.truncate(len);
-        self.r.truncate(len);
+        self.n = len;
     }
 
     /// Adds the points `j` of the coordinate planes with `z[j] > 0` whose squared
@@ -111,23 +125,19 @@ impl Candidates {
         thr: f64,
         rank0: u32,
     ) {
-        let len = self.m.len();
         let n = planes.iter().map(|p| p.len()).min().unwrap_or(0);
-        self.m.resize(len + n + PACK_SLACK, 0);
-        self.r.resize(len + n + PACK_SLACK, 0);
+        self.reserve(n + PACK_SLACK);
         // The kept distances are ≥ +0 and not NaN: their `dist_bits` is the bits with
         // the sign bit set.
         let spec = PackSpec { and: !0, or: 1 << 63, base: rank0 };
-        let new_len =
-            pack_within::<false, true>(q, planes, thr, spec, &mut self.m, &mut self.r, len)
-                .unwrap_or(len);
-        self.m.truncate(new_len);
-        self.r.truncate(new_len);
+        let len = self.n;
+        self.n = pack_within::<false, true>(q, planes, thr, spec, &mut self.m, &mut self.r, len)
+            .unwrap_or(len);
     }
 
     /// The `min(k, len)` best candidates as keys ([`key`]), sorted.
     pub(crate) fn select(&mut self, k: usize) -> &[u128] {
-        let n = self.m.len();
+        let n = self.n;
         let k = k.min(n);
         self.best.clear();
         if k == 0 {
@@ -137,7 +147,8 @@ impl Candidates {
             return &self.best;
         }
         self.wide.clear();
-        self.wide.extend(self.m.iter().zip(&self.r).map(|(&m, &r)| (m as u128) << 32 | r as u128));
+        let (m, r) = (&self.m[..n], &self.r[..n]);
+        self.wide.extend(m.iter().zip(r).map(|(&m, &r)| (m as u128) << 32 | r as u128));
         if n > k {
             self.wide.select_nth_unstable(k - 1);
         }
@@ -149,9 +160,9 @@ impl Candidates {
     /// The fast path of [`Candidates::select`]; false when a group of equal
     /// truncated distances touches the selection (then nothing is written).
     fn select_fast(&mut self, k: usize) -> bool {
-        let n = self.m.len();
+        let n = self.n;
         self.keys.clear();
-        self.keys.extend(self.m.iter().enumerate().map(|(j, &m)| (m & !SLOT_MASK) | j as u64));
+        self.keys.extend(self.m[..n].iter().enumerate().map(|(j, &m)| (m & !SLOT_MASK) | j as u64));
         if self.ranked.len() < k {
             self.ranked.resize(k, 0);
         }

@@ -45,6 +45,10 @@ const MAX_WINDOW_PX: f64 = 96.0;
 const BIG_WINDOW_PIXELS: f64 = 65_536.0;
 const BIG_WINDOWS: usize = 64;
 
+/// Queries per [`OrganizedGrid::knn_rows`] call the direct search cannot answer that
+/// are searched over the whole grid; beyond, the general index is built.
+const BRUTE_QUERIES: usize = 4;
+
 /// Queries per parallel chunk of [`OrganizedGrid::knn_rows`] (in tile order: each
 /// takes its guesses from its predecessor).
 const KNN_CHUNK: usize = 64;
@@ -317,6 +321,7 @@ impl<'a> OrganizedGrid<'a> {
             start[t as usize] += 1;
         }
         let big = std::sync::atomic::AtomicUsize::new(0);
+        let brute = std::sync::atomic::AtomicUsize::new(0);
         let mut sorted = vec![0u32; queries.len() * kk];
         sorted.par_chunks_mut(kk * KNN_CHUNK).zip(order.par_chunks(KNN_CHUNK)).try_for_each(
             |(o, qs)| -> Result<(), IndexError> {
@@ -328,6 +333,14 @@ impl<'a> OrganizedGrid<'a> {
                         Some((need, dk)) => {
                             w = (need * 1.2).clamp(w0 * 0.5, MAX_WINDOW_PX);
                             thr = dk * 1.5;
+                        }
+                        // A few queries per call are searched over the whole grid (about
+                        // as fast as building the general index once; on the YCB-Video
+                        // frame about one per frame comes here), the rest in the index.
+                        None if brute.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+                            < BRUTE_QUERIES =>
+                        {
+                            self.knn_whole_grid(q, kk, &mut c, row)
                         }
                         None => row.copy_from_slice(&self.index()?.knn(q, kk)),
                     }
@@ -457,6 +470,30 @@ impl<'a> OrganizedGrid<'a> {
             }
             wu = wu.max(nu * (1.0 + 1e-9) + 1e-6);
             wv = wv.max(nv * (1.0 + 1e-9) + 1e-6);
+        }
+    }
+
+    /// The `k` nearest pixels of `q` (`k ≤ gw·gh`) among all of them, written to
+    /// `row`: exact for any query (the answer of the general index).
+    fn knn_whole_grid(&self, q: &[f32; 3], k: usize, c: &mut Candidates, row: &mut [u32]) {
+        let q64 = q.map(f64::from);
+        let [xs, ys, zs] = &self.planes;
+        c.clear();
+        // Pixels with Z > 0 (all finite in an organised grid), then the holes (all at
+        // |q|²: the k lowest indices can enter) and the others (Z ≤ 0), each once.
+        for i in 0..self.gh {
+            let (a, b) = (i * self.gw, (i + 1) * self.gw);
+            c.extend_planes(&q64, [&xs[a..b], &ys[a..b], &zs[a..b]], f64::INFINITY, a as u32 + 1);
+        }
+        let dh = dist2_f64(&[0.0; 3], q);
+        for &h in self.holes.iter().take(k) {
+            c.push(dh, h + 1);
+        }
+        for &o in &self.other {
+            c.push(dist2_f64(&self.pts[o as usize], q), o + 1);
+        }
+        for (o, &b) in row.iter_mut().zip(c.select(k)) {
+            *o = key_rank(b) - 1;
         }
     }
 
@@ -838,6 +875,13 @@ mod tests {
             let kk = k.min(g.len());
             for (q, row) in pts.iter().zip(rows.chunks(kk)) {
                 prop_assert_eq!(row.to_vec(), knn_brute_force(&g, q, kk, None));
+            }
+            // The whole-grid search of the queries the windows cannot answer.
+            let mut c = Candidates::default();
+            let mut row = vec![0u32; kk];
+            for q in pts.iter().step_by(7).chain([[0.0f32; 3], [0.05, 0.02, -0.4]].iter()) {
+                og.knn_whole_grid(q, kk, &mut c, &mut row);
+                prop_assert_eq!(row.clone(), knn_brute_force(&g, q, kk, None));
             }
         }
     }
