@@ -99,20 +99,36 @@ impl Ffb6dInput {
 /// ordered subset when `valid.len() > n`, else the wrap-padded list, shuffled.
 /// Returns nothing when `valid` is empty or `n = 0`.
 pub fn ffb6d_choose<R: Rng + ?Sized>(valid: &[u32], n: usize, rng: &mut R) -> Vec<u32> {
+    if valid.len() > n && n > 0 {
+        return choose_subset(valid.to_vec(), n, rng);
+    }
+    choose_wrapped(valid, n, rng)
+}
+
+/// [`ffb6d_choose`] of an owned `valid` (no copy of it).
+fn ffb6d_choose_owned<R: Rng + ?Sized>(valid: Vec<u32>, n: usize, rng: &mut R) -> Vec<u32> {
+    if valid.len() > n && n > 0 {
+        return choose_subset(valid, n, rng);
+    }
+    choose_wrapped(&valid, n, rng)
+}
+
+/// `n < valid.len()` entries: a partial Fisher–Yates shuffle is a uniform subset in
+/// uniform random order, the same distribution as FFB6D's mask shuffle followed by
+/// an order shuffle.
+fn choose_subset<R: Rng + ?Sized>(mut valid: Vec<u32>, n: usize, rng: &mut R) -> Vec<u32> {
+    let (picked, _) = valid.partial_shuffle(rng, n);
+    picked.to_vec()
+}
+
+/// `n ≥ valid.len()` entries: the wrap-padded list, shuffled.
+fn choose_wrapped<R: Rng + ?Sized>(valid: &[u32], n: usize, rng: &mut R) -> Vec<u32> {
     if valid.is_empty() || n == 0 {
         return Vec::new();
     }
-    if valid.len() > n {
-        let mut v = valid.to_vec();
-        // A partial Fisher–Yates shuffle is a uniform subset in uniform random order,
-        // the same distribution as FFB6D's mask shuffle followed by an order shuffle.
-        let (picked, _) = v.partial_shuffle(rng, n);
-        picked.to_vec()
-    } else {
-        let mut v: Vec<u32> = (0..n).map(|i| valid[i % valid.len()]).collect();
-        v.shuffle(rng);
-        v
-    }
+    let mut v: Vec<u32> = (0..n).map(|i| valid[i % valid.len()]).collect();
+    v.shuffle(rng);
+    v
 }
 
 /// The whole preprocessing of one frame (depth in m, RGB, intrinsics of the same
@@ -142,7 +158,7 @@ pub fn prepare_ffb6d(
         return Err(SampleError::TooFewValidPixels { got: valid.len(), min: cfg.min_valid_pixels });
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let choose = ffb6d_choose(&valid, cfg.n_points, &mut rng);
+    let choose = ffb6d_choose_owned(valid, cfg.n_points, &mut rng);
     prepare_ffb6d_from_choose(depth, rgb, k, cfg, choose)
 }
 
