@@ -37,7 +37,7 @@
 //! * when the set has fewer than `k` points the result holds all of them.
 
 use crate::kbest::{index_of, key_dist, key_rank, rank_of, Candidates, TopK};
-use crate::pack::{pack_within, smallest_sorted, PackSpec, PACK_SLACK};
+use crate::pack::{pack_runs, smallest_sorted, PackSpec, PACK_SLACK};
 
 /// Pinhole projection used to bin points: `u = fx·X/Z + cx`, `v = fy·Y/Z + cy`
 /// (pixels). `fx`, `fy` must be finite and positive.
@@ -120,6 +120,9 @@ impl WindowScratch {
         }
     }
 }
+
+/// Window rows per call of the candidate kernel ([`pack_runs`]).
+const WINDOW_RUNS: usize = 32;
 
 /// List-position bits of the fast window path's keys (lists up to `2^FAST_BITS`).
 const FAST_BITS: u32 = 10;
@@ -556,6 +559,8 @@ impl ProjectedIndex {
         let mut w = if w_px.is_finite() { w_px.max(1e-3) } else { cell };
         let mut thr = if d_guess >= 0.0 { d_guess } else { f64::INFINITY };
         let WindowScratch { keys, slots, ranked, .. } = sc;
+        let [xs, ys, zs] = &self.planes;
+        let planes = [&xs[..], &ys[..], &zs[..]];
         if ranked.len() < kk {
             ranked.resize(kk, 0);
         }
@@ -565,24 +570,34 @@ impl ProjectedIndex {
             let whole = cu0 == 0 && cv0 == 0 && cu1 == cw - 1 && cv1 == ch - 1;
             let mut len = 0usize;
             if cu0 <= cu1 {
-                for v in cv0..=cv1 {
-                    let row = (v * cw) as usize;
-                    let a = self.start[row + cu0 as usize] as usize;
-                    let b = self.start[row + cu1 as usize + 1] as usize;
-                    if len + (b - a) > 1 << FAST_BITS {
+                // The window's rows of cells (each a run of slots), up to
+                // `WINDOW_RUNS` per kernel call.
+                let mut runs = [(0usize, 0usize); WINDOW_RUNS];
+                let mut v = cv0;
+                while v <= cv1 {
+                    let m = (cv1 + 1 - v).min(WINDOW_RUNS as i64);
+                    let mut n = 0usize;
+                    for (r, run) in runs[..m as usize].iter_mut().enumerate() {
+                        let row = ((v + r as i64) * cw) as usize;
+                        let a = self.start[row + cu0 as usize] as usize;
+                        let b = self.start[row + cu1 as usize + 1] as usize;
+                        *run = (a, b);
+                        n += b - a;
+                    }
+                    if len + n > 1 << FAST_BITS {
                         return None;
                     }
-                    if keys.len() < len + (b - a) + PACK_SLACK {
-                        keys.resize(len + (b - a) + PACK_SLACK, 0);
-                        slots.resize(len + (b - a) + PACK_SLACK, 0);
+                    if keys.len() < len + n + PACK_SLACK {
+                        keys.resize(len + n + PACK_SLACK, 0);
+                        slots.resize(len + n + PACK_SLACK, 0);
                     }
                     // Keys: the distance's bits (d ≥ 0 and finite, from finite f32
                     // coordinates: its bits order) with the list position in the low
                     // bits; ids: the slots.
-                    let spec = PackSpec { and: !FAST_MASK, or: 0, base: a as u32 };
-                    let [xs, ys, zs] = &self.planes;
-                    let planes = [&xs[a..b], &ys[a..b], &zs[a..b]];
-                    len = pack_within::<true, false>(&q64, planes, thr, spec, keys, slots, len)?;
+                    let spec = PackSpec { and: !FAST_MASK, or: 0, base: 0 };
+                    let rs = &runs[..m as usize];
+                    len = pack_runs::<true, false>(&q64, planes, rs, thr, spec, keys, slots, len)?;
+                    v += m;
                 }
             }
             if len < kk {

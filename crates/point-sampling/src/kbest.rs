@@ -10,7 +10,7 @@
 //! `f64::total_cmp` on the distance, then the rank (the brute-force reference's
 //! order, NaN of either sign included).
 
-use crate::pack::{pack_within, smallest_sorted, PackSpec, PACK_SLACK};
+use crate::pack::{pack_runs, smallest_sorted, PackSpec, PACK_SLACK};
 
 /// Rank of point `i` (`0` for the query itself, else `i + 1`; fits `u32` for the at
 /// most `u32::MAX` points an index holds, whose indices are `< u32::MAX`).
@@ -114,25 +114,28 @@ impl Candidates {
         self.n = len;
     }
 
-    /// Adds the points `j` of the coordinate planes with `z[j] > 0` whose squared
-    /// distance to `q` ([`crate::grid_knn::dist2_f64`]'s expression) is `≤ thr`, with
-    /// rank `rank0 + j` ([`crate::pack`]'s kernel).
+    /// Adds the points `g` of the runs `runs` (index ranges into the coordinate
+    /// planes) with `z[g] > 0` whose squared distance to `q`
+    /// ([`crate::grid_knn::dist2_f64`]'s expression) is `≤ thr`, with rank
+    /// `rank0 + g` ([`crate::pack`]'s kernel). Runs outside the planes, or ranks
+    /// beyond `u32`, add nothing (callers pass neither).
     #[inline(always)]
-    pub(crate) fn extend_planes(
+    pub(crate) fn extend_runs(
         &mut self,
         q: &[f64; 3],
         planes: [&[f64]; 3],
+        runs: &[(usize, usize)],
         thr: f64,
         rank0: u32,
     ) {
-        let n = planes.iter().map(|p| p.len()).min().unwrap_or(0);
+        let n: usize = runs.iter().map(|&(a, b)| b.saturating_sub(a)).sum();
         self.reserve(n + PACK_SLACK);
         // The kept distances are ≥ +0 and not NaN: their `dist_bits` is the bits with
         // the sign bit set.
         let spec = PackSpec { and: !0, or: 1 << 63, base: rank0 };
         let len = self.n;
-        self.n = pack_within::<false, true>(q, planes, thr, spec, &mut self.m, &mut self.r, len)
-            .unwrap_or(len);
+        let (m, r) = (&mut self.m, &mut self.r);
+        self.n = pack_runs::<false, true>(q, planes, runs, thr, spec, m, r, len).unwrap_or(len);
     }
 
     /// The `min(k, len)` best candidates as keys ([`key`]), sorted.

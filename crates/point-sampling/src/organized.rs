@@ -45,6 +45,9 @@ const MAX_WINDOW_PX: f64 = 96.0;
 const BIG_WINDOW_PIXELS: f64 = 65_536.0;
 const BIG_WINDOWS: usize = 64;
 
+/// Window rows per call of the candidate kernel.
+const WINDOW_RUNS: usize = 32;
+
 /// Queries per [`OrganizedGrid::knn_rows`] call the direct search cannot answer that
 /// are searched over the whole grid; beyond, the general index is built.
 const BRUTE_QUERIES: usize = 4;
@@ -392,12 +395,19 @@ impl<'a> OrganizedGrid<'a> {
             if let (Some((j0, j1)), Some((i0, i1))) =
                 (self.range(qp.u, wu, self.gw), self.range(qp.v, wv, self.gh))
             {
-                for i in i0..=i1 {
-                    let (base, n) = (i * self.gw + j0, j1 + 1 - j0);
-                    // Pixels with Z ≤ 0 are not candidates here: they are the holes
-                    // and `other`, added below.
-                    let planes = [&xs[base..base + n], &ys[base..base + n], &zs[base..base + n]];
-                    c.extend_planes(&q64, planes, thr, base as u32 + 1);
+                // The window's rows, up to `WINDOW_RUNS` per kernel call. Pixels with
+                // Z ≤ 0 are not candidates here: they are the holes and `other`, added
+                // below.
+                let mut runs = [(0usize, 0usize); WINDOW_RUNS];
+                let mut i = i0;
+                while i <= i1 {
+                    let m = (i1 + 1 - i).min(WINDOW_RUNS);
+                    for (r, run) in runs[..m].iter_mut().enumerate() {
+                        let base = (i + r) * self.gw;
+                        *run = (base + j0, base + j1 + 1);
+                    }
+                    c.extend_runs(&q64, [xs, ys, zs], &runs[..m], thr, 1);
+                    i += m;
                 }
             }
             // Pixels that are not binned: holes (all at distance |q|², only the k
@@ -481,10 +491,7 @@ impl<'a> OrganizedGrid<'a> {
         c.clear();
         // Pixels with Z > 0 (all finite in an organised grid), then the holes (all at
         // |q|²: the k lowest indices can enter) and the others (Z ≤ 0), each once.
-        for i in 0..self.gh {
-            let (a, b) = (i * self.gw, (i + 1) * self.gw);
-            c.extend_planes(&q64, [&xs[a..b], &ys[a..b], &zs[a..b]], f64::INFINITY, a as u32 + 1);
-        }
+        c.extend_runs(&q64, [xs, ys, zs], &[(0, self.pts.len())], f64::INFINITY, 1);
         let dh = dist2_f64(&[0.0; 3], q);
         for &h in self.holes.iter().take(k) {
             c.push(dh, h + 1);

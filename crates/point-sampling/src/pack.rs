@@ -1,18 +1,20 @@
-//! The candidate kernel of the window searches: squared distances from a query to a
-//! run of points held as f64 coordinate planes, and a left-pack of the candidates
-//! within a threshold into a list (one entry per kept candidate, in point order).
+//! The candidate kernel of the window searches: squared distances from a query to
+//! runs of points held as f64 coordinate planes, and a left-pack of the candidates
+//! within a threshold into a list (one entry per kept candidate, in point order), and
+//! the ranked top-k of short lists.
 //!
-//! [`pack_within`] is the one entry point. It runs the AVX-512 copy
-//! (`pack_within_avx512`: eight candidates per step, `vcompress` for the pack) when
-//! the CPU has AVX-512F/VL, else the scalar loop (`pack_within_scalar`, the
-//! reference). Both give the same list bit for bit: the distance is
-//! `(dx² + dy²) + dz²` with separate multiplies and adds in that order (Rust never
-//! fuses them into an FMA, and neither do these intrinsics), and the same candidates
-//! pass. The property test below holds the two equal.
+//! [`pack_runs`] runs the AVX-512 copy (`pack_runs_avx512`: eight candidates per
+//! step, `vcompress` for the pack) when the CPU has AVX-512F/VL, else the scalar loop
+//! (`pack_runs_scalar`, the reference). Both give the same list bit for bit: the
+//! distance is `(dx² + dy²) + dz²` with separate multiplies and adds in that order
+//! (Rust never fuses them into an FMA, and neither do these intrinsics), and the same
+//! candidates pass. A window's rows go to one call (the set-up and the dispatch are
+//! paid once per window, not once per row). The property tests below hold the copies
+//! equal.
 
-/// What [`pack_within`] writes for a kept candidate `j` (distance `d`, list position
-/// `p`): `key = (d.to_bits() & and) | or`, plus `p` when `POS`; `id = base + j`.
-/// With `ZPOS` only points with `z > 0` are candidates.
+/// What [`pack_runs`] writes for a kept candidate, point `g` of the planes (distance
+/// `d`, list position `p`): `key = (d.to_bits() & and) | or`, plus `p` when `POS`;
+/// `id = base + g`. With `ZPOS` only points with `z > 0` are candidates.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct PackSpec {
     pub and: u64,
@@ -20,55 +22,60 @@ pub(crate) struct PackSpec {
     pub base: u32,
 }
 
-/// Slack [`pack_within`] needs beyond `len + n` in both output lists (the vector
-/// copy stores whole registers).
+/// Slack [`pack_runs`] needs beyond `len + n` in both output lists (the vector copy
+/// stores whole registers).
 pub(crate) const PACK_SLACK: usize = 8;
 
-/// Appends the candidates `j < n` (`n` = the planes' common length) of the points
-/// `(x[j], y[j], z[j])` whose squared distance `d` to `q` is `≤ thr` (NaN never is) to
-/// the lists `keys` / `ids` from position `len` on, as [`PackSpec`] says; returns
-/// the new length. Entries from the new length on are scratch.
+/// Appends the candidates of the runs `runs` (index ranges `a..b` into the planes
+/// `x`, `y`, `z`, in order) whose squared distance `d` to `q` is `≤ thr` (NaN never
+/// is) to the lists `keys` / `ids` from position `len` on, as [`PackSpec`] says;
+/// returns the new length. Entries from the new length on are scratch.
 ///
-/// `keys` and `ids` must hold at least `len + n + PACK_SLACK` entries; with fewer
-/// nothing is written and `None` is returned.
+/// With `n` the runs' total length, `keys` and `ids` must hold at least
+/// `len + n + PACK_SLACK` entries, every run must lie inside the planes and every id
+/// must fit `u32`; otherwise nothing is written and `None` is returned.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn pack_within<const POS: bool, const ZPOS: bool>(
+pub(crate) fn pack_runs<const POS: bool, const ZPOS: bool>(
     q: &[f64; 3],
     [x, y, z]: [&[f64]; 3],
+    runs: &[(usize, usize)],
     thr: f64,
     spec: PackSpec,
     keys: &mut [u64],
     ids: &mut [u32],
     len: usize,
 ) -> Option<usize> {
-    let n = x.len().min(y.len()).min(z.len());
+    let np = x.len().min(y.len()).min(z.len());
+    let (x, y, z) = (&x[..np], &y[..np], &z[..np]);
+    let mut n = 0usize;
+    let mut end = 0usize;
+    for &(a, b) in runs {
+        if a > b || b > np {
+            return None;
+        }
+        n += b - a;
+        end = end.max(b);
+    }
     let need = len.checked_add(n)?.checked_add(PACK_SLACK)?;
-    if keys.len() < need || ids.len() < need || u32::try_from(n).is_err() {
+    let id_ok = (spec.base as usize).checked_add(end).is_some_and(|e| e <= u32::MAX as usize);
+    if keys.len() < need || ids.len() < need || !id_ok {
         return None;
     }
     #[cfg(target_arch = "x86_64")]
     if has_avx512() {
-        // SAFETY: the CPU has AVX-512F and AVX-512VL (checked at run time), and the
-        // lists hold `len + n + PACK_SLACK` entries (checked above), all the kernel
-        // writes.
+        // SAFETY: the CPU has AVX-512F and AVX-512VL (checked at run time); every run
+        // lies inside the planes and the lists hold `len + n + PACK_SLACK` entries
+        // (checked above), all the kernel reads and writes.
         #[allow(unsafe_code)]
         return Some(unsafe {
-            pack_within_avx512::<POS, ZPOS>(
-                q,
-                [&x[..n], &y[..n], &z[..n]],
-                thr,
-                spec,
-                keys,
-                ids,
-                len,
-            )
+            pack_runs_avx512::<POS, ZPOS>(q, [x, y, z], runs, thr, spec, keys, ids, len)
         });
     }
-    Some(pack_within_scalar::<POS, ZPOS>(q, [&x[..n], &y[..n], &z[..n]], thr, spec, keys, ids, len))
+    Some(pack_runs_scalar::<POS, ZPOS>(q, [x, y, z], runs, thr, spec, keys, ids, len))
 }
 
-/// Whether the AVX-512 copy runs (`std`'s detection caches the answer).
+/// Whether the AVX-512 copies run (`std`'s detection caches the answer).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn has_avx512() -> bool {
@@ -76,45 +83,51 @@ fn has_avx512() -> bool {
         && std::arch::is_x86_feature_detected!("avx512vl")
 }
 
-/// The scalar loop of [`pack_within`] (the reference, and the path of CPUs without
+/// The scalar loop of [`pack_runs`] (the reference, and the path of CPUs without
 /// AVX-512). Branch-free: every candidate is written, the length grows when it
 /// passes.
 #[inline(always)]
-fn pack_within_scalar<const POS: bool, const ZPOS: bool>(
+#[allow(clippy::too_many_arguments)]
+fn pack_runs_scalar<const POS: bool, const ZPOS: bool>(
     q: &[f64; 3],
     [x, y, z]: [&[f64]; 3],
+    runs: &[(usize, usize)],
     thr: f64,
     spec: PackSpec,
     keys: &mut [u64],
     ids: &mut [u32],
     mut len: usize,
 ) -> usize {
-    let n = x.len().min(y.len()).min(z.len());
-    for j in 0..n {
-        let (dx, dy, dz) = (x[j] - q[0], y[j] - q[1], z[j] - q[2]);
-        let d = dx * dx + dy * dy + dz * dz;
-        let pos = if POS { len as u64 } else { 0 };
-        keys[len] = (d.to_bits() & spec.and) | spec.or | pos;
-        ids[len] = spec.base + j as u32;
-        let keep = (d <= thr) & (!ZPOS | (z[j] > 0.0));
-        len += usize::from(keep);
+    for &(a, b) in runs {
+        for g in a..b {
+            let (dx, dy, dz) = (x[g] - q[0], y[g] - q[1], z[g] - q[2]);
+            let d = dx * dx + dy * dy + dz * dz;
+            let pos = if POS { len as u64 } else { 0 };
+            keys[len] = (d.to_bits() & spec.and) | spec.or | pos;
+            ids[len] = spec.base + g as u32;
+            let keep = (d <= thr) & (!ZPOS | (z[g] > 0.0));
+            len += usize::from(keep);
+        }
     }
     len
 }
 
-/// The AVX-512 copy of [`pack_within`]: eight candidates per step (the last step
-/// masked), compared, and the kept ones compressed to the front of a register that
-/// is stored whole at the list's end.
+/// The AVX-512 copy of [`pack_runs`]: per run, eight candidates per step (the last
+/// step masked), compared, and the kept ones compressed to the front of a register
+/// that is stored whole at the list's end.
 ///
 /// # Safety
-/// The CPU must support AVX-512F and AVX-512VL; `keys` and `ids` must hold at least
-/// `len + n + PACK_SLACK` entries, `n` the planes' common length (`< 2³²`).
+/// The CPU must support AVX-512F and AVX-512VL; every run must lie inside the planes;
+/// with `n` the runs' total length, `keys` and `ids` must hold at least
+/// `len + n + PACK_SLACK` entries.
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
+#[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f,avx512vl")]
-unsafe fn pack_within_avx512<const POS: bool, const ZPOS: bool>(
+unsafe fn pack_runs_avx512<const POS: bool, const ZPOS: bool>(
     q: &[f64; 3],
     [x, y, z]: [&[f64]; 3],
+    runs: &[(usize, usize)],
     thr: f64,
     spec: PackSpec,
     keys: &mut [u64],
@@ -122,7 +135,6 @@ unsafe fn pack_within_avx512<const POS: bool, const ZPOS: bool>(
     mut len: usize,
 ) -> usize {
     use std::arch::x86_64::*;
-    let n = x.len().min(y.len()).min(z.len());
     let (qx, qy, qz) = (_mm512_set1_pd(q[0]), _mm512_set1_pd(q[1]), _mm512_set1_pd(q[2]));
     let thr_v = _mm512_set1_pd(thr);
     let zero = _mm512_setzero_pd();
@@ -131,37 +143,41 @@ unsafe fn pack_within_avx512<const POS: bool, const ZPOS: bool>(
     let iota64 = _mm512_set_epi64(7, 6, 5, 4, 3, 2, 1, 0);
     let iota32 = _mm256_set_epi32(7, 6, 5, 4, 3, 2, 1, 0);
     let (kp, ip) = (keys.as_mut_ptr(), ids.as_mut_ptr());
-    let mut c = 0usize;
-    while c < n {
-        let rem = n - c;
-        let m_in: __mmask8 = if rem >= 8 { 0xff } else { (1u8 << rem) - 1 };
-        // SAFETY (all pointer use below): lanes outside `m_in` are neither read nor
-        // faulted; the stores write 8 entries from `len ≤ len₀ + c`, i.e. up to
-        // `len₀ + n + 7 < len₀ + n + PACK_SLACK` (the caller's guarantee).
-        let xv = _mm512_maskz_loadu_pd(m_in, x.as_ptr().add(c));
-        let yv = _mm512_maskz_loadu_pd(m_in, y.as_ptr().add(c));
-        let zv = _mm512_maskz_loadu_pd(m_in, z.as_ptr().add(c));
-        let (dx, dy, dz) = (_mm512_sub_pd(xv, qx), _mm512_sub_pd(yv, qy), _mm512_sub_pd(zv, qz));
-        let d = _mm512_add_pd(
-            _mm512_add_pd(_mm512_mul_pd(dx, dx), _mm512_mul_pd(dy, dy)),
-            _mm512_mul_pd(dz, dz),
-        );
-        let mut m = _mm512_mask_cmp_pd_mask::<_CMP_LE_OQ>(m_in, d, thr_v);
-        if ZPOS {
-            m &= _mm512_mask_cmp_pd_mask::<_CMP_GT_OQ>(m_in, zv, zero);
+    for &(a, b) in runs {
+        let mut c = a;
+        while c < b {
+            let rem = b - c;
+            let m_in: __mmask8 = if rem >= 8 { 0xff } else { (1u8 << rem) - 1 };
+            // SAFETY (all pointer use below): lanes outside `m_in` (beyond the run's
+            // end, inside the planes by the caller's guarantee) are neither read nor
+            // faulted; the stores write 8 entries from `len`, which is at most `len₀`
+            // plus the candidates before this step, so up to `len₀ + n + 7`.
+            let xv = _mm512_maskz_loadu_pd(m_in, x.as_ptr().add(c));
+            let yv = _mm512_maskz_loadu_pd(m_in, y.as_ptr().add(c));
+            let zv = _mm512_maskz_loadu_pd(m_in, z.as_ptr().add(c));
+            let (dx, dy, dz) =
+                (_mm512_sub_pd(xv, qx), _mm512_sub_pd(yv, qy), _mm512_sub_pd(zv, qz));
+            let d = _mm512_add_pd(
+                _mm512_add_pd(_mm512_mul_pd(dx, dx), _mm512_mul_pd(dy, dy)),
+                _mm512_mul_pd(dz, dz),
+            );
+            let mut m = _mm512_mask_cmp_pd_mask::<_CMP_LE_OQ>(m_in, d, thr_v);
+            if ZPOS {
+                m &= _mm512_mask_cmp_pd_mask::<_CMP_GT_OQ>(m_in, zv, zero);
+            }
+            let bits = _mm512_or_si512(_mm512_and_si512(_mm512_castpd_si512(d), and_v), or_v);
+            let mut packed = _mm512_maskz_compress_epi64(m, bits);
+            if POS {
+                let pos = _mm512_add_epi64(_mm512_set1_epi64(len as i64), iota64);
+                packed = _mm512_or_si512(packed, pos);
+            }
+            _mm512_storeu_si512(kp.add(len).cast(), packed);
+            let id0 = spec.base.wrapping_add(c as u32) as i32;
+            let idv = _mm256_add_epi32(_mm256_set1_epi32(id0), iota32);
+            _mm256_storeu_si256(ip.add(len).cast(), _mm256_maskz_compress_epi32(m, idv));
+            len += m.count_ones() as usize;
+            c += 8;
         }
-        let bits = _mm512_or_si512(_mm512_and_si512(_mm512_castpd_si512(d), and_v), or_v);
-        let mut packed = _mm512_maskz_compress_epi64(m, bits);
-        if POS {
-            packed =
-                _mm512_or_si512(packed, _mm512_add_epi64(_mm512_set1_epi64(len as i64), iota64));
-        }
-        _mm512_storeu_si512(kp.add(len).cast(), packed);
-        let idv =
-            _mm256_add_epi32(_mm256_set1_epi32(spec.base.wrapping_add(c as u32) as i32), iota32);
-        _mm256_storeu_si256(ip.add(len).cast(), _mm256_maskz_compress_epi32(m, idv));
-        len += m.count_ones() as usize;
-        c += 8;
     }
     len
 }
@@ -265,7 +281,7 @@ mod tests {
         #[test]
         fn pack_equals_scalar(
             seed in 0u64..100_000,
-            n in 0usize..40,
+            n in 0usize..60,
             len in 0usize..20,
             thr_q in 0usize..7,
             pos in any::<bool>(),
@@ -280,6 +296,13 @@ mod tests {
                     2 => [f64::NAN, 0.1, 0.5],
                     3 => [0.25, -0.5, 0.75],
                     _ => [0, 1, 2].map(|_| f64::from(rng.random_range(-300i32..300)) / 256.0),
+                })
+                .collect();
+            // Runs: up to five ordered, possibly empty, possibly overlapping ranges.
+            let runs: Vec<(usize, usize)> = (0..rng.random_range(0..6))
+                .map(|_| {
+                    let a = rng.random_range(0..=n);
+                    (a, rng.random_range(a..=n.min(a + 20)))
                 })
                 .collect();
             let q = [0.25, -0.5, 0.75];
@@ -297,35 +320,39 @@ mod tests {
             } else {
                 PackSpec { and: !0, or: 1 << 63, base: 5 }
             };
-            let size = len + n + PACK_SLACK;
+            let total: usize = runs.iter().map(|(a, b)| b - a).sum();
+            let size = len + total + PACK_SLACK;
             let run = |f: &dyn Fn(&mut [u64], &mut [u32]) -> usize| {
                 let (mut k, mut i) = (vec![7u64; size], vec![9u32; size]);
                 let l = f(&mut k, &mut i);
                 (k[..l].to_vec(), i[..l].to_vec(), l)
             };
+            let r = &runs[..];
             let got = run(&|k, i| match (pos, zpos) {
-                (true, true) => pack_within::<true, true>(&q, [x, y, z], thr, spec, k, i, len),
-                (true, false) => pack_within::<true, false>(&q, [x, y, z], thr, spec, k, i, len),
-                (false, true) => pack_within::<false, true>(&q, [x, y, z], thr, spec, k, i, len),
-                (false, false) => pack_within::<false, false>(&q, [x, y, z], thr, spec, k, i, len),
+                (true, true) => pack_runs::<true, true>(&q, [x, y, z], r, thr, spec, k, i, len),
+                (true, false) => pack_runs::<true, false>(&q, [x, y, z], r, thr, spec, k, i, len),
+                (false, true) => pack_runs::<false, true>(&q, [x, y, z], r, thr, spec, k, i, len),
+                (false, false) => pack_runs::<false, false>(&q, [x, y, z], r, thr, spec, k, i, len),
             }
             .unwrap_or(usize::MAX));
             let want = run(&|k, i| match (pos, zpos) {
-                (true, true) => pack_within_scalar::<true, true>(&q, [x, y, z], thr, spec, k, i, len),
-                (true, false) => pack_within_scalar::<true, false>(&q, [x, y, z], thr, spec, k, i, len),
-                (false, true) => pack_within_scalar::<false, true>(&q, [x, y, z], thr, spec, k, i, len),
-                (false, false) => pack_within_scalar::<false, false>(&q, [x, y, z], thr, spec, k, i, len),
+                (true, true) => pack_runs_scalar::<true, true>(&q, [x, y, z], r, thr, spec, k, i, len),
+                (true, false) => pack_runs_scalar::<true, false>(&q, [x, y, z], r, thr, spec, k, i, len),
+                (false, true) => pack_runs_scalar::<false, true>(&q, [x, y, z], r, thr, spec, k, i, len),
+                (false, false) => pack_runs_scalar::<false, false>(&q, [x, y, z], r, thr, spec, k, i, len),
             });
             prop_assert_eq!(&got, &want);
             // And the reference itself against the plain definition.
             let mut l = len;
-            for (j, p) in pts.iter().enumerate() {
-                let d = d_of(p);
-                if d <= thr && (!zpos || p[2] > 0.0) {
-                    let key = (d.to_bits() & spec.and) | spec.or | if pos { l as u64 } else { 0 };
-                    prop_assert_eq!(want.0[l], key);
-                    prop_assert_eq!(want.1[l], spec.base + j as u32);
-                    l += 1;
+            for &(a, b) in &runs {
+                for g in a..b {
+                    let (p, d) = (&pts[g], d_of(&pts[g]));
+                    if d <= thr && (!zpos || p[2] > 0.0) {
+                        let key = (d.to_bits() & spec.and) | spec.or | if pos { l as u64 } else { 0 };
+                        prop_assert_eq!(want.0[l], key);
+                        prop_assert_eq!(want.1[l], spec.base + g as u32);
+                        l += 1;
+                    }
                 }
             }
             prop_assert_eq!(l, want.2);
@@ -376,15 +403,22 @@ mod tests {
     }
 
     #[test]
-    fn short_lists_are_refused() {
+    fn bad_runs_and_short_lists_are_refused() {
         let p = [vec![0.0; 4], vec![0.0; 4], vec![1.0; 4]];
         let [x, y, z] = &p;
         let spec = PackSpec { and: !0, or: 0, base: 0 };
         let (mut k, mut i) = (vec![0u64; 4 + PACK_SLACK - 1], vec![0u32; 4 + PACK_SLACK]);
-        let r = pack_within::<false, false>(&[0.0; 3], [x, y, z], 1.0, spec, &mut k, &mut i, 0);
-        assert_eq!(r, None);
+        let pack = |runs: &[(usize, usize)], k: &mut [u64], i: &mut [u32], spec: PackSpec| {
+            pack_runs::<false, false>(&[0.0; 3], [x, y, z], runs, 1.0, spec, k, i, 0)
+        };
+        assert_eq!(pack(&[(0, 4)], &mut k, &mut i, spec), None);
         k.push(0);
-        let r = pack_within::<false, false>(&[0.0; 3], [x, y, z], 1.0, spec, &mut k, &mut i, 0);
-        assert_eq!(r, Some(4));
+        assert_eq!(pack(&[(0, 4)], &mut k, &mut i, spec), Some(4));
+        assert_eq!(pack(&[(1, 3), (2, 4)], &mut k, &mut i, spec), Some(4));
+        assert_eq!(pack(&[(0, 5)], &mut k, &mut i, spec), None);
+        assert_eq!(pack(&[(3, 2)], &mut k, &mut i, spec), None);
+        let high = PackSpec { base: u32::MAX - 2, ..spec };
+        assert_eq!(pack(&[(0, 4)], &mut k, &mut i, high), None);
+        assert_eq!(pack(&[(0, 2)], &mut k, &mut i, high), Some(2));
     }
 }
