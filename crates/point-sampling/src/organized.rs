@@ -33,6 +33,7 @@ use rayon::prelude::*;
 
 use crate::grid_knn::{dist2_f64, floor_i64, IndexError, ProjectedIndex, Projection};
 use crate::kbest::{key_dist, key_rank, Candidates};
+use crate::pack::scatter_block;
 
 /// Widest window half-width (pixels) the direct searches try before handing the query
 /// to the general index.
@@ -598,15 +599,20 @@ impl<'a> OrganizedGrid<'a> {
                     continue;
                 };
                 let p = points[pi as usize].map(f64::from);
-                for i in r0.max(i_lo)..=r1.min(i_hi) {
-                    let base = (i - i_lo) * gw;
-                    let (g0, g1) = (i * gw + c0, i * gw + c1 + 1);
-                    scatter_row(
+                let (i0, i1) = (r0.max(i_lo), r1.min(i_hi));
+                if i0 <= i1 {
+                    // The window's rows in this band: one block (in range by
+                    // construction; `scatter_block` checks it all the same).
+                    scatter_block(
                         &p,
                         pi,
-                        [&xs[g0..g1], &ys[g0..g1], &zs[g0..g1]],
-                        &mut bd[base + c0..=base + c1],
-                        &mut bi[base + c0..=base + c1],
+                        [xs, ys, zs],
+                        (i0 * gw + c0, gw),
+                        &mut bd,
+                        &mut bi,
+                        ((i0 - i_lo) * gw + c0, gw),
+                        (i1 + 1 - i0, c1 + 1 - c0),
+                        scatter_row,
                     );
                 }
             }

@@ -182,6 +182,124 @@ unsafe fn pack_runs_avx512<const POS: bool, const ZPOS: bool>(
     len
 }
 
+/// One block of [`crate::organized::OrganizedGrid::nn_of_points`]'s scatter: point
+/// `pi` at `p` replaces the best so far of every pixel of a `rows × cols` block when
+/// it is nearer, or as near with a lower index. Pixel `(r, j)` of the block has its
+/// coordinates at index `g0 + r·g_stride + j` of the planes and its best distance²
+/// and index at `b0 + r·b_stride + j` of `bd` / `bi`. The AVX-512 copy when the CPU
+/// has it (`scatter_block_avx512`), else `row` (the scalar update, or its SIMD
+/// copies) on each row; the results are the same bit for bit (the update's
+/// `(dx² + dy²) + dz²`, no FMA). Returns false, writing nothing, when the block does
+/// not lie inside the planes and lists.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn scatter_block(
+    p: &[f64; 3],
+    pi: u32,
+    [x, y, z]: [&[f64]; 3],
+    (g0, g_stride): (usize, usize),
+    bd: &mut [f64],
+    bi: &mut [u32],
+    (b0, b_stride): (usize, usize),
+    (rows, cols): (usize, usize),
+    row: impl Fn(&[f64; 3], u32, [&[f64]; 3], &mut [f64], &mut [u32]),
+) -> bool {
+    if rows == 0 || cols == 0 {
+        return true;
+    }
+    let end = |o: usize, st: usize| {
+        (rows - 1).checked_mul(st).and_then(|v| v.checked_add(o)).and_then(|v| v.checked_add(cols))
+    };
+    let (Some(ge), Some(be)) = (end(g0, g_stride), end(b0, b_stride)) else { return false };
+    let np = x.len().min(y.len()).min(z.len());
+    if ge > np || be > bd.len() || be > bi.len() {
+        return false;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        // SAFETY: the CPU has AVX-512F/VL (checked at run time), and every pixel of
+        // the block lies inside the planes and the lists (checked above).
+        #[allow(unsafe_code)]
+        unsafe {
+            scatter_block_avx512(
+                p,
+                pi,
+                [x, y, z],
+                (g0, g_stride),
+                bd,
+                bi,
+                (b0, b_stride),
+                (rows, cols),
+            );
+        }
+        return true;
+    }
+    for r in 0..rows {
+        let (g, b) = (g0 + r * g_stride, b0 + r * b_stride);
+        row(
+            p,
+            pi,
+            [&x[g..g + cols], &y[g..g + cols], &z[g..g + cols]],
+            &mut bd[b..b + cols],
+            &mut bi[b..b + cols],
+        );
+    }
+    true
+}
+
+/// The AVX-512 copy of [`scatter_block`]: per row, eight pixels per step (the last
+/// step masked); the pixels `pi` wins are stored.
+///
+/// # Safety
+/// The CPU must support AVX-512F and AVX-512VL; every pixel of the block must lie
+/// inside the planes and `bd` / `bi`.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx512vl")]
+unsafe fn scatter_block_avx512(
+    p: &[f64; 3],
+    pi: u32,
+    [x, y, z]: [&[f64]; 3],
+    (g0, g_stride): (usize, usize),
+    bd: &mut [f64],
+    bi: &mut [u32],
+    (b0, b_stride): (usize, usize),
+    (rows, cols): (usize, usize),
+) {
+    use std::arch::x86_64::*;
+    let (px, py, pz) = (_mm512_set1_pd(p[0]), _mm512_set1_pd(p[1]), _mm512_set1_pd(p[2]));
+    let piv = _mm256_set1_epi32(pi as i32);
+    let (dp, ip) = (bd.as_mut_ptr(), bi.as_mut_ptr());
+    for r in 0..rows {
+        let (g, b) = (g0 + r * g_stride, b0 + r * b_stride);
+        let mut c = 0usize;
+        while c < cols {
+            let rem = cols - c;
+            let m: __mmask8 = if rem >= 8 { 0xff } else { (1u8 << rem) - 1 };
+            // SAFETY (all pointer use below): only the lanes of `m`, pixels of the
+            // block, are read or written.
+            let xv = _mm512_maskz_loadu_pd(m, x.as_ptr().add(g + c));
+            let yv = _mm512_maskz_loadu_pd(m, y.as_ptr().add(g + c));
+            let zv = _mm512_maskz_loadu_pd(m, z.as_ptr().add(g + c));
+            let bdv = _mm512_maskz_loadu_pd(m, dp.add(b + c));
+            let biv = _mm256_maskz_loadu_epi32(m, ip.add(b + c).cast());
+            let (dx, dy, dz) =
+                (_mm512_sub_pd(px, xv), _mm512_sub_pd(py, yv), _mm512_sub_pd(pz, zv));
+            let d = _mm512_add_pd(
+                _mm512_add_pd(_mm512_mul_pd(dx, dx), _mm512_mul_pd(dy, dy)),
+                _mm512_mul_pd(dz, dz),
+            );
+            let lt = _mm512_mask_cmp_pd_mask::<_CMP_LT_OQ>(m, d, bdv);
+            let eq = _mm512_mask_cmp_pd_mask::<_CMP_EQ_OQ>(m, d, bdv);
+            let better = lt | (eq & _mm256_mask_cmplt_epu32_mask(m, piv, biv));
+            _mm512_mask_storeu_pd(dp.add(b + c), better, d);
+            _mm256_mask_storeu_epi32(ip.add(b + c).cast(), better, piv);
+            c += 8;
+        }
+    }
+}
+
 /// Longest list [`smallest_sorted`] ranks.
 pub(crate) const RANK_MAX: usize = 64;
 
@@ -399,6 +517,85 @@ mod tests {
             let mut with_max = keys.clone();
             with_max[n / 2] = u64::MAX;
             prop_assert!(!smallest_sorted(&with_max, k, &mut out));
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+        /// The block scatter (whichever copy runs) equals the scalar one-pixel update
+        /// on every pixel of the block and leaves the others alone: ties on distance
+        /// and index, infinite and NaN bests, holes, NaN pixels.
+        #[test]
+        fn scatter_block_equals_the_scalar_update(
+            seed in 0u64..100_000,
+            rows in 0usize..5,
+            cols in 0usize..20,
+            pi in 0u32..40,
+        ) {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let (gs, bs) = (cols + rng.random_range(0..4), cols + rng.random_range(0..4));
+            let (g0, b0) = (rng.random_range(0..3), rng.random_range(0..3));
+            let np = g0 + rows * gs + 2;
+            let nb = b0 + rows * bs + 2;
+            let pts: Vec<[f64; 3]> = (0..np)
+                .map(|_| match rng.random_range(0..8) {
+                    0 => [0.0; 3],
+                    1 => [f64::NAN, 0.1, -0.5],
+                    2 => [0.25, -0.5, 0.75],
+                    _ => [0, 1, 2].map(|_| f64::from(rng.random_range(-300i32..300)) / 256.0),
+                })
+                .collect();
+            let p = [0.25, -0.5, 0.75];
+            let planes: [Vec<f64>; 3] = [0, 1, 2].map(|c| pts.iter().map(|q| q[c]).collect());
+            let [x, y, z] = &planes;
+            let d_of = |q: &[f64; 3]| {
+                let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+                dx * dx + dy * dy + dz * dz
+            };
+            // Bests: infinite, exact ties with the new point (either index order), or
+            // random.
+            let mut bd: Vec<f64> = vec![f64::INFINITY; nb];
+            let mut bi: Vec<u32> = vec![u32::MAX; nb];
+            for j in 0..nb {
+                match rng.random_range(0..4) {
+                    0 => {}
+                    1 => {
+                        let q = &pts[(j % np).min(np - 1)];
+                        (bd[j], bi[j]) = (d_of(q), rng.random_range(0..80));
+                    }
+                    _ => (bd[j], bi[j]) = (rng.random_range(0.0..2.0), rng.random_range(0..80)),
+                }
+            }
+            let (mut bd_ref, mut bi_ref) = (bd.clone(), bi.clone());
+            for r in 0..rows {
+                for j in 0..cols {
+                    let (g, b) = (g0 + r * gs + j, b0 + r * bs + j);
+                    let d = d_of(&pts[g]);
+                    if d < bd_ref[b] || (d == bd_ref[b] && pi < bi_ref[b]) {
+                        (bd_ref[b], bi_ref[b]) = (d, pi);
+                    }
+                }
+            }
+            let scalar = |p: &[f64; 3], pi: u32, [x, y, z]: [&[f64]; 3], bd: &mut [f64], bi: &mut [u32]| {
+                for j in 0..bd.len() {
+                    let (dx, dy, dz) = (p[0] - x[j], p[1] - y[j], p[2] - z[j]);
+                    let d = dx * dx + dy * dy + dz * dz;
+                    if d < bd[j] || (d == bd[j] && pi < bi[j]) {
+                        (bd[j], bi[j]) = (d, pi);
+                    }
+                }
+            };
+            let ok = scatter_block(&p, pi, [x, y, z], (g0, gs), &mut bd, &mut bi, (b0, bs), (rows, cols), scalar);
+            prop_assert!(ok);
+            prop_assert_eq!(bd.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                bd_ref.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+            prop_assert_eq!(bi, bi_ref);
+            // A block reaching past the lists is refused.
+            let (mut bd2, mut bi2) = (vec![0.0; 3], vec![0u32; 3]);
+            if rows > 0 && cols > 3 {
+                prop_assert!(!scatter_block(&p, pi, [x, y, z], (g0, gs), &mut bd2, &mut bi2, (0, bs), (rows, cols), scalar));
+            }
         }
     }
 
