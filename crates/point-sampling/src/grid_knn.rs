@@ -105,8 +105,9 @@ struct WindowScratch {
     /// Fast-path keys (truncated distance bits | list position) and their slots.
     keys: Vec<u64>,
     slots: Vec<u32>,
-    /// The k best keys when ranked ([`smallest_sorted`]).
+    /// The k best keys when ranked ([`smallest_sorted`]), and its scratch.
     ranked: Vec<u64>,
+    cut: Vec<u64>,
 }
 
 impl WindowScratch {
@@ -117,6 +118,7 @@ impl WindowScratch {
             keys: Vec::new(),
             slots: Vec::new(),
             ranked: Vec::new(),
+            cut: Vec::new(),
         }
     }
 }
@@ -558,7 +560,7 @@ impl ProjectedIndex {
         let q64 = [q[0] as f64, q[1] as f64, q[2] as f64];
         let mut w = if w_px.is_finite() { w_px.max(1e-3) } else { cell };
         let mut thr = if d_guess >= 0.0 { d_guess } else { f64::INFINITY };
-        let WindowScratch { keys, slots, ranked, .. } = sc;
+        let WindowScratch { keys, slots, ranked, cut, .. } = sc;
         let [xs, ys, zs] = &self.planes;
         let planes = [&xs[..], &ys[..], &zs[..]];
         if ranked.len() < kk {
@@ -615,7 +617,7 @@ impl ProjectedIndex {
             let t = |x: u64| x & !FAST_MASK;
             // The k best, sorted: ranked in SIMD lanes where that applies, else sorted
             // (short lists: one sort, branch-free small sorts, beats selecting first).
-            let top: &[u64] = if smallest_sorted(ks, kk, ranked) {
+            let top: &[u64] = if smallest_sorted(ks, kk, ranked, cut) {
                 &ranked[..kk]
             } else {
                 if len <= 48 {
@@ -626,11 +628,29 @@ impl ProjectedIndex {
                 }
                 &ks[..kk]
             };
-            // Exact unless a truncated distance is shared inside the k best or with
-            // the k-th (the k-th itself counts once).
-            let tk = t(top[kk - 1]);
-            if top.windows(2).any(|p| t(p[0]) == t(p[1]))
-                || ks.iter().filter(|&&x| t(x) == tk).count() > 1
+            // Keys with equal truncated distances are in list order (cell order),
+            // which need not be the order of their full distance and index: exact when
+            // every such pair inside the k best, and the k-th against every later key
+            // that shares its truncated distance, is in the right order. Ties at
+            // distance 0 (a duplicate of the query, which may be the query's own
+            // point and then comes first) go to the general path.
+            let full = |x: u64| {
+                let s = slots[(x & FAST_MASK) as usize] as usize;
+                let p = &self.pts64[s];
+                let (dx, dy, dz) = (p[0] - q64[0], p[1] - q64[1], p[2] - q64[2]);
+                let d = dx * dx + dy * dy + dz * dz;
+                (d.to_bits(), self.idx[s])
+            };
+            let in_order = |a: u64, b: u64| {
+                let (fa, fb) = (full(a), full(b));
+                fa.0 != 0 && fa < fb
+            };
+            let (kth, tk) = (top[kk - 1], t(top[kk - 1]));
+            // (The counts first: branch-free scans; the order checks only on ties.)
+            let top_ties = top.windows(2).filter(|p| t(p[0]) == t(p[1])).count() > 0;
+            let kth_ties = ks.iter().filter(|&&x| t(x) == tk).count() > 1;
+            if (top_ties && top.windows(2).any(|p| t(p[0]) == t(p[1]) && !in_order(p[0], p[1])))
+                || (kth_ties && ks.iter().any(|&x| x > kth && t(x) == tk && !in_order(kth, x)))
             {
                 return None;
             }

@@ -51,8 +51,9 @@ pub(crate) struct Candidates {
     m: Vec<u64>,
     r: Vec<u32>,
     keys: Vec<u64>,
-    /// The k best keys when ranked ([`smallest_sorted`]).
+    /// The k best keys when ranked ([`smallest_sorted`]), and its scratch.
     ranked: Vec<u64>,
+    cut: Vec<u64>,
     wide: Vec<u128>,
     best: Vec<u128>,
 }
@@ -161,7 +162,8 @@ impl Candidates {
     }
 
     /// The fast path of [`Candidates::select`]; false when a group of equal
-    /// truncated distances touches the selection (then nothing is written).
+    /// truncated distances touches the selection out of order (then nothing is
+    /// written).
     fn select_fast(&mut self, k: usize) -> bool {
         let n = self.n;
         self.keys.clear();
@@ -172,7 +174,7 @@ impl Candidates {
         // The k best, sorted: ranked in SIMD lanes where that applies (the keys are
         // distinct: slots), else sorted (short lists: one sort, branch-free small
         // sorts, beats selecting first).
-        let top: &[u64] = if smallest_sorted(&self.keys, k, &mut self.ranked) {
+        let top: &[u64] = if smallest_sorted(&self.keys, k, &mut self.ranked, &mut self.cut) {
             &self.ranked[..k]
         } else {
             if n <= 48 {
@@ -184,11 +186,22 @@ impl Candidates {
             &self.keys[..k]
         };
         let t = |x: u64| x & !SLOT_MASK;
-        // Exact unless a truncated distance is shared inside the k best or with the
-        // k-th (the k-th itself counts once).
-        let tk = t(top[k - 1]);
-        if top.windows(2).any(|w| t(w[0]) == t(w[1]))
-            || self.keys.iter().filter(|&&x| t(x) == tk).count() > 1
+        // Keys with equal truncated distances are in list order, which need not be
+        // the order of their full `(d, rank)`: exact when every such pair inside the
+        // k best, and the k-th against every later key that shares its truncated
+        // distance, is in the right order (exact ties are common: pixels of equal
+        // depth either side of a query).
+        let full = |x: u64| {
+            let j = (x & SLOT_MASK) as usize;
+            (self.m[j], self.r[j])
+        };
+        let (kth, tk) = (top[k - 1], t(top[k - 1]));
+        // (The counts first: branch-free scans; the order checks only on ties.)
+        let top_ties = top.windows(2).filter(|w| t(w[0]) == t(w[1])).count() > 0;
+        let kth_ties = self.keys.iter().filter(|&&x| t(x) == tk).count() > 1;
+        if (top_ties && top.windows(2).any(|w| t(w[0]) == t(w[1]) && full(w[0]) >= full(w[1])))
+            || (kth_ties
+                && self.keys.iter().any(|&x| x > kth && t(x) == tk && full(x) <= full(kth)))
         {
             return false;
         }

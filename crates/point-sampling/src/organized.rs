@@ -46,6 +46,9 @@ const MAX_WINDOW_PX: f64 = 96.0;
 const BIG_WINDOW_PIXELS: f64 = 65_536.0;
 const BIG_WINDOWS: usize = 64;
 
+/// Pixels sampled for the threshold of [`OrganizedGrid::knn_whole_grid`].
+const WHOLE_GRID_SAMPLE: usize = 1024;
+
 /// Window rows per call of the candidate kernel.
 const WINDOW_RUNS: usize = 32;
 
@@ -489,10 +492,23 @@ impl<'a> OrganizedGrid<'a> {
     fn knn_whole_grid(&self, q: &[f32; 3], k: usize, c: &mut Candidates, row: &mut [u32]) {
         let q64 = q.map(f64::from);
         let [xs, ys, zs] = &self.planes;
+        // A threshold: the k-th smallest distance of pixels with Z > 0 taken at even
+        // steps (at least k pixels lie within it, so the k nearest do).
+        let n = self.pts.len();
+        let mut sample: Vec<f64> = (0..WHOLE_GRID_SAMPLE.min(n))
+            .map(|i| i * n / WHOLE_GRID_SAMPLE.min(n))
+            .filter(|&g| zs[g] > 0.0)
+            .map(|g| dist2_f64(&self.pts[g], q))
+            .collect();
+        let thr = if sample.len() >= k {
+            *sample.select_nth_unstable_by(k - 1, f64::total_cmp).1
+        } else {
+            f64::INFINITY
+        };
         c.clear();
         // Pixels with Z > 0 (all finite in an organised grid), then the holes (all at
         // |q|²: the k lowest indices can enter) and the others (Z ≤ 0), each once.
-        c.extend_runs(&q64, [xs, ys, zs], &[(0, self.pts.len())], f64::INFINITY, 1);
+        c.extend_runs(&q64, [xs, ys, zs], &[(0, n)], thr, 1);
         let dh = dist2_f64(&[0.0; 3], q);
         for &h in self.holes.iter().take(k) {
             c.push(dh, h + 1);

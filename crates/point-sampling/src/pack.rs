@@ -306,12 +306,68 @@ pub(crate) const RANK_MAX: usize = 64;
 /// The `k` smallest of `keys` in ascending order (as a sort's first `k`), written
 /// to `out[..k]`, by counting for every key how many keys are smaller (its rank) and
 /// storing it at that rank: the AVX-512 copy only (eight ranks per compare), for
-/// `k ≤ keys.len() ≤ RANK_MAX`. Returns false, with `out[..k]` unspecified, when it
-/// does not apply (another CPU, a longer list, `out` too short, a key equal to
+/// `k ≤ RANK_MAX`.
+///
+/// A list longer than `RANK_MAX` is cut first, into `scratch`: the keys `≤ t` are
+/// kept, `t` the k-th smallest of `RANK_MAX` keys taken at even steps through the
+/// list (at least `k` keys are `≤ t`, so the k smallest are all kept); each cut
+/// leaves about `k·n / RANK_MAX` of `n` keys, and cuts repeat until the list is
+/// short enough to rank.
+///
+/// Returns false, with `out[..k]` unspecified, when it does not apply (another CPU,
+/// `k` out of range, a cut that keeps everything, `out` too short, a key equal to
 /// `u64::MAX`) or when equal keys leave a rank below `k − 1` empty; the caller then
 /// sorts. (The window searches' keys are distinct by construction.)
 #[inline(always)]
-pub(crate) fn smallest_sorted(keys: &[u64], k: usize, out: &mut [u64]) -> bool {
+pub(crate) fn smallest_sorted(
+    keys: &[u64],
+    k: usize,
+    out: &mut [u64],
+    scratch: &mut Vec<u64>,
+) -> bool {
+    let n = keys.len();
+    if k == 0 || k > n || k > RANK_MAX || out.len() < k {
+        return false;
+    }
+    if n <= RANK_MAX {
+        return ranked(keys, k, out);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if !has_avx512() {
+        return false;
+    }
+    let mut cur: &[u64] = keys;
+    let mut first = true;
+    loop {
+        let m = cur.len();
+        if m <= RANK_MAX {
+            return ranked(cur, k, out);
+        }
+        let mut sample = [0u64; RANK_MAX];
+        for (i, s) in sample.iter_mut().enumerate() {
+            *s = cur[i * m / RANK_MAX];
+        }
+        if !ranked(&sample, k, out) {
+            return false;
+        }
+        let t = out[k - 1];
+        if first {
+            scratch.clear();
+            scratch.extend(keys.iter().copied().filter(|&x| x <= t));
+            first = false;
+        } else {
+            scratch.retain(|&x| x <= t);
+        }
+        if scratch.len() >= m {
+            return false;
+        }
+        cur = scratch;
+    }
+}
+
+/// [`smallest_sorted`] of at most `RANK_MAX` keys.
+#[inline(always)]
+fn ranked(keys: &[u64], k: usize, out: &mut [u64]) -> bool {
     let n = keys.len();
     if k == 0 || k > n || n > RANK_MAX || out.len() < k {
         return false;
@@ -479,26 +535,36 @@ mod tests {
 
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(256))]
-        /// The ranked k smallest equal a sort's, for every list length up to
-        /// `RANK_MAX` and every k; lists with equal keys are refused.
+        /// The ranked k smallest equal a sort's, for short lists and for long ones
+        /// (cut first), every k; with equal keys the answer is a sort's or refused.
         #[test]
-        fn smallest_sorted_equals_sort(seed in 0u64..100_000, n in 1usize..70, kf in 0.0f64..1.0) {
+        fn smallest_sorted_equals_sort(seed in 0u64..100_000, n in 1usize..1100, kf in 0.0f64..1.0) {
             use rand::{Rng, SeedableRng};
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            let k = ((n as f64 * kf) as usize).max(1);
-            // Distinct keys: random high bits (few values, so many share them), the
-            // position in the low bits, as the window searches build them.
+            let k = ((n.min(40) as f64 * kf) as usize).max(1);
+            let mut scratch = Vec::new();
+            // Distinct keys: random high bits (few values, so many share them, or many),
+            // the position in the low bits, as the window searches build them.
+            let few = seed % 2 == 0;
             let keys: Vec<u64> = (0..n)
-                .map(|j| (rng.random_range(0..8u64) << 62) | (rng.random_range(0..4u64) << 20) | j as u64)
+                .map(|j| {
+                    let high = if few {
+                        (rng.random_range(0..4u64) << 62) | (rng.random_range(0..4u64) << 20)
+                    } else {
+                        rng.random_range(0..1u64 << 50) << 12
+                    };
+                    high | j as u64
+                })
                 .collect();
             let mut out = vec![0u64; k];
-            let done = smallest_sorted(&keys, k, &mut out);
+            let done = smallest_sorted(&keys, k, &mut out, &mut scratch);
             let mut want = keys.clone();
             want.sort_unstable();
             if done {
                 prop_assert_eq!(&out[..], &want[..k]);
             } else {
-                prop_assert!(n > RANK_MAX || !cfg!(target_arch = "x86_64") || !has_avx512());
+                // Distinct keys are refused only without AVX-512.
+                prop_assert!(!cfg!(target_arch = "x86_64") || !has_avx512());
             }
             // With equal keys the answer is a sort's or refused, never wrong.
             for (a, b) in [(0, n - 1), (n / 2, n / 2 + 1), (0, 1)] {
@@ -510,13 +576,15 @@ mod tests {
                 let mut out = vec![0u64; k];
                 let mut want = dup.clone();
                 want.sort_unstable();
-                if smallest_sorted(&dup, k, &mut out) {
+                if smallest_sorted(&dup, k, &mut out, &mut scratch) {
                     prop_assert_eq!(&out[..], &want[..k]);
                 }
             }
             let mut with_max = keys.clone();
             with_max[n / 2] = u64::MAX;
-            prop_assert!(!smallest_sorted(&with_max, k, &mut out));
+            if n <= RANK_MAX {
+                prop_assert!(!smallest_sorted(&with_max, k, &mut out, &mut scratch));
+            }
         }
     }
 
