@@ -1,16 +1,21 @@
-//! The candidate kernel of the window searches: squared distances from a query to
-//! runs of points held as f64 coordinate planes, and a left-pack of the candidates
-//! within a threshold into a list (one entry per kept candidate, in point order), and
-//! the ranked top-k of short lists.
+//! The AVX-512 kernels of the searches, each behind a safe wrapper that checks every
+//! length its masked loads and stores rely on, with the scalar code (or the sort) as
+//! the path of other CPUs and as the reference:
 //!
-//! [`pack_runs`] runs the AVX-512 copy (`pack_runs_avx512`: eight candidates per
-//! step, `vcompress` for the pack) when the CPU has AVX-512F/VL, else the scalar loop
-//! (`pack_runs_scalar`, the reference). Both give the same list bit for bit: the
-//! distance is `(dx² + dy²) + dz²` with separate multiplies and adds in that order
-//! (Rust never fuses them into an FMA, and neither do these intrinsics), and the same
-//! candidates pass. A window's rows go to one call (the set-up and the dispatch are
-//! paid once per window, not once per row). The property tests below hold the copies
-//! equal.
+//! * [`pack_runs`], the candidate kernel of the window searches: squared distances
+//!   from a query to runs of points held as f64 coordinate planes, and a left-pack of
+//!   the candidates within a threshold into a list (one entry per kept candidate, in
+//!   point order; eight candidates per step, `vcompress` for the pack). A window's
+//!   rows go to one call, so the set-up and the dispatch are paid once per window;
+//! * [`smallest_sorted`], the ranked top-k of a candidate list: each key's rank (the
+//!   number of smaller keys) counted eight keys per compare, the key stored at its
+//!   rank; long lists are cut by a sampled threshold first;
+//! * [`scatter_block`], one point's block of the pixel → point scatter.
+//!
+//! Every copy gives the reference's result bit for bit: the distance is
+//! `(dx² + dy²) + dz²` with separate multiplies and adds in that order (Rust never
+//! fuses them into an FMA, and neither do these intrinsics), and the comparisons are
+//! the same. The property tests below hold the copies equal.
 
 /// What [`pack_runs`] writes for a kept candidate, point `g` of the planes (distance
 /// `d`, list position `p`): `key = (d.to_bits() & and) | or`, plus `p` when `POS`;
