@@ -84,8 +84,19 @@ pub(crate) fn pack_runs<const POS: bool, const ZPOS: bool>(
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn has_avx512() -> bool {
+    #[cfg(test)]
+    if SCALAR_ONLY.with(std::cell::Cell::get) {
+        return false;
+    }
     std::arch::is_x86_feature_detected!("avx512f")
         && std::arch::is_x86_feature_detected!("avx512vl")
+}
+
+#[cfg(test)]
+thread_local! {
+    /// Test builds: switches the AVX-512 copies off on this thread, so that tests can
+    /// run the other CPUs' paths here.
+    pub(crate) static SCALAR_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
 /// The scalar loop of [`pack_runs`] (the reference, and the path of CPUs without

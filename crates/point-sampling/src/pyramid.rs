@@ -530,6 +530,41 @@ mod tests {
         }
     }
 
+    /// The paths of CPUs without AVX-512 (scalar candidate loop, sorts, AVX2 / scalar
+    /// scatter rows) give the same pyramid as the AVX-512 kernels, on a surface with
+    /// quantised depth (exact ties) and holes.
+    #[test]
+    fn paths_without_avx512_give_the_same_pyramid() {
+        let (w, h) = (160, 120);
+        let kk = k(w, h);
+        let mut map = xyz_map(&kk);
+        for p in &mut map {
+            if p[2] > 0.0 {
+                let z = (p[2] * 100.0).round() / 100.0;
+                *p = [p[0] / p[2] * z, p[1] / p[2] * z, z];
+            }
+        }
+        let mut cloud: Vec<[f32; 3]> =
+            map.iter().copied().filter(|p| p[2] > 0.0).step_by(3).take(4000).collect();
+        let n = cloud.len();
+        for i in 0..n {
+            cloud.swap(i, (i * 7919) % n);
+        }
+        let cfg = PyramidConfig::default();
+        let build = || IndexPyramid::build(&cloud, &map, w, h, &kk, &cfg).unwrap();
+        let with_kernels = build();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .start_handler(|_| crate::pack::SCALAR_ONLY.with(|c| c.set(true)))
+            .build()
+            .unwrap();
+        let without = pool.install(|| {
+            crate::pack::SCALAR_ONLY.with(|c| c.set(true));
+            build()
+        });
+        assert_eq!(with_kernels, without);
+    }
+
     #[test]
     fn too_small_inputs_are_errors() {
         let kk = k(64, 48);
