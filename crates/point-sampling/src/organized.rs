@@ -662,6 +662,25 @@ impl<'a> OrganizedGrid<'a> {
     }
 }
 
+/// The projection `(u, v)` (pixels) of one pixel's xyz for the grid's bounds, and
+/// whether it projects (finite coordinates, `Z > 0`, finite `u`, `v`: `QProj`'s
+/// test). One division: `x·(1/z)` rounds a few ulp off `QProj`'s `x/z`, far inside
+/// the bounds' margin (≥ 10⁻³ pixels). Without branches (`&`, not `&&`), for the
+/// SIMD row loops.
+#[inline(always)]
+fn project_lane(proj: &Projection, x: f64, y: f64, z: f64) -> (f64, f64, bool) {
+    let rz = 1.0 / z;
+    let u = proj.fx * x * rz + proj.cx;
+    let v = proj.fy * y * rz + proj.cy;
+    let ok = (x.abs() < f64::INFINITY)
+        & (y.abs() < f64::INFINITY)
+        & (z < f64::INFINITY)
+        & (z > 0.0)
+        & (u.abs() < f64::INFINITY)
+        & (v.abs() < f64::INFINITY);
+    (u, v, ok)
+}
+
 /// One grid row of [`OrganizedGrid::new`]: the f64 coordinate planes of the row's
 /// pixels `p` (nominal `u = s·j`, `v = v_nom`) into `x`, `y`, `z`, and the largest
 /// `|u − s·j|`, `|v − v_nom|` (pixels) of their re-projections ([`QProj`]'s
@@ -684,18 +703,7 @@ fn row_planes_dev(
     for j in 0..n {
         let (xj, yj, zj) = (f64::from(p[j][0]), f64::from(p[j][1]), f64::from(p[j][2]));
         (x[j], y[j], z[j]) = (xj, yj, zj);
-        // One division: `x·(1/z)` rounds a few ulp off `QProj`'s `x/z`, far inside
-        // the bounds' margin (≥ 10⁻³ pixels).
-        let rz = 1.0 / zj;
-        let u = proj.fx * xj * rz + proj.cx;
-        let v = proj.fy * yj * rz + proj.cy;
-        // `&`, not `&&`: no branches.
-        let ok = (xj.abs() < f64::INFINITY)
-            & (yj.abs() < f64::INFINITY)
-            & (zj < f64::INFINITY)
-            & (zj > 0.0)
-            & (u.abs() < f64::INFINITY)
-            & (v.abs() < f64::INFINITY);
+        let (u, v, ok) = project_lane(proj, xj, yj, zj);
         let (eu, ev) = ((u - s * j as f64).abs(), (v - v_nom).abs());
         du = if ok && eu > du { eu } else { du };
         dv = if ok && ev > dv { ev } else { dv };
@@ -725,18 +733,7 @@ fn cert_row(
     let (oiku, oikv, om) = (&mut oiku[..n], &mut oikv[..n], &mut om[..n]);
     for j in 0..n {
         let (xj, yj, zj) = (x[j], y[j], z[j]);
-        // One division: `x·(1/z)` rounds a few ulp off `QProj`'s `x/z`, far inside
-        // the bounds' margin (≥ 10⁻³ pixels).
-        let rz = 1.0 / zj;
-        let u = proj.fx * xj * rz + proj.cx;
-        let v = proj.fy * yj * rz + proj.cy;
-        // `&`, not `&&`: no branches.
-        let ok = (xj.abs() < f64::INFINITY)
-            & (yj.abs() < f64::INFINITY)
-            & (zj < f64::INFINITY)
-            & (zj > 0.0)
-            & (u.abs() < f64::INFINITY)
-            & (v.abs() < f64::INFINITY);
+        let (u, v, ok) = project_lane(proj, xj, yj, zj);
         // `1/k_u = Z / (f_x·√(X² + Z²))` in one division (a few ulp off `1/QProj::ku`,
         // as above).
         let iku = zj / (proj.fx * (xj * xj + zj * zj).sqrt());
