@@ -37,7 +37,7 @@
 //! * when the set has fewer than `k` points the result holds all of them.
 
 use crate::kbest::{index_of, key_dist, key_rank, rank_of, Candidates, TopK};
-use crate::pack::{pack_runs, smallest_sorted, PackSpec, PACK_SLACK};
+use crate::pack::{pack_runs, smallest_sorted, PackSpec, PACK_SLACK, WINDOW_RUNS};
 
 /// Pinhole projection used to bin points: `u = fx·X/Z + cx`, `v = fy·Y/Z + cy`
 /// (pixels). `fx`, `fy` must be finite and positive.
@@ -122,9 +122,6 @@ impl WindowScratch {
         }
     }
 }
-
-/// Window rows per call of the candidate kernel ([`pack_runs`]).
-const WINDOW_RUNS: usize = 32;
 
 /// List-position bits of the fast window path's keys (lists up to `2^FAST_BITS`).
 const FAST_BITS: u32 = 10;

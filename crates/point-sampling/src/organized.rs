@@ -33,7 +33,7 @@ use rayon::prelude::*;
 
 use crate::grid_knn::{dist2_f64, floor_i64, IndexError, ProjectedIndex, Projection};
 use crate::kbest::{key_dist, key_rank, Candidates};
-use crate::pack::scatter_block;
+use crate::pack::{scatter_block, WINDOW_RUNS};
 
 /// Widest window half-width (pixels) the direct searches try before handing the query
 /// to the general index.
@@ -48,9 +48,6 @@ const BIG_WINDOWS: usize = 64;
 
 /// Pixels sampled for the threshold of [`OrganizedGrid::knn_whole_grid`].
 const WHOLE_GRID_SAMPLE: usize = 1024;
-
-/// Window rows per call of the candidate kernel.
-const WINDOW_RUNS: usize = 32;
 
 /// Queries per [`OrganizedGrid::knn_rows`] call the direct search cannot answer that
 /// are searched over the whole grid; beyond, the general index is built.
@@ -757,7 +754,13 @@ fn cert_row(
 /// Results are identical on every path: Rust never fuses `a·b + c` into an FMA.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx2", "x86_64+avx512f+avx512vl+avx512bw"))]
-fn scatter_row(p: &[f64; 3], pi: u32, [x, y, z]: [&[f64]; 3], bd: &mut [f64], bi: &mut [u32]) {
+pub(crate) fn scatter_row(
+    p: &[f64; 3],
+    pi: u32,
+    [x, y, z]: [&[f64]; 3],
+    bd: &mut [f64],
+    bi: &mut [u32],
+) {
     let n = bd.len().min(bi.len()).min(x.len()).min(y.len()).min(z.len());
     let (x, y, z, bd, bi) = (&x[..n], &y[..n], &z[..n], &mut bd[..n], &mut bi[..n]);
     for j in 0..n {

@@ -27,6 +27,10 @@ pub(crate) struct PackSpec {
     pub base: u32,
 }
 
+/// Runs (window rows) the window searches pass to one [`pack_runs`] call at most
+/// (their run lists live on the stack).
+pub(crate) const WINDOW_RUNS: usize = 32;
+
 /// Slack [`pack_runs`] needs beyond `len + n` in both output lists (the vector copy
 /// stores whole registers).
 pub(crate) const PACK_SLACK: usize = 8;
@@ -463,6 +467,33 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    /// `n` test points: the origin (a hole), a point behind the camera, NaN
+    /// coordinates in front of and behind it, the point `[0.25, −0.5, 0.75]` the
+    /// tests query (distance 0), and points on a 1/256 lattice (exact ties).
+    fn test_points(rng: &mut impl rand::Rng, n: usize) -> Vec<[f64; 3]> {
+        (0..n)
+            .map(|_| match rng.random_range(0..9) {
+                0 => [0.0; 3],
+                1 => [0.1, -0.2, -0.5],
+                2 => [f64::NAN, 0.1, 0.5],
+                3 => [f64::NAN, 0.1, -0.5],
+                4 => [0.25, -0.5, 0.75],
+                _ => [0, 1, 2].map(|_| f64::from(rng.random_range(-300i32..300)) / 256.0),
+            })
+            .collect()
+    }
+
+    /// `(a − b)²` summed as the kernels do, `(dx² + dy²) + dz²`.
+    fn d2(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+        let (dx, dy, dz) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+        dx * dx + dy * dy + dz * dz
+    }
+
+    /// The f64 coordinate planes of `pts`.
+    fn planes_of(pts: &[[f64; 3]]) -> [Vec<f64>; 3] {
+        [0, 1, 2].map(|c| pts.iter().map(|p| p[c]).collect())
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(256))]
         /// Whichever copy runs gives the scalar reference's list bit for bit (keys,
@@ -479,15 +510,7 @@ mod tests {
         ) {
             use rand::{Rng, SeedableRng};
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            let pts: Vec<[f64; 3]> = (0..n)
-                .map(|_| match rng.random_range(0..8) {
-                    0 => [0.0; 3],
-                    1 => [0.1, -0.2, -0.5],
-                    2 => [f64::NAN, 0.1, 0.5],
-                    3 => [0.25, -0.5, 0.75],
-                    _ => [0, 1, 2].map(|_| f64::from(rng.random_range(-300i32..300)) / 256.0),
-                })
-                .collect();
+            let pts = test_points(&mut rng, n);
             // Runs: up to five ordered, possibly empty, possibly overlapping ranges.
             let runs: Vec<(usize, usize)> = (0..rng.random_range(0..6))
                 .map(|_| {
@@ -497,13 +520,10 @@ mod tests {
                 .collect();
             let q = [0.25, -0.5, 0.75];
             // Thresholds: fixed ones, and one exactly at a candidate's distance (a tie).
-            let d_of = |p: &[f64; 3]| {
-                let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
-                dx * dx + dy * dy + dz * dz
-            };
+            let d_of = |p: &[f64; 3]| d2(p, &q);
             let tie = pts.last().map_or(0.5, d_of);
             let thr = [0.0, 0.1, 0.5, 1.0, 3.0, f64::INFINITY, tie][thr_q];
-            let planes: [Vec<f64>; 3] = [0, 1, 2].map(|c| pts.iter().map(|p| p[c]).collect());
+            let planes = planes_of(&pts);
             let [x, y, z] = &planes;
             let spec = if pos {
                 PackSpec { and: !1023, or: 0, base: 17 }
@@ -622,21 +642,11 @@ mod tests {
             let (g0, b0) = (rng.random_range(0..3), rng.random_range(0..3));
             let np = g0 + rows * gs + 2;
             let nb = b0 + rows * bs + 2;
-            let pts: Vec<[f64; 3]> = (0..np)
-                .map(|_| match rng.random_range(0..8) {
-                    0 => [0.0; 3],
-                    1 => [f64::NAN, 0.1, -0.5],
-                    2 => [0.25, -0.5, 0.75],
-                    _ => [0, 1, 2].map(|_| f64::from(rng.random_range(-300i32..300)) / 256.0),
-                })
-                .collect();
+            let pts = test_points(&mut rng, np);
             let p = [0.25, -0.5, 0.75];
-            let planes: [Vec<f64>; 3] = [0, 1, 2].map(|c| pts.iter().map(|q| q[c]).collect());
+            let planes = planes_of(&pts);
             let [x, y, z] = &planes;
-            let d_of = |q: &[f64; 3]| {
-                let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
-                dx * dx + dy * dy + dz * dz
-            };
+            let d_of = |q: &[f64; 3]| d2(&p, q);
             // Bests: infinite, exact ties with the new point (either index order), or
             // random.
             let mut bd: Vec<f64> = vec![f64::INFINITY; nb];
@@ -661,15 +671,8 @@ mod tests {
                     }
                 }
             }
-            let scalar = |p: &[f64; 3], pi: u32, [x, y, z]: [&[f64]; 3], bd: &mut [f64], bi: &mut [u32]| {
-                for j in 0..bd.len() {
-                    let (dx, dy, dz) = (p[0] - x[j], p[1] - y[j], p[2] - z[j]);
-                    let d = dx * dx + dy * dy + dz * dz;
-                    if d < bd[j] || (d == bd[j] && pi < bi[j]) {
-                        (bd[j], bi[j]) = (d, pi);
-                    }
-                }
-            };
+            // Other CPUs' path: the row update the scatter passes.
+            let scalar = crate::organized::scatter_row;
             let ok = scatter_block(&p, pi, [x, y, z], (g0, gs), &mut bd, &mut bi, (b0, bs), (rows, cols), scalar);
             prop_assert!(ok);
             prop_assert_eq!(bd.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),

@@ -468,18 +468,24 @@ mod tests {
             .collect()
     }
 
+    /// Every `step`-th valid pixel of `map`, at most `n`, in a fixed permuted order.
+    fn permuted_cloud(map: &[[f32; 3]], step: usize, n: usize) -> Vec<[f32; 3]> {
+        let mut cloud: Vec<[f32; 3]> =
+            map.iter().copied().filter(|p| p[2] > 0.0).step_by(step).take(n).collect();
+        let n = cloud.len();
+        for i in 0..n {
+            cloud.swap(i, (i * 7919) % n);
+        }
+        cloud
+    }
+
     #[test]
     fn shapes_and_brute_force_equality() {
         let (w, h) = (64, 48);
         let kk = k(w, h);
         let map = xyz_map(&kk);
         // 1200 points: every other valid pixel, permuted.
-        let mut cloud: Vec<[f32; 3]> =
-            map.iter().copied().filter(|p| p[2] > 0.0).step_by(2).take(1200).collect();
-        let n = cloud.len();
-        for i in 0..n {
-            cloud.swap(i, (i * 7919) % n);
-        }
+        let cloud = permuted_cloud(&map, 2, 1200);
         let cfg = PyramidConfig::default();
         let p = IndexPyramid::build(&cloud, &map, w, h, &kk, &cfg).unwrap();
         assert_eq!(p.n_points, vec![1200, 300, 75, 18, 4]);
@@ -544,12 +550,7 @@ mod tests {
                 *p = [p[0] / p[2] * z, p[1] / p[2] * z, z];
             }
         }
-        let mut cloud: Vec<[f32; 3]> =
-            map.iter().copied().filter(|p| p[2] > 0.0).step_by(3).take(4000).collect();
-        let n = cloud.len();
-        for i in 0..n {
-            cloud.swap(i, (i * 7919) % n);
-        }
+        let cloud = permuted_cloud(&map, 3, 4000);
         let cfg = PyramidConfig::default();
         let build = || IndexPyramid::build(&cloud, &map, w, h, &kk, &cfg).unwrap();
         let with_kernels = build();
