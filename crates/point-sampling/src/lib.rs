@@ -14,6 +14,7 @@ pub mod normalspeed;
 pub mod organized;
 mod pack;
 pub mod pyramid;
+pub mod simd;
 pub mod voxel_knn;
 
 pub use ffb6d::{prepare_ffb6d, Ffb6dConfig, Ffb6dInput};

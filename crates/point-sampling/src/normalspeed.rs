@@ -26,6 +26,7 @@
 use dks_geom::{DepthMap, Intrinsics};
 use rayon::prelude::*;
 
+use crate::simd::simd_copies;
 use crate::SampleError;
 
 /// Parameters of `normalSpeed.depth_normal`; [`Default`] is FFB6D's call
@@ -67,15 +68,18 @@ pub fn depth_to_mm_ffb6d(depth: &DepthMap) -> Vec<u16> {
     out
 }
 
+simd_copies! {
 /// [`depth_to_mm_ffb6d`] of one run of pixels, branch-free: `round(x)` (half away
 /// from zero) of `x = z·10⁴` and `floor(raw / 10)` in integers, exact for
 /// `0 < x < 655360`; larger `x` is clamped first (the result saturates at 65535
 /// either way), invalid depth gives 0. Avoids a libm `round` call per pixel on
-/// baseline x86-64 and runs in SIMD lanes (compiled for AVX2 as well and picked at run
-/// time, `multiversion`; its dispatch is the only `unsafe`).
-#[allow(unsafe_code)]
-#[multiversion::multiversion(targets("x86_64+avx2"))]
-fn depth_to_mm_row(z: &[f32], out: &mut [u16]) {
+/// baseline x86-64 and runs in SIMD lanes (baseline and AVX2 copies,
+/// [`crate::simd`]).
+fn depth_to_mm_row(z: &[f32], out: &mut [u16]) = depth_to_mm_row_body for [Avx2];
+}
+
+#[inline(always)]
+fn depth_to_mm_row_body(z: &[f32], out: &mut [u16]) {
     let n = z.len().min(out.len());
     for (o, &z) in out[..n].iter_mut().zip(&z[..n]) {
         // `is_valid_value`: finite and > 0.
@@ -194,16 +198,26 @@ fn block_fits_i32(p: &NormalSpeedParams) -> bool {
 /// AVX2 vectors.
 const BLOCK_LANES: usize = 16;
 
+simd_copies! {
 /// normalSpeed's raw normals ([`raw_at`], the same values) of the 3×3 block of pixels
 /// centred at `(u, v)`, row-major; every one of them must be processable, and `p` must
 /// pass [`block_fits_i32`]. The 9 pixels are SIMD lanes: the neighbour sums run in
 /// i32 (exact under [`block_fits_i32`]; `raw_at` uses i64), the normalisation in f32
 /// with the same operations as `raw_at` (IEEE `sqrt` and division are correctly
-/// rounded in every lane). Compiled for AVX2 as well and picked at run time
-/// (`multiversion`; its dispatch is the only `unsafe`).
-#[allow(unsafe_code)]
-#[multiversion::multiversion(targets("x86_64+avx2"))]
+/// rounded in every lane). Baseline and AVX2 copies ([`crate::simd`]).
 fn raw_block(
+    d: &[u16],
+    w: usize,
+    u: usize,
+    v: usize,
+    fx: f32,
+    fy: f32,
+    p: &NormalSpeedParams,
+) -> [[f32; 3]; 9] = raw_block_body for [Avx2];
+}
+
+#[inline(always)]
+fn raw_block_body(
     d: &[u16],
     w: usize,
     u: usize,
@@ -530,14 +544,24 @@ mod tests {
                 rng.random_range(0.0..80.0f32)
             };
         }
-        for (z, mm) in d.data.iter().zip(depth_to_mm_ffb6d(&d)) {
-            let want = if DepthMap::is_valid_value(*z) {
-                ((*z as f64 * 10000.0).round() / 10.0).floor().min(65535.0) as u16
-            } else {
-                0
-            };
-            assert_eq!(mm, want, "z = {z}");
-        }
+        let want: Vec<u16> = d
+            .data
+            .iter()
+            .map(|&z| {
+                if DepthMap::is_valid_value(z) {
+                    ((z as f64 * 10000.0).round() / 10.0).floor().min(65535.0) as u16
+                } else {
+                    0
+                }
+            })
+            .collect();
+        assert_eq!(depth_to_mm_ffb6d(&d), want);
+        // Every copy of the row kernel (the rayon workers above run the best one).
+        crate::simd::for_each_supported(|level| {
+            let mut mm = vec![0u16; d.data.len()];
+            depth_to_mm_row(&d.data, &mut mm);
+            assert!(mm == want, "level {level}");
+        });
     }
 
     #[test]
@@ -595,12 +619,18 @@ mod tests {
             };
             prop_assume!(block_fits_i32(&p));
             let (fx, fy) = (rng.random_range(100.0..2000.0f32), rng.random_range(100.0..2000.0f32));
-            for v in r + 1..h - r - 2 {
-                for u in r + 1..w - r - 2 {
-                    let b = raw_block(&d, w, u, v, fx, fy, &p);
-                    for (l, got) in b.iter().enumerate() {
-                        let want = raw_at(&d, w, u + l % 3 - 1, v + l / 3 - 1, fx, fy, &p);
-                        prop_assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits), "({}, {}) lane {}", u, v, l);
+            // Every copy this CPU can run.
+            for level in crate::simd::SimdLevel::supported() {
+                for v in r + 1..h - r - 2 {
+                    for u in r + 1..w - r - 2 {
+                        crate::simd::set_thread_cap(Some(level));
+                        let b = raw_block(&d, w, u, v, fx, fy, &p);
+                        crate::simd::set_thread_cap(None);
+                        for (l, got) in b.iter().enumerate() {
+                            let want = raw_at(&d, w, u + l % 3 - 1, v + l / 3 - 1, fx, fy, &p);
+                            prop_assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits),
+                                "({}, {}) lane {} level {}", u, v, l, level);
+                        }
                     }
                 }
             }

@@ -34,6 +34,7 @@ use rayon::prelude::*;
 use crate::grid_knn::{dist2_f64, floor_i64, IndexError, ProjectedIndex, Projection};
 use crate::kbest::{key_dist, key_rank, Candidates};
 use crate::pack::{scatter_block, WINDOW_RUNS};
+use crate::simd::simd_copies;
 
 /// Widest window half-width (pixels) the direct searches try before handing the query
 /// to the general index.
@@ -678,14 +679,25 @@ fn project_lane(proj: &Projection, x: f64, y: f64, z: f64) -> (f64, f64, bool) {
     (u, v, ok)
 }
 
+simd_copies! {
 /// One grid row of [`OrganizedGrid::new`]: the f64 coordinate planes of the row's
 /// pixels `p` (nominal `u = s·j`, `v = v_nom`) into `x`, `y`, `z`, and the largest
 /// `|u − s·j|`, `|v − v_nom|` (pixels) of their re-projections ([`QProj`]'s
 /// formulas) over the pixels that project; `ok[j]`: whether pixel `j` projects, and
-/// their number. Without branches, so the divisions run two per instruction.
-#[allow(unsafe_code)]
-#[multiversion::multiversion(targets("x86_64+avx2"))]
+/// their number. Without branches, so the divisions run two per instruction
+/// (baseline and AVX2 copies, [`crate::simd`]).
 fn row_planes_dev(
+    proj: &Projection,
+    s: f64,
+    v_nom: f64,
+    p: &[[f32; 3]],
+    planes: [&mut [f64]; 3],
+    ok_out: &mut [bool],
+) -> (f64, f64, usize) = row_planes_dev_body for [Avx2];
+}
+
+#[inline(always)]
+fn row_planes_dev_body(
     proj: &Projection,
     s: f64,
     v_nom: f64,
@@ -710,13 +722,22 @@ fn row_planes_dev(
     (du, dv, n_ok)
 }
 
+simd_copies! {
 /// One grid row of [`OrganizedGrid::pixel_certs`] from the row's coordinate planes
 /// (nominal `u = s·j`, `v = v_nom`): `[z, du, dv, iku, ikv, margin]` of
 /// [`PixCerts`], all 0 for a pixel that does not project. [`QProj`]'s formulas,
-/// without branches.
-#[allow(unsafe_code)]
-#[multiversion::multiversion(targets("x86_64+avx2"))]
+/// without branches (baseline and AVX2 copies, [`crate::simd`]).
 fn cert_row(
+    proj: &Projection,
+    s: f64,
+    v_nom: f64,
+    planes: [&[f64]; 3],
+    out: [&mut [f64]; 6],
+) = cert_row_body for [Avx2];
+}
+
+#[inline(always)]
+fn cert_row_body(
     proj: &Projection,
     s: f64,
     v_nom: f64,
@@ -745,30 +766,32 @@ fn cert_row(
     }
 }
 
+simd_copies! {
 /// One row of the scatter of [`OrganizedGrid::nn_of_points`]: for every pixel `j` of
 /// the row (coordinates `x[j]`, `y[j]`, `z[j]`, m), point `pi` at `p` replaces the
 /// best so far (`bd[j]`, squared m; `bi[j]`) when it is nearer, or as near with a
-/// lower index. Branch-free (the winner changes unpredictably) and on equal-length
-/// slices, so the compiler runs it in SIMD lanes; compiled for AVX2 and AVX-512 as
-/// well and picked at run time (`multiversion`; its dispatch is the only `unsafe`).
-/// Results are identical on every path: Rust never fuses `a·b + c` into an FMA.
-#[allow(unsafe_code)]
-#[multiversion::multiversion(targets("x86_64+avx2", "x86_64+avx512f+avx512vl+avx512bw"))]
+/// lower index (a NaN best or distance is never replaced / never wins). Branch-free
+/// (the winner changes unpredictably) and on equal-length slices, so the compiler
+/// runs it in SIMD lanes; baseline, AVX2 and AVX-512 copies ([`crate::simd`]).
 pub(crate) fn scatter_row(
     p: &[f64; 3],
     pi: u32,
-    [x, y, z]: [&[f64]; 3],
+    planes: [&[f64]; 3],
     bd: &mut [f64],
     bi: &mut [u32],
-) {
+) = scatter_row_body for [Avx512, Avx2];
+}
+
+#[inline(always)]
+fn scatter_row_body(p: &[f64; 3], pi: u32, [x, y, z]: [&[f64]; 3], bd: &mut [f64], bi: &mut [u32]) {
     let n = bd.len().min(bi.len()).min(x.len()).min(y.len()).min(z.len());
     let (x, y, z, bd, bi) = (&x[..n], &y[..n], &z[..n], &mut bd[..n], &mut bi[..n]);
     for j in 0..n {
         let (dx, dy, dz) = (p[0] - x[j], p[1] - y[j], p[2] - z[j]);
         let d = dx * dx + dy * dy + dz * dz;
         let better = (d < bd[j]) | ((d == bd[j]) & (pi < bi[j]));
-        // `min` rather than a select keeps the store unconditional (d is never NaN).
-        bd[j] = bd[j].min(d);
+        // A select, not `min`: `min` would replace a NaN best.
+        bd[j] = if better { d } else { bd[j] };
         bi[j] = if better { pi } else { bi[j] };
     }
 }
@@ -982,17 +1005,36 @@ mod tests {
                     }
                 })
                 .collect();
-            let mut planes = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
-            let mut ok = vec![false; n];
-            let [x, y, z] = &mut planes;
-            let (du, dv, n_ok) =
-                row_planes_dev(&p, s as f64, v_nom, &pts, [x, y, z], &mut ok);
-            let mut certs = [0, 1, 2, 3, 4, 5].map(|_| vec![f64::NAN; n]);
-            {
-                let [cz, cdu, cdv, ciku, cikv, cm] = &mut certs;
-                let [x, y, z] = &planes;
-                cert_row(&p, s as f64, v_nom, [x, y, z], [cz, cdu, cdv, ciku, cikv, cm]);
+            // Both kernels at one SIMD level; every copy must give the baseline's bits.
+            let kernels = |level: crate::simd::SimdLevel| {
+                crate::simd::set_thread_cap(Some(level));
+                let mut planes = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+                let mut ok = vec![false; n];
+                let [x, y, z] = &mut planes;
+                let (du, dv, n_ok) =
+                    row_planes_dev(&p, s as f64, v_nom, &pts, [x, y, z], &mut ok);
+                let mut certs = [0, 1, 2, 3, 4, 5].map(|_| vec![f64::NAN; n]);
+                {
+                    let [cz, cdu, cdv, ciku, cikv, cm] = &mut certs;
+                    let [x, y, z] = &planes;
+                    cert_row(&p, s as f64, v_nom, [x, y, z], [cz, cdu, cdv, ciku, cikv, cm]);
+                }
+                crate::simd::set_thread_cap(None);
+                (du, dv, n_ok, planes, ok, certs)
+            };
+            // Every output as raw bits, so NaNs compare too.
+            let bits = |level| {
+                let (du, dv, n_ok, planes, ok, certs) = kernels(level);
+                let mut b = vec![du.to_bits(), dv.to_bits(), n_ok as u64];
+                b.extend(planes.iter().chain(&certs).flatten().map(|v: &f64| v.to_bits()));
+                b.extend(ok.iter().map(|&o| u64::from(o)));
+                b
+            };
+            let base_bits = bits(crate::simd::SimdLevel::Scalar);
+            for level in crate::simd::SimdLevel::supported() {
+                prop_assert_eq!(bits(level), base_bits.clone(), "level {}", level);
             }
+            let (du, dv, n_ok, planes, ok, certs) = kernels(crate::simd::SimdLevel::Scalar);
             let close = |a: f64, b: f64| (a - b).abs() <= 1e-14 * a.abs().max(b.abs()).max(1.0);
             let near = |a: f64, b: f64, px: f64| (a - b).abs() <= 1e-12 * (1.0 + px);
             let (mut du_ref, mut dv_ref, mut px_max) = (0.0f64, 0.0f64, 0.0f64);
@@ -1028,8 +1070,8 @@ mod tests {
 
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(64))]
-        /// The scatter's SIMD row kernel (whichever CPU path runs) gives bit for bit
-        /// what the scalar one-pixel update gives, ties and holes included.
+        /// Every copy of the scatter's row kernel gives bit for bit what the scalar
+        /// one-pixel update gives: ties, holes, NaN pixels and NaN or infinite bests.
         #[test]
         fn scatter_row_equals_the_scalar_update(
             seed in 0u64..10_000,
@@ -1039,21 +1081,26 @@ mod tests {
             use rand::{Rng, SeedableRng};
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             let pts: Vec<[f32; 3]> = (0..n)
-                .map(|_| match rng.random_range(0..6) {
+                .map(|_| match rng.random_range(0..7) {
                     0 => [0.0; 3],
                     1 => [0.1, -0.2, -0.5],
+                    2 => [f32::NAN, 0.1, 0.5],
                     _ => [0, 1, 2].map(|_| (rng.random_range(-300..300) as f32) / 256.0),
                 })
                 .collect();
-            let q: [f32; 3] = pts.first().copied().unwrap_or([0.25, 0.5, 0.75]);
+            let q: [f32; 3] = [0.25, 0.5, 0.75];
             let planes: [Vec<f64>; 3] =
                 [0, 1, 2].map(|c| pts.iter().map(|p| f64::from(p[c])).collect());
             let [x, y, z] = &planes;
             let q64 = q.map(f64::from);
-            let mut bd: Vec<f64> = (0..n)
-                .map(|j| if j % 3 == 0 { f64::INFINITY } else { dist2_f64(&pts[j], &q) })
+            let bd: Vec<f64> = (0..n)
+                .map(|j| match j % 4 {
+                    0 => f64::INFINITY,
+                    1 => f64::NAN,
+                    _ => dist2_f64(&pts[j], &q),
+                })
                 .collect();
-            let mut bi: Vec<u32> = (0..n).map(|_| rng.random_range(0..100)).collect();
+            let bi: Vec<u32> = (0..n).map(|_| rng.random_range(0..100)).collect();
             let (mut bd_ref, mut bi_ref) = (bd.clone(), bi.clone());
             for j in 0..n {
                 let dj = dist2_f64(&q, &pts[j]);
@@ -1061,10 +1108,15 @@ mod tests {
                     (bd_ref[j], bi_ref[j]) = (dj, pi);
                 }
             }
-            scatter_row(&q64, pi, [x, y, z], &mut bd, &mut bi);
-            prop_assert_eq!(bd.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                bd_ref.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
-            prop_assert_eq!(bi, bi_ref);
+            for level in crate::simd::SimdLevel::supported() {
+                crate::simd::set_thread_cap(Some(level));
+                let (mut bd, mut bi) = (bd.clone(), bi.clone());
+                scatter_row(&q64, pi, [x, y, z], &mut bd, &mut bi);
+                crate::simd::set_thread_cap(None);
+                prop_assert_eq!(bd.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    bd_ref.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "level {}", level);
+                prop_assert_eq!(&bi, &bi_ref, "level {}", level);
+            }
         }
     }
 }

@@ -84,23 +84,11 @@ pub(crate) fn pack_runs<const POS: bool, const ZPOS: bool>(
     Some(pack_runs_scalar::<POS, ZPOS>(q, [x, y, z], runs, thr, spec, keys, ids, len))
 }
 
-/// Whether the AVX-512 copies run (`std`'s detection caches the answer).
+/// Whether the AVX-512 copies run ([`crate::simd::active`]).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn has_avx512() -> bool {
-    #[cfg(test)]
-    if SCALAR_ONLY.with(std::cell::Cell::get) {
-        return false;
-    }
-    std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512vl")
-}
-
-#[cfg(test)]
-thread_local! {
-    /// Test builds: switches the AVX-512 copies off on this thread, so that tests can
-    /// run the other CPUs' paths here.
-    pub(crate) static SCALAR_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    crate::simd::active() == crate::simd::SimdLevel::Avx512
 }
 
 /// The scalar loop of [`pack_runs`] (the reference, and the path of CPUs without
@@ -465,6 +453,7 @@ unsafe fn ranks_avx512<const NV: usize>(keys: &[u64], k: usize, out: &mut [u64])
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::simd::{set_thread_cap, SimdLevel};
     use proptest::prelude::*;
 
     /// `n` test points: the origin (a hole), a point behind the camera, NaN
@@ -538,20 +527,25 @@ mod tests {
                 (k[..l].to_vec(), i[..l].to_vec(), l)
             };
             let r = &runs[..];
-            let got = run(&|k, i| match (pos, zpos) {
-                (true, true) => pack_runs::<true, true>(&q, [x, y, z], r, thr, spec, k, i, len),
-                (true, false) => pack_runs::<true, false>(&q, [x, y, z], r, thr, spec, k, i, len),
-                (false, true) => pack_runs::<false, true>(&q, [x, y, z], r, thr, spec, k, i, len),
-                (false, false) => pack_runs::<false, false>(&q, [x, y, z], r, thr, spec, k, i, len),
-            }
-            .unwrap_or(usize::MAX));
             let want = run(&|k, i| match (pos, zpos) {
                 (true, true) => pack_runs_scalar::<true, true>(&q, [x, y, z], r, thr, spec, k, i, len),
                 (true, false) => pack_runs_scalar::<true, false>(&q, [x, y, z], r, thr, spec, k, i, len),
                 (false, true) => pack_runs_scalar::<false, true>(&q, [x, y, z], r, thr, spec, k, i, len),
                 (false, false) => pack_runs_scalar::<false, false>(&q, [x, y, z], r, thr, spec, k, i, len),
             });
-            prop_assert_eq!(&got, &want);
+            // Every copy this CPU can run.
+            for level in SimdLevel::supported() {
+                set_thread_cap(Some(level));
+                let got = run(&|k, i| match (pos, zpos) {
+                    (true, true) => pack_runs::<true, true>(&q, [x, y, z], r, thr, spec, k, i, len),
+                    (true, false) => pack_runs::<true, false>(&q, [x, y, z], r, thr, spec, k, i, len),
+                    (false, true) => pack_runs::<false, true>(&q, [x, y, z], r, thr, spec, k, i, len),
+                    (false, false) => pack_runs::<false, false>(&q, [x, y, z], r, thr, spec, k, i, len),
+                }
+                .unwrap_or(usize::MAX));
+                set_thread_cap(None);
+                prop_assert_eq!(&got, &want, "level {}", level);
+            }
             // And the reference itself against the plain definition.
             let mut l = len;
             for &(a, b) in &runs {
@@ -592,35 +586,39 @@ mod tests {
                     high | j as u64
                 })
                 .collect();
-            let mut out = vec![0u64; k];
-            let done = smallest_sorted(&keys, k, &mut out, &mut scratch);
-            let mut want = keys.clone();
-            want.sort_unstable();
-            if done {
-                prop_assert_eq!(&out[..], &want[..k]);
-            } else {
-                // Distinct keys are refused only without AVX-512.
-                prop_assert!(!cfg!(target_arch = "x86_64") || !has_avx512());
-            }
-            // With equal keys the answer is a sort's or refused, never wrong.
-            for (a, b) in [(0, n - 1), (n / 2, n / 2 + 1), (0, 1)] {
-                if b >= n || a == b {
-                    continue;
-                }
-                let mut dup = keys.clone();
-                dup[b] = dup[a];
+            for level in SimdLevel::supported() {
+                set_thread_cap(Some(level));
                 let mut out = vec![0u64; k];
-                let mut want = dup.clone();
+                let done = smallest_sorted(&keys, k, &mut out, &mut scratch);
+                let mut want = keys.clone();
                 want.sort_unstable();
-                if smallest_sorted(&dup, k, &mut out, &mut scratch) {
+                if done {
                     prop_assert_eq!(&out[..], &want[..k]);
+                } else {
+                    // Distinct keys are refused only without AVX-512.
+                    prop_assert!(level < SimdLevel::Avx512);
+                }
+                // With equal keys the answer is a sort's or refused, never wrong.
+                for (a, b) in [(0, n - 1), (n / 2, n / 2 + 1), (0, 1)] {
+                    if b >= n || a == b {
+                        continue;
+                    }
+                    let mut dup = keys.clone();
+                    dup[b] = dup[a];
+                    let mut out = vec![0u64; k];
+                    let mut want = dup.clone();
+                    want.sort_unstable();
+                    if smallest_sorted(&dup, k, &mut out, &mut scratch) {
+                        prop_assert_eq!(&out[..], &want[..k]);
+                    }
+                }
+                let mut with_max = keys.clone();
+                with_max[n / 2] = u64::MAX;
+                if n <= RANK_MAX {
+                    prop_assert!(!smallest_sorted(&with_max, k, &mut out, &mut scratch));
                 }
             }
-            let mut with_max = keys.clone();
-            with_max[n / 2] = u64::MAX;
-            if n <= RANK_MAX {
-                prop_assert!(!smallest_sorted(&with_max, k, &mut out, &mut scratch));
-            }
+            set_thread_cap(None);
         }
     }
 
@@ -671,17 +669,22 @@ mod tests {
                     }
                 }
             }
-            // Other CPUs' path: the row update the scatter passes.
-            let scalar = crate::organized::scatter_row;
-            let ok = scatter_block(&p, pi, [x, y, z], (g0, gs), &mut bd, &mut bi, (b0, bs), (rows, cols), scalar);
-            prop_assert!(ok);
-            prop_assert_eq!(bd.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                bd_ref.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
-            prop_assert_eq!(bi, bi_ref);
-            // A block reaching past the lists is refused.
-            let (mut bd2, mut bi2) = (vec![0.0; 3], vec![0u32; 3]);
-            if rows > 0 && cols > 3 {
-                prop_assert!(!scatter_block(&p, pi, [x, y, z], (g0, gs), &mut bd2, &mut bi2, (0, bs), (rows, cols), scalar));
+            // Every copy this CPU can run: the block kernel, or the row update the
+            // scatter passes (itself in every copy).
+            let row = crate::organized::scatter_row;
+            for level in SimdLevel::supported() {
+                set_thread_cap(Some(level));
+                let (mut bd, mut bi) = (bd.clone(), bi.clone());
+                let ok = scatter_block(&p, pi, [x, y, z], (g0, gs), &mut bd, &mut bi, (b0, bs), (rows, cols), row);
+                // A block reaching past the lists is refused.
+                let (mut bd2, mut bi2) = (vec![0.0; 3], vec![0u32; 3]);
+                let refused = rows == 0 || cols <= 3
+                    || !scatter_block(&p, pi, [x, y, z], (g0, gs), &mut bd2, &mut bi2, (0, bs), (rows, cols), row);
+                set_thread_cap(None);
+                prop_assert!(ok && refused, "level {}", level);
+                prop_assert_eq!(bd.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    bd_ref.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "level {}", level);
+                prop_assert_eq!(&bi, &bi_ref, "level {}", level);
             }
         }
     }

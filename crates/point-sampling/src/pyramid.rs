@@ -536,11 +536,12 @@ mod tests {
         }
     }
 
-    /// The paths of CPUs without AVX-512 (scalar candidate loop, sorts, AVX2 / scalar
-    /// scatter rows) give the same pyramid as the AVX-512 kernels, on a surface with
-    /// quantised depth (exact ties) and holes.
+    /// Every SIMD level this CPU supports ([`crate::simd`]: the AVX-512 kernels, the
+    /// AVX2 and the baseline copies of the row kernels, the sort instead of the
+    /// ranked top-k) gives the same pyramid, on a surface with quantised depth (exact
+    /// ties) and holes.
     #[test]
-    fn paths_without_avx512_give_the_same_pyramid() {
+    fn every_simd_level_gives_the_same_pyramid() {
         let (w, h) = (160, 120);
         let kk = k(w, h);
         let mut map = xyz_map(&kk);
@@ -553,17 +554,21 @@ mod tests {
         let cloud = permuted_cloud(&map, 3, 4000);
         let cfg = PyramidConfig::default();
         let build = || IndexPyramid::build(&cloud, &map, w, h, &kk, &cfg).unwrap();
-        let with_kernels = build();
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(2)
-            .start_handler(|_| crate::pack::SCALAR_ONLY.with(|c| c.set(true)))
-            .build()
-            .unwrap();
-        let without = pool.install(|| {
-            crate::pack::SCALAR_ONLY.with(|c| c.set(true));
-            build()
-        });
-        assert_eq!(with_kernels, without);
+        let reference = build();
+        for level in crate::simd::SimdLevel::supported() {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(2)
+                .start_handler(move |_| {
+                    crate::simd::set_thread_cap(Some(level));
+                })
+                .build()
+                .unwrap();
+            let got = pool.install(|| {
+                crate::simd::set_thread_cap(Some(level));
+                build()
+            });
+            assert!(got == reference, "level {level}");
+        }
     }
 
     #[test]

@@ -11,6 +11,12 @@ mod frame;
 /// Registers the cases; `tag` is appended to the whole-frame cases' names
 /// (`""` or `"_mimalloc"`), `stages`: also the file reading and the main stages.
 pub fn bench(c: &mut Criterion, tag: &str, stages: bool) {
+    // The figures depend on the CPU class: say which kernels ran (DKSPOSE_SIMD caps it).
+    eprintln!(
+        "simd: {} (this CPU: {})",
+        point_sampling::simd::active(),
+        point_sampling::simd::SimdLevel::detected()
+    );
     let (rgb, depth) = frame::read_frame();
     let k = frame::intrinsics();
     let cfg = Ffb6dConfig::default();
