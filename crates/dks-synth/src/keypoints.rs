@@ -144,6 +144,7 @@ pub fn texture_keypoints(mesh: &Mesh, n: usize, seed: u64) -> Vec<[f64; 3]> {
                     ambient: 0.5,
                     diffuse: 0.5,
                     color: [1.0; 3],
+                    ..Default::default()
                 },
                 ..Default::default()
             };

@@ -81,6 +81,23 @@ pub fn load_obj_models(dir: &Path, scale: f64) -> Result<Vec<(String, ObjectMode
     Ok(out)
 }
 
+/// Gives every `(name, model)` the 1-based position of `name` in `classes` as its
+/// object id (e.g. YCB-Video's `classes.txt`, so ids match the dataset's class ids),
+/// and sorts by id. Errors name a model that is not in the list.
+pub fn assign_class_ids(
+    models: &mut [(String, ObjectModel)],
+    classes: &[String],
+) -> Result<(), SynthError> {
+    for (name, m) in models.iter_mut() {
+        let pos = classes.iter().position(|c| c == name).ok_or_else(|| {
+            SynthError::InvalidConfig(format!("model '{name}' is not in the class list"))
+        })?;
+        m.obj_id = pos as u32 + 1;
+    }
+    models.sort_by_key(|(_, m)| m.obj_id);
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -124,5 +141,22 @@ mod tests {
         assert!((ms[0].1.info.diameter - 0.1f64 * 2f64.sqrt()).abs() < 1e-6);
         let _ = std::fs::remove_dir_all(&dir);
         assert!(load_obj_models(&root.join("missing"), 1.0).is_err());
+    }
+
+    #[test]
+    fn class_ids_follow_the_class_list() {
+        let m = |id| ObjectModel {
+            obj_id: id,
+            mesh: Default::default(),
+            info: model_info_of(&Default::default()),
+        };
+        let mut ms = vec![("b".to_string(), m(1)), ("a".to_string(), m(2))];
+        let classes: Vec<String> = ["x", "a", "y", "b"].map(String::from).to_vec();
+        assign_class_ids(&mut ms, &classes).unwrap();
+        assert_eq!(ms[0].0, "a");
+        assert_eq!((ms[0].1.obj_id, ms[1].1.obj_id), (2, 4));
+        let mut bad = vec![("z".to_string(), m(1))];
+        let e = assign_class_ids(&mut bad, &classes).unwrap_err();
+        assert!(e.to_string().contains("'z'"), "{e}");
     }
 }

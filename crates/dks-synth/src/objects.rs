@@ -161,6 +161,54 @@ pub fn write_builtin_objects(dir: &Path) -> Result<Vec<ObjectModel>, SynthError>
     Ok(models)
 }
 
+/// One object of an objects directory written by [`write_objects_dir`].
+#[derive(Debug, Clone)]
+pub struct NamedModel {
+    pub name: String,
+    pub symmetric: bool,
+    pub model: ObjectModel,
+}
+
+/// Writes an objects directory (the layout `dkspose` reads: `models/obj_%06d.ply` in mm
+/// and `models_info.json`, `keypoints/obj_%06d_{8_kps,corners,center}.txt` in metres,
+/// `objects.json` with names and symmetry flags) for any meshes. Keypoints are 8
+/// farthest points of a dense surface sample ([`crate::keypoints::surface_fps_keypoints`],
+/// seed `kp_seed`); the centre is the mean of the bounding-box corners, as in FFB6D.
+/// Errors name a mesh without faces (keypoints need a surface).
+pub fn write_objects_dir(
+    dir: &Path,
+    objects: &[NamedModel],
+    kp_seed: u64,
+) -> Result<(), SynthError> {
+    if let Some(o) = objects.iter().find(|o| o.model.mesh.faces.is_empty()) {
+        return Err(SynthError::InvalidConfig(format!(
+            "object '{}' has no faces: an objects directory needs triangle meshes",
+            o.name
+        )));
+    }
+    let models: Vec<ObjectModel> = objects.iter().map(|o| o.model.clone()).collect();
+    write_models_dir(&dir.join("models"), &models)?;
+    let kp_dir = dir.join("keypoints");
+    for o in objects {
+        let (id, mesh) = (o.model.obj_id, &o.model.mesh);
+        let kps = crate::keypoints::surface_fps_keypoints(mesh, 8, kp_seed);
+        rgbd_io::write_keypoints_txt(&kp_dir.join(format!("obj_{id:06}_8_kps.txt")), &kps)?;
+        let corners = bbox_corners(mesh);
+        rgbd_io::write_keypoints_txt(&kp_dir.join(format!("obj_{id:06}_corners.txt")), &corners)?;
+        let center = [0, 1, 2].map(|k| corners.iter().map(|c| c[k]).sum::<f64>() / 8.0);
+        rgbd_io::write_keypoints_txt(&kp_dir.join(format!("obj_{id:06}_center.txt")), &[center])?;
+    }
+    let list: Vec<serde_json::Value> = objects
+        .iter()
+        .map(|o| {
+            serde_json::json!({"obj_id": o.model.obj_id, "name": o.name, "symmetric": o.symmetric})
+        })
+        .collect();
+    let text = serde_json::to_string_pretty(&list)?;
+    rgbd_io::atomic_write(&dir.join("objects.json"), text.as_bytes())?;
+    Ok(())
+}
+
 /// Writes `models_dir/obj_%06d.ply` (mm, binary) and `models_dir/models_info.json`.
 pub(crate) fn write_models_dir(
     models_dir: &Path,
@@ -614,6 +662,43 @@ fn can() -> Mesh {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn objects_dir_of_any_meshes_reads_back_and_rejects_point_clouds() {
+        let dir = std::env::temp_dir().join(format!("dks-objdir-{}", std::process::id()));
+        let b = &builtin_objects()[0];
+        let named = vec![NamedModel {
+            name: "thing".into(),
+            symmetric: true,
+            model: ObjectModel { obj_id: 14, ..b.to_object_model() },
+        }];
+        write_objects_dir(&dir, &named, 3).unwrap();
+        let kps = rgbd_io::read_keypoints_txt(&dir.join("keypoints/obj_000014_8_kps.txt")).unwrap();
+        assert_eq!(kps.len(), 8);
+        // Keypoints lie on the surface: within the box, spread over the object.
+        let (lo, hi) = b.mesh.bbox();
+        for k in &kps {
+            for a in 0..3 {
+                assert!(k[a] >= lo[a] as f64 - 1e-6 && k[a] <= hi[a] as f64 + 1e-6);
+            }
+        }
+        let json = std::fs::read_to_string(dir.join("objects.json")).unwrap();
+        assert!(json.contains("\"thing\"") && json.contains("true"), "{json}");
+        let info = rgbd_io::read_models_info(&dir.join("models/models_info.json")).unwrap();
+        assert!(info.contains_key(&14));
+        let cloud = NamedModel {
+            name: "cloud".into(),
+            symmetric: false,
+            model: ObjectModel {
+                obj_id: 1,
+                mesh: Mesh { vertices: b.mesh.vertices.clone(), ..Default::default() },
+                info: b.model_info(),
+            },
+        };
+        let e = write_objects_dir(&dir.join("x"), &[cloud], 0).unwrap_err();
+        assert!(e.to_string().contains("'cloud' has no faces"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn random_distractors_are_closed_varied_and_sized() {

@@ -71,6 +71,11 @@ pub struct Light {
     pub diffuse: f64,
     /// RGB colour of the directional light (multiplies `diffuse`; 1 = white).
     pub color: [f64; 3],
+    /// Blinn-Phong specular strength of the directional light on objects (0–255 units
+    /// added at full highlight, tinted by `color`; 0 = matte). Not applied to the plane.
+    pub specular: f64,
+    /// Blinn-Phong exponent (larger = smaller, sharper highlights).
+    pub shininess: f64,
 }
 
 impl Default for Light {
@@ -80,6 +85,8 @@ impl Default for Light {
             ambient: 0.35,
             diffuse: 0.65,
             color: [1.0; 3],
+            specular: 0.0,
+            shininess: 32.0,
         }
     }
 }
@@ -837,7 +844,15 @@ fn shade_object(
         nn = -nn;
     }
     let s = shade(&nn, &p, &opts.light, light_dir, &opts.point_light);
-    [0, 1, 2].map(|ch| (alb[ch] * s[ch]) as f32)
+    let spec = if opts.light.specular > 0.0 {
+        // Half vector between the light and the view direction (towards the camera).
+        let view = -p.try_normalize(1e-12).unwrap_or_else(Vector3::z);
+        let h = (light_dir + view).try_normalize(1e-12).unwrap_or(view);
+        opts.light.specular * nn.dot(&h).max(0.0).powf(opts.light.shininess)
+    } else {
+        0.0
+    };
+    [0, 1, 2].map(|ch| (alb[ch] * s[ch] + spec * opts.light.color[ch]) as f32)
 }
 
 /// Rasterizes one instance into a target without shading (full masks).

@@ -117,6 +117,15 @@ pub struct SynthConfig {
     /// PNGs, images renamed into place without fsync, scene JSON every 4 frames);
     /// [`WritePolicy::default`] is the fully fsynced one.
     pub write_policy: WritePolicy,
+    /// In-plane camera rotation (roll) drawn uniformly in `±cam_roll_deg` degrees about
+    /// the optical axis. Default 0.
+    pub cam_roll_deg: f64,
+    /// The ambient and diffuse factors of every view are multiplied by a factor drawn
+    /// uniformly in this range (darker and brighter scenes). Default `(1, 1)`.
+    pub light_scale: (f64, f64),
+    /// Range of the specular strength (0–255 units at full highlight, see
+    /// [`Light::specular`]) drawn per view; shininess is drawn in 8–64. Default `(0, 0)`.
+    pub specular: (f64, f64),
     /// Distractor objects per scene: random primitives ([`random_distractor`]) placed
     /// or dropped with the objects. They occlude the objects and appear in RGB and
     /// depth, but get no `scene_gt` entries and no masks of their own; they cut the
@@ -158,6 +167,31 @@ impl Default for SynthConfig {
             sensor: SensorConfig::default(),
             write_policy: WritePolicy::fast(),
             distractors: 0,
+            cam_roll_deg: 0.0,
+            light_scale: (1.0, 1.0),
+            specular: (0.0, 0.0),
+        }
+    }
+}
+
+impl SynthConfig {
+    /// YCB-Video-like randomisation (BlenderProc's YCB-V recipe, adapted): camera
+    /// 0.6–1.25 m from the clutter at 10–85° elevation with ±25° roll, physics-dropped
+    /// objects with 4 distractors, light strength ×0.6–1.4, specular highlights, and the
+    /// structured-light sensor model ([`SensorConfig::structured_light`]).
+    pub fn ycbv_like(self) -> Self {
+        SynthConfig {
+            cam_distance: (0.6, 1.25),
+            cam_elevation_deg: (10.0, 85.0),
+            cam_roll_deg: 25.0,
+            light_scale: (0.6, 1.4),
+            specular: (0.0, 60.0),
+            point_light_prob: 0.7,
+            light_color_jitter: 0.2,
+            physics: Some(DropConfig::default()),
+            distractors: 4,
+            sensor: SensorConfig::structured_light(),
+            ..self
         }
     }
 }
@@ -225,6 +259,17 @@ impl SynthConfig {
         }
         if self.distractors > 64 {
             return bad("distractors must be <= 64");
+        }
+        if !(self.cam_roll_deg.is_finite() && (0.0..=180.0).contains(&self.cam_roll_deg)) {
+            return bad("cam_roll_deg must be in [0, 180]");
+        }
+        let (l0, l1) = self.light_scale;
+        let (s0, s1) = self.specular;
+        if !(l0.is_finite() && l1.is_finite() && 0.0 < l0 && l0 <= l1 && l1 <= 4.0) {
+            return bad("light_scale must satisfy 0 < min <= max <= 4");
+        }
+        if !(s0.is_finite() && s1.is_finite() && 0.0 <= s0 && s0 <= s1 && s1 <= 255.0) {
+            return bad("specular must satisfy 0 <= min <= max <= 255");
         }
         self.sensor.validate().map_err(SynthError::InvalidConfig)?;
         Ok(())
@@ -529,7 +574,7 @@ pub fn sample_view(cfg: &SynthConfig, layout: &SceneLayout, scene: u32, view: u3
     let dist = uniform(&mut rng, cfg.cam_distance);
     let eye = target + dist * Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
     // Elevation < 90° (validated), so the look-at frame exists.
-    let world_to_cam = look_at(&eye, &target).unwrap_or_default();
+    let mut world_to_cam = look_at(&eye, &target).unwrap_or_default();
     let laz = rng.random_range(0.0..std::f64::consts::TAU);
     let lel = rng.random_range(30f64.to_radians()..90f64.to_radians());
     let dir_world = Vector3::new(lel.cos() * laz.cos(), lel.cos() * laz.sin(), lel.sin());
@@ -560,6 +605,28 @@ pub fn sample_view(cfg: &SynthConfig, layout: &SceneLayout, scene: u32, view: u3
     } else {
         None
     };
+    // Draws only when the option is on, so default configs render as before.
+    let light = if cfg.light_scale != (1.0, 1.0) {
+        let f = uniform(&mut rng, cfg.light_scale);
+        Light { ambient: light.ambient * f, diffuse: light.diffuse * f, ..light }
+    } else {
+        light
+    };
+    let light = if cfg.specular.1 > 0.0 {
+        let specular = uniform(&mut rng, cfg.specular);
+        Light { specular, shininess: rng.random_range(8.0..64.0), ..light }
+    } else {
+        light
+    };
+    if cfg.cam_roll_deg > 0.0 {
+        // Roll about the optical axis: rotate the camera frame (and the lights in it).
+        let a = rng.random_range(-cfg.cam_roll_deg..=cfg.cam_roll_deg).to_radians();
+        let roll = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), a).into_inner();
+        world_to_cam = Pose::new(roll * world_to_cam.r, roll * world_to_cam.t);
+        let light = Light { dir_cam: roll * light.dir_cam, ..light };
+        let point_light = point_light.map(|p| PointLight { pos_cam: roll * p.pos_cam, ..p });
+        return ViewSample { world_to_cam, light, point_light };
+    }
     ViewSample { world_to_cam, light, point_light }
 }
 
@@ -661,7 +728,7 @@ pub fn render_view_with(
         depth_noise_std_m: cfg.sensor.depth_noise_std_m + cfg.depth_noise_std_m,
         ..cfg.sensor
     };
-    crate::sensor::apply_depth(&sensor, &mut out.depth, &mut srng);
+    crate::sensor::apply_depth(&sensor, &mut out.depth, cfg.k.fx, &mut srng);
     crate::sensor::apply_rgb(&sensor, &mut out.rgb, &mut srng);
     crate::stage_timer::add(11, c0);
     let c0 = crate::stage_timer::now();
@@ -1236,6 +1303,53 @@ mod tests {
         }
         let bad = SynthConfig { distractors: 65, ..Default::default() };
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn roll_lights_and_specular_follow_their_options_and_defaults_stay_put() {
+        let ms = models();
+        let base = SynthConfig { seed: 9, ..Default::default() };
+        let lay = sample_layout(&base, &ms, 0);
+        // World up seen from the camera: no roll means it has no x component.
+        let roll_of = |v: &ViewSample| {
+            let up = v.world_to_cam.r * Vector3::z();
+            up.x.atan2(-up.y).to_degrees()
+        };
+        let centre = |v: &ViewSample| -(v.world_to_cam.r.transpose() * v.world_to_cam.t);
+        let rolled = SynthConfig { cam_roll_deg: 30.0, ..base.clone() };
+        let mut rolls = Vec::new();
+        for view in 0..12 {
+            let (v0, v1) = (sample_view(&base, &lay, 0, view), sample_view(&rolled, &lay, 0, view));
+            assert!(roll_of(&v0).abs() < 1e-9);
+            let r = roll_of(&v1);
+            assert!(r.abs() <= 30.0 + 1e-9, "roll {r}");
+            rolls.push(r);
+            // Same camera centre and the same light in the world.
+            assert!((centre(&v0) - centre(&v1)).norm() < 1e-9);
+            let l0 = v0.world_to_cam.r.transpose() * v0.light.dir_cam;
+            let l1 = v1.world_to_cam.r.transpose() * v1.light.dir_cam;
+            assert!((l0 - l1).norm() < 1e-9);
+            assert_eq!(v0.light.specular, 0.0);
+        }
+        assert!(rolls.iter().any(|r| r.abs() > 5.0), "{rolls:?}");
+        let lit = SynthConfig { light_scale: (0.5, 0.5), specular: (40.0, 40.0), ..base.clone() };
+        let (v0, v2) = (sample_view(&base, &lay, 0, 0), sample_view(&lit, &lay, 0, 0));
+        assert!((v2.light.ambient - 0.5 * v0.light.ambient).abs() < 1e-12);
+        assert_eq!(v2.light.specular, 40.0);
+        // Highlights brighten some object pixels, never darken any.
+        let f0 = render_view(&base, &ms, &lay, 0, 0);
+        let shiny = SynthConfig { specular: (120.0, 120.0), ..base.clone() };
+        let f1 = render_view(&shiny, &ms, &lay, 0, 0);
+        let (mut brighter, mut darker) = (0, 0);
+        for (a, b) in f0.rgb.data.iter().zip(&f1.rgb.data) {
+            brighter += usize::from(b > a);
+            darker += usize::from(b < a);
+        }
+        assert!(brighter > 20 && darker == 0, "brighter {brighter} darker {darker}");
+        assert!(SynthConfig::default().ycbv_like().validate().is_ok());
+        assert!(SynthConfig { cam_roll_deg: 200.0, ..Default::default() }.validate().is_err());
+        assert!(SynthConfig { light_scale: (0.0, 1.0), ..Default::default() }.validate().is_err());
+        assert!(SynthConfig { specular: (5.0, 1.0), ..Default::default() }.validate().is_err());
     }
 
     #[test]

@@ -32,11 +32,9 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Cmd {
-    /// Write the built-in procedural objects (PLY in mm, models_info.json, keypoints).
-    Objects {
-        #[arg(long)]
-        out: PathBuf,
-    },
+    /// Write an objects directory (PLY in mm, models_info.json, keypoints, objects.json):
+    /// the built-in procedural objects, or your own OBJ meshes with `--obj-models`.
+    Objects(ObjectsArgs),
     /// Render a synthetic BOP dataset split from an objects directory.
     Synth(SynthArgs),
     /// Train the small network on a BOP split.
@@ -52,6 +50,8 @@ enum Cmd {
     /// Write FFB6D-format keypoint files (<name>_8_kps.txt, _corners, _center, _radius)
     /// for every mesh of a BOP models directory or a directory of OBJ files.
     Keypoints(KeypointsArgs),
+    /// List the shipped models (data/models/, or $DKSPOSE_MODELS) and their objects.
+    Models,
     /// Dataset tools.
     Dataset {
         #[command(subcommand)]
@@ -98,11 +98,16 @@ struct KeypointsArgs {
 
 #[derive(Args, Debug)]
 struct PredictArgs {
+    /// A shipped model (`dkspose models` lists them: a name under data/models/, or a
+    /// model directory holding model.safetensors and objects/).
+    #[arg(long, required_unless_present = "checkpoint", conflicts_with = "checkpoint")]
+    model: Option<String>,
     /// Checkpoint written by `dkspose train` (model.safetensors).
     #[arg(long)]
-    checkpoint: PathBuf,
+    checkpoint: Option<PathBuf>,
+    /// Objects directory; default: the `objects/` stored beside the checkpoint.
     #[arg(long)]
-    objects: PathBuf,
+    objects: Option<PathBuf>,
     /// RGB image (PNG/JPEG); with --depth and --camera.
     #[arg(long, requires_all = ["depth", "camera"], conflicts_with = "dataset")]
     rgb: Option<PathBuf>,
@@ -142,22 +147,98 @@ struct PredictArgs {
 }
 
 #[derive(Args, Debug)]
+struct ObjectsArgs {
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    obj: ObjModelArgs,
+    /// Names (as in the OBJ directory) of objects evaluated as symmetric (ADD-S),
+    /// comma-separated, e.g. 061_foam_brick.
+    #[arg(long, value_delimiter = ',')]
+    symmetric: Vec<String>,
+    /// Seed of the surface sampling behind the farthest-point keypoints.
+    #[arg(long, default_value_t = 0)]
+    kp_seed: u64,
+}
+
+/// Textured OBJ meshes as objects (for `objects` and `synth`).
+#[derive(Args, Debug)]
+struct ObjModelArgs {
+    /// A directory of OBJ meshes (`<name>/textured.obj` with its MTL and texture, as in
+    /// YCB-Video's models/, or `<name>.obj`); `synth` renders them with their textures.
+    #[arg(long)]
+    obj_models: Option<PathBuf>,
+    /// Length unit of the OBJ files in metres (1 = metres, 0.001 = millimetres).
+    #[arg(long, default_value_t = 1.0)]
+    obj_scale: f64,
+    /// Object id = 1-based line of this class list (e.g. YCB-Video's classes.txt), so
+    /// that ids match a dataset's class ids; default: 1.. in name order.
+    #[arg(long, requires = "obj_models")]
+    classes: Option<PathBuf>,
+}
+
+impl ObjModelArgs {
+    /// The OBJ models with their ids, or `None` without `--obj-models`.
+    fn load(&self) -> Result<Option<Vec<(String, rgbd_io::ObjectModel)>>> {
+        let Some(dir) = &self.obj_models else { return Ok(None) };
+        let mut ms = dks_synth::models::load_obj_models(dir, self.obj_scale)
+            .with_context(|| format!("loading OBJ models from {}", dir.display()))?;
+        if let Some(list) = &self.classes {
+            let classes = rgbd_io::ycb::read_list_txt(list)
+                .with_context(|| format!("reading class list {}", list.display()))?;
+            dks_synth::models::assign_class_ids(&mut ms, &classes)
+                .with_context(|| format!("ids from {}", list.display()))?;
+        }
+        Ok(Some(ms))
+    }
+}
+
+#[derive(Args, Debug)]
 struct SynthArgs {
     /// Objects directory (models/, keypoints/), e.g. data/objects.
-    #[arg(long, required_unless_present = "bop_models", conflicts_with = "bop_models")]
+    #[arg(
+        long,
+        required_unless_present_any = ["bop_models", "obj_models"],
+        conflicts_with_all = ["bop_models", "obj_models"]
+    )]
     objects: Option<PathBuf>,
     /// A BOP models directory (models_info.json + obj_XXXXXX.ply, mm) instead.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "obj_models")]
     bop_models: Option<PathBuf>,
+    #[command(flatten)]
+    obj: ObjModelArgs,
+    /// Randomisation preset: `plain` (upright objects, 0.45–0.75 m, no sensor model: the
+    /// demo's) or `ycbv` (YCB-Video-like: 0.6–1.25 m, 10–85° elevation, ±25° roll,
+    /// physics, 4 distractors, light strength and specular highlights, the
+    /// structured-light sensor model). The options below override it.
+    #[arg(long, default_value = "plain", value_parser = ["plain", "ycbv"])]
+    preset: String,
+    /// Sensor model: `off` or `structured-light` (Kinect/Xtion-like); default: the
+    /// preset's.
+    #[arg(long, value_parser = ["off", "structured-light"])]
+    sensor: Option<String>,
+    /// Camera distance range to the clutter, metres: MIN,MAX.
+    #[arg(long, value_delimiter = ',', num_args = 2)]
+    cam_distance: Option<Vec<f64>>,
+    /// Camera elevation range above the table, degrees: MIN,MAX (0 < MIN ≤ MAX < 90).
+    #[arg(long, value_delimiter = ',', num_args = 2)]
+    cam_elevation: Option<Vec<f64>>,
+    /// In-plane camera rotation, uniform in ±DEG.
+    #[arg(long)]
+    cam_roll: Option<f64>,
+    /// A directory of images tiled as table textures (instead of procedural checkers).
+    #[arg(long)]
+    table_images: Option<PathBuf>,
     /// Drop the objects with rigid-body physics (rapier3d) instead of upright placement.
     #[arg(long)]
     physics: bool,
     /// Maximum copies of one model per scene.
     #[arg(long, default_value_t = 1)]
     instances: usize,
-    /// Random distractor primitives per scene (occlude, no ground truth; at most 64).
-    #[arg(long, default_value_t = 0)]
-    distractors: usize,
+    /// Random distractor primitives per scene (occlude, no ground truth; at most 64);
+    /// default: the preset's (0 or 4).
+    #[arg(long)]
+    distractors: Option<usize>,
     /// Dataset root to write (camera.json, models/, <split>/).
     #[arg(long)]
     out: PathBuf,
@@ -223,6 +304,13 @@ struct TrainArgs {
     resume: bool,
     #[arg(long)]
     max_frames: Option<usize>,
+    /// Train-time augmentation: `basic` (colour gain/offset) or `strong` (plus colour,
+    /// blur, noise, grey, random erasing and depth-sensor noise; for real frames).
+    #[arg(long, default_value = "basic")]
+    augment: dkspose::train::Augment,
+    /// Network size: `tiny` (153 k parameters) or `base` (wider, 4 stages).
+    #[arg(long, default_value = "tiny", value_parser = ["tiny", "base"])]
+    net: String,
     #[arg(long)]
     quiet: bool,
 }
@@ -278,6 +366,12 @@ struct EvalArgs {
     quiet: bool,
 }
 
+/// Overlays of small frames are enlarged to about 640 px wide; larger frames keep their
+/// own resolution.
+fn overlay_scale(rgb: &dkspose::dks_geom::Rgb8) -> usize {
+    (640 / rgb.width.max(1)).clamp(1, 4)
+}
+
 fn bar(n: usize, what: &str, quiet: bool) -> indicatif::ProgressBar {
     let b = if quiet {
         indicatif::ProgressBar::hidden()
@@ -293,25 +387,52 @@ fn bar(n: usize, what: &str, quiet: bool) -> indicatif::ProgressBar {
     b
 }
 
-fn cmd_objects(out: &Path) -> Result<()> {
-    let objs = dks_synth::objects::write_builtin_objects(out)
-        .with_context(|| format!("writing the built-in objects to {}", out.display()))?;
-    println!("objects: wrote {} objects to {}", objs.len(), out.display());
+fn cmd_objects(a: &ObjectsArgs) -> Result<()> {
+    let out = &a.out;
+    let Some(models) = a.obj.load()? else {
+        if !a.symmetric.is_empty() {
+            bail!("--symmetric applies to --obj-models; the built-in objects set their own");
+        }
+        let objs = dks_synth::objects::write_builtin_objects(out)
+            .with_context(|| format!("writing the built-in objects to {}", out.display()))?;
+        println!("objects: wrote {} objects to {}", objs.len(), out.display());
+        return Ok(());
+    };
+    if let Some(s) = a.symmetric.iter().find(|s| !models.iter().any(|(n, _)| n == *s)) {
+        bail!("--symmetric: no model named '{s}'");
+    }
+    let named: Vec<dks_synth::objects::NamedModel> = models
+        .into_iter()
+        .map(|(name, model)| dks_synth::objects::NamedModel {
+            symmetric: a.symmetric.contains(&name),
+            name,
+            model,
+        })
+        .collect();
+    dks_synth::objects::write_objects_dir(out, &named, a.kp_seed)
+        .with_context(|| format!("writing objects to {}", out.display()))?;
+    // Reading it back checks the directory the way train/eval/predict will.
+    let set = ObjectSet::load(out).with_context(|| format!("reading back {}", out.display()))?;
+    for e in &set.entries {
+        println!(
+            "objects: {:>3} {:<24} diameter {:.3} m{}",
+            e.obj_id,
+            e.name,
+            e.info.diameter,
+            if e.symmetric { " (symmetric)" } else { "" }
+        );
+    }
+    println!("objects: wrote {} objects to {}", set.entries.len(), out.display());
     Ok(())
 }
 
-fn cmd_synth(a: &SynthArgs) -> Result<()> {
-    let models = match (&a.objects, &a.bop_models) {
-        (Some(dir), _) => ObjectSet::load(dir)
-            .with_context(|| format!("loading objects from {}", dir.display()))?
-            .models(),
-        (None, Some(dir)) => dks_synth::models::load_bop_models(dir)
-            .with_context(|| format!("loading BOP models from {}", dir.display()))?,
-        (None, None) => bail!("give --objects or --bop-models"),
-    };
-    let base = dks_synth::scene::SynthConfig::default();
+/// The synthesis settings of `synth`'s options (preset, then the explicit options).
+fn synth_config(a: &SynthArgs) -> Result<dks_synth::scene::SynthConfig> {
+    use dks_synth::scene::SynthConfig;
+    let base = SynthConfig::default();
     let k = base.k.scaled(a.width as f64 / base.width as f64);
-    let cfg = dks_synth::scene::SynthConfig {
+    let base = if a.preset == "ycbv" { base.ycbv_like() } else { base };
+    let mut cfg = SynthConfig {
         width: a.width,
         height: a.height,
         k: dkspose::dks_geom::Intrinsics { width: a.width, height: a.height, ..k },
@@ -320,10 +441,47 @@ fn cmd_synth(a: &SynthArgs) -> Result<()> {
         objects_per_scene: (a.min_objects, a.max_objects.max(a.min_objects)),
         seed: a.seed,
         instances_per_object: a.instances.max(1),
-        physics: a.physics.then(dks_synth::physics::DropConfig::default),
-        distractors: a.distractors,
         ..base
     };
+    if a.physics && cfg.physics.is_none() {
+        cfg.physics = Some(dks_synth::physics::DropConfig::default());
+    }
+    if let Some(d) = a.distractors {
+        cfg.distractors = d;
+    }
+    match a.sensor.as_deref() {
+        Some("off") => cfg.sensor = Default::default(),
+        Some(_) => cfg.sensor = dks_synth::sensor::SensorConfig::structured_light(),
+        None => {}
+    }
+    if let Some(d) = &a.cam_distance {
+        cfg.cam_distance = (d[0], d[1]);
+    }
+    if let Some(e) = &a.cam_elevation {
+        cfg.cam_elevation_deg = (e[0], e[1]);
+    }
+    if let Some(r) = a.cam_roll {
+        cfg.cam_roll_deg = r;
+    }
+    if let Some(dir) = &a.table_images {
+        cfg.table_images = dks_synth::scene::ImageList::load_dir(dir)
+            .with_context(|| format!("loading table images from {}", dir.display()))?;
+    }
+    cfg.validate().context("synth options")?;
+    Ok(cfg)
+}
+
+fn cmd_synth(a: &SynthArgs) -> Result<()> {
+    let models = match (&a.objects, &a.bop_models, a.obj.load()?) {
+        (Some(dir), _, _) => ObjectSet::load(dir)
+            .with_context(|| format!("loading objects from {}", dir.display()))?
+            .models(),
+        (None, Some(dir), _) => dks_synth::models::load_bop_models(dir)
+            .with_context(|| format!("loading BOP models from {}", dir.display()))?,
+        (None, None, Some(ms)) => ms.into_iter().map(|(_, m)| m).collect(),
+        (None, None, None) => bail!("give --objects, --bop-models or --obj-models"),
+    };
+    let cfg = synth_config(a)?;
     dks_synth::scene::write_dataset_root(&a.out, &cfg, &models)
         .with_context(|| format!("writing dataset root {}", a.out.display()))?;
     let total = a.scenes * a.views;
@@ -355,10 +513,20 @@ fn cmd_train(a: &TrainArgs) -> Result<()> {
         fps8: a.fps8,
         ckpt_every: a.ckpt_every,
         prep,
-        net: None,
+        net: (a.net == "base")
+            .then(|| {
+                let objects = ObjectSet::load(&a.objects)
+                    .with_context(|| format!("loading objects from {}", a.objects.display()))?;
+                let mut n = dkspose::fusion_net::NetConfig::base(objects.n_classes());
+                n.n_kps = objects.n_kps();
+                n.knn_k = prep.knn_k;
+                anyhow::Ok(n)
+            })
+            .transpose()?,
         resume: a.resume,
         progress: !a.quiet,
         max_frames: a.max_frames,
+        augment: a.augment,
     };
     let s = train(&opts).with_context(|| format!("training into {}", a.out.display()))?;
     println!(
@@ -382,7 +550,7 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
             None => ds,
         })
     };
-    let objects = match (&a.objects, &a.ycb_keypoints) {
+    let mut objects = match (&a.objects, &a.ycb_keypoints) {
         (Some(dir), _) => ObjectSet::load(dir)
             .with_context(|| format!("loading objects from {}", dir.display()))?,
         (None, Some(kp)) => ObjectSet::from_ycb(&open_ycb()?, kp).with_context(|| {
@@ -411,12 +579,25 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         Source::GtSanity { prep, vote, seed: 0 }
     } else {
         let Some(ck) = &a.checkpoint else { bail!("--checkpoint is required without --gt-sanity") };
-        predictor = Predictor::new(
-            ck,
-            objects.clone(),
-            PredictorConfig { prep, vote, ..Default::default() },
-        )
-        .with_context(|| format!("loading checkpoint {}", ck.display()))?;
+        // A checkpoint with its own object set (a run or shipped model) predicts those
+        // objects: score them by id against the dataset's, skip the dataset's others.
+        let model_objects = match dkspose::objects::objects_beside(ck) {
+            Some(dir) if a.objects.as_deref() != Some(dir.as_path()) => {
+                let m = ObjectSet::load(&dir)
+                    .with_context(|| format!("loading the model's objects {}", dir.display()))?;
+                objects = objects.restrict_to(&m).context("matching objects by id")?;
+                println!(
+                    "eval: the model predicts {} objects ({}); the dataset's others are skipped",
+                    m.entries.len(),
+                    dir.display()
+                );
+                m
+            }
+            _ => objects.clone(),
+        };
+        predictor =
+            Predictor::new(ck, model_objects, PredictorConfig { prep, vote, ..Default::default() })
+                .with_context(|| format!("loading checkpoint {}", ck.display()))?;
         Source::Network(&predictor)
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -433,7 +614,14 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         bb.set_position(done as u64);
         if written < a.overlays {
             let gt: Vec<_> = frame.gt.iter().map(|g| (g.obj_id, g.pose)).collect();
-            let img = overlay::draw_overlay(&frame.rgb, &frame.intrinsics, &objects, est, &gt, 4);
+            let img = overlay::draw_overlay(
+                &frame.rgb,
+                &frame.intrinsics,
+                &objects,
+                est,
+                &gt,
+                overlay_scale(&frame.rgb),
+            );
             let p = a.out.join(format!("overlay_{:06}_{:06}.png", frame.scene_id, frame.im_id));
             if let Err(e) = rgbd_io::write_rgb_png(&p, &img) {
                 overlay_err.get_or_insert(e.into());
@@ -480,9 +668,80 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
+/// Where shipped models live: `$DKSPOSE_MODELS`, else `data/models` of the current
+/// directory.
+fn models_root() -> PathBuf {
+    std::env::var_os("DKSPOSE_MODELS").map_or_else(|| PathBuf::from("data/models"), PathBuf::from)
+}
+
+/// The checkpoint of `--model NAME|DIR`.
+fn model_checkpoint(name: &str) -> Result<PathBuf> {
+    let direct = PathBuf::from(name);
+    let dir =
+        if direct.join("model.safetensors").is_file() { direct } else { models_root().join(name) };
+    let ck = dir.join("model.safetensors");
+    if !ck.is_file() {
+        let known = list_models(&models_root()).unwrap_or_default();
+        bail!(
+            "no model '{name}': {} does not exist (shipped models in {}: {})",
+            ck.display(),
+            models_root().display(),
+            if known.is_empty() { "none".into() } else { known.join(", ") }
+        );
+    }
+    Ok(ck)
+}
+
+/// Names of the model directories under `root` (those with a model.safetensors).
+fn list_models(root: &Path) -> Result<Vec<String>> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(root).with_context(|| format!("listing {}", root.display()))? {
+        let p = e?.path();
+        if p.join("model.safetensors").is_file() {
+            out.push(p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+fn cmd_models() -> Result<()> {
+    let root = models_root();
+    let names = list_models(&root)?;
+    if names.is_empty() {
+        println!("models: none in {}", root.display());
+    }
+    for n in names {
+        let dir = root.join(&n);
+        let manifest = std::fs::read_to_string(dir.join("manifest.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+        let what = manifest
+            .as_ref()
+            .and_then(|m| m.get("description").and_then(|d| d.as_str()).map(String::from))
+            .unwrap_or_else(|| "(no manifest.json)".into());
+        let objs = ObjectSet::load(&dir.join("objects"))
+            .map(|o| o.entries.iter().map(|e| e.name.clone()).collect::<Vec<_>>().join(", "))
+            .unwrap_or_else(|e| format!("objects unreadable: {e}"));
+        println!("{n}: {what}\n  objects: {objs}");
+    }
+    Ok(())
+}
+
 fn cmd_predict(a: &PredictArgs) -> Result<()> {
-    let objects = ObjectSet::load(&a.objects)
-        .with_context(|| format!("loading objects from {}", a.objects.display()))?;
+    let checkpoint = match (&a.model, &a.checkpoint) {
+        (Some(m), _) => model_checkpoint(m)?,
+        (None, Some(c)) => c.clone(),
+        (None, None) => bail!("give --model or --checkpoint"),
+    };
+    let objects_dir = match &a.objects {
+        Some(d) => d.clone(),
+        None => dkspose::objects::objects_beside(&checkpoint).with_context(|| {
+            format!("no objects/ beside {}: give --objects", checkpoint.display())
+        })?,
+    };
+    let objects = ObjectSet::load(&objects_dir)
+        .with_context(|| format!("loading objects from {}", objects_dir.display()))?;
     let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
     let vote = VoteConfig {
         max_instances: a.max_instances.max(1),
@@ -490,43 +749,16 @@ fn cmd_predict(a: &PredictArgs) -> Result<()> {
         ..VoteConfig::default()
     };
     let predictor = Predictor::new(
-        &a.checkpoint,
+        &checkpoint,
         objects.clone(),
         PredictorConfig { prep, vote, ..Default::default() },
     )
-    .with_context(|| format!("loading checkpoint {}", a.checkpoint.display()))?;
+    .with_context(|| format!("loading checkpoint {}", checkpoint.display()))?;
     let ransac = a.ransac.then(dkspose::pose_fit::RansacConfig::default);
     let mut frames: Vec<Box<dyn Fn() -> Result<rgbd_io::Frame>>> = Vec::new();
     if let (Some(rgb), Some(depth), Some(cam)) = (&a.rgb, &a.depth, &a.camera) {
         let (rgb, depth, cam) = (rgb.clone(), depth.clone(), cam.clone());
-        frames.push(Box::new(move || {
-            let camera = rgbd_io::read_camera_json(&cam)?;
-            let rgb_img = rgbd_io::read_rgb(&rgb)?;
-            // depth_scale gives millimetres; inside everything is metres.
-            let depth_map = rgbd_io::read_depth(&depth, camera.depth_scale * 1e-3)?;
-            let k = camera.intrinsics();
-            for (what, w, h) in [
-                ("RGB", rgb_img.width, rgb_img.height),
-                ("depth", depth_map.width, depth_map.height),
-            ] {
-                if (w, h) != (k.width, k.height) {
-                    bail!(
-                        "{what} image is {w}×{h} but {} says {}×{}",
-                        cam.display(),
-                        k.width,
-                        k.height
-                    );
-                }
-            }
-            Ok(rgbd_io::Frame {
-                scene_id: 0,
-                im_id: 0,
-                rgb: rgb_img,
-                depth: depth_map,
-                intrinsics: k,
-                gt: Vec::new(),
-            })
-        }));
+        frames.push(Box::new(move || Ok(rgbd_io::load_frame_files(&rgb, &depth, &cam)?)));
     } else if let (Some(root), Some(scene)) = (&a.dataset, a.scene) {
         let ds = std::rc::Rc::new(
             BopDataset::open(root)
@@ -590,8 +822,14 @@ fn cmd_predict(a: &PredictArgs) -> Result<()> {
         }
         if i == 0 {
             if let Some(path) = &a.overlay {
-                let img =
-                    overlay::draw_overlay(&frame.rgb, &frame.intrinsics, &objects, &est, &[], 4);
+                let img = overlay::draw_overlay(
+                    &frame.rgb,
+                    &frame.intrinsics,
+                    &objects,
+                    &est,
+                    &[],
+                    overlay_scale(&frame.rgb),
+                );
                 rgbd_io::write_rgb_png(path, &img)
                     .with_context(|| format!("writing {}", path.display()))?;
             }
@@ -650,7 +888,8 @@ fn run(cli: &Cli) -> Result<()> {
         Cmd::Dataset { cmd: DatasetCmd::Check { root, max_frames } } => {
             cmd_dataset_check(root, *max_frames)
         }
-        Cmd::Objects { out } => cmd_objects(out),
+        Cmd::Objects(a) => cmd_objects(a),
+        Cmd::Models => cmd_models(),
         Cmd::Synth(a) => cmd_synth(a),
         Cmd::Train(a) => cmd_train(a),
         Cmd::TrainFfb6d(a) => cli_ffb6d::run_cli(a),
@@ -664,6 +903,11 @@ fn main() -> std::process::ExitCode {
     // (3.2× slower FFB6D steps measured); CANDLE_NUM_THREADS overrides.
     dkspose::fusion_net::ffb6d::prof::prefer_inline_elementwise();
     let cli = Cli::parse();
+    // A misspelt DKSPOSE_SIMD would silently time the wrong kernels.
+    if let Err(e) = dkspose::point_sampling::simd::env_cap() {
+        eprintln!("error: {e}");
+        return std::process::ExitCode::FAILURE;
+    }
     match run(&cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

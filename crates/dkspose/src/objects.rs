@@ -228,4 +228,128 @@ impl ObjectSet {
         }
         Ok(ObjectSet { dir: keypoints_dir.to_path_buf(), entries })
     }
+
+    /// Copies the objects directory this set was read from to `dst` (models, model
+    /// info, keypoints, objects.json), each file written atomically, so that a training
+    /// run or a shipped model carries the object set it was trained for.
+    pub fn snapshot_to(&self, dst: &Path) -> Result<()> {
+        let src = &self.dir;
+        let mut files = vec![PathBuf::from("models/models_info.json")];
+        for e in &self.entries {
+            let id = e.obj_id;
+            files.push(format!("models/obj_{id:06}.ply").into());
+            for kind in ["8_kps", "center", "corners"] {
+                files.push(format!("keypoints/obj_{id:06}_{kind}.txt").into());
+            }
+        }
+        files.push("objects.json".into());
+        for rel in files {
+            let from = src.join(&rel);
+            if !from.exists() && rel.extension().is_some_and(|x| x == "txt" || x == "json") {
+                if rel.to_string_lossy().contains("_8_kps") {
+                    return Err(Error::Data(format!("{}: missing", from.display())));
+                }
+                continue; // optional files
+            }
+            let bytes = std::fs::read(&from)
+                .map_err(|e| Error::Data(format!("{}: cannot read: {e}", from.display())))?;
+            rgbd_io::atomic_write(&dst.join(&rel), &bytes)?;
+        }
+        Ok(())
+    }
+
+    /// The entries of `self` (a dataset's object set, e.g. YCB-Video's 21 classes) for
+    /// the objects of a model's set `model`, matched by id, in `model`'s order, with the
+    /// model's keypoints and centre (what the network predicts). Errors when an id of
+    /// `model` is missing here or names differ (both named), so that a model is never
+    /// scored against the wrong object.
+    pub fn restrict_to(&self, model: &ObjectSet) -> Result<ObjectSet> {
+        let mut entries = Vec::new();
+        for m in &model.entries {
+            let Some(d) = self.by_id(m.obj_id) else {
+                return Err(Error::Data(format!(
+                    "object {} ({}) of the model's set {} is not in the dataset's objects {}",
+                    m.obj_id,
+                    m.name,
+                    model.dir.display(),
+                    self.dir.display()
+                )));
+            };
+            let generic = |n: &str| n.starts_with("obj_");
+            if d.name != m.name && !generic(&d.name) && !generic(&m.name) {
+                return Err(Error::Data(format!(
+                    "object id {}: the model calls it '{}', the dataset '{}'",
+                    m.obj_id, m.name, d.name
+                )));
+            }
+            let mut e = d.clone();
+            e.keypoints = m.keypoints.clone();
+            e.center = m.center;
+            entries.push(e);
+        }
+        Ok(ObjectSet { dir: self.dir.clone(), entries })
+    }
+}
+
+/// The object set stored beside a checkpoint (`<checkpoint dir>/objects/`, written by
+/// `dkspose train` and part of every shipped model), if there is one.
+/// For FFB6D runs (`RUN/checkpoints/*.safetensors`) the run directory is looked at too.
+pub fn objects_beside(checkpoint: &Path) -> Option<PathBuf> {
+    let parent = checkpoint.parent()?;
+    [Some(parent), parent.parent()]
+        .into_iter()
+        .flatten()
+        .map(|d| d.join("objects"))
+        .find(|d| d.join("models").join("models_info.json").is_file())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn builtin(dir: &Path) -> ObjectSet {
+        dks_synth::objects::write_builtin_objects(dir).unwrap_or_else(|e| panic!("{e}"));
+        ObjectSet::load(dir).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    #[test]
+    fn snapshot_round_trips_and_restrict_matches_by_id() {
+        let root = std::env::temp_dir().join(format!("dkspose-objset-{}", std::process::id()));
+        let set = builtin(&root.join("a"));
+        set.snapshot_to(&root.join("b")).unwrap_or_else(|e| panic!("{e}"));
+        let back = ObjectSet::load(&root.join("b")).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(back.entries.len(), set.entries.len());
+        for (x, y) in back.entries.iter().zip(&set.entries) {
+            assert_eq!((x.obj_id, &x.name, x.symmetric), (y.obj_id, &y.name, y.symmetric));
+            assert_eq!(x.keypoints, y.keypoints);
+            assert_eq!(x.mesh.vertices, y.mesh.vertices);
+        }
+        // A model of two of the objects, with other keypoints.
+        let mut model = set.clone();
+        model.entries = vec![set.entries[2].clone(), set.entries[0].clone()];
+        model.entries[0].keypoints[0].x += 0.01;
+        let r = set.restrict_to(&model).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(r.entries.iter().map(|e| e.obj_id).collect::<Vec<_>>(), vec![3, 1]);
+        assert_eq!(r.entries[0].keypoints, model.entries[0].keypoints);
+        assert_eq!(r.entries[0].metric_points, set.entries[2].metric_points);
+        // Unknown ids and mismatched names are errors.
+        model.entries[1].obj_id = 99;
+        let e = set.restrict_to(&model).unwrap_err().to_string();
+        assert!(e.contains("99"), "{e}");
+        model.entries[1] = set.entries[0].clone();
+        model.entries[1].name = "something_else".into();
+        let e = set.restrict_to(&model).unwrap_err().to_string();
+        assert!(e.contains("something_else"), "{e}");
+        let ck = root.join("b").join("model.safetensors");
+        assert_eq!(objects_beside(&ck), None);
+        assert_eq!(objects_beside(&root.join("x.safetensors")), None);
+        std::fs::create_dir_all(root.join("run")).unwrap_or_else(|e| panic!("{e}"));
+        set.snapshot_to(&root.join("run/objects")).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(objects_beside(&root.join("run/m.safetensors")), Some(root.join("run/objects")));
+        assert_eq!(
+            objects_beside(&root.join("run/checkpoints/m.safetensors")),
+            Some(root.join("run/objects"))
+        );
+        let _ = std::fs::remove_dir_all(&root);
+    }
 }

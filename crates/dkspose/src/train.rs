@@ -49,6 +49,85 @@ pub struct TrainOptions {
     /// keypoint weighs 2 (used only when `dks` is `None`).
     #[serde(default)]
     pub fps8: bool,
+    /// Train-time augmentation on top of the colour jitter (default: none).
+    #[serde(default)]
+    pub augment: Augment,
+}
+
+/// Train-time augmentation of each frame before its points are sampled.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Augment {
+    /// Per-channel gain and offset only.
+    #[default]
+    Basic,
+    /// Basic plus, each with its own probability: colour / contrast / saturation jitter
+    /// (0.8), Gaussian blur σ 0.3–1.5 px (0.3), RGB noise σ 2–8 (0.5), grey (0.1),
+    /// 1–3 random erasing boxes of 5–25 % of the image side in RGB (0.3), and depth noise
+    /// of a structured-light sensor (0.8: σ 0.5–1.5 mm + 1.2 mm·z², smooth ±1–4 mm,
+    /// 0–2 % blob holes, edge dropout).
+    Strong,
+}
+
+impl std::str::FromStr for Augment {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "basic" => Ok(Augment::Basic),
+            "strong" => Ok(Augment::Strong),
+            _ => Err(format!("unknown augmentation '{s}' (basic, strong)")),
+        }
+    }
+}
+
+/// Applies [`Augment::Strong`]'s extra effects to a frame in place (RGB and depth;
+/// ground truth untouched). Deterministic for a seeded `rng`.
+pub fn augment_strong(f: &mut Frame, rng: &mut ChaCha8Rng) {
+    use dks_synth::sensor::{apply_depth, apply_rgb, SensorConfig};
+    let mut rgb_cfg = SensorConfig::default();
+    if rng.random::<f64>() < 0.8 {
+        rgb_cfg.color_jitter = rng.random_range(0.05..0.3);
+    }
+    if rng.random::<f64>() < 0.3 {
+        rgb_cfg.blur_sigma_px = rng.random_range(0.3..1.5);
+    }
+    if rng.random::<f64>() < 0.5 {
+        rgb_cfg.rgb_noise_std = rng.random_range(2.0..8.0);
+    }
+    apply_rgb(&rgb_cfg, &mut f.rgb, rng);
+    if rng.random::<f64>() < 0.1 {
+        for px in f.rgb.data.chunks_exact_mut(3) {
+            let g = (0.299 * px[0] as f32 + 0.587 * px[1] as f32 + 0.114 * px[2] as f32) as u8;
+            px.fill(g);
+        }
+    }
+    if rng.random::<f64>() < 0.3 {
+        let (w, h) = (f.rgb.width, f.rgb.height);
+        for _ in 0..rng.random_range(1..=3) {
+            let bw = ((w as f64 * rng.random_range(0.05..0.25)) as usize).max(1);
+            let bh = ((h as f64 * rng.random_range(0.05..0.25)) as usize).max(1);
+            let (x0, y0) = (rng.random_range(0..w.max(1)), rng.random_range(0..h.max(1)));
+            let c: [u8; 3] = std::array::from_fn(|_| rng.random());
+            for y in y0..(y0 + bh).min(h) {
+                for x in x0..(x0 + bw).min(w) {
+                    f.rgb.put(x, y, c);
+                }
+            }
+        }
+    }
+    if rng.random::<f64>() < 0.8 {
+        let d = SensorConfig {
+            depth_noise_std_m: rng.random_range(0.0005..0.0015),
+            depth_noise_z2: 0.0012,
+            smooth_noise_m: rng.random_range(0.001..0.004),
+            hole_fraction: rng.random_range(0.0..0.02),
+            noise_cell_px: rng.random_range(4.0..24.0),
+            edge_dropout: rng.random_range(0.0..0.5),
+            edge_threshold_m: 0.02,
+            ..Default::default()
+        };
+        apply_depth(&d, &mut f.depth, f.intrinsics.fx, rng);
+    }
 }
 
 /// What a finished run reports.
@@ -125,6 +204,7 @@ fn make_batch(
     prep: &PrepConfig,
     seed: u64,
     fps8: bool,
+    augment: Augment,
 ) -> Result<Vec<Sample>> {
     idx.par_iter()
         .enumerate()
@@ -132,6 +212,9 @@ fn make_batch(
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((j as u64 + 1) << 40));
             let mut f = frames[fi].clone();
             jitter(&mut f.rgb, &mut rng);
+            if augment == Augment::Strong {
+                augment_strong(&mut f, &mut rng);
+            }
             let p = prepare(&f, objects, prep, true, rng.random())?;
             let w = if fps8 {
                 fps8_weights(&p, &f, objects, &fusion_net::DksConfig::default())?
@@ -209,6 +292,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         prepare(f, &objects, &opts.prep, true, 0)?;
     }
     write_json(&opts.out_dir.join("train_config.json"), opts)?;
+    // The run carries its object set, so eval/predict need no --objects.
+    objects.snapshot_to(&opts.out_dir.join("objects"))?;
 
     let ckpt = checkpoint_path(&opts.out_dir);
     let state_path = opts.out_dir.join("state.json");
@@ -297,6 +382,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             &opts.prep,
             opts.seed.wrapping_mul(0x9E37_79B9).wrapping_add(step as u64),
             opts.fps8 && opts.dks.is_none(),
+            opts.augment,
         )?;
         let l = trainer.step(&batch)?;
         if !l.total.is_finite() {
@@ -339,4 +425,54 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     };
     write_json(&summary_path(&opts.out_dir), &summary)?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame() -> Frame {
+        let k = dks_geom::Intrinsics {
+            fx: 100.0,
+            fy: 100.0,
+            cx: 39.5,
+            cy: 29.5,
+            width: 80,
+            height: 60,
+        };
+        let mut rgb = dks_geom::Rgb8::new(80, 60);
+        for (i, px) in rgb.data.chunks_exact_mut(3).enumerate() {
+            px.copy_from_slice(&[(i % 200) as u8, 120, 60]);
+        }
+        let depth = DepthMap { width: 80, height: 60, data: vec![0.8; 80 * 60] };
+        Frame { scene_id: 0, im_id: 0, rgb, depth, intrinsics: k, gt: Vec::new() }
+    }
+    use dks_geom::DepthMap;
+
+    #[test]
+    fn strong_augmentation_is_seeded_and_changes_images_not_geometry_scale() {
+        let base = frame();
+        let run = |seed| {
+            let mut f = base.clone();
+            augment_strong(&mut f, &mut ChaCha8Rng::seed_from_u64(seed));
+            f
+        };
+        assert_eq!(run(3).rgb, run(3).rgb);
+        assert_eq!(run(3).depth, run(3).depth);
+        let (mut rgb_changed, mut holes, mut noisy) = (0, 0, 0);
+        for seed in 0..20 {
+            let f = run(seed);
+            assert_eq!(f.intrinsics, base.intrinsics);
+            rgb_changed += usize::from(f.rgb != base.rgb);
+            let valid: Vec<f32> = f.depth.data.iter().copied().filter(|z| *z > 0.0).collect();
+            holes += usize::from(valid.len() < base.depth.data.len());
+            noisy += usize::from(valid.iter().any(|z| (z - 0.8).abs() > 1e-4));
+            // Depth noise stays at the millimetre level.
+            assert!(valid.iter().all(|z| (z - 0.8).abs() < 0.02), "seed {seed}");
+        }
+        assert!(rgb_changed >= 15, "{rgb_changed}/20 frames with changed colour");
+        assert!(noisy >= 10 && holes >= 5, "noisy {noisy}, with holes {holes}");
+        assert_eq!("strong".parse::<Augment>(), Ok(Augment::Strong));
+        assert!("wild".parse::<Augment>().is_err());
+    }
 }

@@ -91,6 +91,7 @@ fn smoke_train_few_steps_then_evaluate() {
         progress: false,
         max_frames: None,
         fps8: false,
+        augment: Default::default(),
     };
     let s = train(&opts).unwrap();
     assert_eq!(s.steps, 6);

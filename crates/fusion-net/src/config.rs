@@ -57,6 +57,19 @@ impl NetConfig {
         }
     }
 
+    /// A wider and deeper small network for many objects and real frames: image
+    /// 32/64/96/128 channels at strides 2/4/8/16 (decoder back to stride 4), point blocks
+    /// 64/96/128/128, 128-d fused feature, heads 128 wide (≈ 4× [`NetConfig::tiny`]'s
+    /// compute).
+    pub fn base(n_classes: usize) -> Self {
+        Self {
+            img_channels: vec![32, 64, 96, 128],
+            point_channels: vec![64, 96, 128, 128],
+            head_hidden: 128,
+            ..Self::tiny(n_classes)
+        }
+    }
+
     /// Checks that every size is usable.
     pub fn validate(&self) -> Result<(), NetError> {
         let err = |m: String| Err(NetError::Config(m));

@@ -56,6 +56,35 @@ pub struct ObjectModel {
     pub info: ModelInfo,
 }
 
+/// Loads one frame from single files, the way a user's own camera frame comes: an
+/// 8-bit colour image, a 16-bit depth PNG and a BOP `camera.json` (fx, fy, cx, cy,
+/// width, height and `depth_scale`: PNG value × `depth_scale` = mm). The images must
+/// be the camera's size. The frame has no ground truth; `scene_id` and `im_id` are 0.
+pub fn load_frame_files(rgb: &Path, depth: &Path, camera: &Path) -> Result<Frame> {
+    let cam = read_camera_json(camera)?;
+    let rgb_img = read_rgb(rgb)?;
+    let depth_map = read_depth(depth, cam.depth_scale)?;
+    let k = cam.intrinsics;
+    for (path, w, h) in
+        [(rgb, rgb_img.width, rgb_img.height), (depth, depth_map.width, depth_map.height)]
+    {
+        if (w, h) != (k.width, k.height) {
+            return Err(IoError::invalid(
+                path,
+                format!("image is {w}×{h} but {} says {}×{}", camera.display(), k.width, k.height),
+            ));
+        }
+    }
+    Ok(Frame {
+        scene_id: 0,
+        im_id: 0,
+        rgb: rgb_img,
+        depth: depth_map,
+        intrinsics: k,
+        gt: Vec::new(),
+    })
+}
+
 /// A BOP dataset root.
 #[derive(Debug, Clone)]
 pub struct BopDataset {

@@ -28,8 +28,8 @@ mod ply;
 pub mod ycb;
 
 pub use bop::{
-    files_below, BopDataset, BopSceneWriter, Frame, GtInstance, ObjectModel, PngEncoding,
-    WritePolicy,
+    files_below, load_frame_files, BopDataset, BopSceneWriter, Frame, GtInstance, ObjectModel,
+    PngEncoding, WritePolicy,
 };
 pub use bop_csv::{read_results_csv, write_results_csv, BopResult};
 pub use check::{check_dataset, check_dataset_with, CheckOptions, CheckReport, Problem};

@@ -1,0 +1,182 @@
+//! `predict` on a user's own frame files gives what the dataset path gives for the same
+//! frame: on a synthetic BOP frame through the binary, and on a real YCB-Video frame of
+//! ../shared through the library (files with a BOP camera.json vs the native loader).
+
+#![allow(clippy::unwrap_used)] // test helpers outside #[test] functions
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use dkspose::dks_synth;
+use dkspose::prep::PrepConfig;
+use dkspose::rgbd_io;
+use dkspose::train::{train, TrainOptions};
+use dkspose::{ObjectSet, Predictor, PredictorConfig};
+
+fn tmp(name: &str) -> PathBuf {
+    let p = std::env::temp_dir().join(format!("dkspose-predict-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&p);
+    std::fs::create_dir_all(&p).unwrap();
+    p
+}
+
+/// A tiny dataset and a checkpoint trained for two steps on it (the poses are poor,
+/// but files and dataset must give the same ones).
+fn trained() -> (PathBuf, PathBuf) {
+    static F: std::sync::OnceLock<(PathBuf, PathBuf)> = std::sync::OnceLock::new();
+    F.get_or_init(train_fixture).clone()
+}
+
+fn train_fixture() -> (PathBuf, PathBuf) {
+    let root = tmp("fixture");
+    let objects_dir = root.join("objects");
+    dks_synth::objects::write_builtin_objects(&objects_dir).unwrap();
+    let models = ObjectSet::load(&objects_dir).unwrap().models();
+    let ds = root.join("ds");
+    for (split, seed) in [("train", 5u64), ("test", 99)] {
+        let cfg = dks_synth::scene::SynthConfig {
+            n_scenes: 1,
+            views_per_scene: 2,
+            seed,
+            ..Default::default()
+        };
+        dks_synth::scene::write_dataset_root(&ds, &cfg, &models).unwrap();
+        dks_synth::scene::generate_dataset(&cfg, &models, &ds.join(split), &|_, _| {}).unwrap();
+    }
+    let out = root.join("run");
+    let opts = TrainOptions {
+        dataset: ds.clone(),
+        split: "train".into(),
+        objects_dir,
+        out_dir: out.clone(),
+        steps: 2,
+        max_minutes: 0.0,
+        batch: 1,
+        lr: 1e-3,
+        weight_decay: 0.0,
+        seed: 1,
+        dks: Some(Default::default()),
+        ckpt_every: 0,
+        prep: PrepConfig { n_points: 256, ..PrepConfig::tiny() },
+        net: None,
+        resume: false,
+        progress: false,
+        max_frames: None,
+        fps8: false,
+        augment: Default::default(),
+    };
+    let s = train(&opts).unwrap();
+    (s.checkpoint, ds)
+}
+
+/// The rows of a results CSV without the time column.
+fn rows(csv: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(csv).unwrap();
+    text.lines().skip(1).map(|l| l.rsplit_once(',').unwrap().0.to_string()).collect()
+}
+
+fn predict(args: &[&str], ck: &Path, out: &Path) {
+    let o = Command::new(env!("CARGO_BIN_EXE_dkspose"))
+        .arg("predict")
+        .arg("--checkpoint")
+        .arg(ck)
+        .args(["--no-fbp", "--points", "256", "--out"])
+        .arg(out)
+        .args(args)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "predict {args:?} failed:\n{err}");
+}
+
+#[test]
+fn predict_on_files_equals_predict_on_the_dataset_image() {
+    let (ck, ds) = trained();
+    let dir = tmp("out");
+    let s = |p: PathBuf| p.to_string_lossy().into_owned();
+    let im = ds.join("test/000000");
+    // No --objects: the run's objects/ beside the checkpoint are used.
+    predict(
+        &[
+            "--rgb",
+            &s(im.join("rgb/000000.png")),
+            "--depth",
+            &s(im.join("depth/000000.png")),
+            "--camera",
+            &s(ds.join("camera.json")),
+        ],
+        &ck,
+        &dir.join("files.csv"),
+    );
+    predict(
+        &["--dataset", &s(ds.clone()), "--scene", "0", "--image", "0"],
+        &ck,
+        &dir.join("dataset.csv"),
+    );
+    let (a, b) = (rows(&dir.join("files.csv")), rows(&dir.join("dataset.csv")));
+    assert!(!a.is_empty(), "no poses");
+    assert_eq!(a, b, "files and dataset image disagree");
+    // The scene's objects are 0.45–0.75 m away; the old depth-unit bug put every pose
+    // within 1 cm of the camera. t is the last field, "x y z" in mm.
+    for r in &a {
+        let t = r.rsplit(',').next().unwrap();
+        let tz: f64 = t.split_whitespace().nth(2).unwrap().parse().unwrap();
+        assert!(tz > 150.0 && tz < 3000.0, "t_z {tz} mm in {r}");
+    }
+}
+
+#[test]
+fn a_real_ycb_frame_from_files_equals_the_native_loader() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv");
+    assert!(root.is_dir(), "shared YCB-Video frames missing at {}", root.display());
+    let ds = rgbd_io::YcbDataset::open(&root).unwrap();
+    let id = rgbd_io::ycb::YcbFrameId::Real { video: 0, frame: 1 };
+    let native = ds.load_ycb_frame(&id).unwrap();
+    // The user's way: the colour and depth PNGs plus a BOP camera.json (YCB-Video's
+    // depth PNG counts 0.1 mm, its factor_depth 10000).
+    let dir = tmp("ycb");
+    let k = native.intrinsics;
+    let cam = format!(
+        "{{\"fx\": {}, \"fy\": {}, \"cx\": {}, \"cy\": {}, \"width\": {}, \"height\": {}, \"depth_scale\": 0.1}}",
+        k.fx, k.fy, k.cx, k.cy, k.width, k.height
+    );
+    std::fs::write(dir.join("camera.json"), cam).unwrap();
+    let prefix = root.join("data/0000/000001");
+    let files = rgbd_io::load_frame_files(
+        &prefix.with_file_name("000001-color.png"),
+        &prefix.with_file_name("000001-depth.png"),
+        &dir.join("camera.json"),
+    )
+    .unwrap();
+    assert_eq!(files.rgb, native.rgb);
+    assert_eq!((files.depth.width, files.depth.height), (native.depth.width, native.depth.height));
+    let max_err = files
+        .depth
+        .data
+        .iter()
+        .zip(&native.depth.data)
+        .map(|(a, b)| (a - b).abs() / b.abs().max(1e-3))
+        .fold(0f32, f32::max);
+    assert!(max_err < 1e-6, "depth differs by {max_err} (relative)");
+    let valid = native.depth.data.iter().filter(|z| **z > 0.3 && **z < 3.0).count();
+    assert!(valid > native.depth.data.len() / 2, "depth not in metres: {valid} plausible");
+
+    let (ck, _) = trained();
+    let objects = ObjectSet::load(&dkspose::objects::objects_beside(&ck).unwrap()).unwrap();
+    let vote = dkspose::hough_vote::VoteConfig { fbp: false, ..Default::default() };
+    let cfg = PredictorConfig {
+        prep: PrepConfig { n_points: 256, ..PrepConfig::tiny() },
+        vote,
+        ..Default::default()
+    };
+    let p = Predictor::new(&ck, objects, cfg).unwrap();
+    let (ea, eb) = (p.predict(&files).unwrap(), p.predict(&native).unwrap());
+    assert!(!ea.is_empty());
+    assert_eq!(ea.len(), eb.len());
+    for (x, y) in ea.iter().zip(&eb) {
+        assert_eq!(x.obj_id, y.obj_id);
+        assert!((x.pose.t - y.pose.t).norm() < 1e-6, "{:?} vs {:?}", x.pose.t, y.pose.t);
+        assert!((x.pose.r - y.pose.r).norm() < 1e-6);
+        assert!(x.pose.t.z > 0.3, "t_z {} m", x.pose.t.z);
+    }
+}
