@@ -107,6 +107,13 @@ pub struct Ffb6dTrainArgs {
     /// No colour jitter / pixel noise.
     #[arg(long)]
     pub no_augment: bool,
+    /// Initialise the ResNet34 from torchvision's ImageNet weights: the state dict file
+    /// torchvision downloads (`resnet34-b627a593.pth`, a zip `torch.save` file), or a
+    /// safetensors file with torchvision's names. Files in PyTorch's pre-1.6 format are
+    /// not readable: re-save them with a current `torch.save`. Needs full CNN widths
+    /// (`--preset paper` or `--width-div 1`) and ResNet34 depth (3,4,6,3).
+    #[arg(long)]
+    pub init_backbone: Option<std::path::PathBuf>,
 }
 
 /// Runs `dkspose train-ffb6d` and prints the summary.
@@ -154,6 +161,7 @@ pub fn run_cli(a: &Ffb6dTrainArgs) -> Result<()> {
     o.progress = !a.quiet;
     o.max_frames = a.max_frames;
     o.augment = !a.no_augment;
+    o.init_backbone = a.init_backbone.clone();
     let s = train_ffb6d(&o).with_context(|| format!("training FFB6D into {}", a.out.display()))?;
     let num =
         |v: Option<f64>| v.filter(|x| x.is_finite()).map_or("—".into(), |x| format!("{x:.4}"));

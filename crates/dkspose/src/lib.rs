@@ -26,6 +26,7 @@ pub use point_sampling;
 pub use pose_fit;
 pub use rgbd_io;
 
+pub mod depth_stats;
 pub mod eval;
 pub mod objects;
 pub mod overlay;

@@ -50,8 +50,12 @@ enum Cmd {
     /// Write FFB6D-format keypoint files (<name>_8_kps.txt, _corners, _center, _radius)
     /// for every mesh of a BOP models directory or a directory of OBJ files.
     Keypoints(KeypointsArgs),
-    /// List the shipped models (data/models/, or $DKSPOSE_MODELS) and their objects.
-    Models,
+    /// List the shipped models (data/models/, or $DKSPOSE_MODELS) and their objects;
+    /// `models pack` makes a shipped model from a training run.
+    Models {
+        #[command(subcommand)]
+        cmd: Option<ModelsCmd>,
+    },
     /// Dataset tools.
     Dataset {
         #[command(subcommand)]
@@ -68,6 +72,27 @@ enum DatasetCmd {
         /// Check at most this many frames (all when absent).
         #[arg(long)]
         max_frames: Option<usize>,
+    },
+    /// Depth-sensor statistics against the GT (holes at object outlines and inside,
+    /// measured − rendered depth, background plane noise), e.g. to compare a sensor
+    /// model's renders with a real camera's frames. Needs triangle meshes: BOP models,
+    /// or YCB-Video's textured.obj (frames with an object without one are skipped).
+    DepthStats {
+        root: PathBuf,
+        /// Split: BOP split name, YCB-Video `data` / `data_syn`, LineMOD `data`.
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// YCB-Video: only the frames of this list (relative to the root).
+        #[arg(long)]
+        list: Option<String>,
+        #[arg(long)]
+        max_frames: Option<usize>,
+        /// Label of the markdown row.
+        #[arg(long, default_value = "data")]
+        label: String,
+        /// Write the statistics as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -144,6 +169,33 @@ struct PredictArgs {
     no_fbp: bool,
     #[arg(long, default_value_t = 1024)]
     points: usize,
+}
+
+#[derive(Subcommand, Debug)]
+enum ModelsCmd {
+    /// List the shipped models (the default).
+    List,
+    /// Package a `dkspose train` run as a shipped model directory: model.safetensors,
+    /// a compact objects/ (geometry and keypoints, no textures) and manifest.json
+    /// (training configuration and steps, data description, commit, sha256, the
+    /// evaluations given).
+    Pack {
+        /// The run directory (model.safetensors, train_config.json, objects/).
+        #[arg(long)]
+        run: PathBuf,
+        /// Model directory to write, e.g. data/models/ycbv-synth.
+        #[arg(long)]
+        out: PathBuf,
+        /// One line on what the model is for.
+        #[arg(long)]
+        description: String,
+        /// How the training data was made (the commands), for the manifest.
+        #[arg(long)]
+        data: String,
+        /// An evaluation to record: LABEL=EVAL_DIR (the --out of `dkspose eval`).
+        #[arg(long)]
+        eval: Vec<String>,
+    },
 }
 
 #[derive(Args, Debug)]
@@ -705,6 +757,170 @@ fn list_models(root: &Path) -> Result<Vec<String>> {
     Ok(out)
 }
 
+fn cmd_depth_stats(
+    root: &Path,
+    split: &str,
+    list: Option<&str>,
+    max_frames: Option<usize>,
+    label: &str,
+    out: Option<&Path>,
+) -> Result<()> {
+    let ds: Box<dyn rgbd_io::RgbdDataset> = match list {
+        Some(l) => Box::new(
+            rgbd_io::YcbDataset::open(root)
+                .and_then(|d| d.with_list(l))
+                .with_context(|| format!("opening YCB-Video {} with list {l}", root.display()))?,
+        ),
+        None => rgbd_io::open_dataset(root)
+            .with_context(|| format!("opening dataset {}", root.display()))?,
+    };
+    let mut ids: Vec<_> = ds.frame_ids()?.into_iter().filter(|f| f.split == split).collect();
+    if let Some(m) = max_frames {
+        ids.truncate(m);
+    }
+    if ids.is_empty() {
+        bail!("{}: split '{split}' has no frames", root.display());
+    }
+    let mut meshes = std::collections::HashMap::new();
+    let mut acc = dkspose::depth_stats::DepthStatsAcc::default();
+    let (mut skipped, mut unreadable) = (0, Vec::new());
+    for id in &ids {
+        // Sparse copies of datasets (a few images of a scene) list more frames in their
+        // GT than they hold: count and name those, use the rest.
+        let frame = match ds.load_frame(id) {
+            Ok(f) => f,
+            Err(e) => {
+                unreadable.push(e.to_string());
+                continue;
+            }
+        };
+        for g in &frame.gt {
+            if meshes.contains_key(&g.obj_id) {
+                continue;
+            }
+            // YCB-Video's points.xyz has no faces: use the class's textured.obj.
+            let textured = root
+                .join("models")
+                .join(
+                    ds.model_path(g.obj_id)
+                        .parent()
+                        .and_then(|p| p.file_name())
+                        .unwrap_or_default(),
+                )
+                .join("textured.obj");
+            let mesh = if textured.is_file() {
+                Some(rgbd_io::obj::read_obj(&textured, 1.0)?)
+            } else {
+                ds.model(g.obj_id).ok().filter(|m| !m.faces.is_empty())
+            };
+            if let Some(m) = mesh {
+                meshes.insert(g.obj_id, m);
+            }
+        }
+        if !acc.add(&frame, &meshes) {
+            skipped += 1;
+        }
+    }
+    let st = acc.finish();
+    println!("{}", dkspose::depth_stats::DepthStats::markdown_header());
+    println!("{}", st.markdown_row(label));
+    if skipped > 0 {
+        println!("depth-stats: {skipped} frames skipped (an object without a triangle mesh)");
+    }
+    if !unreadable.is_empty() {
+        println!(
+            "depth-stats: {} of {} frames unreadable, skipped (first: {})",
+            unreadable.len(),
+            ids.len(),
+            unreadable[0]
+        );
+    }
+    if st.frames == 0 {
+        bail!("{}: no frame could be measured", root.display());
+    }
+    if let Some(p) = out {
+        let json = serde_json::to_vec_pretty(&st).context("serialising the statistics")?;
+        rgbd_io::atomic_write(p, &json)?;
+    }
+    Ok(())
+}
+
+fn read_json(p: &Path) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", p.display()))
+}
+
+fn cmd_models_pack(
+    run: &Path,
+    out: &Path,
+    description: &str,
+    data: &str,
+    evals: &[String],
+) -> Result<()> {
+    use sha2::Digest;
+    let ck = dkspose::train::checkpoint_path(run);
+    let bytes = std::fs::read(&ck).with_context(|| format!("reading {}", ck.display()))?;
+    let sha = sha2::Sha256::digest(&bytes);
+    let sha_hex: String = sha.iter().map(|b| format!("{b:02x}")).collect();
+    let objects_dir = dkspose::objects::objects_beside(&ck)
+        .with_context(|| format!("{}: no objects/ in the run", run.display()))?;
+    let objects = ObjectSet::load(&objects_dir)
+        .with_context(|| format!("loading {}", objects_dir.display()))?;
+    // The checkpoint must load for its objects before it is shipped.
+    Predictor::new(&ck, objects.clone(), PredictorConfig::default())
+        .with_context(|| format!("checking {}", ck.display()))?;
+    let train_config = read_json(&run.join("train_config.json"))?;
+    let state = read_json(&run.join("state.json"))?;
+    let mut evaluations = Vec::new();
+    for e in evals {
+        let (label, dir) = e.split_once('=').with_context(|| format!("--eval {e}: LABEL=DIR"))?;
+        let r = read_json(&Path::new(dir).join("eval.json"))?;
+        let mean = &r["table"]["mean"];
+        evaluations.push(serde_json::json!({
+            "label": label,
+            "mode": r["mode"],
+            "split": r["split"],
+            "frames": r["n_frames"],
+            "instances": r["n_instances"],
+            "adds_auc_mean": mean["adds_auc"],
+            "add_s_auc_mean": mean["add_s_auc"],
+        }));
+    }
+    let commit = std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into());
+    let manifest = serde_json::json!({
+        "description": description,
+        "training_data": data,
+        "train_config": train_config,
+        "steps": state["step"],
+        "training_seconds": state["elapsed_s"],
+        "commit_when_packed": commit,
+        "model_sha256": sha_hex,
+        "model_bytes": bytes.len(),
+        "objects": objects.entries.iter().map(|e| serde_json::json!({
+            "obj_id": e.obj_id, "name": e.name, "symmetric": e.symmetric
+        })).collect::<Vec<_>>(),
+        "evaluations": evaluations,
+    });
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    rgbd_io::atomic_write(&out.join("model.safetensors"), &bytes)?;
+    objects.write_compact(&out.join("objects")).context("writing the compact objects")?;
+    let text = serde_json::to_vec_pretty(&manifest).context("serialising the manifest")?;
+    rgbd_io::atomic_write(&out.join("manifest.json"), &text)?;
+    println!(
+        "models: packed {} ({} bytes, sha256 {sha_hex}) → {}",
+        ck.display(),
+        bytes.len(),
+        out.display()
+    );
+    Ok(())
+}
+
 fn cmd_models() -> Result<()> {
     let root = models_root();
     let names = list_models(&root)?;
@@ -888,8 +1104,14 @@ fn run(cli: &Cli) -> Result<()> {
         Cmd::Dataset { cmd: DatasetCmd::Check { root, max_frames } } => {
             cmd_dataset_check(root, *max_frames)
         }
+        Cmd::Dataset {
+            cmd: DatasetCmd::DepthStats { root, split, list, max_frames, label, out },
+        } => cmd_depth_stats(root, split, list.as_deref(), *max_frames, label, out.as_deref()),
         Cmd::Objects(a) => cmd_objects(a),
-        Cmd::Models => cmd_models(),
+        Cmd::Models { cmd: None | Some(ModelsCmd::List) } => cmd_models(),
+        Cmd::Models { cmd: Some(ModelsCmd::Pack { run, out, description, data, eval }) } => {
+            cmd_models_pack(run, out, description, data, eval)
+        }
         Cmd::Synth(a) => cmd_synth(a),
         Cmd::Train(a) => cmd_train(a),
         Cmd::TrainFfb6d(a) => cli_ffb6d::run_cli(a),

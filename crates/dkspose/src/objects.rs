@@ -238,6 +238,11 @@ impl ObjectSet {
         for e in &self.entries {
             let id = e.obj_id;
             files.push(format!("models/obj_{id:06}.ply").into());
+            // The PLY names its texture (`comment TextureFile`) when it has one.
+            let tex = format!("models/obj_{id:06}_texture.png");
+            if src.join(&tex).is_file() {
+                files.push(tex.into());
+            }
             for kind in ["8_kps", "center", "corners"] {
                 files.push(format!("keypoints/obj_{id:06}_{kind}.txt").into());
             }
@@ -255,6 +260,36 @@ impl ObjectSet {
                 .map_err(|e| Error::Data(format!("{}: cannot read: {e}", from.display())))?;
             rgbd_io::atomic_write(&dst.join(&rel), &bytes)?;
         }
+        Ok(())
+    }
+
+    /// Writes this set as a compact objects directory at `dst`: the meshes' vertices and
+    /// faces only (no colours, UVs or textures: what prediction and evaluation use),
+    /// model info, keypoints, centres and objects.json. For shipping a model.
+    pub fn write_compact(&self, dst: &Path) -> Result<()> {
+        let mut infos = BTreeMap::new();
+        let mut list = Vec::new();
+        for e in &self.entries {
+            let id = e.obj_id;
+            let mesh = Mesh {
+                vertices: e.mesh.vertices.clone(),
+                faces: e.mesh.faces.clone(),
+                ..Default::default()
+            };
+            let ply = dst.join("models").join(format!("obj_{id:06}.ply"));
+            rgbd_io::write_ply(&ply, &mesh, LengthUnit::Millimetre)?;
+            infos.insert(id, e.info.clone());
+            let kps: Vec<[f64; 3]> = e.keypoints.iter().map(|k| [k.x, k.y, k.z]).collect();
+            let kp_dir = dst.join("keypoints");
+            rgbd_io::write_keypoints_txt(&kp_dir.join(format!("obj_{id:06}_8_kps.txt")), &kps)?;
+            let c = [[e.center.x, e.center.y, e.center.z]];
+            rgbd_io::write_keypoints_txt(&kp_dir.join(format!("obj_{id:06}_center.txt")), &c)?;
+            list.push(serde_json::json!({"obj_id": id, "name": e.name, "symmetric": e.symmetric}));
+        }
+        rgbd_io::write_models_info(&dst.join("models").join("models_info.json"), &infos)?;
+        let text = serde_json::to_vec_pretty(&list)
+            .map_err(|e| Error::Data(format!("{}: {e}", dst.display())))?;
+        rgbd_io::atomic_write(&dst.join("objects.json"), &text)?;
         Ok(())
     }
 
@@ -323,6 +358,16 @@ mod tests {
             assert_eq!((x.obj_id, &x.name, x.symmetric), (y.obj_id, &y.name, y.symmetric));
             assert_eq!(x.keypoints, y.keypoints);
             assert_eq!(x.mesh.vertices, y.mesh.vertices);
+        }
+        set.write_compact(&root.join("c")).unwrap_or_else(|e| panic!("{e}"));
+        let c = ObjectSet::load(&root.join("c")).unwrap_or_else(|e| panic!("{e}"));
+        for (x, y) in c.entries.iter().zip(&set.entries) {
+            assert_eq!((x.obj_id, &x.name, x.symmetric), (y.obj_id, &y.name, y.symmetric));
+            assert_eq!(x.mesh.faces, y.mesh.faces);
+            assert!(x.mesh.colors.is_none() && x.mesh.texture.is_none());
+            for (a, b) in x.keypoints.iter().zip(&y.keypoints).chain([(&x.center, &y.center)]) {
+                assert!((a - b).norm() < 1e-6, "{a:?} vs {b:?}");
+            }
         }
         // A model of two of the objects, with other keypoints.
         let mut model = set.clone();

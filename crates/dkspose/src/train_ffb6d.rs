@@ -106,6 +106,10 @@ pub struct Ffb6dTrainOptions {
     pub max_frames: Option<usize>,
     /// Colour jitter and pixel noise on training frames.
     pub augment: bool,
+    /// A torchvision ResNet34 state dict (`.pth` or safetensors) for the ResNet of a
+    /// fresh run (ImageNet initialisation, as in the paper); the rest is random.
+    #[serde(default)]
+    pub init_backbone: Option<PathBuf>,
 }
 
 impl Ffb6dTrainOptions {
@@ -143,6 +147,7 @@ impl Ffb6dTrainOptions {
             progress: true,
             max_frames: None,
             augment: true,
+            init_backbone: None,
         }
     }
 }
@@ -471,7 +476,16 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
                 bn_momentum: BnMomentum::Ffb6d,
                 seed: opts.seed,
             };
-            Ffb6dTrainer::new_cpu(&net_cfg, tcfg, opts.seed)?
+            match &opts.init_backbone {
+                None => Ffb6dTrainer::new_cpu(&net_cfg, tcfg, opts.seed)?,
+                Some(b) => {
+                    let src = fusion_net::ffb6d::WeightSource::RandomWithBackbone {
+                        seed: opts.seed,
+                        backbone: b.clone(),
+                    };
+                    Ffb6dTrainer::new_cpu_from(&net_cfg, tcfg, &src)?
+                }
+            }
         }
     };
     let n_params = trainer.net().n_params();

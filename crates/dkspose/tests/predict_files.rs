@@ -180,3 +180,147 @@ fn a_real_ycb_frame_from_files_equals_the_native_loader() {
         assert!(x.pose.t.z > 0.3, "t_z {} m", x.pose.t.z);
     }
 }
+
+#[test]
+fn a_packed_model_lists_and_predicts_like_its_run() {
+    let (ck, ds) = trained();
+    let run = ck.parent().unwrap().to_path_buf();
+    let root = tmp("models");
+    let bin = env!("CARGO_BIN_EXE_dkspose");
+    let o = Command::new(bin)
+        .args(["models", "pack", "--description", "test model", "--data", "two frames"])
+        .arg("--run")
+        .arg(&run)
+        .arg("--out")
+        .arg(root.join("m"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("m/manifest.json")).unwrap())
+            .unwrap();
+    assert_eq!(manifest["steps"], 2);
+    assert_eq!(manifest["model_sha256"].as_str().map(str::len), Some(64));
+    let o = Command::new(bin).arg("models").env("DKSPOSE_MODELS", &root).output().unwrap();
+    let listing = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && listing.contains("m: test model"), "{listing}");
+    let s = |p: PathBuf| p.to_string_lossy().into_owned();
+    let im = ds.join("test/000000");
+    let files = [
+        "--rgb".to_string(),
+        s(im.join("rgb/000000.png")),
+        "--depth".into(),
+        s(im.join("depth/000000.png")),
+        "--camera".into(),
+        s(ds.join("camera.json")),
+    ];
+    let run_predict = |model: &[&str], out: &Path| {
+        let o = Command::new(bin)
+            .arg("predict")
+            .args(model)
+            .args(["--no-fbp", "--points", "256", "--out"])
+            .arg(out)
+            .args(&files)
+            .env("DKSPOSE_MODELS", &root)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    run_predict(&["--model", "m"], &root.join("a.csv"));
+    run_predict(&["--checkpoint", &s(ck.clone())], &root.join("b.csv"));
+    let (a, b) = (rows(&root.join("a.csv")), rows(&root.join("b.csv")));
+    assert!(!a.is_empty());
+    assert_eq!(a, b);
+    let o = Command::new(bin)
+        .args(["predict", "--model", "nope", "--out"])
+        .arg(root.join("c.csv"))
+        .args(&files)
+        .env("DKSPOSE_MODELS", &root)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("no model 'nope'") && err.contains("m"), "{err}");
+}
+
+/// A model of 3 of YCB-Video's 21 classes (ids from classes.txt) evaluates on the real
+/// frames with `--ycb-keypoints`: its objects are matched by id, the others skipped.
+#[test]
+fn a_model_of_some_ycb_classes_evaluates_on_the_21_class_dataset() {
+    let ycb = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv");
+    assert!(ycb.is_dir(), "shared YCB-Video data missing at {}", ycb.display());
+    let classes = rgbd_io::ycb::read_list_txt(&ycb.join("image_sets/classes.txt")).unwrap();
+    let root = tmp("ycb-subset");
+    let names = ["009_gelatin_box", "025_mug", "061_foam_brick"];
+    let named: Vec<dks_synth::objects::NamedModel> = names
+        .iter()
+        .map(|n| {
+            let mesh =
+                rgbd_io::obj::read_obj(&ycb.join("models").join(n).join("textured.obj"), 1.0)
+                    .unwrap();
+            let id = classes.iter().position(|c| c == n).unwrap() as u32 + 1;
+            let info = dks_synth::models::model_info_of(&mesh);
+            dks_synth::objects::NamedModel {
+                name: n.to_string(),
+                symmetric: *n == "061_foam_brick",
+                model: rgbd_io::ObjectModel { obj_id: id, mesh, info },
+            }
+        })
+        .collect();
+    let objects_dir = root.join("objects");
+    dks_synth::objects::write_objects_dir(&objects_dir, &named, 0).unwrap();
+    let models: Vec<_> = named.iter().map(|n| n.model.clone()).collect();
+    let ds = root.join("ds");
+    let cfg = dks_synth::scene::SynthConfig {
+        n_scenes: 1,
+        views_per_scene: 1,
+        seed: 3,
+        ..Default::default()
+    };
+    dks_synth::scene::write_dataset_root(&ds, &cfg, &models).unwrap();
+    dks_synth::scene::generate_dataset(&cfg, &models, &ds.join("train"), &|_, _| {}).unwrap();
+    let s = train(&TrainOptions {
+        dataset: ds,
+        split: "train".into(),
+        objects_dir,
+        out_dir: root.join("run"),
+        steps: 1,
+        max_minutes: 0.0,
+        batch: 1,
+        lr: 1e-3,
+        weight_decay: 0.0,
+        seed: 1,
+        dks: Some(Default::default()),
+        ckpt_every: 0,
+        prep: PrepConfig { n_points: 256, ..PrepConfig::tiny() },
+        net: None,
+        resume: false,
+        progress: false,
+        max_frames: None,
+        fps8: false,
+        augment: Default::default(),
+    })
+    .unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_dkspose"))
+        .args(["eval", "--quiet", "--split", "data", "--points", "256", "--overlays", "0"])
+        .arg("--dataset")
+        .arg(&ycb)
+        .arg("--ycb-keypoints")
+        .arg(ycb.join("keypoints"))
+        .arg("--checkpoint")
+        .arg(&s.checkpoint)
+        .arg("--out")
+        .arg(root.join("eval"))
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}\n{}", out, String::from_utf8_lossy(&o.stderr));
+    assert!(out.contains("the model predicts 3 objects"), "{out}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("eval/eval.json")).unwrap())
+            .unwrap();
+    // Frames 1 and 2 of video 0000 show exactly these three objects.
+    let ids: Vec<u64> =
+        r["instances"].as_array().unwrap().iter().map(|i| i["obj_id"].as_u64().unwrap()).collect();
+    assert_eq!(ids.len(), 6, "{ids:?}");
+    assert!(ids.iter().all(|i| [8, 14, 21].contains(i)), "{ids:?}");
+}

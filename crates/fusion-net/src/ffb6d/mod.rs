@@ -34,7 +34,8 @@ pub use loss::{ffb6d_loss, ffb6d_loss_weighted, Ffb6dLoss, LossWeights};
 pub use net::{Ffb6d, BN_EPS, CLEAN_OFFSET_UNIT_M, RANDLA_BN_EPS, RANDLA_LEAKY};
 pub use runner::{is_ffb6d_checkpoint, Ffb6dModel};
 pub use weights::{
-    formula_state_dict, formula_values, sin_hash, ParamKind, ParamSpec, WeightSource,
+    formula_state_dict, formula_values, is_resnet_entry, sin_hash, torchvision_resnet_name,
+    ParamKind, ParamSpec, WeightSource,
 };
 
 use crate::NetError;

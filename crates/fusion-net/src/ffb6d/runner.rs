@@ -34,6 +34,17 @@ impl Ffb6dTrainer {
         Ffb6dTrainer::new(net, train_cfg)
     }
 
+    /// A fresh CPU f32 trainer with weights from `src` (e.g.
+    /// [`WeightSource::RandomWithBackbone`] for an ImageNet-initialised ResNet).
+    pub fn new_cpu_from(
+        net_cfg: &Ffb6dConfig,
+        train_cfg: Ffb6dTrainConfig,
+        src: &WeightSource,
+    ) -> Result<Self, NetError> {
+        let net = Ffb6d::new(net_cfg, src, DType::F32, &Device::Cpu)?;
+        Ffb6dTrainer::new(net, train_cfg)
+    }
+
     /// [`Ffb6dTrainer::load`] on the CPU.
     pub fn load_cpu(path: &Path) -> Result<(Self, serde_json::Value), NetError> {
         Ffb6dTrainer::load(path, &Device::Cpu)

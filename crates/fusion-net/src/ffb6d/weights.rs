@@ -182,6 +182,49 @@ pub enum WeightSource {
         /// The dictionary key holding the state dict (`None`: the top level).
         key: Option<String>,
     },
+    /// [`WeightSource::Random`] everywhere except the ResNet34 (`cnn_pre_stages.*`,
+    /// `cnn_ds_stages.{0,1,2}.*`), which comes from a torchvision ResNet34 state dict
+    /// (`.pth` as torchvision saves it, or safetensors with torchvision's names), the
+    /// way the paper initialises from ImageNet. Every ResNet entry must be in the file
+    /// with FFB6D's shape (full widths); `fc.*` is ignored.
+    RandomWithBackbone {
+        /// Seed of the non-backbone weights.
+        seed: u64,
+        /// The torchvision `resnet34` state dict.
+        backbone: PathBuf,
+    },
+}
+
+/// FFB6D's name for a torchvision ResNet34 state-dict entry (`conv1.weight` →
+/// `cnn_pre_stages.0.weight`, `layer3.0.conv1.weight` → `cnn_ds_stages.2.0.0.conv1.weight`,
+/// …); `None` for what FFB6D does not have (`fc.*`, `num_batches_tracked`).
+pub fn torchvision_resnet_name(name: &str) -> Option<String> {
+    if name.ends_with("num_batches_tracked") || name.starts_with("fc.") {
+        return None;
+    }
+    if let Some(rest) = name.strip_prefix("conv1.") {
+        return Some(format!("cnn_pre_stages.0.{rest}"));
+    }
+    if let Some(rest) = name.strip_prefix("bn1.") {
+        return Some(format!("cnn_pre_stages.1.{rest}"));
+    }
+    let (layer, rest) = name.split_once('.')?;
+    let stage = match layer {
+        "layer1" => "cnn_ds_stages.0",
+        "layer2" => "cnn_ds_stages.1",
+        "layer3" => "cnn_ds_stages.2.0",
+        "layer4" => "cnn_ds_stages.2.1",
+        _ => return None,
+    };
+    Some(format!("{stage}.{rest}"))
+}
+
+/// Is `name` one of FFB6D's ResNet34 entries (what [`torchvision_resnet_name`] fills)?
+pub fn is_resnet_entry(name: &str) -> bool {
+    name.starts_with("cnn_pre_stages.")
+        || ["cnn_ds_stages.0.", "cnn_ds_stages.1.", "cnn_ds_stages.2."]
+            .iter()
+            .any(|p| name.starts_with(p))
 }
 
 /// Loaded tensors plus where they came from (for error messages).
@@ -204,6 +247,30 @@ fn load_source(src: &WeightSource) -> Result<Option<Loaded>, NetError> {
         |path: &Path, reason: String| NetError::Checkpoint { path: path.to_path_buf(), reason };
     Ok(match src {
         WeightSource::Formula | WeightSource::Zeros | WeightSource::Random { .. } => None,
+        WeightSource::RandomWithBackbone { backbone, .. } => {
+            let is_pth = backbone
+                .extension()
+                .is_some_and(|x| x.eq_ignore_ascii_case("pth") || x.eq_ignore_ascii_case("pt"));
+            let raw = if is_pth {
+                WeightSource::Pth { path: backbone.clone(), key: None }
+            } else {
+                WeightSource::Safetensors(backbone.clone())
+            };
+            let Some(l) = load_source(&raw)? else { return Ok(None) };
+            let mut m = HashMap::new();
+            for (k, v) in l.tensors {
+                if let Some(n) = torchvision_resnet_name(&k) {
+                    m.insert(n, v);
+                }
+            }
+            if m.is_empty() {
+                return Err(ckpt(
+                    backbone,
+                    "no torchvision ResNet entries (conv1, layer1…)".into(),
+                ));
+            }
+            Some(Loaded { tensors: m, origin: backbone.clone() })
+        }
         WeightSource::Tensors(m) => {
             Some(Loaded { tensors: m.clone(), origin: PathBuf::from("<tensors>") })
         }
@@ -243,6 +310,8 @@ pub(crate) struct Builder {
     loaded: Option<Loaded>,
     formula: bool,
     random: Option<u64>,
+    /// `loaded` holds only the ResNet entries; the others come from `random`.
+    partial: bool,
     pub(crate) dtype: DType,
     pub(crate) device: Device,
     pub(crate) specs: Vec<ParamSpec>,
@@ -263,9 +332,12 @@ impl Builder {
             loaded: load_source(src)?,
             formula: matches!(src, WeightSource::Formula),
             random: match src {
-                WeightSource::Random { seed } => Some(*seed),
+                WeightSource::Random { seed } | WeightSource::RandomWithBackbone { seed, .. } => {
+                    Some(*seed)
+                }
                 _ => None,
             },
+            partial: matches!(src, WeightSource::RandomWithBackbone { .. }),
             dtype,
             device: device.clone(),
             specs: Vec::new(),
@@ -289,7 +361,8 @@ impl Builder {
 
     fn value(&self, spec: &ParamSpec) -> Result<Tensor, NetError> {
         let cand = |source| NetError::Candle { context: "building an FFB6D weight", source };
-        if let Some(l) = &self.loaded {
+        let from_file = !self.partial || is_resnet_entry(&spec.name);
+        if let (Some(l), true) = (&self.loaded, from_file) {
             let t = l.tensors.get(&spec.name).ok_or_else(|| NetError::Checkpoint {
                 path: l.origin.clone(),
                 reason: format!("missing tensor {} (shape {:?})", spec.name, spec.shape),
