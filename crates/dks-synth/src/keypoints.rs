@@ -71,9 +71,15 @@ fn fps_from_random_start(points: &[[f32; 3]], n: usize, seed: u64) -> Vec<[f64; 
 }
 
 /// `n` keypoints (model frame, m): FPS over 4,000 seeded surface samples, starting at
-/// a seeded random sample. Deterministic for a seed.
+/// a seeded random sample; for a point cloud (no faces, or zero area), FPS over its
+/// vertices. Deterministic for a seed. Fewer than `n` only when the mesh has fewer
+/// points.
 pub fn surface_fps_keypoints(mesh: &Mesh, n: usize, seed: u64) -> Vec<[f64; 3]> {
-    fps_from_random_start(&sample_surface(mesh, 4000, seed), n, seed)
+    let surface = sample_surface(mesh, 4000, seed);
+    if surface.is_empty() {
+        return fps_from_random_start(&mesh.vertices, n, seed);
+    }
+    fps_from_random_start(&surface, n, seed)
 }
 
 /// Harris corner response of a grey image (row-major `w × h`), Sobel gradients and a
@@ -290,5 +296,18 @@ mod tests {
         assert_eq!(back.len(), 8);
         assert!(dir.join("obj_corners.txt").is_file() && dir.join("obj_radius.txt").is_file());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn point_clouds_get_fps_keypoints_over_their_vertices() {
+        let vertices: Vec<[f32; 3]> =
+            (0..200).map(|i| [(i % 10) as f32 * 0.01, (i / 10) as f32 * 0.005, 0.0]).collect();
+        let cloud = Mesh { vertices: vertices.clone(), ..Default::default() };
+        let kps = surface_fps_keypoints(&cloud, 8, 1);
+        assert_eq!(kps.len(), 8);
+        for k in &kps {
+            assert!(vertices.iter().any(|v| (0..3).all(|a| (v[a] as f64 - k[a]).abs() < 1e-9)));
+        }
+        assert!(surface_fps_keypoints(&Mesh::default(), 8, 1).is_empty());
     }
 }

@@ -7,8 +7,8 @@
 //!
 //! Estimates come from the network, from ground-truth segmentation and offsets
 //! (`GtSanity`, checks everything but the network) or from a BOP results CSV of any
-//! method. MSSD/MSPD are computed on the object's metric points (at most
-//! [`crate::objects::MAX_METRIC_POINTS`] model vertices), not all vertices.
+//! method. ADD, ADD-S, MSSD and MSPD are computed on every model point (the
+//! object's `metric_points`: all mesh vertices, or YCB-Video's whole `points.xyz`).
 
 use std::collections::HashMap;
 use std::time::Instant;

@@ -1074,9 +1074,21 @@ fn cmd_keypoints(a: &KeypointsArgs) -> Result<()> {
     for (name, m) in &models {
         let kps = match a.method.as_str() {
             "fps" => dks_synth::keypoints::surface_fps_keypoints(&m.mesh, a.n, a.seed),
+            "texture" if m.mesh.faces.is_empty() => bail!(
+                "model {name}: a point cloud (no faces) has no rendered views for texture \
+                 keypoints; use --method fps"
+            ),
             "texture" => dks_synth::keypoints::texture_keypoints(&m.mesh, a.n, a.seed),
             other => bail!("unknown --method {other:?} (fps or texture)"),
         };
+        if kps.len() < a.n {
+            bail!(
+                "model {name}: only {} keypoints from {} points; need {}",
+                kps.len(),
+                m.mesh.vertices.len(),
+                a.n
+            );
+        }
         dks_synth::keypoints::write_ffb6d_keypoint_files(&a.out, name, &m.mesh, &kps)
             .with_context(|| format!("writing keypoint files of {name}"))?;
         b.inc(1);

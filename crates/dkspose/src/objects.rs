@@ -17,9 +17,6 @@ use rgbd_io::{LengthUnit, ModelInfo};
 
 use crate::{Error, Result};
 
-/// Maximum number of model points kept per object for ADD / ADD-S.
-pub const MAX_METRIC_POINTS: usize = 2000;
-
 /// One object of the set.
 #[derive(Debug, Clone)]
 pub struct ObjectEntry {
@@ -31,7 +28,8 @@ pub struct ObjectEntry {
     pub keypoints: Vec<Vector3<f64>>,
     /// The object centre in the model frame (m).
     pub center: Vector3<f64>,
-    /// Model points used by the metrics (m), at most [`MAX_METRIC_POINTS`].
+    /// Model points used by the metrics (m): every vertex of the model (ADD-S and MSSD
+    /// search them with a KD-tree), as the BOP toolkit and FFB6D evaluate.
     pub metric_points: Vec<Vector3<f64>>,
     pub info: ModelInfo,
     pub mesh: Mesh,
@@ -115,9 +113,7 @@ impl ObjectSet {
             let symmetric = sym_flag
                 || !info.symmetries_continuous.is_empty()
                 || !info.symmetries_discrete.is_empty();
-            let stride = mesh.vertices.len().div_ceil(MAX_METRIC_POINTS).max(1);
-            let metric_points =
-                mesh.vertices.iter().step_by(stride).map(dks_geom::v3).collect::<Vec<_>>();
+            let metric_points = mesh.vertices.iter().map(dks_geom::v3).collect::<Vec<_>>();
             entries.push(ObjectEntry {
                 obj_id,
                 name,
@@ -208,14 +204,13 @@ impl ObjectSet {
             let verts: Vec<[f32; 3]> = pts.iter().map(|p| p.map(|v| v as f32)).collect();
             let mesh = Mesh { vertices: verts.clone(), ..Default::default() };
             let (lo, hi) = mesh.bbox();
-            let step = pts.len().div_ceil(MAX_METRIC_POINTS).max(1);
             entries.push(ObjectEntry {
                 obj_id: id,
                 name: name.clone(),
                 symmetric: SYMMETRIC.contains(&id),
                 keypoints: kps.iter().map(|k| Vector3::from(*k)).collect(),
                 center,
-                metric_points: pts.iter().step_by(step).map(|p| Vector3::from(*p)).collect(),
+                metric_points: pts.iter().map(|p| Vector3::from(*p)).collect(),
                 info: ModelInfo {
                     diameter: dks_geom::points_diameter(&verts),
                     min: lo.map(f64::from),

@@ -2,8 +2,9 @@
 //! YCB-Video, LineMOD) and lists every problem it finds — missing files, unreadable
 //! or corrupt files, size mismatches between RGB / depth / masks, models in an
 //! implausible unit, unknown object ids, NaN or non-rotation poses, poses behind the
-//! camera or projecting outside the image, empty masks, frames without valid
-//! depth — without stopping at the first.
+//! camera, empty masks, frames without valid depth — without stopping at the first.
+//! An object whose origin projects outside the image is a warning only (objects cut
+//! by the image border are common in real test sets).
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -48,6 +49,9 @@ pub struct CheckReport {
     pub models_checked: usize,
     /// Every problem, in the order found.
     pub problems: Vec<Problem>,
+    /// Things worth a look that are not errors (e.g. an object whose origin projects
+    /// outside the image: real test sets have objects cut by the border).
+    pub warnings: Vec<Problem>,
 }
 
 impl CheckReport {
@@ -72,6 +76,9 @@ impl std::fmt::Display for CheckReport {
         )?;
         for p in &self.problems {
             writeln!(f, "  {p}")?;
+        }
+        for w in &self.warnings {
+            writeln!(f, "  warning: {w}")?;
         }
         Ok(())
     }
@@ -100,6 +107,7 @@ pub fn check_dataset_with(root: &Path, opts: &CheckOptions) -> Result<CheckRepor
         frames_ok: 0,
         models_checked: 0,
         problems: Vec::new(),
+        warnings: Vec::new(),
     };
     let ds: Box<dyn RgbdDataset> = match layout {
         Layout::Bop => match BopDataset::open(root) {
@@ -163,7 +171,8 @@ pub fn check_dataset_with(root: &Path, opts: &CheckOptions) -> Result<CheckRepor
             Err(e) => rep.problems.push(e.into()),
             Ok(f) => {
                 let before = rep.problems.len();
-                check_frame(&f, &gt_file(layout, root, id), id, &objects, &mut rep.problems);
+                let gt = gt_file(layout, root, id);
+                check_frame(&f, &gt, id, &objects, &mut rep.problems, &mut rep.warnings);
                 if rep.problems.len() == before {
                     rep.frames_ok += 1;
                 }
@@ -289,8 +298,10 @@ fn check_frame(
     id: &FrameId,
     objects: &BTreeSet<u32>,
     problems: &mut Vec<Problem>,
+    warnings: &mut Vec<Problem>,
 ) {
     let mut push = |m: String| problems.push(Problem { path: gt_path.to_path_buf(), message: m });
+    let mut warn = |m: String| warnings.push(Problem { path: gt_path.to_path_buf(), message: m });
     if !f.depth.data.iter().any(|z| z.is_finite() && *z > 0.0) {
         push(format!("frame {id}: depth has no valid pixel (all zero)"));
     }
@@ -310,7 +321,7 @@ fn check_frame(
             let inside =
                 u >= -0.5 && v >= -0.5 && u < k.width as f64 - 0.5 && v < k.height as f64 - 0.5;
             if !inside {
-                push(format!(
+                warn(format!(
                     "{who}: pose projects outside the image (object origin at pixel ({u:.1}, {v:.1}), image {}×{})",
                     k.width, k.height
                 ));

@@ -329,7 +329,8 @@ fn check_lists_every_problem_of_a_broken_bop_dataset() {
     let rep = check_dataset(&root).unwrap();
     println!("{rep}");
     assert_eq!(rep.layout, Layout::Bop);
-    assert_eq!((rep.frames_checked, rep.frames_ok, rep.models_checked), (5, 1, 2));
+    // Frame 2's object origin projects outside the image: a warning, not a problem.
+    assert_eq!((rep.frames_checked, rep.frames_ok, rep.models_checked), (5, 2, 2));
     let find = |file: &str, words: &[&str]| {
         rep.problems.iter().any(|p| {
             p.path.to_string_lossy().ends_with(file) && words.iter().all(|w| p.message.contains(w))
@@ -337,8 +338,15 @@ fn check_lists_every_problem_of_a_broken_bop_dataset() {
     };
     assert!(find("obj_000002.ply", &["extent"]), "{rep}");
     assert!(find("scene_gt.json", &["frame test/000001/000001", "visible mask is empty"]), "{rep}");
-    assert!(find("scene_gt.json", &["000002", "projects outside the image"]), "{rep}");
+    assert!(!find("scene_gt.json", &["000002", "projects outside the image"]), "{rep}");
+    assert!(
+        rep.warnings
+            .iter()
+            .any(|w| w.message.contains("000002")
+                && w.message.contains("projects outside the image")),
+        "{rep}"
+    );
     assert!(find("rgb/000003.png", &["file not found"]), "{rep}");
     assert!(find("depth/000004.png", &["size mismatch"]), "{rep}");
-    assert_eq!(rep.problems.len(), 5, "{rep}");
+    assert_eq!(rep.problems.len(), 4, "{rep}");
 }
