@@ -217,5 +217,34 @@ fn bench_network(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_prep, bench_vote, bench_network);
+/// `dkspose predict` work per real 640×480 frame with the shipped `ycbv-synth` model
+/// (preprocessing, network, voting and fit; file loading apart), on YCB-Video frame
+/// 0000/000001 of ../shared. Skipped with a message when either is missing.
+fn bench_shipped_model(c: &mut Criterion) {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let model = root.join("data/models/ycbv-synth");
+    let ycb = root.join("../shared/data/ycbv");
+    if !model.join("model.safetensors").is_file() || !ycb.is_dir() {
+        eprintln!("shipped_model: skipped ({} or {} missing)", model.display(), ycb.display());
+        return;
+    }
+    let objects = dkspose::ObjectSet::load(&model.join("objects")).unwrap();
+    let predictor = dkspose::Predictor::new(
+        &model.join("model.safetensors"),
+        objects,
+        dkspose::PredictorConfig::default(),
+    )
+    .unwrap();
+    let ds = dkspose::rgbd_io::YcbDataset::open(&ycb).unwrap();
+    let frame =
+        ds.load_ycb_frame(&dkspose::rgbd_io::ycb::YcbFrameId::Real { video: 0, frame: 1 }).unwrap();
+    let mut g = c.benchmark_group("shipped_model");
+    g.sample_size(20);
+    g.bench_function("ycbv-synth/predict_640x480", |b| {
+        b.iter(|| predictor.predict(&frame).unwrap())
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench_prep, bench_vote, bench_network, bench_shipped_model);
 criterion_main!(benches);

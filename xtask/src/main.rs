@@ -105,12 +105,151 @@ enum Cmd {
         #[arg(long, default_value = "docs/results")]
         results: PathBuf,
     },
+    /// The recipe of the shipped `ycbv-synth` model: an objects directory from the 14
+    /// textured YCB meshes of ../shared (YCB-Video class ids), `synth --preset ycbv`
+    /// train (600 scenes × 5 views) and held-out test (40 × 2) sets at 320×240, `train
+    /// --net base --augment strong` for a time budget, evaluation on the held-out
+    /// renders, `models pack` into `--ship` when given. Resumable: finished steps are
+    /// skipped, training resumes.
+    YcbvSynth {
+        /// Training budget in minutes.
+        #[arg(long, default_value_t = 95.0)]
+        minutes: f64,
+        #[arg(long, default_value = "runs/ycbv")]
+        out: PathBuf,
+        /// Model directory to write at the end, e.g. data/models/ycbv-synth.
+        #[arg(long)]
+        ship: Option<PathBuf>,
+    },
     /// Run the per-frame criterion benchmarks (`benches/benches/pipeline.rs`, bench profile);
     /// extra arguments go to criterion, e.g. `-- --warm-up-time 1 --measurement-time 3`.
     Bench {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+}
+
+/// See [`Cmd::YcbvSynth`].
+fn ycbv_synth(minutes: f64, out: &Path, ship: Option<&Path>) -> Result<()> {
+    let bin = build_release()?;
+    let shared = root().join("../shared/data/ycbv");
+    if !shared.is_dir() {
+        bail!("{} is missing: the textured YCB meshes live there", shared.display());
+    }
+    let p = |x: &Path| x.to_string_lossy().into_owned();
+    let models = p(&shared.join("models"));
+    let classes = p(&shared.join("image_sets/classes.txt"));
+    let objects = out.join("objects");
+    let ds = out.join("ds");
+    if !objects.join("objects.json").is_file() {
+        run(
+            &bin,
+            &s(&[
+                "objects",
+                "--obj-models",
+                &models,
+                "--classes",
+                &classes,
+                "--symmetric",
+                "061_foam_brick",
+                "--out",
+                &p(&objects),
+            ]),
+        )?;
+    }
+    for (split, scenes, views, seed) in [("train", "600", "5", "1"), ("test", "40", "2", "999")] {
+        if ds.join(split).join(".done").is_file() {
+            continue;
+        }
+        run(
+            &bin,
+            &s(&[
+                "synth",
+                "--obj-models",
+                &models,
+                "--classes",
+                &classes,
+                "--preset",
+                "ycbv",
+                "--width",
+                "320",
+                "--height",
+                "240",
+                "--min-objects",
+                "3",
+                "--max-objects",
+                "7",
+                "--scenes",
+                scenes,
+                "--views",
+                views,
+                "--seed",
+                seed,
+                "--split",
+                split,
+                "--out",
+                &p(&ds),
+            ]),
+        )?;
+        std::fs::write(ds.join(split).join(".done"), b"")
+            .with_context(|| format!("marking {split} done"))?;
+    }
+    let run_dir = out.join("run");
+    run(
+        &bin,
+        &s(&[
+            "train",
+            "--dataset",
+            &p(&ds),
+            "--objects",
+            &p(&objects),
+            "--out",
+            &p(&run_dir),
+            "--steps",
+            "100000",
+            "--minutes",
+            &minutes.to_string(),
+            "--batch",
+            "4",
+            "--augment",
+            "strong",
+            "--net",
+            "base",
+            "--ckpt-every",
+            "500",
+            "--seed",
+            "1",
+            "--resume",
+        ]),
+    )?;
+    let held = out.join("eval-held-out");
+    run(
+        &bin,
+        &s(&[
+            "eval",
+            "--dataset",
+            &p(&ds),
+            "--objects",
+            &p(&objects),
+            "--checkpoint",
+            &p(&run_dir.join("model.safetensors")),
+            "--out",
+            &p(&held),
+            "--quiet",
+        ]),
+    )?;
+    if let Some(dir) = ship {
+        run(
+            &bin,
+            &s(&[
+                "models", "pack", "--run", &p(&run_dir), "--out", &p(dir), "--description",
+                "DKS-Net (small `base` network) for the 14 textured YCB-Video objects, trained only on dkspose synth renders",
+                "--data", "cargo xtask ycbv-synth: dkspose synth --preset ycbv of ../shared/data/ycbv/models (14 textured meshes), 320x240, 600 scenes x 5 views (seed 1)",
+                "--eval", &format!("own held-out renders (40 scenes x 2 views, seed 999)={}", p(&held)),
+            ]),
+        )?;
+    }
+    Ok(())
 }
 
 pub(crate) fn root() -> PathBuf {
@@ -270,6 +409,7 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Demo { minutes, out, seed } => demo(minutes, &out, seed),
+        Cmd::YcbvSynth { minutes, out, ship } => ycbv_synth(minutes, &out, ship.as_deref()),
         Cmd::Objects => {
             let bin = build_release()?;
             run(&bin, &s(&["objects", "--out", &root().join("data/objects").to_string_lossy()]))

@@ -324,3 +324,15 @@ fn a_model_of_some_ycb_classes_evaluates_on_the_21_class_dataset() {
     assert_eq!(ids.len(), 6, "{ids:?}");
     assert!(ids.iter().all(|i| [8, 14, 21].contains(i)), "{ids:?}");
 }
+
+/// The shipped BOP camera files of YCB-Video's two cameras equal the loader's
+/// intrinsics, with its 0.1 mm depth unit.
+#[test]
+fn shipped_ycb_camera_files_match_the_loader() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/cameras");
+    for (file, video) in [("ycbv-camera1.json", 0), ("ycbv-camera2.json", 60)] {
+        let c = rgbd_io::read_camera_json(&dir.join(file)).unwrap();
+        assert_eq!(c.intrinsics, rgbd_io::ycb::ycb_camera(video), "{file}");
+        assert_eq!(c.depth_scale, 0.1, "{file}");
+    }
+}
