@@ -275,7 +275,8 @@ pub fn estimate_frame(
             let t1 = Instant::now();
             let net = pred.network(&p)?;
             let t2 = Instant::now();
-            let est = pred.poses(&p, &net)?;
+            let mut est = pred.poses(&p, &net)?;
+            pred.refine(frame, &mut est);
             t.prep_ms += (t1 - t0).as_secs_f64() * 1e3;
             t.network_ms += (t2 - t1).as_secs_f64() * 1e3;
             t.pose_ms += t2.elapsed().as_secs_f64() * 1e3;

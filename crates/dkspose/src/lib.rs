@@ -34,6 +34,7 @@ pub mod plot;
 pub mod predictor;
 pub mod prep;
 pub mod prep_ffb6d;
+pub mod refine;
 pub mod train;
 pub mod train_ffb6d;
 

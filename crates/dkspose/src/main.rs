@@ -167,6 +167,9 @@ struct PredictArgs {
     /// Vote with every point, not only predicted foreground (FBP off).
     #[arg(long)]
     no_fbp: bool,
+    /// Refine every pose by point-to-plane ICP against the frame's depth.
+    #[arg(long)]
+    icp: bool,
     #[arg(long, default_value_t = 1024)]
     points: usize,
 }
@@ -402,6 +405,9 @@ struct EvalArgs {
     /// (the paper's Table 3 "w/o FBP").
     #[arg(long)]
     no_fbp: bool,
+    /// Refine every pose by point-to-plane ICP against the frame's depth.
+    #[arg(long)]
+    icp: bool,
     /// Directory for eval.json, eval.md and overlay PNGs.
     #[arg(long)]
     out: PathBuf,
@@ -647,9 +653,17 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
             }
             _ => objects.clone(),
         };
-        predictor =
-            Predictor::new(ck, model_objects, PredictorConfig { prep, vote, ..Default::default() })
-                .with_context(|| format!("loading checkpoint {}", ck.display()))?;
+        predictor = Predictor::new(
+            ck,
+            model_objects,
+            PredictorConfig {
+                prep,
+                vote,
+                refine: a.icp.then(Default::default),
+                ..Default::default()
+            },
+        )
+        .with_context(|| format!("loading checkpoint {}", ck.display()))?;
         Source::Network(&predictor)
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -967,7 +981,7 @@ fn cmd_predict(a: &PredictArgs) -> Result<()> {
     let predictor = Predictor::new(
         &checkpoint,
         objects.clone(),
-        PredictorConfig { prep, vote, ..Default::default() },
+        PredictorConfig { prep, vote, refine: a.icp.then(Default::default), ..Default::default() },
     )
     .with_context(|| format!("loading checkpoint {}", checkpoint.display()))?;
     let ransac = a.ransac.then(dkspose::pose_fit::RansacConfig::default);
@@ -1012,6 +1026,7 @@ fn cmd_predict(a: &PredictArgs) -> Result<()> {
         } else {
             predictor.poses(&p, &net)?
         };
+        predictor.refine(&frame, &mut est);
         dkspose::predictor::flag_estimates(&objects, &frame.intrinsics, &mut est);
         let dt = t0.elapsed().as_secs_f64();
         println!(

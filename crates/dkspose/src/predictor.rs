@@ -57,11 +57,19 @@ pub struct PredictorConfig {
     pub vote: VoteConfig,
     /// Seed of the point sampling.
     pub seed: u64,
+    /// Refine every pose against the frame's depth by ICP ([`crate::refine`]); off by
+    /// default.
+    pub refine: Option<crate::refine::RefineConfig>,
 }
 
 impl Default for PredictorConfig {
     fn default() -> Self {
-        PredictorConfig { prep: PrepConfig::tiny(), vote: VoteConfig::default(), seed: 0 }
+        PredictorConfig {
+            prep: PrepConfig::tiny(),
+            vote: VoteConfig::default(),
+            seed: 0,
+            refine: None,
+        }
     }
 }
 
@@ -234,10 +242,19 @@ impl Predictor {
         )
     }
 
+    /// Applies the configured depth refinement (if any) to estimates of `frame`.
+    pub fn refine(&self, frame: &Frame, est: &mut [PoseEstimate]) {
+        if let Some(r) = &self.cfg.refine {
+            crate::refine::refine_estimates(frame, &self.objects, est, r);
+        }
+    }
+
     /// Estimates the poses of the object set's objects visible in `frame`.
     pub fn predict(&self, frame: &Frame) -> Result<Vec<PoseEstimate>> {
         let p = self.prepare(frame)?;
         let pred = self.network(&p)?;
-        self.poses(&p, &pred)
+        let mut est = self.poses(&p, &pred)?;
+        self.refine(frame, &mut est);
+        Ok(est)
     }
 }
