@@ -329,7 +329,11 @@ pub fn evaluate(
     for (i, id) in ids.iter().enumerate() {
         let before = t;
         let t0 = Instant::now();
-        let frame = ds.load_frame(id)?;
+        // A results CSV is scored against the GT alone: no images needed.
+        let frame = match source {
+            Source::Results(_) => ds.load_gt_frame(id)?,
+            _ => ds.load_frame(id)?,
+        };
         t.load_ms += t0.elapsed().as_secs_f64() * 1e3;
         let est = estimate_frame(&frame, objects, source, &mut t)?;
         if i > 0 || ids.len() == 1 {

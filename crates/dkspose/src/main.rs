@@ -678,7 +678,7 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
     let report = evaluate(ds.as_ref(), &objects, &source, &cfg, |done, total, frame, est| {
         let bb = b.get_or_insert_with(|| bar(total, "eval", a.quiet));
         bb.set_position(done as u64);
-        if written < a.overlays {
+        if written < a.overlays && frame.rgb.width > 0 {
             let gt: Vec<_> = frame.gt.iter().map(|g| (g.obj_id, g.pose)).collect();
             let img = overlay::draw_overlay(
                 &frame.rgb,

@@ -265,3 +265,63 @@ fn committed_objects_match_the_generator() {
     }
     assert!(n >= 12);
 }
+
+/// `eval --results` needs only what the protocol needs: GT, cameras and models. A test
+/// split stripped of rgb/, depth/ and masks, with the GT poses as the results, scores
+/// 100 (a quarter-centimetre shift of every estimate scores less).
+#[test]
+fn results_csv_evaluates_on_a_split_without_images() {
+    let (objects_dir, ds_root) = fixture();
+    let ds = tmp("gt-only");
+    copy_dir(ds_root, &ds);
+    for scene in std::fs::read_dir(ds.join("test")).unwrap() {
+        let scene = scene.unwrap().path();
+        for sub in ["rgb", "depth", "mask", "mask_visib"] {
+            let _ = std::fs::remove_dir_all(scene.join(sub));
+        }
+    }
+    let full = BopDataset::open(ds_root).unwrap();
+    let mut rows = Vec::new();
+    let mut shifted = Vec::new();
+    for scene in full.scenes("test").unwrap() {
+        for im in full.image_ids("test", scene).unwrap() {
+            for g in full.load_frame("test", scene, im).unwrap().gt {
+                let r = dkspose::rgbd_io::BopResult {
+                    scene_id: scene,
+                    im_id: im,
+                    obj_id: g.obj_id,
+                    score: 1.0,
+                    pose: g.pose,
+                    time_s: 0.0,
+                };
+                let mut s = r.clone();
+                s.pose.t.x += 0.0025;
+                rows.push(r);
+                shifted.push(s);
+            }
+        }
+    }
+    let mut aucs = Vec::new();
+    for (name, rs) in [("gt.csv", &rows), ("shifted.csv", &shifted)] {
+        dkspose::rgbd_io::write_results_csv(&ds.join(name), rs).unwrap();
+        let out = ds.join(format!("eval-{name}"));
+        let o = Command::new(env!("CARGO_BIN_EXE_dkspose"))
+            .args(["eval", "--quiet", "--dataset"])
+            .arg(&ds)
+            .arg("--objects")
+            .arg(objects_dir)
+            .arg("--results")
+            .arg(ds.join(name))
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
+        assert!(r["n_instances"].as_u64().unwrap() >= 4);
+        aucs.push(r["table"]["all"]["add_s_auc"].as_f64().unwrap());
+    }
+    assert!(aucs[0] > 99.99, "{aucs:?}");
+    assert!(aucs[1] < 99.0 && aucs[1] > 90.0, "{aucs:?}");
+}

@@ -263,7 +263,20 @@ impl BopDataset {
             ));
         }
         let intrinsics = cam.intrinsics(rgb.width, rgb.height);
+        let gt = self.load_gt(&dir, im_id, Some((rgb.width, rgb.height)))?;
+        Ok(Frame { scene_id: scene, im_id, rgb, depth, intrinsics, gt })
+    }
 
+    /// The GT instances of image `im_id` of scene directory `dir`: `scene_gt.json`
+    /// (ids checked against `models_info.json`), `visib_fract` from `scene_gt_info.json`,
+    /// and, when `size` (W, H) is given, the visible masks.
+    fn load_gt(
+        &self,
+        dir: &Path,
+        im_id: u32,
+        size: Option<(usize, usize)>,
+    ) -> Result<Vec<GtInstance>> {
+        let stem = format!("{im_id:06}");
         let gt_path = dir.join("scene_gt.json");
         let entries = read_scene_gt(&gt_path)?
             .remove(&im_id)
@@ -305,20 +318,21 @@ impl BopDataset {
         let mut gt = Vec::with_capacity(entries.len());
         for (i, e) in entries.into_iter().enumerate() {
             let mpath = dir.join("mask_visib").join(format!("{stem}_{i:06}.png"));
-            let mask_visib = if mpath.exists() {
-                let m = read_mask(&mpath)?;
-                if (m.width, m.height) != (rgb.width, rgb.height) {
-                    return Err(IoError::invalid(
-                        &mpath,
-                        format!(
-                            "size mismatch: mask is {}×{} but rgb is {}×{}",
-                            m.width, m.height, rgb.width, rgb.height
-                        ),
-                    ));
+            let mask_visib = match size {
+                Some((w, h)) if mpath.exists() => {
+                    let m = read_mask(&mpath)?;
+                    if (m.width, m.height) != (w, h) {
+                        return Err(IoError::invalid(
+                            &mpath,
+                            format!(
+                                "size mismatch: mask is {}×{} but rgb is {w}×{h}",
+                                m.width, m.height
+                            ),
+                        ));
+                    }
+                    Some(m)
                 }
-                Some(m)
-            } else {
-                None
+                _ => None,
             };
             gt.push(GtInstance {
                 obj_id: e.obj_id,
@@ -328,7 +342,43 @@ impl BopDataset {
                 visib_fract: infos.as_ref().map(|l| l[i].visib_fract),
             });
         }
-        Ok(Frame { scene_id: scene, im_id, rgb, depth, intrinsics, gt })
+        Ok(gt)
+    }
+
+    /// The ground truth and intrinsics of one frame without its images (`rgb` and
+    /// `depth` are 0×0, no masks): all that scoring a results CSV needs, so a test set
+    /// of only `scene_gt.json`, `scene_camera.json` (and `scene_gt_info.json`) works.
+    /// The image size comes from the dataset's `camera.json`, else from the frame's
+    /// RGB image; an error names both when neither exists.
+    pub fn load_gt_frame(&self, split: &str, scene: u32, im_id: u32) -> Result<Frame> {
+        let dir = scene_dir(&self.root, split, scene);
+        let cam_path = dir.join("scene_camera.json");
+        let cam = read_scene_camera(&cam_path)?
+            .remove(&im_id)
+            .ok_or_else(|| IoError::invalid(&cam_path, format!("no entry for image {im_id}")))?;
+        let (w, h) = match &self.camera {
+            Some(c) => (c.intrinsics.width, c.intrinsics.height),
+            None => {
+                let png = dir.join("rgb").join(format!("{im_id:06}.png"));
+                if !png.exists() {
+                    return Err(IoError::invalid(
+                        &self.root.join("camera.json"),
+                        format!("missing, and no {} to take the image size from", png.display()),
+                    ));
+                }
+                let img = read_rgb(&png)?;
+                (img.width, img.height)
+            }
+        };
+        let gt = self.load_gt(&dir, im_id, None)?;
+        Ok(Frame {
+            scene_id: scene,
+            im_id,
+            rgb: Rgb8::new(0, 0),
+            depth: DepthMap::new(0, 0),
+            intrinsics: cam.intrinsics(w, h),
+            gt,
+        })
     }
 
     /// Reads one instance mask of a frame: `mask/IMID_GTID.png` (full silhouette,
@@ -387,6 +437,10 @@ impl crate::dataset::RgbdDataset for BopDataset {
 
     fn load_frame(&self, id: &crate::dataset::FrameId) -> Result<Frame> {
         BopDataset::load_frame(self, &id.split, id.scene, id.image)
+    }
+
+    fn load_gt_frame(&self, id: &crate::dataset::FrameId) -> Result<Frame> {
+        BopDataset::load_gt_frame(self, &id.split, id.scene, id.image)
     }
 
     /// The keys of `models/models_info.json`.

@@ -56,6 +56,11 @@ pub trait RgbdDataset {
     fn frame_ids(&self) -> Result<Vec<FrameId>>;
     /// Loads one frame with its ground truth.
     fn load_frame(&self, id: &FrameId) -> Result<Frame>;
+    /// The ground truth and intrinsics of a frame; layouts that can (BOP) leave the
+    /// images out (0×0), so that scoring a results CSV needs no image files.
+    fn load_gt_frame(&self, id: &FrameId) -> Result<Frame> {
+        self.load_frame(id)
+    }
     /// The object ids of the dataset (BOP obj_id, YCB-Video 1-based class id,
     /// LineMOD object number), sorted.
     fn object_ids(&self) -> Result<Vec<u32>>;
