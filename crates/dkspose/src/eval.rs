@@ -261,6 +261,61 @@ pub fn keypoint_error(
         .min_by(f64::total_cmp)
 }
 
+/// The BOP toolkit's rule for results with several estimates of one object in an
+/// image: per object, the `n` estimates with the highest scores are kept, `n` being the
+/// number of GT instances of that object in the image (ties keep file order).
+pub fn top_estimates_per_object(frame: &Frame, est: &mut [PoseEstimate]) -> Vec<PoseEstimate> {
+    est.sort_by(|a, b| b.score.total_cmp(&a.score));
+    let mut kept: HashMap<u32, usize> = HashMap::new();
+    est.iter()
+        .filter(|e| {
+            let n_gt = frame.gt.iter().filter(|g| g.obj_id == e.obj_id).count();
+            let k = kept.entry(e.obj_id).or_default();
+            *k += 1;
+            *k <= n_gt
+        })
+        .cloned()
+        .collect()
+}
+
+/// Checks a results CSV against a dataset split and an object set before scoring:
+/// every row must name a frame of the split and a known object. The error names the
+/// file, the row's scene/image/object and how many rows are affected.
+pub fn check_results(
+    csv: &std::path::Path,
+    rows: &[rgbd_io::BopResult],
+    frames: &[rgbd_io::FrameId],
+    split: &str,
+    objects: &ObjectSet,
+) -> Result<()> {
+    let known: std::collections::HashSet<(u32, u32)> =
+        frames.iter().filter(|f| f.split == split).map(|f| (f.scene, f.image)).collect();
+    let bad_frame: Vec<&rgbd_io::BopResult> =
+        rows.iter().filter(|r| !known.contains(&(r.scene_id, r.im_id))).collect();
+    if let Some(r) = bad_frame.first() {
+        return Err(crate::Error::Data(format!(
+            "{}: {} rows name frames not in split '{split}' (first: scene {}, image {})",
+            csv.display(),
+            bad_frame.len(),
+            r.scene_id,
+            r.im_id
+        )));
+    }
+    let bad_obj: Vec<&rgbd_io::BopResult> =
+        rows.iter().filter(|r| objects.by_id(r.obj_id).is_none()).collect();
+    if let Some(r) = bad_obj.first() {
+        return Err(crate::Error::Data(format!(
+            "{}: {} rows name unknown objects (first: obj_id {} in scene {}, image {})",
+            csv.display(),
+            bad_obj.len(),
+            r.obj_id,
+            r.scene_id,
+            r.im_id
+        )));
+    }
+    Ok(())
+}
+
 /// Estimates for one frame from the chosen source, with timings added to `t`.
 pub fn estimate_frame(
     frame: &Frame,
@@ -283,7 +338,8 @@ pub fn estimate_frame(
             Ok(est)
         }
         Source::Results(map) => {
-            Ok(map.get(&(frame.scene_id, frame.im_id)).cloned().unwrap_or_default())
+            let mut est = map.get(&(frame.scene_id, frame.im_id)).cloned().unwrap_or_default();
+            Ok(top_estimates_per_object(frame, &mut est))
         }
         Source::GtSanity { prep, vote, seed } => {
             let t0 = Instant::now();

@@ -631,7 +631,9 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
     let predictor;
     let results;
     let source = if let Some(csv) = &a.results {
-        results = dkspose::eval::results_by_frame(&rgbd_io::read_results_csv(csv)?);
+        let rows = rgbd_io::read_results_csv(csv)?;
+        dkspose::eval::check_results(csv, &rows, &ds.frame_ids()?, &a.split, &objects)?;
+        results = dkspose::eval::results_by_frame(&rows);
         Source::Results(&results)
     } else if a.gt_sanity {
         Source::GtSanity { prep, vote, seed: 0 }

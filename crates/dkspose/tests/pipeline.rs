@@ -324,4 +324,51 @@ fn results_csv_evaluates_on_a_split_without_images() {
     }
     assert!(aucs[0] > 99.99, "{aucs:?}");
     assert!(aucs[1] < 99.0 && aucs[1] > 90.0, "{aucs:?}");
+
+    // Duplicates: per object, only the highest-scored estimates count (BOP's rule).
+    let eval_rows = |name: &str, rs: &[dkspose::rgbd_io::BopResult]| {
+        dkspose::rgbd_io::write_results_csv(&ds.join(name), rs).unwrap();
+        Command::new(env!("CARGO_BIN_EXE_dkspose"))
+            .args(["eval", "--quiet", "--dataset"])
+            .arg(&ds)
+            .arg("--objects")
+            .arg(objects_dir)
+            .arg("--results")
+            .arg(ds.join(name))
+            .arg("--out")
+            .arg(ds.join(format!("eval-{name}")))
+            .output()
+            .unwrap()
+    };
+    let auc_of = |name: &str| {
+        let p = ds.join(format!("eval-{name}")).join("eval.json");
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
+        r["table"]["all"]["add_s_auc"].as_f64().unwrap()
+    };
+    let worse = |score: f64| -> Vec<dkspose::rgbd_io::BopResult> {
+        rows.iter()
+            .flat_map(|r| {
+                let mut w = r.clone();
+                w.pose.t.x += 0.05;
+                w.score = score;
+                [r.clone(), w]
+            })
+            .collect()
+    };
+    assert!(eval_rows("dup-low.csv", &worse(0.5)).status.success());
+    assert!(auc_of("dup-low.csv") > 99.99);
+    assert!(eval_rows("dup-high.csv", &worse(2.0)).status.success());
+    assert!(auc_of("dup-high.csv") < 60.0, "{}", auc_of("dup-high.csv"));
+    // Rows naming frames or objects the dataset does not have are errors.
+    for (name, scene, obj, words) in
+        [("bad-frame.csv", 77, 1, "not in split 'test'"), ("bad-obj.csv", 0, 99, "obj_id 99")]
+    {
+        let mut rs = rows.clone();
+        rs[0].scene_id = scene;
+        rs[0].obj_id = obj;
+        let o = eval_rows(name, &rs);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(name) && err.contains(words), "{err}");
+    }
 }
