@@ -622,6 +622,12 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         rgbd_io::open_dataset(&a.dataset)
             .with_context(|| format!("opening dataset {}", a.dataset.display()))?
     };
+    if ds.name() == "linemod" {
+        let changed = objects.apply_linemod_symmetries();
+        if !changed.is_empty() {
+            println!("eval: LineMOD protocol: objects {changed:?} (eggbox, glue) use ADD-S");
+        }
+    }
     let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
     let vote = VoteConfig {
         max_instances: a.max_instances.max(1),

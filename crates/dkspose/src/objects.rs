@@ -258,6 +258,19 @@ impl ObjectSet {
         Ok(())
     }
 
+    /// LineMOD's protocol: eggbox (object 10) and glue (11) are evaluated with ADD-S
+    /// (as in PVN3D / FFB6D). Marks them symmetric; returns the ids changed.
+    pub fn apply_linemod_symmetries(&mut self) -> Vec<u32> {
+        let mut changed = Vec::new();
+        for e in &mut self.entries {
+            if [10, 11].contains(&e.obj_id) && !e.symmetric {
+                e.symmetric = true;
+                changed.push(e.obj_id);
+            }
+        }
+        changed
+    }
+
     /// Writes this set as a compact objects directory at `dst`: the meshes' vertices and
     /// faces only (no colours, UVs or textures: what prediction and evaluation use),
     /// model info, keypoints, centres and objects.json. For shipping a model.
@@ -364,6 +377,15 @@ mod tests {
                 assert!((a - b).norm() < 1e-6, "{a:?} vs {b:?}");
             }
         }
+        // LineMOD's eggbox (10) and glue (11): symmetric under its protocol.
+        let mut lm = set.clone();
+        lm.entries[0].obj_id = 10;
+        lm.entries[1].obj_id = 11;
+        lm.entries[0].symmetric = false;
+        lm.entries[1].symmetric = false;
+        assert_eq!(lm.apply_linemod_symmetries(), vec![10, 11]);
+        assert!(lm.entries[0].symmetric && lm.entries[1].symmetric);
+        assert!(lm.apply_linemod_symmetries().is_empty());
         // A model of two of the objects, with other keypoints.
         let mut model = set.clone();
         model.entries = vec![set.entries[2].clone(), set.entries[0].clone()];
