@@ -122,7 +122,98 @@ pub struct EvalReport {
     pub n_params: Option<usize>,
     /// Mean keypoint error (m) over the instances with a voted estimate.
     pub mean_kp_err: Option<f64>,
+    /// Point segmentation IoU per class (the paper's Table 5), network evaluations of
+    /// frames with visible masks only.
+    pub segmentation: Option<SegmentationTable>,
     pub instances: Vec<InstanceRecord>,
+}
+
+/// Per-class IoU of the predicted point labels against the GT labels of the same
+/// sampled points, pooled over frames: IoU = TP / (TP + FP + FN).
+#[derive(Debug, Clone, Serialize)]
+pub struct SegmentationTable {
+    /// Frames that contributed (those whose masks were available).
+    pub frames: usize,
+    /// `(obj_id, name, IoU %)` per object class with any GT or predicted point.
+    pub per_object: Vec<(u32, String, f64)>,
+    /// Background IoU (%).
+    pub background: f64,
+    /// Mean over `per_object` (%), the paper's mIoU.
+    pub miou: f64,
+}
+
+impl SegmentationTable {
+    /// A Markdown table.
+    pub fn to_markdown(&self) -> String {
+        let mut s = format!(
+            "Point segmentation IoU (%, {} frames; mIoU over objects):\n\n| id | object | IoU |\n|---:|---|---:|\n",
+            self.frames
+        );
+        for (id, name, iou) in &self.per_object {
+            s.push_str(&format!("| {id} | {name} | {iou:.2} |\n"));
+        }
+        s.push_str(&format!(
+            "|  | background | {:.2} |\n|  | **mIoU** | {:.2} |\n",
+            self.background, self.miou
+        ));
+        s
+    }
+}
+
+/// Confusion counts of point labels, per class (0 = background).
+#[derive(Debug, Default)]
+struct SegCounts {
+    frames: usize,
+    tp: Vec<u64>,
+    fp: Vec<u64>,
+    fn_: Vec<u64>,
+}
+
+impl SegCounts {
+    fn add(&mut self, gt: &[u32], pred: &[u32]) {
+        let n = gt.iter().chain(pred).map(|&c| c as usize + 1).max().unwrap_or(0);
+        for v in [&mut self.tp, &mut self.fp, &mut self.fn_] {
+            if v.len() < n {
+                v.resize(n, 0);
+            }
+        }
+        for (&g, &p) in gt.iter().zip(pred) {
+            if g == p {
+                self.tp[g as usize] += 1;
+            } else {
+                self.fp[p as usize] += 1;
+                self.fn_[g as usize] += 1;
+            }
+        }
+        self.frames += 1;
+    }
+
+    fn table(&self, objects: &ObjectSet) -> Option<SegmentationTable> {
+        if self.frames == 0 {
+            return None;
+        }
+        let iou = |c: usize| {
+            let d = self.tp[c] + self.fp[c] + self.fn_[c];
+            (d > 0).then(|| 100.0 * self.tp[c] as f64 / d as f64)
+        };
+        let per_object: Vec<(u32, String, f64)> = (1..self.tp.len())
+            .filter_map(|c| {
+                let o = objects.by_class(c as u32)?;
+                Some((o.obj_id, o.name.clone(), iou(c)?))
+            })
+            .collect();
+        let miou = if per_object.is_empty() {
+            0.0
+        } else {
+            per_object.iter().map(|x| x.2).sum::<f64>() / per_object.len() as f64
+        };
+        Some(SegmentationTable {
+            frames: self.frames,
+            per_object,
+            background: iou(0).unwrap_or(0.0),
+            miou,
+        })
+    }
 }
 
 /// Settings of an evaluation run.
@@ -323,7 +414,19 @@ pub fn estimate_frame(
     source: &Source<'_>,
     t: &mut Timings,
 ) -> Result<Vec<PoseEstimate>> {
-    match source {
+    Ok(estimate_frame_labels(frame, objects, source, t)?.0)
+}
+
+/// [`estimate_frame`], plus for the network the sampled points' source pixels and
+/// predicted labels (for the segmentation IoU).
+#[allow(clippy::type_complexity)]
+fn estimate_frame_labels(
+    frame: &Frame,
+    objects: &ObjectSet,
+    source: &Source<'_>,
+    t: &mut Timings,
+) -> Result<(Vec<PoseEstimate>, Option<(Vec<u32>, Vec<u32>)>)> {
+    let est = match source {
         Source::Network(pred) => {
             let t0 = Instant::now();
             let p = pred.prepare(frame)?;
@@ -335,11 +438,11 @@ pub fn estimate_frame(
             t.prep_ms += (t1 - t0).as_secs_f64() * 1e3;
             t.network_ms += (t2 - t1).as_secs_f64() * 1e3;
             t.pose_ms += t2.elapsed().as_secs_f64() * 1e3;
-            Ok(est)
+            return Ok((est, Some((p.pixel, net.labels))));
         }
         Source::Results(map) => {
             let mut est = map.get(&(frame.scene_id, frame.im_id)).cloned().unwrap_or_default();
-            Ok(top_estimates_per_object(frame, &mut est))
+            top_estimates_per_object(frame, &mut est)
         }
         Source::GtSanity { prep, vote, seed } => {
             let t0 = Instant::now();
@@ -349,9 +452,10 @@ pub fn estimate_frame(
             let est = poses_from_offsets(objects, &p.xyz, &labels, &ctr, &kp, vote)?;
             t.prep_ms += (t1 - t0).as_secs_f64() * 1e3;
             t.pose_ms += t1.elapsed().as_secs_f64() * 1e3;
-            Ok(est)
+            est
         }
-    }
+    };
+    Ok((est, None))
 }
 
 /// Evaluates the frames of split `cfg.split` of any dataset (BOP split name; YCB-Video
@@ -378,6 +482,7 @@ pub fn evaluate(
         )));
     }
     let syms = symmetry_sets(objects);
+    let mut seg = SegCounts::default();
     let mut t = Timings::default();
     let mut records = Vec::new();
     // Per-frame [load, prep, network, pose, total] after the warm-up frame.
@@ -391,7 +496,15 @@ pub fn evaluate(
             _ => ds.load_frame(id)?,
         };
         t.load_ms += t0.elapsed().as_secs_f64() * 1e3;
-        let est = estimate_frame(&frame, objects, source, &mut t)?;
+        let (est, labelled) = estimate_frame_labels(&frame, objects, source, &mut t)?;
+        if let (Source::Network(pred), Some((pixel, labels))) = (source, labelled) {
+            // Segmentation against the GT masks (not timed; frames without masks skip).
+            let mut f = frame.clone();
+            f.gt.retain(|g| pred.objects.by_id(g.obj_id).is_some());
+            if let Ok(tg) = crate::prep::point_targets(&f, &pred.objects, &pixel) {
+                seg.add(&tg.labels, &labels);
+            }
+        }
         if i > 0 || ids.len() == 1 {
             let d = [
                 t.load_ms - before.load_ms,
@@ -447,6 +560,10 @@ pub fn evaluate(
         timings: t,
         n_params: match source {
             Source::Network(p) => Some(p.network.n_params()),
+            _ => None,
+        },
+        segmentation: match source {
+            Source::Network(pred) => seg.table(&pred.objects),
             _ => None,
         },
         mean_kp_err: {
@@ -536,4 +653,31 @@ pub fn write_curves_png(
         series,
     };
     chart.write_png(path, 900, 600)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn segmentation_iou_counts_tp_fp_fn_per_class() {
+        let dir = std::env::temp_dir().join(format!("dkspose-seg-{}", std::process::id()));
+        dks_synth::objects::write_builtin_objects(&dir).unwrap_or_else(|e| panic!("{e}"));
+        let objects = ObjectSet::load(&dir).unwrap_or_else(|e| panic!("{e}"));
+        let mut c = SegCounts::default();
+        // Class 1: TP 2, FP 1 (a background point), FN 1 (called class 2) → 50 %.
+        // Class 2: TP 1, FP 1 → 50 %. Background: TP 1, FN 1 → 50 %.
+        c.add(&[1, 1, 1, 2, 0, 0], &[1, 1, 2, 2, 0, 1]);
+        let t = c.table(&objects).unwrap_or_else(|| panic!("no table"));
+        assert_eq!(t.frames, 1);
+        let ids: Vec<u32> = t.per_object.iter().map(|x| x.0).collect();
+        assert_eq!(ids, vec![objects.entries[0].obj_id, objects.entries[1].obj_id]);
+        for (_, _, iou) in &t.per_object {
+            assert!((iou - 50.0).abs() < 1e-9, "{iou}");
+        }
+        assert!((t.background - 50.0).abs() < 1e-9);
+        assert!((t.miou - 50.0).abs() < 1e-9);
+        assert!(t.to_markdown().contains("mIoU"));
+        assert!(SegCounts::default().table(&objects).is_none());
+    }
 }

@@ -725,6 +725,10 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         report.table.to_markdown(),
         report.recall.to_markdown()
     );
+    let md = match &report.segmentation {
+        Some(seg) => format!("{md}\n## Segmentation (Table 5)\n\n{}", seg.to_markdown()),
+        None => md,
+    };
     dkspose::eval::write_curves_png(&report, &objects, &a.out.join("curves.png"))
         .context("writing curves.png")?;
     println!("{md}");

@@ -141,6 +141,12 @@ fn smoke_train_few_steps_then_evaluate() {
     let m = r.table.mean();
     assert!((0.0..=100.0).contains(&m.adds_auc));
     assert!(r.timings.network_ms > 0.0);
+    // Segmentation IoU from the same points: every frame has masks here.
+    let seg = r.segmentation.as_ref().unwrap();
+    assert_eq!(seg.frames, r.n_frames);
+    assert!(!seg.per_object.is_empty());
+    assert!(seg.per_object.iter().all(|(_, _, iou)| (0.0..=100.0).contains(iou)));
+    assert!((0.0..=100.0).contains(&seg.miou) && (0.0..=100.0).contains(&seg.background));
 }
 
 #[test]
