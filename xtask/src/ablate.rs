@@ -169,9 +169,16 @@ struct Ctx {
     commands: Vec<String>,
 }
 
+/// A command as the reports record it: `dkspose <args>` with paths relative to the
+/// project root (no machine paths in tracked files).
+fn recorded(args: &[String]) -> String {
+    let root = format!("{}/", crate::root().display());
+    format!("dkspose {}", args.join(" ").replace(&root, ""))
+}
+
 impl Ctx {
     fn exec(&mut self, args: Vec<String>) -> Result<()> {
-        self.commands.push(format!("{} {}", self.bin.display(), args.join(" ")));
+        self.commands.push(recorded(&args));
         run(&self.bin, &args)
     }
 
@@ -203,11 +210,7 @@ impl Ctx {
 
     /// Records the command that produced a result kept from an earlier invocation.
     fn skipped(&mut self, args: &[String]) {
-        self.commands.push(format!(
-            "{} {}  # done by an earlier invocation",
-            self.bin.display(),
-            args.join(" ")
-        ));
+        self.commands.push(format!("{}  # done by an earlier invocation", recorded(args)));
     }
 
     fn train_args(&self, v: Variant, seed: u64, dir: &Path) -> Vec<String> {
@@ -357,7 +360,7 @@ pub fn ablate(o: &AblateOptions) -> Result<()> {
     let mut commands = Vec::new();
     if !objects.join("models/models_info.json").exists() {
         let a = vec!["objects".into(), "--out".into(), objects.to_string_lossy().to_string()];
-        commands.push(format!("{} {}", bin.display(), a.join(" ")));
+        commands.push(recorded(&a));
         run(&bin, &a)?;
     }
     let (data, dataset_name) = match &o.dataset {
