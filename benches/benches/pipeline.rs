@@ -228,7 +228,11 @@ fn bench_shipped_model(c: &mut Criterion) {
         eprintln!("shipped_model: skipped ({} or {} missing)", model.display(), ycb.display());
         return;
     }
-    let objects = dkspose::ObjectSet::load(&model.join("objects")).unwrap();
+    // The shipped model carries no meshes (their licence is not ours): the textured
+    // YCB meshes of ../shared stand in for the user's YCB-Video models/.
+    let objects =
+        dkspose::ObjectSet::load_with_meshes(&model.join("objects"), Some(&ycb.join("models")))
+            .unwrap();
     let predictor = dkspose::Predictor::new(
         &model.join("model.safetensors"),
         objects,
@@ -243,6 +247,11 @@ fn bench_shipped_model(c: &mut Criterion) {
     g.bench_function("ycbv-synth/predict_640x480", |b| {
         b.iter(|| predictor.predict(&frame).unwrap())
     });
+    let icp = dkspose::Predictor {
+        cfg: dkspose::PredictorConfig { refine: Some(Default::default()), ..predictor.cfg },
+        ..predictor
+    };
+    g.bench_function("ycbv-synth/predict_640x480_icp", |b| b.iter(|| icp.predict(&frame).unwrap()));
     g.finish();
 }
 

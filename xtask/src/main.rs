@@ -242,7 +242,7 @@ fn ycbv_synth(minutes: f64, out: &Path, ship: Option<&Path>) -> Result<()> {
         run(
             &bin,
             &s(&[
-                "models", "pack", "--run", &p(&run_dir), "--out", &p(dir), "--description",
+                "models", "pack", "--run", &p(&run_dir), "--out", &p(dir), "--no-meshes", "--description",
                 "DKS-Net (small `base` network) for the 14 textured YCB-Video objects, trained only on dkspose synth renders",
                 "--data", "cargo xtask ycbv-synth: dkspose synth --preset ycbv of ../shared/data/ycbv/models (14 textured meshes), 320x240, 600 scenes x 5 views (seed 1)",
                 "--eval", &format!("own held-out renders (40 scenes x 2 views, seed 999)={}", p(&held)),

@@ -66,6 +66,10 @@ pub struct InstanceRecord {
     /// BOP MSSD (m, sphere-gated) and MSPD (px × 640 / image width).
     pub mssd: Option<f64>,
     pub mspd: Option<f64>,
+    /// BOP19 VSD per τ of [`metrics::vsd_taus`] (δ = 15 mm); `None` for a miss, a
+    /// frame without depth, a point-only model, or `EvalConfig::vsd == false`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vsd: Option<Vec<f64>>,
     pub score: Option<f32>,
     /// Keypoint error (m): mean distance between the voted keypoints and the GT ones
     /// (the model keypoints at the GT pose), the smallest over the object's symmetries;
@@ -224,11 +228,14 @@ pub struct EvalConfig {
     pub min_visib_fract: f64,
     /// Evaluate at most this many frames (all when `None`).
     pub max_frames: Option<usize>,
+    /// Compute VSD (two renders of the model per estimate) where the frame has depth
+    /// and the model has faces.
+    pub vsd: bool,
 }
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        EvalConfig { split: "test".into(), min_visib_fract: 0.1, max_frames: None }
+        EvalConfig { split: "test".into(), min_visib_fract: 0.1, max_frames: None, vsd: true }
     }
 }
 
@@ -253,15 +260,52 @@ pub fn symmetry_sets(objects: &ObjectSet) -> HashMap<u32, Vec<Pose>> {
         .collect()
 }
 
+/// BOP19 VSD errors (one per τ of [`metrics::vsd_taus`], δ = 15 mm) of an estimate:
+/// `mesh` rendered alone at both poses with the project's rasteriser (no culling: the
+/// depth test decides, as OpenGL does in the toolkit) against the frame's depth. All
+/// ones when the toolkit's sphere-projection gate fails; `None` without depth or faces.
+pub fn vsd_errors(
+    frame: &Frame,
+    mesh: &dks_geom::Mesh,
+    diameter: f64,
+    gt: &Pose,
+    est: &Pose,
+) -> Option<Vec<f64>> {
+    let k = &frame.intrinsics;
+    let d = &frame.depth;
+    if d.data.is_empty() || mesh.faces.is_empty() || (d.width, d.height) != (k.width, k.height) {
+        return None;
+    }
+    let taus = metrics::vsd_taus();
+    if !metrics::sphere_projections_overlap(diameter, gt, est) {
+        return Some(vec![1.0; taus.len()]);
+    }
+    let (dg, de) = (render_model_depth(k, mesh, gt), render_model_depth(k, mesh, est));
+    Some(metrics::vsd(d, &dg, &de, k, metrics::VSD_DELTA_M, &taus, diameter))
+}
+
+/// The z-depth (m, 0 = not covered) of `mesh` alone at `pose`, `k.width × k.height`, as
+/// VSD renders it: the project's rasteriser (pixel centres at integers), no culling.
+pub fn render_model_depth(
+    k: &dks_geom::Intrinsics,
+    mesh: &dks_geom::Mesh,
+    pose: &Pose,
+) -> dks_geom::DepthMap {
+    let opts = dks_synth::raster::RenderOptions { cull_backfaces: false, ..Default::default() };
+    let inst = [dks_synth::raster::RenderInstance { mesh, pose: *pose, instance_id: 1 }];
+    dks_synth::raster::render(k, &inst, &opts).depth
+}
+
 /// Matches estimates to GT instances one-to-one per object id, greedily by centre
-/// distance, and computes ADD, ADD-S, MSSD and MSPD for each GT instance.
-/// `syms` comes from [`symmetry_sets`].
+/// distance, and computes ADD, ADD-S, MSSD, MSPD (and VSD when `with_vsd`, see
+/// [`vsd_errors`]) for each GT instance. `syms` comes from [`symmetry_sets`].
 pub fn score_frame(
     frame: &Frame,
     objects: &ObjectSet,
     syms: &HashMap<u32, Vec<Pose>>,
     estimates: &[PoseEstimate],
     min_visib_fract: f64,
+    with_vsd: bool,
 ) -> Vec<InstanceRecord> {
     let gts: Vec<usize> = (0..frame.gt.len())
         .filter(|&i| frame.gt[i].visib_fract.unwrap_or(1.0) >= min_visib_fract)
@@ -287,8 +331,8 @@ pub fn score_frame(
     gts.iter()
         .map(|&gi| {
             let g = &frame.gt[gi];
-            let none = (None, None, None, None, None, None);
-            let (add, adds, mssd, mspd, score, kp_err) =
+            let none = (None, None, None, None, None, None, None);
+            let (add, adds, mssd, mspd, vsd, score, kp_err) =
                 match (gt_used[gi], objects.by_id(g.obj_id)) {
                     (Some(ei), Some(obj)) => {
                         let e = &estimates[ei];
@@ -304,6 +348,11 @@ pub fn score_frame(
                             Some(metrics::adds(pts, &g.pose, &e.pose)),
                             Some(mssd),
                             Some(mspd),
+                            if with_vsd {
+                                vsd_errors(frame, &obj.mesh, obj.info.diameter, &g.pose, &e.pose)
+                            } else {
+                                None
+                            },
                             Some(e.score),
                             keypoint_error(&e.keypoints, &obj.keypoints, &g.pose, sy),
                         )
@@ -319,6 +368,7 @@ pub fn score_frame(
                 adds,
                 mssd,
                 mspd,
+                vsd,
                 score,
                 kp_err,
             }
@@ -517,7 +567,7 @@ pub fn evaluate(
             }
             per_frame[4].push(d[1] + d[2] + d[3]);
         }
-        records.extend(score_frame(&frame, objects, &syms, &est, cfg.min_visib_fract));
+        records.extend(score_frame(&frame, objects, &syms, &est, cfg.min_visib_fract, cfg.vsd));
         on_frame(i + 1, ids.len(), &frame, &est);
     }
     let [ml, mp, mn, mo, mt] = per_frame.each_mut().map(|v| median(v));
@@ -590,6 +640,7 @@ pub fn recall_table(objects: &ObjectSet, records: &[InstanceRecord]) -> RecallTa
                 adds: r.adds,
                 mssd: r.mssd,
                 mspd: r.mspd,
+                vsd: r.vsd.clone(),
             })
         })
         .collect();

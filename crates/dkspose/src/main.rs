@@ -133,6 +133,10 @@ struct PredictArgs {
     /// Objects directory; default: the `objects/` stored beside the checkpoint.
     #[arg(long)]
     objects: Option<PathBuf>,
+    /// The objects' meshes, for a model shipped without them (`ycbv-synth`): a
+    /// directory of `<name>/textured.obj` (e.g. YCB-Video's `models/`) or `<name>.obj`.
+    #[arg(long)]
+    meshes: Option<PathBuf>,
     /// RGB image (PNG/JPEG); with --depth and --camera.
     #[arg(long, requires_all = ["depth", "camera"], conflicts_with = "dataset")]
     rgb: Option<PathBuf>,
@@ -198,6 +202,10 @@ enum ModelsCmd {
         /// An evaluation to record: LABEL=EVAL_DIR (the --out of `dkspose eval`).
         #[arg(long)]
         eval: Vec<String>,
+        /// Ship no meshes (when their licence is not yours): users then give their copy
+        /// with `--meshes` to predict / eval.
+        #[arg(long)]
+        no_meshes: bool,
     },
 }
 
@@ -378,6 +386,10 @@ struct EvalArgs {
     /// Objects directory (models/, keypoints/, objects.json), e.g. data/objects.
     #[arg(long, required_unless_present = "ycb_keypoints", conflicts_with = "ycb_keypoints")]
     objects: Option<PathBuf>,
+    /// The meshes of a model shipped without them (`<name>/textured.obj`, e.g.
+    /// YCB-Video's models/), for `--icp`; without it ICP uses the dataset's models.
+    #[arg(long)]
+    meshes: Option<PathBuf>,
     /// YCB-Video: build the object set from the dataset's points.xyz and FFB6D's
     /// keypoint files (<class>_8_kps.txt, <class>_corners.txt) in this directory.
     #[arg(long)]
@@ -408,6 +420,10 @@ struct EvalArgs {
     /// Refine every pose by point-to-plane ICP against the frame's depth.
     #[arg(long)]
     icp: bool,
+    /// Skip BOP's VSD (two model renders per estimate); AR is then the mean of AR_MSSD
+    /// and AR_MSPD only.
+    #[arg(long)]
+    no_vsd: bool,
     /// Directory for eval.json, eval.md and overlay PNGs.
     #[arg(long)]
     out: PathBuf,
@@ -649,7 +665,14 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         // objects: score them by id against the dataset's, skip the dataset's others.
         let model_objects = match dkspose::objects::objects_beside(ck) {
             Some(dir) if a.objects.as_deref() != Some(dir.as_path()) => {
-                let m = ObjectSet::load(&dir)
+                // The dataset's models score the poses; the model's own meshes (or those
+                // of --meshes, for a model shipped without them) serve ICP, else the
+                // dataset's models do.
+                let how = match &a.meshes {
+                    Some(m) => dkspose::objects::Meshes::From(m),
+                    None => dkspose::objects::Meshes::NotNeeded,
+                };
+                let m = ObjectSet::load_with(&dir, how)
                     .with_context(|| format!("loading the model's objects {}", dir.display()))?;
                 objects = objects.restrict_to(&m).context("matching objects by id")?;
                 println!(
@@ -657,7 +680,11 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
                     m.entries.len(),
                     dir.display()
                 );
-                m
+                if m.entries.iter().all(|e| !e.mesh.vertices.is_empty()) {
+                    m
+                } else {
+                    objects.clone()
+                }
             }
             _ => objects.clone(),
         };
@@ -679,6 +706,7 @@ fn cmd_eval(a: &EvalArgs) -> Result<()> {
         split: a.split.clone(),
         min_visib_fract: a.min_visib_fract,
         max_frames: a.max_frames,
+        vsd: !a.no_vsd,
     };
     let mut b: Option<indicatif::ProgressBar> = None;
     let mut written = 0usize;
@@ -882,6 +910,7 @@ fn cmd_models_pack(
     description: &str,
     data: &str,
     evals: &[String],
+    no_meshes: bool,
 ) -> Result<()> {
     use sha2::Digest;
     let ck = dkspose::train::checkpoint_path(run);
@@ -935,7 +964,9 @@ fn cmd_models_pack(
     });
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     rgbd_io::atomic_write(&out.join("model.safetensors"), &bytes)?;
-    objects.write_compact(&out.join("objects")).context("writing the compact objects")?;
+    objects
+        .write_compact(&out.join("objects"), !no_meshes)
+        .context("writing the compact objects")?;
     let text = serde_json::to_vec_pretty(&manifest).context("serialising the manifest")?;
     rgbd_io::atomic_write(&out.join("manifest.json"), &text)?;
     println!(
@@ -962,7 +993,7 @@ fn cmd_models() -> Result<()> {
             .as_ref()
             .and_then(|m| m.get("description").and_then(|d| d.as_str()).map(String::from))
             .unwrap_or_else(|| "(no manifest.json)".into());
-        let objs = ObjectSet::load(&dir.join("objects"))
+        let objs = ObjectSet::load_with(&dir.join("objects"), dkspose::objects::Meshes::NotNeeded)
             .map(|o| o.entries.iter().map(|e| e.name.clone()).collect::<Vec<_>>().join(", "))
             .unwrap_or_else(|e| format!("objects unreadable: {e}"));
         println!("{n}: {what}\n  objects: {objs}");
@@ -982,7 +1013,7 @@ fn cmd_predict(a: &PredictArgs) -> Result<()> {
             format!("no objects/ beside {}: give --objects", checkpoint.display())
         })?,
     };
-    let objects = ObjectSet::load(&objects_dir)
+    let objects = ObjectSet::load_with_meshes(&objects_dir, a.meshes.as_deref())
         .with_context(|| format!("loading objects from {}", objects_dir.display()))?;
     let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
     let vote = VoteConfig {
@@ -1148,9 +1179,9 @@ fn run(cli: &Cli) -> Result<()> {
         } => cmd_depth_stats(root, split, list.as_deref(), *max_frames, label, out.as_deref()),
         Cmd::Objects(a) => cmd_objects(a),
         Cmd::Models { cmd: None | Some(ModelsCmd::List) } => cmd_models(),
-        Cmd::Models { cmd: Some(ModelsCmd::Pack { run, out, description, data, eval }) } => {
-            cmd_models_pack(run, out, description, data, eval)
-        }
+        Cmd::Models {
+            cmd: Some(ModelsCmd::Pack { run, out, description, data, eval, no_meshes }),
+        } => cmd_models_pack(run, out, description, data, eval, *no_meshes),
         Cmd::Synth(a) => cmd_synth(a),
         Cmd::Train(a) => cmd_train(a),
         Cmd::TrainFfb6d(a) => cli_ffb6d::run_cli(a),

@@ -43,6 +43,19 @@ pub struct ObjectSet {
     pub entries: Vec<ObjectEntry>,
 }
 
+/// Where [`ObjectSet::load_with`] takes the objects' meshes from.
+#[derive(Debug, Clone, Copy)]
+pub enum Meshes<'a> {
+    /// `models/obj_ID.ply` of the directory (an error names a missing one).
+    Here,
+    /// `models/obj_ID.ply` where present, else `<dir>/<name>/textured.obj` or
+    /// `<dir>/<name>.obj` (metres).
+    From(&'a Path),
+    /// Names, keypoints and model info only: absent meshes stay empty (no vertices,
+    /// no metric points). For object sets used only to match a model's objects by id.
+    NotNeeded,
+}
+
 #[derive(serde::Deserialize)]
 struct ObjectsJsonEntry {
     obj_id: u32,
@@ -54,6 +67,24 @@ struct ObjectsJsonEntry {
 impl ObjectSet {
     /// Reads an objects directory (see the module docs).
     pub fn load(dir: &Path) -> Result<Self> {
+        Self::load_with(dir, Meshes::Here)
+    }
+
+    /// [`ObjectSet::load`], taking the mesh of an object whose `models/obj_ID.ply` is
+    /// absent (a model shipped without meshes, whose licence is not ours) from
+    /// `meshes`: `<name>/textured.obj` or `<name>.obj` in metres (YCB-Video's
+    /// `models/` layout), `<name>` from objects.json. Errors name the missing files.
+    pub fn load_with_meshes(dir: &Path, meshes: Option<&Path>) -> Result<Self> {
+        Self::load_with(dir, meshes.map_or(Meshes::Here, Meshes::From))
+    }
+
+    /// Reads an objects directory, with the meshes as `meshes` says.
+    pub fn load_with(dir: &Path, meshes: Meshes<'_>) -> Result<Self> {
+        let skip_meshes = matches!(meshes, Meshes::NotNeeded);
+        let meshes = match meshes {
+            Meshes::From(m) => Some(m),
+            _ => None,
+        };
         let models_dir = dir.join("models");
         let info_path = models_dir.join("models_info.json");
         let infos = rgbd_io::read_models_info(&info_path)?;
@@ -75,8 +106,32 @@ impl ObjectSet {
         let mut entries = Vec::new();
         for (&obj_id, info) in &infos {
             let ply = models_dir.join(format!("obj_{obj_id:06}.ply"));
-            let mesh = rgbd_io::read_ply(&ply, LengthUnit::Millimetre)?;
-            if mesh.vertices.len() < 4 {
+            let mesh = match (ply.is_file(), meshes, names.get(&obj_id)) {
+                (false, _, _) if skip_meshes => Mesh::default(),
+                (false, Some(m), Some((name, _))) => {
+                    let tex = m.join(name).join("textured.obj");
+                    let obj = if tex.is_file() { tex } else { m.join(format!("{name}.obj")) };
+                    if !obj.is_file() {
+                        return Err(Error::Data(format!(
+                            "{}: no mesh for object {obj_id} ({name}): neither {} nor {}",
+                            dir.display(),
+                            m.join(name).join("textured.obj").display(),
+                            obj.display()
+                        )));
+                    }
+                    rgbd_io::obj::read_obj(&obj, 1.0)?
+                }
+                (false, None, _) => {
+                    return Err(Error::Data(format!(
+                        "{} is missing: this object set ships without meshes; give the \
+                         directory of the objects' meshes (e.g. YCB-Video's models/, \
+                         <name>/textured.obj) with --meshes",
+                        ply.display()
+                    )))
+                }
+                _ => rgbd_io::read_ply(&ply, LengthUnit::Millimetre)?,
+            };
+            if mesh.vertices.len() < 4 && !skip_meshes {
                 return Err(Error::Data(format!("{}: fewer than 4 vertices", ply.display())));
             }
             let kp_path = dir.join("keypoints").join(format!("obj_{obj_id:06}_8_kps.txt"));
@@ -273,10 +328,14 @@ impl ObjectSet {
 
     /// Writes this set as a compact objects directory at `dst`: the meshes' vertices and
     /// faces only (no colours, UVs or textures: what prediction and evaluation use),
-    /// model info, keypoints, centres and objects.json. For shipping a model.
-    pub fn write_compact(&self, dst: &Path) -> Result<()> {
+    /// model info, keypoints, centres and objects.json. For shipping a model. With
+    /// `with_meshes == false` no mesh is written (meshes under someone else's licence):
+    /// [`ObjectSet::load_with_meshes`] then takes them from the user's copy.
+    pub fn write_compact(&self, dst: &Path, with_meshes: bool) -> Result<()> {
         let mut infos = BTreeMap::new();
         let mut list = Vec::new();
+        std::fs::create_dir_all(dst.join("models"))
+            .map_err(|e| Error::Data(format!("{}: cannot create: {e}", dst.display())))?;
         for e in &self.entries {
             let id = e.obj_id;
             let mesh = Mesh {
@@ -285,7 +344,9 @@ impl ObjectSet {
                 ..Default::default()
             };
             let ply = dst.join("models").join(format!("obj_{id:06}.ply"));
-            rgbd_io::write_ply(&ply, &mesh, LengthUnit::Millimetre)?;
+            if with_meshes {
+                rgbd_io::write_ply(&ply, &mesh, LengthUnit::Millimetre)?;
+            }
             infos.insert(id, e.info.clone());
             let kps: Vec<[f64; 3]> = e.keypoints.iter().map(|k| [k.x, k.y, k.z]).collect();
             let kp_dir = dst.join("keypoints");
@@ -367,8 +428,59 @@ mod tests {
             assert_eq!(x.keypoints, y.keypoints);
             assert_eq!(x.mesh.vertices, y.mesh.vertices);
         }
-        set.write_compact(&root.join("c")).unwrap_or_else(|e| panic!("{e}"));
+        set.write_compact(&root.join("c"), true).unwrap_or_else(|e| panic!("{e}"));
         let c = ObjectSet::load(&root.join("c")).unwrap_or_else(|e| panic!("{e}"));
+        // Without meshes: loading needs them from elsewhere, and says so.
+        set.write_compact(&root.join("d"), false).unwrap_or_else(|e| panic!("{e}"));
+        let err = ObjectSet::load(&root.join("d")).unwrap_err().to_string();
+        assert!(err.contains("obj_000001.ply") && err.contains("--meshes"), "{err}");
+        let meshes = root.join("meshes");
+        for e in &set.entries {
+            let m = Mesh {
+                vertices: e.mesh.vertices.clone(),
+                faces: e.mesh.faces.clone(),
+                ..Default::default()
+            };
+            let p = meshes.join(format!("{}.obj", e.name));
+            std::fs::create_dir_all(&meshes).unwrap_or_else(|e| panic!("{e}"));
+            let mut text = String::new();
+            for v in &m.vertices {
+                text.push_str(&format!("v {} {} {}\n", v[0], v[1], v[2]));
+            }
+            for f in &m.faces {
+                text.push_str(&format!("f {} {} {}\n", f[0] + 1, f[1] + 1, f[2] + 1));
+            }
+            std::fs::write(&p, text).unwrap_or_else(|e| panic!("{e}"));
+        }
+        let d = ObjectSet::load_with_meshes(&root.join("d"), Some(&meshes))
+            .unwrap_or_else(|e| panic!("{e}"));
+        for (x, y) in d.entries.iter().zip(&set.entries) {
+            // The OBJ reader may renumber vertices: compare the triangles' corners.
+            assert_eq!(x.mesh.faces.len(), y.mesh.faces.len(), "{}", x.name);
+            let corner = |m: &Mesh, f: &[u32; 3], k: usize| m.vertices[f[k] as usize];
+            for (f, g) in x.mesh.faces.iter().zip(&y.mesh.faces) {
+                for k in 0..3 {
+                    let (a, b) = (corner(&x.mesh, f, k), corner(&y.mesh, g, k));
+                    assert!((0..3).all(|i| (a[i] - b[i]).abs() < 1e-6), "{}: face corner", x.name);
+                }
+            }
+            assert_eq!(
+                x.keypoints,
+                c.by_id(x.obj_id).map(|o| o.keypoints.clone()).unwrap_or_default()
+            );
+        }
+        std::fs::remove_file(meshes.join(format!("{}.obj", set.entries[0].name)))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let err =
+            ObjectSet::load_with_meshes(&root.join("d"), Some(&meshes)).unwrap_err().to_string();
+        assert!(err.contains("no mesh for object") && err.contains(&set.entries[0].name), "{err}");
+        let ids = ObjectSet::load_with(&root.join("d"), Meshes::NotNeeded)
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(ids.entries.len(), set.entries.len());
+        assert!(ids
+            .entries
+            .iter()
+            .all(|e| e.mesh.vertices.is_empty() && e.metric_points.is_empty()));
         for (x, y) in c.entries.iter().zip(&set.entries) {
             assert_eq!((x.obj_id, &x.name, x.symmetric), (y.obj_id, &y.name, y.symmetric));
             assert_eq!(x.mesh.faces, y.mesh.faces);

@@ -33,13 +33,16 @@ pub struct RefineConfig {
 }
 
 impl Default for RefineConfig {
+    /// Chosen on the shipped model's own held-out renders (docs/sim-to-real.md): as
+    /// accurate there as 30 iterations, stride 2 and 1,500 model points, at a fifth of
+    /// the time.
     fn default() -> Self {
         RefineConfig {
-            icp: IcpConfig { max_iterations: 30, max_distance: 0.01, ..IcpConfig::default() },
+            icp: IcpConfig { max_iterations: 15, max_distance: 0.01, ..IcpConfig::default() },
             coarse_gates: [0.04, 0.02],
-            stride: 2,
+            stride: 3,
             radius: 0.7,
-            max_model_points: 1500,
+            max_model_points: 400,
             max_shift: 0.3,
         }
     }

@@ -67,7 +67,7 @@ fn three_copies_of_one_object_give_three_poses() {
             let mut inst: Vec<usize> = est.iter().map(|e| e.instance).collect();
             inst.sort_unstable();
             assert_eq!(inst, vec![0, 1, 2]);
-            for r in score_frame(&frame, &objects, &syms, &est, 0.0) {
+            for r in score_frame(&frame, &objects, &syms, &est, 0.0, true) {
                 let adds = r.adds.unwrap();
                 assert!(
                     adds < 0.01,
@@ -98,7 +98,7 @@ fn real_ycb_frames_give_every_object_back_from_gt_offsets() {
         let prep = PrepConfig { n_points: 4096, ..PrepConfig::tiny() };
         let source = Source::GtSanity { prep, vote: VoteConfig::default(), seed: 0 };
         let est = estimate_frame(&frame, &objects, &source, &mut Timings::default()).unwrap();
-        let recs = score_frame(&frame, &objects, &syms, &est, 0.0);
+        let recs = score_frame(&frame, &objects, &syms, &est, 0.0, true);
         assert_eq!(recs.len(), 3);
         for r in recs {
             let add = r.add.unwrap_or_else(|| panic!("{id}: object {} not found", r.obj_id));

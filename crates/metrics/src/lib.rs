@@ -1,4 +1,4 @@
-//! Pose accuracy metrics: ADD, ADD-S, BOP errors (MSSD, MSPD, re, te) and recalls,
+//! Pose accuracy metrics: ADD, ADD-S, BOP errors (MSSD, MSPD, VSD, re, te) and recalls,
 //! and the YCB-Video VOCap AUC with per-object tables.
 //!
 //! Poses are [`dks_geom::Pose`] (model → camera, `x_cam = R·x + t`). Unless stated,
@@ -11,7 +11,7 @@
 //! Functions returning a plain `f64` never panic: when the value is undefined (empty
 //! point set, non-finite input) they return `NaN`, as documented per function.
 //!
-//! Definitions follow `bop_toolkit_lib/pose_error.py` (add, adi, mssd, mspd, re, te),
+//! Definitions follow `bop_toolkit_lib/pose_error.py` (add, adi, mssd, mspd, vsd, re, te),
 //! `misc.get_symmetry_transformations`, the BOP19 recall rules, and FFB6D's / PoseCNN's
 //! `VOCap` AUC (see `shared/docs/bop-and-metrics.md`).
 
@@ -23,6 +23,8 @@ mod table;
 pub use table::{AucRow, AucTable, InstanceResult};
 mod protocols;
 pub use protocols::{RecallRow, RecallTable, TargetErrors};
+mod vsd;
+pub use vsd::{ar_vsd, sphere_projections_overlap, vsd, vsd_taus, vsd_thresholds, VSD_DELTA_M};
 
 /// Errors of the fallible constructors in this crate.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -1,12 +1,12 @@
 //! Per-object recall tables of the LineMOD and BOP protocols: ADD(S) < 0.1·diameter
-//! (LineMOD, Occlusion-LineMOD) and the BOP19 average recalls of MSSD and MSPD.
+//! (LineMOD, Occlusion-LineMOD) and the BOP19 average recalls of VSD, MSSD and MSPD.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use serde::Serialize;
 
-use crate::{ar_mspd, ar_mssd, recall};
+use crate::{ar_mspd, ar_mssd, ar_vsd, recall};
 
 /// The errors of one GT target. Distances in metres, MSPD in pixels already scaled by
 /// `640 / image_width` (BOP). `None` = no estimate for the target (a miss).
@@ -24,6 +24,11 @@ pub struct TargetErrors {
     pub mssd: Option<f64>,
     /// MSPD (px × 640 / width).
     pub mspd: Option<f64>,
+    /// VSD errors per τ of [`crate::vsd_taus`] (1 everywhere when BOP's sphere-projection
+    /// gate fails). `None` for a miss, and also when VSD could not be computed (no test
+    /// depth or a model without faces): a target with an estimate (`add` set) but no
+    /// VSD makes the whole table's AR_VSD unavailable.
+    pub vsd: Option<Vec<f64>>,
 }
 
 impl TargetErrors {
@@ -52,7 +57,11 @@ pub struct RecallRow {
     pub ar_mssd: f64,
     /// BOP19 AR_MSPD (mean recall over θ = 5 … 50 px at 640 px width).
     pub ar_mspd: f64,
-    /// Mean of AR_MSSD and AR_MSPD (BOP's AR without VSD).
+    /// BOP19 AR_VSD (mean recall over τ, θ = 0.05 … 0.5); `None` when some target
+    /// with an estimate has no VSD (no test depth, or a point-only model).
+    pub ar_vsd: Option<f64>,
+    /// BOP's AR = mean of AR_VSD, AR_MSSD and AR_MSPD; without VSD, the mean of the
+    /// other two (see `ar_vsd`).
     pub ar: f64,
 }
 
@@ -62,6 +71,11 @@ impl RecallRow {
         let mssd: Vec<f64> = t.iter().map(|r| r.mssd_over_d()).collect();
         let mspd: Vec<f64> = t.iter().map(|r| r.mspd_or_inf()).collect();
         let (a, b) = (100.0 * ar_mssd(&mssd), 100.0 * ar_mspd(&mspd));
+        let has_vsd = t.iter().all(|r| r.add.is_none() || r.vsd.is_some());
+        let v = has_vsd.then(|| {
+            let e: Vec<Vec<f64>> = t.iter().map(|r| r.vsd.clone().unwrap_or_default()).collect();
+            100.0 * ar_vsd(&e)
+        });
         RecallRow {
             obj_id,
             name,
@@ -69,7 +83,11 @@ impl RecallRow {
             add_s_01d: 100.0 * recall(&add_s, 0.1),
             ar_mssd: a,
             ar_mspd: b,
-            ar: 0.5 * (a + b),
+            ar_vsd: v,
+            ar: match v {
+                Some(v) => (v + a + b) / 3.0,
+                None => 0.5 * (a + b),
+            },
         }
     }
 }
@@ -107,6 +125,7 @@ impl RecallTable {
             add_s_01d: avg(|r| r.add_s_01d),
             ar_mssd: avg(|r| r.ar_mssd),
             ar_mspd: avg(|r| r.ar_mspd),
+            ar_vsd: rows.iter().map(|r| r.ar_vsd).sum::<Option<f64>>().map(|s| s / k),
             ar: avg(|r| r.ar),
         };
         RecallTable { rows, all, mean }
@@ -127,22 +146,24 @@ impl RecallTable {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "LineMOD ADD(S)-0.1d (ADD-S for symmetric objects) and BOP19 AR of MSSD / MSPD \
-             (no VSD), in percent. ALL = every target pooled (BOP's dataset AR); MEAN = mean \
-             over objects."
+            "LineMOD ADD(S)-0.1d (ADD-S for symmetric objects) and BOP19 AR of VSD / MSSD / \
+             MSPD, in percent; AR = their mean (of MSSD and MSPD only where VSD is `–`: no \
+             test depth or a point-only model). ALL = every target pooled (BOP's dataset \
+             AR); MEAN = mean over objects."
         );
         let _ = writeln!(s);
-        let _ = writeln!(s, "| id | object | n | ADD(S)-0.1d | AR_MSSD | AR_MSPD | AR |");
-        let _ = writeln!(s, "|---:|---|---:|---:|---:|---:|---:|");
+        let _ = writeln!(s, "| id | object | n | ADD(S)-0.1d | AR_VSD | AR_MSSD | AR_MSPD | AR |");
+        let _ = writeln!(s, "|---:|---|---:|---:|---:|---:|---:|---:|");
         for r in self.rows.iter().chain([&self.all, &self.mean]) {
             let id = r.obj_id.map(|i| i.to_string()).unwrap_or_default();
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} |",
+                "| {} | {} | {} | {:.2} | {} | {:.2} | {:.2} | {:.2} |",
                 id,
                 r.name.replace('|', "\\|"),
                 r.n,
                 r.add_s_01d,
+                r.ar_vsd.map(|v| format!("{v:.2}")).unwrap_or_else(|| "–".into()),
                 r.ar_mssd,
                 r.ar_mspd,
                 r.ar
@@ -166,6 +187,7 @@ mod tests {
             adds,
             mssd: add,
             mspd: add.map(|a| a * 1000.0),
+            vsd: None,
         }
     }
 
@@ -195,7 +217,18 @@ mod tests {
         assert!((tab.all().ar_mspd - 80.0).abs() < 1e-9);
         assert!((tab.all().ar - 80.0).abs() < 1e-9);
         let md = tab.to_markdown();
-        assert!(md.contains("| 1 | o1 | 1 | 0.00 | 80.00 | 80.00 | 80.00 |"), "{md}");
+        assert!(md.contains("| 1 | o1 | 1 | 0.00 | – | 80.00 | 80.00 | 80.00 |"), "{md}");
+        // With VSD 0.22 at every τ (6 of 10 thresholds): AR = (60 + 80 + 80) / 3.
+        let mut with = targets.clone();
+        with[0].vsd = Some(vec![0.22; 10]);
+        let tab = RecallTable::from_targets(&with);
+        assert!((tab.all().ar_vsd.unwrap_or(0.0) - 60.0).abs() < 1e-9);
+        assert!((tab.all().ar - 220.0 / 3.0).abs() < 1e-9);
+        // A miss needs no VSD; an estimate without one makes AR_VSD unavailable.
+        with.push(t(1, false, None, None));
+        assert!(RecallTable::from_targets(&with).all().ar_vsd.is_some());
+        with.push(t(1, false, Some(0.001), None));
+        assert_eq!(RecallTable::from_targets(&with).all().ar_vsd, None);
     }
 
     #[test]

@@ -345,9 +345,10 @@ impl BopDataset {
         Ok(gt)
     }
 
-    /// The ground truth and intrinsics of one frame without its images (`rgb` and
-    /// `depth` are 0×0, no masks): all that scoring a results CSV needs, so a test set
-    /// of only `scene_gt.json`, `scene_camera.json` (and `scene_gt_info.json`) works.
+    /// The ground truth and intrinsics of one frame without its RGB image (`rgb` is
+    /// 0×0, no masks): all that scoring a results CSV needs, so a test set of only
+    /// `scene_gt.json`, `scene_camera.json` (and `scene_gt_info.json`) works. The depth
+    /// image is read when `depth/IMID.png` exists (for VSD), else left 0×0.
     /// The image size comes from the dataset's `camera.json`, else from the frame's
     /// RGB image; an error names both when neither exists.
     pub fn load_gt_frame(&self, split: &str, scene: u32, im_id: u32) -> Result<Frame> {
@@ -371,11 +372,28 @@ impl BopDataset {
             }
         };
         let gt = self.load_gt(&dir, im_id, None)?;
+        // Depth only where the split has it (VSD needs it; the other errors do not).
+        let depth_path = dir.join("depth").join(format!("{im_id:06}.png"));
+        let depth = if depth_path.is_file() {
+            let d = read_depth(&depth_path, cam.depth_scale)?;
+            if (d.width, d.height) != (w, h) {
+                return Err(IoError::invalid(
+                    &depth_path,
+                    format!(
+                        "size mismatch: depth is {}×{} but the camera is {w}×{h}",
+                        d.width, d.height
+                    ),
+                ));
+            }
+            d
+        } else {
+            DepthMap::new(0, 0)
+        };
         Ok(Frame {
             scene_id: scene,
             im_id,
             rgb: Rgb8::new(0, 0),
-            depth: DepthMap::new(0, 0),
+            depth,
             intrinsics: cam.intrinsics(w, h),
             gt,
         })
