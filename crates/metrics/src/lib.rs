@@ -420,7 +420,8 @@ pub fn exact_auc(dists: &[f64], max: f64) -> f64 {
     if dists.is_empty() {
         return 0.0;
     }
-    let s: f64 = dists.iter().filter(|d| **d <= max).map(|d| max - d).sum();
+    // `+ 0.0`: an empty float sum is −0.0, which tables would print as "-0.00".
+    let s: f64 = dists.iter().filter(|d| **d <= max).map(|d| max - d).sum::<f64>() + 0.0;
     100.0 * s / (max * dists.len() as f64)
 }
 

@@ -176,6 +176,9 @@ fn vocap_hand_computed() {
     assert_eq!(vocap_auc(&[], 0.1), 0.0);
     assert_eq!(vocap_auc(&[0.2, f64::INFINITY], 0.1), 0.0);
     assert_eq!(exact_auc(&[0.2], 0.1), 0.0);
+    // All misses: +0, so tables print 0.00, not -0.00.
+    assert!(exact_auc(&[f64::INFINITY], 0.1).is_sign_positive());
+    assert_eq!(format!("{:.2}", exact_auc(&[f64::NAN, 0.5], 0.1)), "0.00");
     assert!(vocap_auc(&d, 0.0).is_nan() && exact_auc(&d, f64::NAN).is_nan());
     // A distance exactly at max is a success: VOCap credits the whole range (its
     // right-endpoint quirk), the exact area is 0.
