@@ -4,8 +4,8 @@
 Run it outside the repository's build, in a scratch Python environment that has the BOP
 toolkit (https://github.com/thodan/bop_toolkit) and numpy, scipy, imageio, pypng:
 
-    DKSPOSE_BOP_FIXTURE_OUT=/tmp/bopfix cargo test -p dkspose --test bop_toolkit
-    PYTHONPATH=PATH/TO/bop_toolkit python3 scripts/bop-toolkit-reference.py /tmp/bopfix \
+    DKSPOSE_BOP_FIXTURE_OUT=$PWD/target/bopfix cargo test -p dkspose --test bop_toolkit
+    PYTHONPATH=PATH/TO/bop_toolkit python3 scripts/bop-toolkit-reference.py target/bopfix \
         > crates/dkspose/tests/data/bop_toolkit_reference.json
 
 (the test fails on its first run when the reference is stale; the export happens before

@@ -3,8 +3,8 @@
 
 Needs PyTorch (any version >= 1.6, CPU is enough); not needed by the build or the tests.
 
-  cargo run -p fusion-net --example ffb6d_export_formula -- /tmp/micro.safetensors
-  python3 scripts/make_pth_fixture.py /tmp/micro.safetensors crates/fusion-net/tests/data
+  cargo run -p fusion-net --example ffb6d_export_formula -- target/micro.safetensors
+  python3 scripts/make_pth_fixture.py target/micro.safetensors crates/fusion-net/tests/data
 
 Writes, with torch.save (zip format):
   ffb6d_micro.pth  the micro network's state_dict laid out as FFB6D's train_ycb.py saves
