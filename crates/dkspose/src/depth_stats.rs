@@ -58,17 +58,9 @@ pub struct DepthStatsAcc {
     plane_rms: Vec<f64>,
 }
 
+/// [`crate::eval::median`], `NaN` when empty.
 fn median(v: &mut [f64]) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    let m = v.len() / 2;
-    if v.len() % 2 == 1 {
-        v[m]
-    } else {
-        0.5 * (v[m - 1] + v[m])
-    }
+    crate::eval::median(v).unwrap_or(f64::NAN)
 }
 
 /// RMS residual (m) of the least-squares plane through `(u, v, z)` samples.

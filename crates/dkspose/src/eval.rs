@@ -97,17 +97,14 @@ pub struct Timings {
     pub median_total_ms: f64,
 }
 
-fn median(v: &mut [f64]) -> f64 {
+/// Median of `v` (sorts it); `None` when empty.
+pub(crate) fn median(v: &mut [f64]) -> Option<f64> {
     if v.is_empty() {
-        return 0.0;
+        return None;
     }
     v.sort_by(f64::total_cmp);
     let m = v.len() / 2;
-    if v.len() % 2 == 1 {
-        v[m]
-    } else {
-        0.5 * (v[m - 1] + v[m])
-    }
+    Some(if v.len() % 2 == 1 { v[m] } else { 0.5 * (v[m - 1] + v[m]) })
 }
 
 /// The result of an evaluation.
@@ -570,7 +567,7 @@ pub fn evaluate(
         records.extend(score_frame(&frame, objects, &syms, &est, cfg.min_visib_fract, cfg.vsd));
         on_frame(i + 1, ids.len(), &frame, &est);
     }
-    let [ml, mp, mn, mo, mt] = per_frame.each_mut().map(|v| median(v));
+    let [ml, mp, mn, mo, mt] = per_frame.each_mut().map(|v| median(v).unwrap_or(0.0));
     t.median_load_ms = ml;
     t.median_prep_ms = mp;
     t.median_network_ms = mn;

@@ -80,11 +80,6 @@ impl ObjectSet {
 
     /// Reads an objects directory, with the meshes as `meshes` says.
     pub fn load_with(dir: &Path, meshes: Meshes<'_>) -> Result<Self> {
-        let skip_meshes = matches!(meshes, Meshes::NotNeeded);
-        let meshes = match meshes {
-            Meshes::From(m) => Some(m),
-            _ => None,
-        };
         let models_dir = dir.join("models");
         let info_path = models_dir.join("models_info.json");
         let infos = rgbd_io::read_models_info(&info_path)?;
@@ -107,8 +102,8 @@ impl ObjectSet {
         for (&obj_id, info) in &infos {
             let ply = models_dir.join(format!("obj_{obj_id:06}.ply"));
             let mesh = match (ply.is_file(), meshes, names.get(&obj_id)) {
-                (false, _, _) if skip_meshes => Mesh::default(),
-                (false, Some(m), Some((name, _))) => {
+                (false, Meshes::NotNeeded, _) => Mesh::default(),
+                (false, Meshes::From(m), Some((name, _))) => {
                     let tex = m.join(name).join("textured.obj");
                     let obj = if tex.is_file() { tex } else { m.join(format!("{name}.obj")) };
                     if !obj.is_file() {
@@ -121,7 +116,7 @@ impl ObjectSet {
                     }
                     rgbd_io::obj::read_obj(&obj, 1.0)?
                 }
-                (false, None, _) => {
+                (false, Meshes::Here, _) => {
                     return Err(Error::Data(format!(
                         "{} is missing: this object set ships without meshes; give the \
                          directory of the objects' meshes (e.g. YCB-Video's models/, \
@@ -131,7 +126,7 @@ impl ObjectSet {
                 }
                 _ => rgbd_io::read_ply(&ply, LengthUnit::Millimetre)?,
             };
-            if mesh.vertices.len() < 4 && !skip_meshes {
+            if mesh.vertices.len() < 4 && !matches!(meshes, Meshes::NotNeeded) {
                 return Err(Error::Data(format!("{}: fewer than 4 vertices", ply.display())));
             }
             let kp_path = dir.join("keypoints").join(format!("obj_{obj_id:06}_8_kps.txt"));

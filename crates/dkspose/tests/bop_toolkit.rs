@@ -18,6 +18,8 @@ use std::collections::BTreeMap;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
+mod common;
+
 use dks_geom::{DepthMap, Intrinsics, Mesh, Pose};
 use dkspose::eval::{evaluate, render_model_depth, results_by_frame, EvalConfig, Source};
 use dkspose::objects::ObjectSet;
@@ -294,7 +296,7 @@ fn eval_results_matches_the_bop_toolkit_per_case_and_in_summary() {
         let _ = std::fs::remove_dir_all(&out);
         std::fs::create_dir_all(&out).unwrap();
         for sub in ["ds", "objects"] {
-            copy_dir(&root.join(sub), &out.join(sub));
+            common::copy_dir(&root.join(sub), &out.join(sub));
         }
         std::fs::copy(&fx.csv, out.join("results.csv")).unwrap();
         export_renders(&fx, &out, &objects);
@@ -373,17 +375,4 @@ fn eval_results_matches_the_bop_toolkit_per_case_and_in_summary() {
         assert!((ours - theirs).abs() < 0.01, "{name}: ours {ours} toolkit {theirs}");
     }
     let _ = std::fs::remove_dir_all(&root);
-}
-
-fn copy_dir(src: &Path, dst: &Path) {
-    std::fs::create_dir_all(dst).unwrap();
-    for e in std::fs::read_dir(src).unwrap() {
-        let e = e.unwrap();
-        let to = dst.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &to);
-        } else {
-            std::fs::copy(e.path(), &to).unwrap();
-        }
-    }
 }

@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
+mod common;
+
 use dkspose::dks_synth;
 use dkspose::eval::{evaluate, EvalConfig, Source};
 use dkspose::hough_vote::VoteConfig;
@@ -73,25 +75,10 @@ fn smoke_train_few_steps_then_evaluate() {
     let out = tmp("smoke-run");
     let prep = PrepConfig { n_points: 384, ..PrepConfig::tiny() };
     let opts = TrainOptions {
-        dataset: ds_root.clone(),
-        split: "train".into(),
-        objects_dir: objects_dir.clone(),
-        out_dir: out.clone(),
-        steps: 6,
-        max_minutes: 0.0,
         batch: 2,
-        lr: 1e-3,
-        weight_decay: 0.0,
-        seed: 1,
-        dks: Some(Default::default()),
         ckpt_every: 3,
         prep,
-        net: None,
-        resume: false,
-        progress: false,
-        max_frames: None,
-        fps8: false,
-        augment: Default::default(),
+        ..common::tiny_train_options(ds_root.clone(), objects_dir.clone(), out.clone(), 6)
     };
     let s = train(&opts).unwrap();
     assert_eq!(s.steps, 6);
@@ -188,19 +175,6 @@ fn fps8_weights_mark_the_points_nearest_the_mesh_keypoints() {
     assert!(n_sel >= n_inst && n_sel <= 8 * n_inst, "{n_sel} selected for {n_inst} instances");
 }
 
-fn copy_dir(src: &Path, dst: &Path) {
-    std::fs::create_dir_all(dst).unwrap();
-    for e in std::fs::read_dir(src).unwrap() {
-        let e = e.unwrap();
-        let to = dst.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &to);
-        } else {
-            std::fs::copy(e.path(), &to).unwrap();
-        }
-    }
-}
-
 /// Runs `dkspose eval --gt-sanity` on a dataset and returns its output.
 fn eval_gt_sanity(ds: &Path, objects_dir: &Path) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_dkspose"))
@@ -224,7 +198,7 @@ fn corrupt_bop_files_give_clear_errors_and_nonzero_exit() {
     ];
     for (i, (file, bytes)) in cases.iter().enumerate() {
         let ds = tmp(&format!("corrupt-{i}"));
-        copy_dir(ds_root, &ds);
+        common::copy_dir(ds_root, &ds);
         std::fs::write(ds.join(file), bytes).unwrap();
         let out = eval_gt_sanity(&ds, objects_dir);
         let stderr = String::from_utf8_lossy(&out.stderr);
@@ -235,7 +209,7 @@ fn corrupt_bop_files_give_clear_errors_and_nonzero_exit() {
     }
     // A missing file.
     let ds = tmp("missing");
-    copy_dir(ds_root, &ds);
+    common::copy_dir(ds_root, &ds);
     std::fs::remove_file(ds.join("test/000000/rgb/000000.png")).unwrap();
     let out = eval_gt_sanity(&ds, objects_dir);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -279,7 +253,7 @@ fn committed_objects_match_the_generator() {
 fn results_csv_evaluates_on_a_split_without_images() {
     let (objects_dir, ds_root) = fixture();
     let ds = tmp("gt-only");
-    copy_dir(ds_root, &ds);
+    common::copy_dir(ds_root, &ds);
     for scene in std::fs::read_dir(ds.join("test")).unwrap() {
         let scene = scene.unwrap().path();
         for sub in ["rgb", "depth", "mask", "mask_visib"] {
@@ -307,31 +281,6 @@ fn results_csv_evaluates_on_a_split_without_images() {
             }
         }
     }
-    let mut aucs = Vec::new();
-    for (name, rs) in [("gt.csv", &rows), ("shifted.csv", &shifted)] {
-        dkspose::rgbd_io::write_results_csv(&ds.join(name), rs).unwrap();
-        let out = ds.join(format!("eval-{name}"));
-        let o = Command::new(env!("CARGO_BIN_EXE_dkspose"))
-            .args(["eval", "--quiet", "--dataset"])
-            .arg(&ds)
-            .arg("--objects")
-            .arg(objects_dir)
-            .arg("--results")
-            .arg(ds.join(name))
-            .arg("--out")
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
-        let r: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
-        assert!(r["n_instances"].as_u64().unwrap() >= 4);
-        aucs.push(r["table"]["all"]["add_s_auc"].as_f64().unwrap());
-    }
-    assert!(aucs[0] > 99.99, "{aucs:?}");
-    assert!(aucs[1] < 99.0 && aucs[1] > 90.0, "{aucs:?}");
-
-    // Duplicates: per object, only the highest-scored estimates count (BOP's rule).
     let eval_rows = |name: &str, rs: &[dkspose::rgbd_io::BopResult]| {
         dkspose::rgbd_io::write_results_csv(&ds.join(name), rs).unwrap();
         Command::new(env!("CARGO_BIN_EXE_dkspose"))
@@ -346,6 +295,20 @@ fn results_csv_evaluates_on_a_split_without_images() {
             .output()
             .unwrap()
     };
+    let mut aucs = Vec::new();
+    for (name, rs) in [("gt.csv", &rows), ("shifted.csv", &shifted)] {
+        let o = eval_rows(name, rs);
+        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+        let p = ds.join(format!("eval-{name}")).join("eval.json");
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
+        assert!(r["n_instances"].as_u64().unwrap() >= 4);
+        aucs.push(r["table"]["all"]["add_s_auc"].as_f64().unwrap());
+    }
+    assert!(aucs[0] > 99.99, "{aucs:?}");
+    assert!(aucs[1] < 99.0 && aucs[1] > 90.0, "{aucs:?}");
+
+    // Duplicates: per object, only the highest-scored estimates count (BOP's rule).
     let auc_of = |name: &str| {
         let p = ds.join(format!("eval-{name}")).join("eval.json");
         let r: serde_json::Value =

@@ -7,10 +7,12 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod common;
+
 use dkspose::dks_synth;
 use dkspose::prep::PrepConfig;
 use dkspose::rgbd_io;
-use dkspose::train::{train, TrainOptions};
+use dkspose::train::train;
 use dkspose::{ObjectSet, Predictor, PredictorConfig};
 
 fn tmp(name: &str) -> PathBuf {
@@ -44,27 +46,7 @@ fn train_fixture() -> (PathBuf, PathBuf) {
         dks_synth::scene::generate_dataset(&cfg, &models, &ds.join(split), &|_, _| {}).unwrap();
     }
     let out = root.join("run");
-    let opts = TrainOptions {
-        dataset: ds.clone(),
-        split: "train".into(),
-        objects_dir,
-        out_dir: out.clone(),
-        steps: 2,
-        max_minutes: 0.0,
-        batch: 1,
-        lr: 1e-3,
-        weight_decay: 0.0,
-        seed: 1,
-        dks: Some(Default::default()),
-        ckpt_every: 0,
-        prep: PrepConfig { n_points: 256, ..PrepConfig::tiny() },
-        net: None,
-        resume: false,
-        progress: false,
-        max_frames: None,
-        fps8: false,
-        augment: Default::default(),
-    };
+    let opts = common::tiny_train_options(ds.clone(), objects_dir, out.clone(), 2);
     let s = train(&opts).unwrap();
     (s.checkpoint, ds)
 }
@@ -278,28 +260,7 @@ fn a_model_of_some_ycb_classes_evaluates_on_the_21_class_dataset() {
     };
     dks_synth::scene::write_dataset_root(&ds, &cfg, &models).unwrap();
     dks_synth::scene::generate_dataset(&cfg, &models, &ds.join("train"), &|_, _| {}).unwrap();
-    let s = train(&TrainOptions {
-        dataset: ds,
-        split: "train".into(),
-        objects_dir,
-        out_dir: root.join("run"),
-        steps: 1,
-        max_minutes: 0.0,
-        batch: 1,
-        lr: 1e-3,
-        weight_decay: 0.0,
-        seed: 1,
-        dks: Some(Default::default()),
-        ckpt_every: 0,
-        prep: PrepConfig { n_points: 256, ..PrepConfig::tiny() },
-        net: None,
-        resume: false,
-        progress: false,
-        max_frames: None,
-        fps8: false,
-        augment: Default::default(),
-    })
-    .unwrap();
+    let s = train(&common::tiny_train_options(ds, objects_dir, root.join("run"), 1)).unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_dkspose"))
         .args(["eval", "--quiet", "--split", "data", "--points", "256", "--overlays", "0"])
         .arg("--dataset")

@@ -56,6 +56,27 @@ pub struct ObjectModel {
     pub info: ModelInfo,
 }
 
+/// [`read_depth`], with an error naming the file when the image is not `size` (W, H),
+/// the size of `what` (the RGB image, the camera).
+fn read_depth_sized(
+    path: &Path,
+    depth_scale: f64,
+    size: (usize, usize),
+    what: &str,
+) -> Result<DepthMap> {
+    let d = read_depth(path, depth_scale)?;
+    if (d.width, d.height) != size {
+        return Err(IoError::invalid(
+            path,
+            format!(
+                "size mismatch: depth is {}×{} but {what} is {}×{}",
+                d.width, d.height, size.0, size.1
+            ),
+        ));
+    }
+    Ok(d)
+}
+
 /// Loads one frame from single files, the way a user's own camera frame comes: an
 /// 8-bit colour image, a 16-bit depth PNG and a BOP `camera.json` (fx, fy, cx, cy,
 /// width, height and `depth_scale`: PNG value × `depth_scale` = mm). The images must
@@ -252,16 +273,7 @@ impl BopDataset {
             read_rgb(&png)?
         };
         let depth_path = dir.join("depth").join(format!("{stem}.png"));
-        let depth = read_depth(&depth_path, cam.depth_scale)?;
-        if (depth.width, depth.height) != (rgb.width, rgb.height) {
-            return Err(IoError::invalid(
-                &depth_path,
-                format!(
-                    "size mismatch: depth is {}×{} but rgb is {}×{}",
-                    depth.width, depth.height, rgb.width, rgb.height
-                ),
-            ));
-        }
+        let depth = read_depth_sized(&depth_path, cam.depth_scale, (rgb.width, rgb.height), "rgb")?;
         let intrinsics = cam.intrinsics(rgb.width, rgb.height);
         let gt = self.load_gt(&dir, im_id, Some((rgb.width, rgb.height)))?;
         Ok(Frame { scene_id: scene, im_id, rgb, depth, intrinsics, gt })
@@ -375,17 +387,7 @@ impl BopDataset {
         // Depth only where the split has it (VSD needs it; the other errors do not).
         let depth_path = dir.join("depth").join(format!("{im_id:06}.png"));
         let depth = if depth_path.is_file() {
-            let d = read_depth(&depth_path, cam.depth_scale)?;
-            if (d.width, d.height) != (w, h) {
-                return Err(IoError::invalid(
-                    &depth_path,
-                    format!(
-                        "size mismatch: depth is {}×{} but the camera is {w}×{h}",
-                        d.width, d.height
-                    ),
-                ));
-            }
-            d
+            read_depth_sized(&depth_path, cam.depth_scale, (w, h), "the camera")?
         } else {
             DepthMap::new(0, 0)
         };
