@@ -1,12 +1,12 @@
 #!/usr/bin/env python3
-"""Reference values for crates/dkspose/tests/bop_toolkit.rs, computed with bop_toolkit_lib.
+"""Reference values for crates/dkspose-app/tests/bop_toolkit.rs, computed with bop_toolkit_lib.
 
 Run it outside the repository's build, in a scratch Python environment that has the BOP
 toolkit (https://github.com/thodan/bop_toolkit) and numpy, scipy, imageio, pypng:
 
-    DKSPOSE_BOP_FIXTURE_OUT=$PWD/target/bopfix cargo test -p dkspose --test bop_toolkit
+    DKSPOSE_BOP_FIXTURE_OUT=$PWD/target/bopfix cargo test -p dkspose-app --test bop_toolkit
     PYTHONPATH=PATH/TO/bop_toolkit python3 scripts/bop-toolkit-reference.py target/bopfix \
-        > crates/dkspose/tests/data/bop_toolkit_reference.json
+        > crates/dkspose-app/tests/data/bop_toolkit_reference.json
 
 (the test fails on its first run when the reference is stale; the export happens before
 the comparison). Everything is read by the toolkit's own loaders (inout.load_ply,

@@ -14,7 +14,7 @@ steps=${1:-1500}
 out=${2:-runs/ablate-s2r}
 ycb=../shared/data/ycbv
 [ -d "$ycb/models" ] || { echo "sim-to-real-ablation: $ycb/models is missing" >&2; exit 1; }
-cargo build --release -q -p dkspose --bin dkspose
+cargo build --release -q -p dkspose-app --bin dkspose
 bin=target/release/dkspose
 models=$ycb/models
 classes=$ycb/image_sets/classes.txt

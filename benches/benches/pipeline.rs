@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 
 fn intrinsics(w: usize) -> Intrinsics {
     let s = w as f64 / 640.0;
-    dkspose::rgbd_io::ycb::ycb_camera(0).scaled(s)
+    rgbd_io::ycb::ycb_camera(0).scaled(s)
 }
 
 /// A tilted plane with a few boxes on it: every pixel has depth.
@@ -161,10 +161,10 @@ fn bench_vote(c: &mut Criterion) {
     g.finish();
 }
 
-fn random_sample(p: Preset, k: usize) -> fusion_net::Sample {
+fn random_sample(p: Preset, k: usize) -> fusion_net::compact::Sample {
     let (h, w, n) = (p.h, p.w, p.n);
     let mut rng = ChaCha8Rng::seed_from_u64(2);
-    fusion_net::Sample {
+    fusion_net::compact::Sample {
         height: h,
         width: w,
         rgb: (0..3 * h * w).map(|_| rng.random_range(-1.0..1.0)).collect(),
@@ -183,9 +183,9 @@ fn random_sample(p: Preset, k: usize) -> fusion_net::Sample {
 /// stage on realistic noisy votes of the same size, since an untrained network's votes
 /// are not realistic), FBP on and off.
 fn bench_network(c: &mut Criterion) {
-    let cfg = fusion_net::NetConfig::tiny(7);
+    let cfg = fusion_net::compact::NetConfig::tiny(7);
     let k = cfg.knn_k;
-    let model = fusion_net::Model::new(cfg.clone(), 0).unwrap();
+    let model = fusion_net::compact::Model::new(cfg.clone(), 0).unwrap();
     let mut g = c.benchmark_group("network");
     g.sample_size(10);
     for p in PRESETS {
@@ -239,9 +239,8 @@ fn bench_shipped_model(c: &mut Criterion) {
         dkspose::PredictorConfig::default(),
     )
     .unwrap();
-    let ds = dkspose::rgbd_io::YcbDataset::open(&ycb).unwrap();
-    let frame =
-        ds.load_ycb_frame(&dkspose::rgbd_io::ycb::YcbFrameId::Real { video: 0, frame: 1 }).unwrap();
+    let ds = rgbd_io::YcbDataset::open(&ycb).unwrap();
+    let frame = ds.load_ycb_frame(&rgbd_io::ycb::YcbFrameId::Real { video: 0, frame: 1 }).unwrap();
     let mut g = c.benchmark_group("shipped_model");
     g.sample_size(20);
     g.bench_function("ycbv-synth/predict_640x480", |b| {

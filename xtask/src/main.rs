@@ -266,11 +266,11 @@ pub(crate) fn build_release() -> Result<PathBuf> {
     eprintln!("xtask: building the release dkspose binary (first build takes a few minutes)");
     let st = Command::new(cargo())
         .current_dir(root())
-        .args(["build", "--release", "-p", "dkspose", "--bin", "dkspose"])
+        .args(["build", "--release", "-p", "dkspose-app", "--bin", "dkspose"])
         .status()
         .context("running cargo build --release")?;
     if !st.success() {
-        bail!("cargo build --release -p dkspose failed ({st})");
+        bail!("cargo build --release -p dkspose-app failed ({st})");
     }
     eprintln!("xtask: release build ready in {:.0} s", t.elapsed().as_secs_f64());
     let target = std::env::var("CARGO_TARGET_DIR")

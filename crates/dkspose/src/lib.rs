@@ -1,59 +1,126 @@
 //! # dkspose
 //!
-//! DKS-Net 6DoF object pose estimation from one RGB-D image, in Rust. This facade
-//! re-exports the focused crates and adds the end-to-end pieces:
+//! DKS-Net 6DoF object pose estimation from one RGB-D image, in Rust: the library
+//! facade. Load an [`ObjectSet`] and a checkpoint into a [`Predictor`], give it a
+//! [`Frame`], get [`PoseEstimate`]s.
 //!
-//! - [`objects`]: the object set a model is trained for (ids, keypoints, model points);
-//! - [`prep`]: frame → network sample (points, neighbours, targets);
-//! - [`predictor`]: [`Predictor`] = network → foreground filtering → MeanShift voting →
-//!   least-squares fit → [`PoseEstimate`]s;
-//! - [`prep_ffb6d`]: frame → the full FFB6D network's input (index pyramid, targets);
-//! - [`train`]: the training loop of the small network (DKS-weighted losses);
-//! - [`train_ffb6d`]: the training driver of the full FFB6D network;
-//! - [`eval`]: ADD-S / ADD(S) AUC evaluation over a BOP split, with a GT-sanity mode;
-//! - [`overlay`]: pictures of estimated poses over the RGB image.
+//! ```no_run
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! use std::path::Path;
+//! let objects = dkspose::ObjectSet::load(Path::new("data/models/ycbv-synth/objects"))?;
+//! let cfg = dkspose::PredictorConfig::default();
+//! let predictor =
+//!     dkspose::Predictor::new(Path::new("data/models/ycbv-synth/model.safetensors"), objects, cfg)?;
+//! # let frame: dkspose::Frame = unimplemented!();
+//! for est in predictor.predict(&frame)? {
+//!     println!("object {}: t = {:?} m", est.obj_id, est.pose.t);
+//! }
+//! # Ok(()) }
+//! ```
 //!
-//! Conventions: poses are model→camera (`x_cam = R·x_model + t`), metres everywhere
-//! (millimetres only in BOP files), OpenCV camera frame, pixel centres at integers.
+//! - [`objects`]: the object set a model is trained for (ids, keypoints, meshes);
+//! - [`prep`], [`prep_ffb6d`]: frame → network input (points, neighbours, targets) for
+//!   the compact and the FFB6D network;
+//! - [`predictor`]: network → foreground filtering → MeanShift voting → least-squares
+//!   fit → [`PoseEstimate`]s, optionally refined by ICP ([`refine`]).
+//!
+//! The application (training loops, evaluation reports, plots, the `dkspose` binary)
+//! is the `dkspose-app` crate. Conventions: poses are model→camera
+//! (`x_cam = R·x_model + t`), metres everywhere (millimetres only in BOP files), OpenCV
+//! camera frame, pixel centres at integers, images row-major H×W.
 
-pub use dks_geom;
-pub use dks_select;
-pub use dks_synth;
-pub use fusion_net;
-pub use hough_vote;
-pub use metrics;
-pub use point_sampling;
-pub use pose_fit;
-pub use rgbd_io;
+use std::path::PathBuf;
 
-pub mod depth_stats;
-pub mod eval;
 pub mod objects;
-pub mod overlay;
-pub mod plot;
 pub mod predictor;
 pub mod prep;
 pub mod prep_ffb6d;
 pub mod refine;
-pub mod train;
-pub mod train_ffb6d;
 
-pub use objects::ObjectSet;
+pub use dks_geom::{DepthMap, Intrinsics, Mask, Pose, Rgb8};
+pub use fusion_net::{NetKind, NetSample, PoseNet, Prediction};
+pub use hough_vote::VoteConfig;
+pub use objects::{Meshes, ObjectEntry, ObjectSet};
+pub use pose_fit::{PoseFlags, RansacConfig};
 pub use predictor::{PoseEstimate, Predictor, PredictorConfig};
+pub use prep::{prepare, PrepConfig, Prepared};
+pub use prep_ffb6d::{prepare_ffb6d, Ffb6dPrepConfig};
+pub use refine::RefineConfig;
+pub use rgbd_io::{Frame, IoError};
 
-/// Errors of the end-to-end pipeline. Every message names the file or frame at fault.
+/// Errors of the facade. Every message names the file or frame at fault.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum Error {
+    /// Reading a dataset or model file failed ([`rgbd_io`]).
     #[error(transparent)]
     Io(#[from] rgbd_io::IoError),
+    /// The network failed or its checkpoint is bad ([`fusion_net`]).
     #[error(transparent)]
     Net(#[from] fusion_net::NetError),
+    /// Rendering or keypoint generation failed ([`dks_synth`]).
     #[error(transparent)]
     Synth(#[from] dks_synth::SynthError),
-    #[error("{0}")]
-    Data(String),
-    #[error("{path}: {source}")]
-    File { path: std::path::PathBuf, source: std::io::Error },
+    /// Voting failed ([`hough_vote`]).
+    #[error("voting: {0}")]
+    Vote(#[from] hough_vote::VoteError),
+    /// A file could not be read or written.
+    #[error("{}: {source}", path.display())]
+    File { path: PathBuf, source: std::io::Error },
+    /// A JSON file could not be parsed or written.
+    #[error("{}: invalid JSON: {source}", path.display())]
+    Json { path: PathBuf, source: serde_json::Error },
+    /// A file or directory is readable but its content is unusable.
+    #[error("{}: {problem}", path.display())]
+    Invalid { path: PathBuf, problem: String },
+    /// An object set packed without meshes was asked for one (ICP, VSD, rendering).
+    #[error(
+        "{} is missing: this object set ships without meshes; give the directory of the \
+         objects' meshes (e.g. YCB-Video's models/, <name>/textured.obj) with --meshes",
+        path.display()
+    )]
+    MeshesNotShipped { path: PathBuf },
+    /// A frame cannot be prepared (sizes, masks, ids, no valid depth).
+    #[error("scene {scene_id} image {im_id}: {problem}")]
+    Frame { scene_id: u32, im_id: u32, problem: String },
+    /// A model's object is not among a dataset's objects.
+    #[error(
+        "object {obj_id} ({name}) of the model's set {} is not in the dataset's objects {}",
+        model_dir.display(),
+        dataset_dir.display()
+    )]
+    ObjectNotInDataset { obj_id: u32, name: String, model_dir: PathBuf, dataset_dir: PathBuf },
+    /// A model and a dataset give one object id different names.
+    #[error("object id {obj_id}: the model calls it '{model_name}', the dataset '{dataset_name}'")]
+    ObjectNameMismatch { obj_id: u32, model_name: String, dataset_name: String },
+    /// A checkpoint predicts other classes or keypoints than its object set has.
+    #[error(
+        "{}: network has {net_classes} classes / {net_kps} keypoints, object set {} has \
+         {obj_classes} / {obj_kps}",
+        checkpoint.display(),
+        objects.display()
+    )]
+    NetworkMismatch {
+        checkpoint: PathBuf,
+        net_classes: usize,
+        net_kps: usize,
+        objects: PathBuf,
+        obj_classes: usize,
+        obj_kps: usize,
+    },
 }
 
+impl Error {
+    /// [`Error::Invalid`] for `path`.
+    pub(crate) fn invalid(path: &std::path::Path, problem: impl Into<String>) -> Self {
+        Error::Invalid { path: path.to_path_buf(), problem: problem.into() }
+    }
+
+    /// [`Error::Frame`] for `frame`.
+    pub(crate) fn frame(frame: &Frame, problem: impl Into<String>) -> Self {
+        Error::Frame { scene_id: frame.scene_id, im_id: frame.im_id, problem: problem.into() }
+    }
+}
+
+/// Result of the facade.
 pub type Result<T> = std::result::Result<T, Error>;

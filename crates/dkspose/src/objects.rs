@@ -84,15 +84,15 @@ impl ObjectSet {
         let info_path = models_dir.join("models_info.json");
         let infos = rgbd_io::read_models_info(&info_path)?;
         if infos.is_empty() {
-            return Err(Error::Data(format!("{}: no objects listed", info_path.display())));
+            return Err(Error::invalid(&info_path, "no objects listed"));
         }
         let names: BTreeMap<u32, (String, bool)> = {
             let p = dir.join("objects.json");
             if p.exists() {
                 let text = std::fs::read_to_string(&p)
-                    .map_err(|e| Error::Data(format!("{}: cannot read: {e}", p.display())))?;
+                    .map_err(|source| Error::File { path: p.clone(), source })?;
                 let list: Vec<ObjectsJsonEntry> = serde_json::from_str(&text)
-                    .map_err(|e| Error::Data(format!("{}: invalid JSON: {e}", p.display())))?;
+                    .map_err(|source| Error::Json { path: p.clone(), source })?;
                 list.into_iter().map(|e| (e.obj_id, (e.name, e.symmetric))).collect()
             } else {
                 BTreeMap::new()
@@ -107,48 +107,37 @@ impl ObjectSet {
                     let tex = m.join(name).join("textured.obj");
                     let obj = if tex.is_file() { tex } else { m.join(format!("{name}.obj")) };
                     if !obj.is_file() {
-                        return Err(Error::Data(format!(
-                            "{}: no mesh for object {obj_id} ({name}): neither {} nor {}",
-                            dir.display(),
-                            m.join(name).join("textured.obj").display(),
-                            obj.display()
-                        )));
+                        return Err(Error::invalid(
+                            dir,
+                            format!(
+                                "no mesh for object {obj_id} ({name}): neither {} nor {}",
+                                m.join(name).join("textured.obj").display(),
+                                obj.display()
+                            ),
+                        ));
                     }
                     rgbd_io::obj::read_obj(&obj, 1.0)?
                 }
-                (false, Meshes::Here, _) => {
-                    return Err(Error::Data(format!(
-                        "{} is missing: this object set ships without meshes; give the \
-                         directory of the objects' meshes (e.g. YCB-Video's models/, \
-                         <name>/textured.obj) with --meshes",
-                        ply.display()
-                    )))
-                }
+                (false, Meshes::Here, _) => return Err(Error::MeshesNotShipped { path: ply }),
                 _ => rgbd_io::read_ply(&ply, LengthUnit::Millimetre)?,
             };
             if mesh.vertices.len() < 4 && !matches!(meshes, Meshes::NotNeeded) {
-                return Err(Error::Data(format!("{}: fewer than 4 vertices", ply.display())));
+                return Err(Error::invalid(&ply, "fewer than 4 vertices"));
             }
             let kp_path = dir.join("keypoints").join(format!("obj_{obj_id:06}_8_kps.txt"));
             let kps = rgbd_io::read_keypoints_txt(&kp_path)?;
             if kps.len() < 3 {
-                return Err(Error::Data(format!(
-                    "{}: {} keypoints, need at least 3",
-                    kp_path.display(),
-                    kps.len()
-                )));
+                return Err(Error::invalid(
+                    &kp_path,
+                    format!("{} keypoints, need at least 3", kps.len()),
+                ));
             }
             let ctr_path = dir.join("keypoints").join(format!("obj_{obj_id:06}_center.txt"));
             let center = if ctr_path.exists() {
                 let c = rgbd_io::read_keypoints_txt(&ctr_path)?;
                 match c.first() {
                     Some(c) => Vector3::new(c[0], c[1], c[2]),
-                    None => {
-                        return Err(Error::Data(format!(
-                            "{}: empty centre file",
-                            ctr_path.display()
-                        )))
-                    }
+                    None => return Err(Error::invalid(&ctr_path, "empty centre file")),
                 }
             } else {
                 let (lo, hi) = mesh.bbox();
@@ -177,9 +166,8 @@ impl ObjectSet {
         }
         let n_kps = entries[0].keypoints.len();
         if let Some(bad) = entries.iter().find(|e| e.keypoints.len() != n_kps) {
-            return Err(Error::Data(format!(
-                "{}: object {} has {} keypoints but object {} has {n_kps}; all objects need the same count",
-                dir.display(),
+            return Err(Error::invalid(dir, format!(
+                "object {} has {} keypoints but object {} has {n_kps}; all objects need the same count",
                 bad.obj_id,
                 bad.keypoints.len(),
                 entries[0].obj_id
@@ -244,10 +232,10 @@ impl ObjectSet {
             let corners_path = keypoints_dir.join(format!("{name}_corners.txt"));
             let corners = rgbd_io::read_corners_txt(&corners_path)?;
             if corners.is_empty() || pts.is_empty() {
-                return Err(crate::Error::Data(format!(
-                    "{}: no points for class {name}",
-                    if pts.is_empty() { &pts_path } else { &corners_path }.display()
-                )));
+                return Err(Error::invalid(
+                    if pts.is_empty() { &pts_path } else { &corners_path },
+                    format!("no points for class {name}"),
+                ));
             }
             let center = corners.iter().map(|c| Vector3::from(*c)).sum::<Vector3<f64>>()
                 / corners.len() as f64;
@@ -297,12 +285,12 @@ impl ObjectSet {
             let from = src.join(&rel);
             if !from.exists() && rel.extension().is_some_and(|x| x == "txt" || x == "json") {
                 if rel.to_string_lossy().contains("_8_kps") {
-                    return Err(Error::Data(format!("{}: missing", from.display())));
+                    return Err(Error::invalid(&from, "missing"));
                 }
                 continue; // optional files
             }
             let bytes = std::fs::read(&from)
-                .map_err(|e| Error::Data(format!("{}: cannot read: {e}", from.display())))?;
+                .map_err(|source| Error::File { path: from.clone(), source })?;
             rgbd_io::atomic_write(&dst.join(&rel), &bytes)?;
         }
         Ok(())
@@ -330,7 +318,7 @@ impl ObjectSet {
         let mut infos = BTreeMap::new();
         let mut list = Vec::new();
         std::fs::create_dir_all(dst.join("models"))
-            .map_err(|e| Error::Data(format!("{}: cannot create: {e}", dst.display())))?;
+            .map_err(|source| Error::File { path: dst.to_path_buf(), source })?;
         for e in &self.entries {
             let id = e.obj_id;
             let mesh = Mesh {
@@ -352,7 +340,7 @@ impl ObjectSet {
         }
         rgbd_io::write_models_info(&dst.join("models").join("models_info.json"), &infos)?;
         let text = serde_json::to_vec_pretty(&list)
-            .map_err(|e| Error::Data(format!("{}: {e}", dst.display())))?;
+            .map_err(|source| Error::Json { path: dst.join("objects.json"), source })?;
         rgbd_io::atomic_write(&dst.join("objects.json"), &text)?;
         Ok(())
     }
@@ -366,20 +354,20 @@ impl ObjectSet {
         let mut entries = Vec::new();
         for m in &model.entries {
             let Some(d) = self.by_id(m.obj_id) else {
-                return Err(Error::Data(format!(
-                    "object {} ({}) of the model's set {} is not in the dataset's objects {}",
-                    m.obj_id,
-                    m.name,
-                    model.dir.display(),
-                    self.dir.display()
-                )));
+                return Err(Error::ObjectNotInDataset {
+                    obj_id: m.obj_id,
+                    name: m.name.clone(),
+                    model_dir: model.dir.clone(),
+                    dataset_dir: self.dir.clone(),
+                });
             };
             let generic = |n: &str| n.starts_with("obj_");
             if d.name != m.name && !generic(&d.name) && !generic(&m.name) {
-                return Err(Error::Data(format!(
-                    "object id {}: the model calls it '{}', the dataset '{}'",
-                    m.obj_id, m.name, d.name
-                )));
+                return Err(Error::ObjectNameMismatch {
+                    obj_id: m.obj_id,
+                    model_name: m.name.clone(),
+                    dataset_name: d.name.clone(),
+                });
             }
             let mut e = d.clone();
             e.keypoints = m.keypoints.clone();

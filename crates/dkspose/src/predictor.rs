@@ -4,14 +4,14 @@
 use std::path::Path;
 
 use dks_geom::Pose;
-use fusion_net::ffb6d::{is_ffb6d_checkpoint, Ffb6dModel};
-use fusion_net::{Model, Prediction};
+use fusion_net::ffb6d::Ffb6dConfig;
+use fusion_net::{PoseNet, Prediction};
 use hough_vote::{ObjectVote, VoteConfig};
 use nalgebra::Vector3;
 use rgbd_io::Frame;
 
 use crate::objects::ObjectSet;
-use crate::prep::{prepare, NetInput, PrepConfig, Prepared};
+use crate::prep::{prepare, PrepConfig, Prepared};
 use crate::prep_ffb6d::{prepare_ffb6d, Ffb6dPrepConfig};
 use crate::Result;
 
@@ -122,8 +122,7 @@ pub fn poses_from_offsets(
     kp_of: &[[f32; 3]],
     vote: &VoteConfig,
 ) -> Result<Vec<PoseEstimate>> {
-    let votes = hough_vote::vote_objects(xyz, labels, ctr_of, kp_of, objects.n_kps(), vote)
-        .map_err(|e| crate::Error::Data(format!("voting: {e}")))?;
+    let votes = hough_vote::vote_objects(xyz, labels, ctr_of, kp_of, objects.n_kps(), vote)?;
     Ok(fit_votes(objects, &votes, None))
 }
 
@@ -135,99 +134,65 @@ pub fn gt_offsets(p: &Prepared) -> (Vec<u32>, Vec<[f32; 3]>, Vec<[f32; 3]>) {
     (labels.to_vec(), ctr, kp)
 }
 
-/// The network of a [`Predictor`]: the small FFB6D-shaped network (`dkspose train`) or
-/// the full FFB6D (`dkspose train-ffb6d`), told apart by the checkpoint's metadata.
-#[derive(Debug)]
-pub enum Network {
-    Tiny(Box<Model>),
-    Ffb6d {
-        model: Box<Ffb6dModel>,
-        /// Input sizes the network was trained at.
-        prep: Ffb6dPrepConfig,
-    },
-}
-
-impl Network {
-    /// Trainable parameters.
-    pub fn n_params(&self) -> usize {
-        match self {
-            Network::Tiny(m) => m.n_params(),
-            Network::Ffb6d { model, .. } => model.n_params(),
-        }
-    }
-
-    /// `(n_classes, n_kps)` the network predicts.
-    pub fn classes_kps(&self) -> (usize, usize) {
-        match self {
-            Network::Tiny(m) => (m.config().n_classes, m.config().n_kps),
-            Network::Ffb6d { model, .. } => (model.config().n_classes, model.config().n_kps),
-        }
-    }
-}
-
 /// A trained network plus its object set, ready to estimate poses.
 #[derive(Debug)]
 pub struct Predictor {
-    pub network: Network,
+    /// The network, either kind ([`PoseNet`]).
+    pub network: PoseNet,
+    /// Input sizes of an FFB6D network (the sizes it was trained at); `None` for the
+    /// compact network, whose input sizes are [`PredictorConfig::prep`].
+    pub ffb6d_prep: Option<Ffb6dPrepConfig>,
     pub objects: ObjectSet,
     pub cfg: PredictorConfig,
 }
 
 impl Predictor {
     /// Loads a checkpoint for an object set: a `.safetensors` written by `dkspose train`
-    /// (small network) or by `dkspose train-ffb6d` (FFB6D; its input sizes are read from
-    /// the run's `train_ffb6d.json` beside the `checkpoints/` directory, else the
+    /// (compact network) or by `dkspose train-ffb6d` (FFB6D; its input sizes are read
+    /// from the run's `train_ffb6d.json` beside the `checkpoints/` directory, else the
     /// preset's).
     pub fn new(checkpoint: &Path, objects: ObjectSet, cfg: PredictorConfig) -> Result<Self> {
-        let (network, cfg) = if is_ffb6d_checkpoint(checkpoint)? {
-            let model = Ffb6dModel::load(checkpoint)?;
-            let prep = crate::train_ffb6d::prep_config_of_run(checkpoint, model.config())?;
-            (Network::Ffb6d { model: Box::new(model), prep }, cfg)
-        } else {
-            let model = Model::load(checkpoint)?;
-            let k = model.config().knn_k;
-            (
-                Network::Tiny(Box::new(model)),
-                PredictorConfig { prep: PrepConfig { knn_k: k, ..cfg.prep }, ..cfg },
-            )
+        let network = PoseNet::load(checkpoint)?;
+        let (ffb6d_prep, cfg) = match (&network, network.knn_k()) {
+            (PoseNet::Ffb6d(m), _) => (Some(ffb6d_prep_of_run(checkpoint, m.config())?), cfg),
+            (PoseNet::Compact(_), k) => (
+                None,
+                PredictorConfig {
+                    prep: PrepConfig { knn_k: k.unwrap_or(cfg.prep.knn_k), ..cfg.prep },
+                    ..cfg
+                },
+            ),
         };
-        let (nc, nk) = network.classes_kps();
+        let (nc, nk) = (network.n_classes(), network.n_kps());
         if nc != objects.n_classes() || nk != objects.n_kps() {
-            return Err(crate::Error::Data(format!(
-                "{}: network has {nc} classes / {nk} keypoints, object set {} has {} / {}",
-                checkpoint.display(),
-                objects.dir.display(),
-                objects.n_classes(),
-                objects.n_kps()
-            )));
+            return Err(crate::Error::NetworkMismatch {
+                checkpoint: checkpoint.to_path_buf(),
+                net_classes: nc,
+                net_kps: nk,
+                objects: objects.dir.clone(),
+                obj_classes: objects.n_classes(),
+                obj_kps: objects.n_kps(),
+            });
         }
-        Ok(Predictor { network, objects, cfg })
+        Ok(Predictor { network, ffb6d_prep, objects, cfg })
     }
 
     /// Prepares a frame for this predictor's network (no targets).
     pub fn prepare(&self, frame: &Frame) -> Result<Prepared> {
-        match &self.network {
-            Network::Tiny(_) => prepare(frame, &self.objects, &self.cfg.prep, false, self.cfg.seed),
-            Network::Ffb6d { prep, .. } => {
-                prepare_ffb6d(frame, &self.objects, prep, false, self.cfg.seed)
+        match (&self.network, &self.ffb6d_prep) {
+            (PoseNet::Ffb6d(m), prep) => {
+                let prep = prep.unwrap_or_else(|| {
+                    Ffb6dPrepConfig::for_net(m.config(), m.config().width_div == 1)
+                });
+                prepare_ffb6d(frame, &self.objects, &prep, false, self.cfg.seed)
             }
+            _ => prepare(frame, &self.objects, &self.cfg.prep, false, self.cfg.seed),
         }
     }
 
     /// Runs the network on a frame prepared by [`Predictor::prepare`].
     pub fn network(&self, p: &Prepared) -> Result<Prediction> {
-        let mut preds = match (&self.network, &p.input) {
-            (Network::Tiny(m), NetInput::Tiny(s)) => m.predict(std::slice::from_ref(s))?,
-            (Network::Ffb6d { model, .. }, NetInput::Ffb6d(s)) => {
-                model.predict(std::slice::from_ref(s.as_ref()))?
-            }
-            _ => {
-                return Err(crate::Error::Data(
-                    "frame was prepared for the other network kind".into(),
-                ))
-            }
-        };
-        preds.pop().ok_or_else(|| crate::Error::Data("network returned no prediction".into()))
+        Ok(self.network.predict_one(&p.input)?)
     }
 
     /// Poses from a network prediction (FBP: predicted-background points do not vote).
@@ -257,4 +222,35 @@ impl Predictor {
         self.refine(frame, &mut est);
         Ok(est)
     }
+}
+
+/// Input sizes of an FFB6D checkpoint: from the run's `train_ffb6d.json` (beside the
+/// checkpoint or one directory up, as `dkspose train-ffb6d` writes it), else the
+/// preset's defaults for the network's configuration.
+pub fn ffb6d_prep_of_run(checkpoint: &Path, net: &Ffb6dConfig) -> Result<Ffb6dPrepConfig> {
+    // The two fields of the run's options file that fix the network's input.
+    #[derive(serde::Deserialize)]
+    struct RunSizes {
+        n_points: usize,
+        /// (height, width)
+        image: (usize, usize),
+    }
+    let dirs = checkpoint.parent().into_iter().flat_map(|d| [Some(d), d.parent()]).flatten();
+    for d in dirs {
+        let path = d.join("train_ffb6d.json");
+        if !path.is_file() {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path)
+            .map_err(|source| crate::Error::File { path: path.clone(), source })?;
+        let o: RunSizes = serde_json::from_str(&text)
+            .map_err(|source| crate::Error::Json { path: path.clone(), source })?;
+        return Ok(Ffb6dPrepConfig {
+            n_points: o.n_points,
+            k_n: net.k_n,
+            height: o.image.0,
+            width: o.image.1,
+        });
+    }
+    Ok(Ffb6dPrepConfig::for_net(net, net.width_div == 1))
 }

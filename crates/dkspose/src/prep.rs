@@ -2,8 +2,8 @@
 //! (for training) per-point targets from the ground truth.
 
 use dks_geom::{Intrinsics, Rgb8};
-use fusion_net::ffb6d::train::Ffb6dSample;
-use fusion_net::Sample;
+use fusion_net::compact::Sample;
+use fusion_net::NetSample;
 use nalgebra::Vector3;
 use rgbd_io::Frame;
 use serde::{Deserialize, Serialize};
@@ -82,31 +82,32 @@ pub fn point_targets(frame: &Frame, objects: &ObjectSet, pixels: &[u32]) -> Resu
     let mut instance = vec![usize::MAX; pixels.len()];
     for (gi, g) in frame.gt.iter().enumerate() {
         let Some(class) = objects.class_of(g.obj_id) else {
-            return Err(Error::Data(format!(
-                "scene {} image {}: ground-truth object id {} is not in the object set {}",
-                frame.scene_id,
-                frame.im_id,
-                g.obj_id,
-                objects.dir.display()
-            )));
+            return Err(Error::frame(
+                frame,
+                format!(
+                    "ground-truth object id {} is not in the object set {}",
+                    g.obj_id,
+                    objects.dir.display()
+                ),
+            ));
         };
         let Some(mask) = &g.mask_visib else {
-            return Err(Error::Data(format!(
-                "scene {} image {}: object {} (gt {}) has no mask_visib; training and GT-sanity need visible masks",
-                frame.scene_id, frame.im_id, g.obj_id, g.gt_index
-            )));
+            return Err(Error::frame(
+                frame,
+                format!(
+                "object {} (gt {}) has no mask_visib; training and GT-sanity need visible masks",
+                g.obj_id, g.gt_index
+            ),
+            ));
         };
         if mask.width != frame.depth.width || mask.height != frame.depth.height {
-            return Err(Error::Data(format!(
-                "scene {} image {}: mask of gt {} is {}×{}, depth is {}×{}",
-                frame.scene_id,
-                frame.im_id,
-                g.gt_index,
-                mask.width,
-                mask.height,
-                frame.depth.width,
-                frame.depth.height
-            )));
+            return Err(Error::frame(
+                frame,
+                format!(
+                    "mask of gt {} is {}×{}, depth is {}×{}",
+                    g.gt_index, mask.width, mask.height, frame.depth.width, frame.depth.height
+                ),
+            ));
         }
         for (i, &p) in pixels.iter().enumerate() {
             if mask.data[p as usize] {
@@ -153,19 +154,12 @@ pub fn point_offsets(
     (ctr_of, kp_of)
 }
 
-/// The network input of a prepared frame, for the network it was prepared for.
-#[derive(Debug, Clone)]
-pub enum NetInput {
-    /// The small network's sample ([`prepare`]).
-    Tiny(Sample),
-    /// FFB6D's input dict ([`crate::prep_ffb6d::prepare_ffb6d`]).
-    Ffb6d(Box<Ffb6dSample>),
-}
-
 /// A prepared frame: the network input plus what voting needs afterwards.
 #[derive(Debug, Clone)]
 pub struct Prepared {
-    pub input: NetInput,
+    /// The network input: [`NetSample::Compact`] from [`prepare`],
+    /// [`NetSample::Ffb6d`] from [`crate::prep_ffb6d::prepare_ffb6d`].
+    pub input: NetSample,
     /// Sampled points in the camera frame (m), N.
     pub xyz: Vec<[f32; 3]>,
     /// Source pixel (v·W + u at the frame's resolution) of each point.
@@ -175,11 +169,11 @@ pub struct Prepared {
 }
 
 impl Prepared {
-    /// The small network's sample, if prepared for it.
-    pub fn tiny_sample(&self) -> Option<&Sample> {
+    /// The compact network's sample, if prepared for it.
+    pub fn compact_sample(&self) -> Option<&Sample> {
         match &self.input {
-            NetInput::Tiny(s) => Some(s),
-            NetInput::Ffb6d(_) => None,
+            NetSample::Compact(s) => Some(s),
+            NetSample::Ffb6d(_) => None,
         }
     }
 
@@ -187,8 +181,8 @@ impl Prepared {
     /// frame prepared with targets (empty otherwise).
     pub fn gt_flat(&self) -> (&[u32], &[f32], &[f32]) {
         match &self.input {
-            NetInput::Tiny(s) => (&s.labels, &s.ctr_of, &s.kp_of),
-            NetInput::Ffb6d(s) => (&s.labels, &s.ctr_targ_ofst, &s.kp_targ_ofst),
+            NetSample::Compact(s) => (&s.labels, &s.ctr_of, &s.kp_of),
+            NetSample::Ffb6d(s) => (&s.labels, &s.ctr_targ_ofst, &s.kp_targ_ofst),
         }
     }
 }
@@ -204,7 +198,7 @@ pub fn prepare(
 ) -> Result<Prepared> {
     let k: &Intrinsics = &frame.intrinsics;
     let cloud = point_sampling::sample_points(&frame.depth, &frame.rgb, k, cfg.n_points, seed)
-        .map_err(|e| Error::Data(format!("scene {} image {}: {e}", frame.scene_id, frame.im_id)))?;
+        .map_err(|e| Error::frame(frame, e.to_string()))?;
     let n = cloud.xyz.len();
     let knn = point_sampling::knn_self(&cloud.xyz, cfg.knn_k);
     let img = resize_rgb(&frame.rgb, cfg.img_width, cfg.img_height);
@@ -255,7 +249,7 @@ pub fn prepare(
         sample.kp_of = kp_of;
         targets = Some(t);
     }
-    Ok(Prepared { input: NetInput::Tiny(sample), xyz: cloud.xyz, pixel: cloud.pixel, targets })
+    Ok(Prepared { input: NetSample::Compact(sample), xyz: cloud.xyz, pixel: cloud.pixel, targets })
 }
 
 /// Offset-loss weights of the paper's FPS8 baseline (Table 4): the sampled point of each
@@ -268,12 +262,10 @@ pub fn fps8_weights(
     objects: &ObjectSet,
     cfg: &fusion_net::DksConfig,
 ) -> Result<Vec<f32>> {
-    let t = p.targets.as_ref().ok_or_else(|| {
-        Error::Data(format!(
-            "scene {} image {}: FPS8 weights need a frame prepared with targets",
-            frame.scene_id, frame.im_id
-        ))
-    })?;
+    let t = p
+        .targets
+        .as_ref()
+        .ok_or_else(|| Error::frame(frame, "FPS8 weights need a frame prepared with targets"))?;
     let group: Vec<Option<usize>> =
         t.instance.iter().map(|&g| (g != usize::MAX).then_some(g)).collect();
     let mut targets = Vec::new();

@@ -8,8 +8,9 @@ use rgbd_io::Frame;
 use serde::{Deserialize, Serialize};
 
 use crate::objects::ObjectSet;
-use crate::prep::{point_offsets, point_targets, resize_rgb, NetInput, Prepared};
+use crate::prep::{point_offsets, point_targets, resize_rgb, Prepared};
 use crate::{Error, Result};
+use fusion_net::NetSample;
 
 /// How a frame becomes an FFB6D input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -127,8 +128,7 @@ pub fn prepare_resized(
     with_targets: bool,
     seed: u64,
 ) -> Result<Prepared> {
-    let ctx =
-        |e: String| Error::Data(format!("scene {} image {}: {e}", frame.scene_id, frame.im_id));
+    let ctx = |e: String| Error::frame(frame, e);
     let (w, h) = (frame.depth.width, frame.depth.height);
     if (w, h) != (cfg.width, cfg.height) {
         return Err(ctx(format!(
@@ -200,7 +200,7 @@ pub fn prepare_resized(
             source_pixel(u, v, orig, (w, h)) as u32
         })
         .collect();
-    Ok(Prepared { input: NetInput::Ffb6d(Box::new(sample)), xyz: inp.xyz, pixel, targets })
+    Ok(Prepared { input: NetSample::Ffb6d(Box::new(sample)), xyz: inp.xyz, pixel, targets })
 }
 
 #[cfg(test)]

@@ -4,8 +4,9 @@
 
 use std::time::Instant;
 
-use fusion_net::toy::scene;
-use fusion_net::{Model, NetConfig, NetError, Sample, TrainConfig, Trainer};
+use fusion_net::compact::{Model, NetConfig, Sample, TrainConfig, Trainer};
+use fusion_net::synthetic::compact_scene as scene;
+use fusion_net::NetError;
 
 mod common;
 use common::median;

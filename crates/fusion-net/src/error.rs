@@ -6,6 +6,7 @@ use std::path::PathBuf;
 ///
 /// Bad input never panics: it is reported as one of these variants.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum NetError {
     /// The [`crate::NetConfig`] is unusable (zero widths, mismatched stage counts, …).
     #[error("invalid network config: {0}")]
@@ -24,14 +25,14 @@ pub enum NetError {
     /// The samples of a batch do not fit together (different sizes, empty batch).
     #[error("invalid batch: {0}")]
     Batch(String),
-    /// A candle operation failed; `context` says what the crate was doing.
+    /// A tensor operation failed; `context` says what the crate was doing.
     #[error("tensor error while {context}: {source}")]
     Candle {
         /// What the crate was doing.
         context: &'static str,
-        /// The underlying candle error.
+        /// The underlying error of the tensor library.
         #[source]
-        source: candle_core::Error,
+        source: BackendError,
     },
     /// A checkpoint file is missing pieces, corrupt or does not match its config.
     #[error("checkpoint {}: {reason}", path.display())]
@@ -58,6 +59,29 @@ pub enum NetError {
     Dks(String),
 }
 
+/// An error of the tensor library (candle) behind the networks, kept opaque so that
+/// candle's types stay out of the public API; its message and source chain are kept.
+#[derive(Debug)]
+pub struct BackendError(candle_core::Error);
+
+impl std::fmt::Display for BackendError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+impl std::error::Error for BackendError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        self.0.source()
+    }
+}
+
+impl From<candle_core::Error> for BackendError {
+    fn from(e: candle_core::Error) -> Self {
+        BackendError(e)
+    }
+}
+
 /// Adds a context string to candle results.
 pub(crate) trait Ctx<T> {
     /// Wraps a candle error as [`NetError::Candle`] with `context`.
@@ -66,6 +90,6 @@ pub(crate) trait Ctx<T> {
 
 impl<T> Ctx<T> for candle_core::Result<T> {
     fn ctx(self, context: &'static str) -> Result<T, NetError> {
-        self.map_err(|source| NetError::Candle { context, source })
+        self.map_err(|source| NetError::Candle { context, source: BackendError(source) })
     }
 }

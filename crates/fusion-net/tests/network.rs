@@ -2,8 +2,9 @@
 
 use std::path::PathBuf;
 
-use fusion_net::toy::scene;
-use fusion_net::{DksConfig, Model, NetConfig, NetError, Sample, TrainConfig, Trainer};
+use fusion_net::compact::{Model, NetConfig, Sample, TrainConfig, Trainer};
+use fusion_net::synthetic::compact_scene as scene;
+use fusion_net::{DksConfig, NetError};
 
 const H: usize = 48;
 const W: usize = 64;

@@ -68,7 +68,10 @@ pub fn ffb6d_loss(
         let c = |t: Tensor| t.to_dtype(dt);
         Ok(Ffb6dLoss { all: c(all)?, seg: c(seg)?, kp: c(kp)?, ctr: c(ctr)? })
     };
-    inner().map_err(|source| NetError::Candle { context: "computing the FFB6D loss", source })
+    inner().map_err(|source| NetError::Candle {
+        context: "computing the FFB6D loss",
+        source: source.into(),
+    })
 }
 
 /// Weights of the three loss terms: `all = seg·L_seg + kp·L_kp + ctr·L_ctr`.
@@ -146,5 +149,8 @@ pub fn ffb6d_loss_weighted(
         let c = |t: Tensor| t.to_dtype(dt);
         Ok(Ffb6dLoss { all: c(all)?, seg: c(seg)?, kp: c(kp)?, ctr: c(ctr)? })
     };
-    inner().map_err(|source| NetError::Candle { context: "computing the FFB6D loss", source })
+    inner().map_err(|source| NetError::Candle {
+        context: "computing the FFB6D loss",
+        source: source.into(),
+    })
 }

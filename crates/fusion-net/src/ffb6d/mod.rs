@@ -11,27 +11,40 @@
 //! [`Ffb6dMode::Ffb6dCompatible`]; offsets predicted in metres.
 
 mod bn;
-pub mod conv;
 mod fused;
 mod gemm;
 mod loss;
 mod net;
-pub mod ops;
-pub mod optim;
-pub mod parts;
-pub mod prof;
 mod runner;
-pub mod synthetic;
-pub mod train;
 mod weights;
+
+pub mod optim;
+pub mod train;
+
+// Tensor-level pieces (candle types) for the crate's own tests, benchmarks and
+// profilers; not part of the supported API.
+#[doc(hidden)]
+pub mod conv;
+#[doc(hidden)]
+pub mod ops;
+#[doc(hidden)]
+pub mod parts;
+#[doc(hidden)]
+pub mod prof;
+#[doc(hidden)]
+pub mod synthetic;
 
 use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 
-pub use loss::{ffb6d_loss, ffb6d_loss_weighted, Ffb6dLoss, LossWeights};
-pub use net::{Ffb6d, BN_EPS, CLEAN_OFFSET_UNIT_M, RANDLA_BN_EPS, RANDLA_LEAKY};
+pub use loss::LossWeights;
+#[doc(hidden)]
+pub use loss::{ffb6d_loss, ffb6d_loss_weighted, Ffb6dLoss};
+#[doc(hidden)]
+pub use net::Ffb6d;
+pub use net::{BN_EPS, CLEAN_OFFSET_UNIT_M, RANDLA_BN_EPS, RANDLA_LEAKY};
 pub use runner::{is_ffb6d_checkpoint, Ffb6dModel};
 pub use weights::{
     formula_state_dict, formula_values, is_resnet_entry, sin_hash, torchvision_resnet_name,
@@ -178,6 +191,7 @@ pub const TINY_POINTS: usize = 1536;
 /// Index tensors are I64 (or U32) with the layouts of FFB6D's dataset
 /// (`datasets/ycb/ycb_dataset.py`): level i has N_i points (N_0 = N, N_{i+1} = N_i / 4).
 #[derive(Debug, Clone)]
+#[doc(hidden)]
 pub struct Ffb6dInputs {
     /// `[B, 3, H, W]` RGB (0..255 in compatible mode).
     pub rgb: Tensor,
@@ -277,7 +291,7 @@ impl Ffb6dInputs {
                         .and_then(|x| x.to_vec1::<i64>())
                         .map_err(|source| NetError::Candle {
                             context: "reading an FFB6D index tensor",
-                            source,
+                            source: source.into(),
                         })?;
                     if let Some(bad) = v.iter().find(|&&x| x < 0 || x as usize >= bound) {
                         return Err(NetError::Batch(format!(
@@ -323,6 +337,7 @@ impl Ffb6dInputs {
 
 /// FFB6D's outputs (`end_points`) plus the fused feature and, on request, activations.
 #[derive(Debug, Clone)]
+#[doc(hidden)]
 pub struct Ffb6dOutputs {
     /// `[B, n_classes, N]` raw segmentation logits.
     pub pred_rgbd_segs: Tensor,
@@ -340,4 +355,12 @@ pub struct Ffb6dOutputs {
 /// `N_0 … N_4` of FFB6D's four ratio-4 point levels for `N_0 = n` points.
 pub(crate) fn level_sizes(n: usize) -> [usize; 5] {
     [n, n / 4, n / 16, n / 64, n / 256]
+}
+
+/// Makes the tensor library run its element-wise ops on the calling thread instead of
+/// its spinning thread pool (sets `CANDLE_NUM_THREADS=1` unless already set): on a few
+/// cores that pool competes with the rayon pool of the GEMMs. Call it at the start of
+/// `main`, before any tensor op and before other threads exist.
+pub fn prefer_inline_elementwise() {
+    prof::prefer_inline_elementwise();
 }

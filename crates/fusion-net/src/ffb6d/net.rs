@@ -716,7 +716,10 @@ impl Ffb6d {
             t.to_dtype(self.dtype)
                 .and_then(|t| t.to_device(&self.device))
                 .and_then(|t| v.set(&t))
-                .map_err(|source| NetError::Candle { context: "loading a weight", source })?;
+                .map_err(|source| NetError::Candle {
+                    context: "loading a weight",
+                    source: source.into(),
+                })?;
         }
         Ok(())
     }
@@ -748,7 +751,7 @@ impl Ffb6d {
         inp.validate(&self.cfg)?;
         let mut rec = Rec { on: record, map: BTreeMap::new() };
         let out = self.forward_inner(inp, train_bn, &mut rec).map_err(|source| {
-            NetError::Candle { context: "running the FFB6D forward pass", source }
+            NetError::Candle { context: "running the FFB6D forward pass", source: source.into() }
         })?;
         Ok(Ffb6dOutputs { activations: rec.map, ..out })
     }

@@ -38,7 +38,7 @@ impl Default for AdamConfig {
 }
 
 fn cand(context: &'static str) -> impl Fn(candle_core::Error) -> NetError {
-    move |source| NetError::Candle { context, source }
+    move |source| NetError::Candle { context, source: source.into() }
 }
 
 /// Adam over named candle [`Var`]s with visible state (PyTorch's update, non-AMSGrad):
@@ -50,6 +50,7 @@ fn cand(context: &'static str) -> impl Fn(candle_core::Error) -> NetError {
 /// is left alone (its moments too), as PyTorch does for `grad = None`. `t` counts
 /// the optimiser steps.
 #[derive(Debug)]
+#[doc(hidden)]
 pub struct Adam {
     cfg: AdamConfig,
     vars: Vec<(String, Var)>,

@@ -24,7 +24,7 @@ use super::{ops, Ffb6d, Ffb6dConfig};
 use crate::NetError;
 
 fn cand(context: &'static str) -> impl Fn(candle_core::Error) -> NetError {
-    move |source| NetError::Candle { context, source }
+    move |source| NetError::Candle { context, source: source.into() }
 }
 
 /// FFB6D's image branch: ResNet stem (7×7/s2 conv, BN, ReLU, 3×3/s2 max pool),

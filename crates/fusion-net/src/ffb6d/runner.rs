@@ -15,7 +15,7 @@ use super::{Ffb6d, Ffb6dConfig, Ffb6dInputs, WeightSource};
 use crate::{NetError, Prediction};
 
 fn candle(context: &'static str) -> impl Fn(candle_core::Error) -> NetError {
-    move |source| NetError::Candle { context, source }
+    move |source| NetError::Candle { context, source: source.into() }
 }
 
 impl Ffb6dTrainer {

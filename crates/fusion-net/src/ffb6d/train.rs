@@ -65,12 +65,16 @@ pub struct Ffb6dSample {
 #[derive(Debug, Clone)]
 pub struct Ffb6dBatch {
     /// Network inputs.
+    #[doc(hidden)]
     pub inputs: Ffb6dInputs,
     /// Labels tensor.
+    #[doc(hidden)]
     pub labels: Tensor,
     /// Keypoint offsets.
+    #[doc(hidden)]
     pub kp_targ_ofst: Tensor,
     /// Centre offsets.
+    #[doc(hidden)]
     pub ctr_targ_ofst: Tensor,
     /// The labels on the host (B vectors of N), for DKS.
     pub host_labels: Vec<Vec<u32>>,
@@ -168,7 +172,7 @@ impl Ffb6dInputs {
 }
 
 fn stack_err(source: candle_core::Error) -> NetError {
-    NetError::Candle { context: "stacking an FFB6D batch", source }
+    NetError::Candle { context: "stacking an FFB6D batch", source: source.into() }
 }
 
 /// One f32 field of every sample, concatenated into a tensor of `shape`.
@@ -390,6 +394,7 @@ pub fn write_atomic(path: &Path, data: &[u8]) -> Result<(), NetError> {
 
 impl Ffb6dTrainer {
     /// A trainer for `net` (its parameters all train).
+    #[doc(hidden)]
     pub fn new(net: Ffb6d, cfg: Ffb6dTrainConfig) -> Result<Self, NetError> {
         if let LrSchedule::Constant(l) = cfg.lr {
             if !(l.is_finite() && l >= 0.0) {
@@ -402,6 +407,7 @@ impl Ffb6dTrainer {
     }
 
     /// The network.
+    #[doc(hidden)]
     pub fn net(&self) -> &Ffb6d {
         &self.net
     }
@@ -422,11 +428,13 @@ impl Ffb6dTrainer {
     }
 
     /// The optimiser.
+    #[doc(hidden)]
     pub fn optimizer(&self) -> &Adam {
         &self.opt
     }
 
     /// Ends training.
+    #[doc(hidden)]
     pub fn into_net(self) -> Ffb6d {
         self.net
     }
@@ -440,7 +448,9 @@ impl Ffb6dTrainer {
         let out = self.net.forward(&batch.inputs, train, false)?;
         drop(fwd);
         let _p = super::prof::scope("step.2 dks+loss");
-        let e = |context| move |source| NetError::Candle { context, source };
+        let e = |context| {
+            move |source: candle_core::Error| NetError::Candle { context, source: source.into() }
+        };
         let (b, n) = (batch.len(), batch.host_labels.first().map(|l| l.len()).unwrap_or(0));
         let mut n_selected = 0;
         let point_w = match (&batch.loss_weights, &self.cfg.dks) {
@@ -526,10 +536,10 @@ impl Ffb6dTrainer {
             return Err(NetError::NonFiniteLoss(format!("{stats:?}")));
         }
         let bwd = super::prof::scope("step.3 backward");
-        let grads = loss
-            .all
-            .backward()
-            .map_err(|source| NetError::Candle { context: "FFB6D backward pass", source })?;
+        let grads = loss.all.backward().map_err(|source| NetError::Candle {
+            context: "FFB6D backward pass",
+            source: source.into(),
+        })?;
         drop(bwd);
         let _p = super::prof::scope("step.4 adam");
         self.opt.step(&grads, lr)?;
@@ -559,7 +569,10 @@ impl Ffb6dTrainer {
     /// (`net.<name>`), Adam's moments (`adam.m.<name>`, `adam.v.<name>`) and, in the
     /// metadata, configs, step, Adam's t, the RNG state and `extra`.
     pub fn save(&self, path: &Path, extra: serde_json::Value) -> Result<(), NetError> {
-        let e = |source| NetError::Candle { context: "reading weights for a checkpoint", source };
+        let e = |source: candle_core::Error| NetError::Candle {
+            context: "reading weights for a checkpoint",
+            source: source.into(),
+        };
         let (adam, adam_t) = self.opt.state();
         let mut named: Vec<(String, Tensor)> =
             self.net.state_tensors().into_iter().map(|(n, t)| (format!("net.{n}"), t)).collect();
@@ -620,6 +633,7 @@ impl Ffb6dTrainer {
 
     /// Restores a trainer from a checkpoint written by [`Ffb6dTrainer::save`]; returns
     /// it with the checkpoint's `extra`. Errors name the file and what is missing.
+    #[doc(hidden)]
     pub fn load(path: &Path, device: &Device) -> Result<(Self, serde_json::Value), NetError> {
         let bytes = std::fs::read(path)
             .map_err(|source| NetError::Io { path: path.to_path_buf(), source })?;
@@ -657,7 +671,10 @@ impl Ffb6dTrainer {
                 }
                 d => return Err(ckpt_err(path, format!("tensor {name} has dtype {d:?}"))),
             }
-            .map_err(|source| NetError::Candle { context: "reading a checkpoint", source })?;
+            .map_err(|source| NetError::Candle {
+                context: "reading a checkpoint",
+                source: source.into(),
+            })?;
             if let Some(n) = name.strip_prefix("net.") {
                 net_t.insert(n.to_string(), t);
             } else if let Some(n) = name.strip_prefix("adam.") {

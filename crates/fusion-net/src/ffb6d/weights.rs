@@ -360,7 +360,10 @@ impl Builder {
     }
 
     fn value(&self, spec: &ParamSpec) -> Result<Tensor, NetError> {
-        let cand = |source| NetError::Candle { context: "building an FFB6D weight", source };
+        let cand = |source: candle_core::Error| NetError::Candle {
+            context: "building an FFB6D weight",
+            source: source.into(),
+        };
         let from_file = !self.partial || is_resnet_entry(&spec.name);
         if let (Some(l), true) = (&self.loaded, from_file) {
             let t = l.tensors.get(&spec.name).ok_or_else(|| NetError::Checkpoint {
@@ -398,7 +401,7 @@ impl Builder {
         let spec = self.record(name, shape, kind);
         let t = self.value(&spec)?;
         Var::from_tensor(&t)
-            .map_err(|source| NetError::Candle { context: "creating a Var", source })
+            .map_err(|source| NetError::Candle { context: "creating a Var", source: source.into() })
     }
 
     /// A trainable parameter.

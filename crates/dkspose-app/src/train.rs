@@ -1,0 +1,480 @@
+//! The training loop: frames of a BOP split → fresh point samples every step (a new
+//! random subset of points each time, plus colour jitter) → DKS-weighted losses →
+//! AdamW with warm-up and cosine decay. Checkpoints are written atomically; a rerun
+//! with `resume` continues from the last checkpoint's weights and step count.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use fusion_net::compact::{Model, NetConfig, Sample, TrainConfig, Trainer};
+use fusion_net::DksConfig;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use rgbd_io::{BopDataset, Frame};
+use serde::{Deserialize, Serialize};
+
+use anyhow::Result;
+use dkspose::objects::ObjectSet;
+use dkspose::prep::{fps8_weights, prepare, PrepConfig};
+use fusion_net::NetSample;
+
+/// Everything a training run needs; saved as `train_config.json` beside the checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainOptions {
+    pub dataset: PathBuf,
+    pub split: String,
+    pub objects_dir: PathBuf,
+    pub out_dir: PathBuf,
+    /// Optimiser steps (upper bound).
+    pub steps: usize,
+    /// Wall-clock budget in minutes (upper bound; the learning-rate schedule follows
+    /// whichever of steps and time runs out first).
+    pub max_minutes: f64,
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub seed: u64,
+    /// DKS loss weights (`None` = FFB6D-style: 1 on foreground, 0 on background).
+    pub dks: Option<DksConfig>,
+    pub ckpt_every: usize,
+    pub prep: PrepConfig,
+    /// Network config; `None` = `NetConfig::tiny(n_classes)`.
+    pub net: Option<NetConfig>,
+    pub resume: bool,
+    pub progress: bool,
+    /// Maximum frames used (all when `None`).
+    pub max_frames: Option<usize>,
+    /// FPS8 baseline weights (paper Table 4) instead of DKS: the point nearest each mesh
+    /// keypoint weighs 2 (used only when `dks` is `None`).
+    #[serde(default)]
+    pub fps8: bool,
+    /// Train-time augmentation on top of the colour jitter (default: none).
+    #[serde(default)]
+    pub augment: Augment,
+}
+
+/// Train-time augmentation of each frame before its points are sampled.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Augment {
+    /// Per-channel gain and offset only.
+    #[default]
+    Basic,
+    /// Basic plus, each with its own probability: colour / contrast / saturation jitter
+    /// (0.8), Gaussian blur σ 0.3–1.5 px (0.3), RGB noise σ 2–8 (0.5), grey (0.1),
+    /// 1–3 random erasing boxes of 5–25 % of the image side in RGB (0.3), and depth noise
+    /// of a structured-light sensor (0.8: σ 0.5–1.5 mm + 1.2 mm·z², smooth ±1–4 mm,
+    /// 0–2 % blob holes, edge dropout).
+    Strong,
+}
+
+impl std::str::FromStr for Augment {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "basic" => Ok(Augment::Basic),
+            "strong" => Ok(Augment::Strong),
+            _ => Err(format!("unknown augmentation '{s}' (basic, strong)")),
+        }
+    }
+}
+
+/// Applies [`Augment::Strong`]'s extra effects to a frame in place (RGB and depth;
+/// ground truth untouched). Deterministic for a seeded `rng`.
+pub fn augment_strong(f: &mut Frame, rng: &mut ChaCha8Rng) {
+    use dks_synth::sensor::{apply_depth, apply_rgb, SensorConfig};
+    let mut rgb_cfg = SensorConfig::default();
+    if rng.random::<f64>() < 0.8 {
+        rgb_cfg.color_jitter = rng.random_range(0.05..0.3);
+    }
+    if rng.random::<f64>() < 0.3 {
+        rgb_cfg.blur_sigma_px = rng.random_range(0.3..1.5);
+    }
+    if rng.random::<f64>() < 0.5 {
+        rgb_cfg.rgb_noise_std = rng.random_range(2.0..8.0);
+    }
+    apply_rgb(&rgb_cfg, &mut f.rgb, rng);
+    if rng.random::<f64>() < 0.1 {
+        for px in f.rgb.data.chunks_exact_mut(3) {
+            let g = (0.299 * px[0] as f32 + 0.587 * px[1] as f32 + 0.114 * px[2] as f32) as u8;
+            px.fill(g);
+        }
+    }
+    if rng.random::<f64>() < 0.3 {
+        let (w, h) = (f.rgb.width, f.rgb.height);
+        for _ in 0..rng.random_range(1..=3) {
+            let bw = ((w as f64 * rng.random_range(0.05..0.25)) as usize).max(1);
+            let bh = ((h as f64 * rng.random_range(0.05..0.25)) as usize).max(1);
+            let (x0, y0) = (rng.random_range(0..w.max(1)), rng.random_range(0..h.max(1)));
+            let c: [u8; 3] = std::array::from_fn(|_| rng.random());
+            for y in y0..(y0 + bh).min(h) {
+                for x in x0..(x0 + bw).min(w) {
+                    f.rgb.put(x, y, c);
+                }
+            }
+        }
+    }
+    if rng.random::<f64>() < 0.8 {
+        let d = SensorConfig {
+            depth_noise_std_m: rng.random_range(0.0005..0.0015),
+            depth_noise_z2: 0.0012,
+            smooth_noise_m: rng.random_range(0.001..0.004),
+            hole_fraction: rng.random_range(0.0..0.02),
+            noise_cell_px: rng.random_range(4.0..24.0),
+            edge_dropout: rng.random_range(0.0..0.5),
+            edge_threshold_m: 0.02,
+            ..Default::default()
+        };
+        apply_depth(&d, &mut f.depth, f.intrinsics.fx, rng);
+    }
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainSummary {
+    pub steps: usize,
+    pub final_loss: f32,
+    /// Training wall time (s), summed over the sessions of a resumed run (the time a
+    /// killed session spent after its last checkpoint is not counted).
+    pub elapsed_s: f64,
+    pub checkpoint: PathBuf,
+    pub n_frames: usize,
+    pub n_params: usize,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct RunState {
+    step: usize,
+    /// Training wall time up to `step`, summed over the sessions of a resumed run (s).
+    #[serde(default)]
+    elapsed_s: f64,
+}
+
+/// Path of the latest checkpoint of a run directory.
+pub fn checkpoint_path(out_dir: &Path) -> PathBuf {
+    out_dir.join("model.safetensors")
+}
+
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> anyhow::Error + '_ {
+    move |source| dkspose::Error::File { path: path.to_path_buf(), source }.into()
+}
+
+/// Writes `v` as pretty JSON to `p`, atomically.
+pub(crate) fn write_json(p: &Path, v: &impl serde::Serialize) -> Result<()> {
+    let bytes = serde_json::to_vec_pretty(v)
+        .map_err(|e| crate::data_err(format!("{}: {e}", p.display())))?;
+    rgbd_io::atomic_write(p, &bytes)?;
+    Ok(())
+}
+
+/// Loads every frame of a split (in parallel), keeping those with at least one GT object.
+pub fn load_split(ds: &BopDataset, split: &str, max: Option<usize>) -> Result<Vec<Frame>> {
+    let mut ids = Vec::new();
+    for scene in ds.scenes(split)? {
+        for im in ds.image_ids(split, scene)? {
+            ids.push((scene, im));
+        }
+    }
+    if let Some(m) = max {
+        ids.truncate(m);
+    }
+    let frames: Vec<Frame> = ids
+        .par_iter()
+        .map(|&(s, i)| ds.load_frame(split, s, i).map_err(anyhow::Error::from))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(frames.into_iter().filter(|f| !f.gt.is_empty()).collect())
+}
+
+/// Random per-channel gain and offset (colour jitter), in place.
+fn jitter(rgb: &mut dks_geom::Rgb8, rng: &mut ChaCha8Rng) {
+    let gain: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.8..1.2));
+    let off: [f32; 3] = std::array::from_fn(|_| rng.random_range(-12.0..12.0));
+    for px in rgb.data.chunks_exact_mut(3) {
+        for c in 0..3 {
+            px[c] = (px[c] as f32 * gain[c] + off[c]).clamp(0.0, 255.0) as u8;
+        }
+    }
+}
+
+fn make_batch(
+    frames: &[Frame],
+    idx: &[usize],
+    objects: &ObjectSet,
+    prep: &PrepConfig,
+    seed: u64,
+    fps8: bool,
+    augment: Augment,
+) -> Result<Vec<Sample>> {
+    idx.par_iter()
+        .enumerate()
+        .map(|(j, &fi)| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((j as u64 + 1) << 40));
+            let mut f = frames[fi].clone();
+            jitter(&mut f.rgb, &mut rng);
+            if augment == Augment::Strong {
+                augment_strong(&mut f, &mut rng);
+            }
+            let p = prepare(&f, objects, prep, true, rng.random())?;
+            let w = if fps8 {
+                fps8_weights(&p, &f, objects, &fusion_net::DksConfig::default())?
+            } else {
+                Vec::new()
+            };
+            match p.input {
+                NetSample::Compact(mut sample) => {
+                    sample.loss_weights = w;
+                    Ok(sample)
+                }
+                NetSample::Ffb6d(_) => Err(crate::data_err("prepare gave an FFB6D input".into())),
+            }
+        })
+        .collect()
+}
+
+/// Drops the log lines of steps after `step` (written by a run killed after its last
+/// checkpoint), so a resumed run's log has every step once. Lines that do not parse are
+/// kept. The rewrite is atomic.
+fn truncate_log(path: &Path, step: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let keep: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_none_or(|s| s as usize <= step)
+        })
+        .collect();
+    if keep.len() != text.lines().count() {
+        let mut out = keep.join("\n");
+        if !out.is_empty() {
+            out.push('\n');
+        }
+        rgbd_io::atomic_write(path, out.as_bytes())?;
+    }
+    Ok(())
+}
+
+/// Path of the summary a finished run writes (its presence marks the run as done).
+pub fn summary_path(out_dir: &Path) -> PathBuf {
+    out_dir.join("summary.json")
+}
+
+/// Learning rate at progress `p` ∈ [0, 1]: linear warm-up over the first 3 %, then
+/// cosine decay to 5 % of `lr`.
+pub fn lr_at(lr: f64, p: f64) -> f64 {
+    let p = p.clamp(0.0, 1.0);
+    if p < 0.03 {
+        lr * (0.1 + 0.9 * p / 0.03)
+    } else {
+        let q = (p - 0.03) / 0.97;
+        lr * (0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * q).cos()))
+    }
+}
+
+/// Trains a model; see [`TrainOptions`].
+pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
+    let t_start = Instant::now();
+    std::fs::create_dir_all(&opts.out_dir).map_err(io_err(&opts.out_dir))?;
+    let objects = ObjectSet::load(&opts.objects_dir)?;
+    let ds = BopDataset::open(&opts.dataset)?;
+    let frames = load_split(&ds, &opts.split, opts.max_frames)?;
+    if frames.is_empty() {
+        return Err(crate::data_err(format!(
+            "{}: split '{}' has no frames with ground-truth objects",
+            opts.dataset.display(),
+            opts.split
+        )));
+    }
+    // Fail early, naming the frame, if any frame cannot be prepared.
+    for f in frames.iter().take(4) {
+        prepare(f, &objects, &opts.prep, true, 0)?;
+    }
+    write_json(&opts.out_dir.join("train_config.json"), opts)?;
+    // The run carries its object set, so eval/predict need no --objects.
+    objects.snapshot_to(&opts.out_dir.join("objects"))?;
+
+    let ckpt = checkpoint_path(&opts.out_dir);
+    let state_path = opts.out_dir.join("state.json");
+    let (model, start_step, prior_s) = if opts.resume && ckpt.exists() && state_path.exists() {
+        let text = std::fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
+        let st: RunState = serde_json::from_str(&text).map_err(|e| {
+            crate::data_err(format!("{}: invalid run state: {e}", state_path.display()))
+        })?;
+        (Model::load(&ckpt)?, st.step, st.elapsed_s)
+    } else {
+        let net = opts.net.clone().unwrap_or_else(|| {
+            let mut n = NetConfig::tiny(objects.n_classes());
+            n.n_kps = objects.n_kps();
+            n.knn_k = opts.prep.knn_k;
+            n
+        });
+        (Model::new(net, opts.seed)?, 0, 0.0)
+    };
+    let n_params = model.n_params();
+    let tcfg = TrainConfig {
+        lr: opts.lr,
+        weight_decay: opts.weight_decay,
+        dks: opts.dks,
+        ..TrainConfig::default()
+    };
+    let mut trainer = Trainer::new(model, tcfg)?;
+    let log_path = opts.out_dir.join("log.jsonl");
+    truncate_log(&log_path, start_step)?;
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .map_err(io_err(&log_path))?;
+
+    let bar = if opts.progress {
+        indicatif::ProgressBar::new(opts.steps as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "train [{elapsed_precise}] {bar:30} {pos}/{len} {per_sec} {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_position(start_step as u64);
+
+    let budget_s = opts.max_minutes * 60.0;
+    let t_loop = Instant::now();
+    let mut order: Vec<usize> = Vec::new();
+    let mut cursor = 0usize;
+    let mut epoch = 0u64;
+    let mut step = start_step;
+    let mut last_loss = f32::NAN;
+    let save = |trainer: &Trainer, step: usize| -> Result<()> {
+        trainer.model().save(&ckpt)?;
+        let elapsed_s = prior_s + t_start.elapsed().as_secs_f64();
+        let st = serde_json::to_vec(&RunState { step, elapsed_s })
+            .map_err(|e| crate::data_err(format!("{}: {e}", state_path.display())))?;
+        rgbd_io::atomic_write(&state_path, &st)?;
+        Ok(())
+    };
+    while step < opts.steps {
+        let elapsed = t_loop.elapsed().as_secs_f64();
+        if budget_s > 0.0 && elapsed >= budget_s {
+            break;
+        }
+        let p_steps = step as f64 / opts.steps as f64;
+        let p_time = if budget_s > 0.0 { elapsed / budget_s } else { 0.0 };
+        trainer.set_lr(lr_at(opts.lr, p_steps.max(p_time)));
+        let mut idx = Vec::with_capacity(opts.batch);
+        while idx.len() < opts.batch {
+            if cursor >= order.len() {
+                order = (0..frames.len()).collect();
+                order.shuffle(&mut ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(epoch)));
+                epoch += 1;
+                cursor = 0;
+            }
+            idx.push(order[cursor]);
+            cursor += 1;
+        }
+        let batch = make_batch(
+            &frames,
+            &idx,
+            &objects,
+            &opts.prep,
+            opts.seed.wrapping_mul(0x9E37_79B9).wrapping_add(step as u64),
+            opts.fps8 && opts.dks.is_none(),
+            opts.augment,
+        )?;
+        let l = trainer.step(&batch)?;
+        if !l.total.is_finite() {
+            return Err(crate::data_err(format!(
+                "step {step}: loss is not finite (seg {}, ctr {}, kp {}); lower the learning rate",
+                l.seg, l.ctr, l.kp
+            )));
+        }
+        last_loss = l.total;
+        step += 1;
+        let _ = writeln!(
+            log,
+            "{{\"step\":{step},\"loss\":{:.6},\"seg\":{:.6},\"ctr\":{:.6},\"kp\":{:.6},\"n_selected\":{},\"lr\":{:.3e},\"t\":{:.2}}}",
+            l.total,
+            l.seg,
+            l.ctr,
+            l.kp,
+            l.n_selected,
+            lr_at(opts.lr, p_steps.max(p_time)),
+            prior_s + t_start.elapsed().as_secs_f64()
+        );
+        bar.set_position(step as u64);
+        bar.set_message(format!(
+            "loss {:.3} (seg {:.3} ctr {:.4} kp {:.4})",
+            l.total, l.seg, l.ctr, l.kp
+        ));
+        if opts.ckpt_every > 0 && step % opts.ckpt_every == 0 {
+            save(&trainer, step)?;
+        }
+    }
+    save(&trainer, step)?;
+    bar.finish_and_clear();
+    let summary = TrainSummary {
+        steps: step,
+        final_loss: last_loss,
+        elapsed_s: prior_s + t_start.elapsed().as_secs_f64(),
+        checkpoint: ckpt,
+        n_frames: frames.len(),
+        n_params,
+    };
+    write_json(&summary_path(&opts.out_dir), &summary)?;
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame() -> Frame {
+        let k = dks_geom::Intrinsics {
+            fx: 100.0,
+            fy: 100.0,
+            cx: 39.5,
+            cy: 29.5,
+            width: 80,
+            height: 60,
+        };
+        let mut rgb = dks_geom::Rgb8::new(80, 60);
+        for (i, px) in rgb.data.chunks_exact_mut(3).enumerate() {
+            px.copy_from_slice(&[(i % 200) as u8, 120, 60]);
+        }
+        let depth = DepthMap { width: 80, height: 60, data: vec![0.8; 80 * 60] };
+        Frame { scene_id: 0, im_id: 0, rgb, depth, intrinsics: k, gt: Vec::new() }
+    }
+    use dks_geom::DepthMap;
+
+    #[test]
+    fn strong_augmentation_is_seeded_and_changes_images_not_geometry_scale() {
+        let base = frame();
+        let run = |seed| {
+            let mut f = base.clone();
+            augment_strong(&mut f, &mut ChaCha8Rng::seed_from_u64(seed));
+            f
+        };
+        assert_eq!(run(3).rgb, run(3).rgb);
+        assert_eq!(run(3).depth, run(3).depth);
+        let (mut rgb_changed, mut holes, mut noisy) = (0, 0, 0);
+        for seed in 0..20 {
+            let f = run(seed);
+            assert_eq!(f.intrinsics, base.intrinsics);
+            rgb_changed += usize::from(f.rgb != base.rgb);
+            let valid: Vec<f32> = f.depth.data.iter().copied().filter(|z| *z > 0.0).collect();
+            holes += usize::from(valid.len() < base.depth.data.len());
+            noisy += usize::from(valid.iter().any(|z| (z - 0.8).abs() > 1e-4));
+            // Depth noise stays at the millimetre level.
+            assert!(valid.iter().all(|z| (z - 0.8).abs() < 0.02), "seed {seed}");
+        }
+        assert!(rgb_changed >= 15, "{rgb_changed}/20 frames with changed colour");
+        assert!(noisy >= 10 && holes >= 5, "noisy {noisy}, with holes {holes}");
+        assert_eq!("strong".parse::<Augment>(), Ok(Augment::Strong));
+        assert!("wild".parse::<Augment>().is_err());
+    }
+}

@@ -1,0 +1,140 @@
+//! One API over both networks: [`PoseNet`] loads either kind of checkpoint and runs it
+//! on [`NetSample`]s, returning the same [`Prediction`].
+
+use std::path::Path;
+
+use crate::compact::{Model, Sample};
+use crate::ffb6d::train::Ffb6dSample;
+use crate::ffb6d::{is_ffb6d_checkpoint, Ffb6dConfig, Ffb6dModel};
+use crate::NetError;
+
+/// Network output for one sample of N points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prediction {
+    /// N: argmax class per point.
+    pub labels: Vec<u32>,
+    /// N: 1 − p(background), softmax probability.
+    pub fg_prob: Vec<f32>,
+    /// N: predicted point − centre (m, camera frame); vote = point − offset.
+    pub ctr_of: Vec<[f32; 3]>,
+    /// N×n_kps (point-major): predicted point − keypoint_k (m, camera frame).
+    pub kp_of: Vec<[f32; 3]>,
+    /// N×feat_dim fused per-point feature, point-major.
+    pub feature: Vec<f32>,
+}
+
+/// Which network a checkpoint or sample is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NetKind {
+    /// The compact network ([`crate::compact`], `dkspose train`).
+    Compact,
+    /// The full FFB6D / DKS-Net network ([`crate::ffb6d`], `dkspose train-ffb6d`).
+    Ffb6d,
+}
+
+/// One frame's network input, for either network.
+#[derive(Debug, Clone)]
+pub enum NetSample {
+    /// Input of the compact network.
+    Compact(Sample),
+    /// Input of the FFB6D network (boxed: it carries the whole index pyramid).
+    Ffb6d(Box<Ffb6dSample>),
+}
+
+impl NetSample {
+    /// The network this input is for.
+    pub fn kind(&self) -> NetKind {
+        match self {
+            NetSample::Compact(_) => NetKind::Compact,
+            NetSample::Ffb6d(_) => NetKind::Ffb6d,
+        }
+    }
+}
+
+/// A trained pose network of either kind.
+#[derive(Debug)]
+pub enum PoseNet {
+    /// The compact network.
+    Compact(Box<Model>),
+    /// The full FFB6D / DKS-Net network.
+    Ffb6d(Box<Ffb6dModel>),
+}
+
+impl PoseNet {
+    /// Loads a `.safetensors` checkpoint of either network, told apart by its metadata.
+    pub fn load(path: &Path) -> Result<Self, NetError> {
+        Ok(if is_ffb6d_checkpoint(path)? {
+            PoseNet::Ffb6d(Box::new(Ffb6dModel::load(path)?))
+        } else {
+            PoseNet::Compact(Box::new(Model::load(path)?))
+        })
+    }
+
+    /// The kind of network.
+    pub fn kind(&self) -> NetKind {
+        match self {
+            PoseNet::Compact(_) => NetKind::Compact,
+            PoseNet::Ffb6d(_) => NetKind::Ffb6d,
+        }
+    }
+
+    /// Trainable parameters.
+    pub fn n_params(&self) -> usize {
+        match self {
+            PoseNet::Compact(m) => m.n_params(),
+            PoseNet::Ffb6d(m) => m.n_params(),
+        }
+    }
+
+    /// Classes the segmentation head predicts (background included).
+    pub fn n_classes(&self) -> usize {
+        match self {
+            PoseNet::Compact(m) => m.config().n_classes,
+            PoseNet::Ffb6d(m) => m.config().n_classes,
+        }
+    }
+
+    /// Keypoints per object the keypoint head predicts.
+    pub fn n_kps(&self) -> usize {
+        match self {
+            PoseNet::Compact(m) => m.config().n_kps,
+            PoseNet::Ffb6d(m) => m.config().n_kps,
+        }
+    }
+
+    /// Neighbours per point the compact network's input needs; `None` for FFB6D (its
+    /// index pyramid has its own `k_n`).
+    pub fn knn_k(&self) -> Option<usize> {
+        match self {
+            PoseNet::Compact(m) => Some(m.config().knn_k),
+            PoseNet::Ffb6d(_) => None,
+        }
+    }
+
+    /// The FFB6D network's configuration, `None` for the compact network.
+    pub fn ffb6d_config(&self) -> Option<&Ffb6dConfig> {
+        match self {
+            PoseNet::Compact(_) => None,
+            PoseNet::Ffb6d(m) => Some(m.config()),
+        }
+    }
+
+    /// Eval-mode forward of one frame (targets are ignored) → its [`Prediction`].
+    /// Errors when the sample is for the other kind of network.
+    pub fn predict_one(&self, sample: &NetSample) -> Result<Prediction, NetError> {
+        let preds = match (self, sample) {
+            (PoseNet::Compact(m), NetSample::Compact(s)) => m.predict(std::slice::from_ref(s))?,
+            (PoseNet::Ffb6d(m), NetSample::Ffb6d(s)) => {
+                m.predict(std::slice::from_ref(s.as_ref()))?
+            }
+            _ => {
+                return Err(NetError::Batch(format!(
+                    "a {:?} network was given a {:?} sample",
+                    self.kind(),
+                    sample.kind()
+                )))
+            }
+        };
+        preds.into_iter().next().ok_or_else(|| NetError::Batch("no prediction".into()))
+    }
+}
