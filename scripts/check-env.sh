@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Checks the build prerequisites. dkspose is pure Rust (no C libraries, no system
-# packages): a stable toolchain with rustfmt and clippy is all it needs.
+# Checks the build prerequisites: a stable Rust toolchain with rustfmt and clippy, a C
+# compiler (mimalloc and criterion's alloca compile C sources) and the shared reference
+# data (../shared beside the workspace, or $DKSPOSE_SHARED).
 set -euo pipefail
 for tool in cargo rustc rustfmt cargo-clippy; do
   if ! command -v "$tool" >/dev/null 2>&1; then
@@ -8,9 +9,14 @@ for tool in cargo rustc rustfmt cargo-clippy; do
     exit 1
   fi
 done
-shared="$(cd "$(dirname "$0")/.." && pwd)/../shared"
-if [ ! -d "$shared" ]; then
-  echo "check-env: $shared is missing; the tests read the project's shared reference data from ../shared" >&2
+cc="${CC:-cc}"
+if ! command -v "$cc" >/dev/null 2>&1; then
+  echo "check-env: no C compiler ('$cc' not found; set CC or install gcc/clang): mimalloc and criterion's alloca compile C" >&2
   exit 1
 fi
-echo "check-env: $(cargo --version), $(rustc --version); shared data at $(cd "$shared" && pwd)"
+shared="${DKSPOSE_SHARED:-$(cd "$(dirname "$0")/.." && pwd)/../shared}"
+if [ ! -d "$shared" ]; then
+  echo "check-env: $shared is missing; the tests read the project's shared reference data from ../shared (or \$DKSPOSE_SHARED)" >&2
+  exit 1
+fi
+echo "check-env: $(cargo --version), $(rustc --version), $("$cc" --version | head -1); shared data at $(cd "$shared" && pwd)"

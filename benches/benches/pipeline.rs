@@ -223,11 +223,11 @@ fn bench_network(c: &mut Criterion) {
 fn bench_shipped_model(c: &mut Criterion) {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let model = root.join("data/models/ycbv-synth");
-    let ycb = root.join("../shared/data/ycbv");
-    if !model.join("model.safetensors").is_file() || !ycb.is_dir() {
-        eprintln!("shipped_model: skipped ({} or {} missing)", model.display(), ycb.display());
-        return;
-    }
+    let ycb = match dkspose_shared::path("data/ycbv") {
+        Ok(p) if model.join("model.safetensors").is_file() => p,
+        Ok(_) => return eprintln!("shipped_model: skipped ({} missing)", model.display()),
+        Err(e) => return eprintln!("shipped_model: skipped ({e})"),
+    };
     // The shipped model carries no meshes (their licence is not ours): the textured
     // YCB meshes of ../shared stand in for the user's YCB-Video models/.
     let objects =

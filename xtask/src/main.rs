@@ -93,7 +93,7 @@ enum Cmd {
         seeds: String,
         /// Optimiser steps per training run. The default is the configuration run to the
         /// end on the 2-core development machine (10 runs for `--table all`; see
-        /// docs/results.md for its wall time).
+        /// docs/results.md, "Ablations", for its wall time).
         #[arg(long, default_value_t = 500)]
         steps: usize,
         #[arg(long, default_value_t = 4)]
@@ -132,10 +132,8 @@ enum Cmd {
 /// See [`Cmd::YcbvSynth`].
 fn ycbv_synth(minutes: f64, out: &Path, ship: Option<&Path>) -> Result<()> {
     let bin = build_release()?;
-    let shared = root().join("../shared/data/ycbv");
-    if !shared.is_dir() {
-        bail!("{} is missing: the textured YCB meshes live there", shared.display());
-    }
+    let shared = dkspose_shared::path("data/ycbv")
+        .map_err(|e| anyhow::anyhow!("{e} (the textured YCB meshes live there)"))?;
     let p = |x: &Path| x.to_string_lossy().into_owned();
     let models = p(&shared.join("models"));
     let classes = p(&shared.join("image_sets/classes.txt"));

@@ -129,9 +129,7 @@ mod tests {
 
     #[test]
     fn obj_models_load_from_the_ycb_layout() {
-        let root =
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv/models");
-        assert!(root.is_dir(), "shared YCB models missing at {}", root.display());
+        let root = dkspose_shared::require("data/ycbv/models");
         let dir = std::env::temp_dir().join(format!("dks-objmodels-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("tri.obj"), "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n").unwrap();

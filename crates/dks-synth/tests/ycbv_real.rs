@@ -12,13 +12,7 @@ use dks_synth::{render, RenderInstance, RenderOptions};
 use rgbd_io::ycb::{read_label_png, read_list_txt, read_meta, read_ycb_depth};
 
 fn shared_ycbv() -> PathBuf {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv");
-    assert!(
-        p.is_dir(),
-        "shared YCB-Video data missing at {} (expected ../shared/data/ycbv beside the workspace)",
-        p.display()
-    );
-    p
+    dkspose_shared::require("data/ycbv")
 }
 
 #[test]

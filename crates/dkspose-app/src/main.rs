@@ -18,8 +18,8 @@ mod cli_ffb6d;
 
 /// mimalloc rather than glibc's malloc: glibc's per-thread arenas return the rayon
 /// workers' freed memory to the kernel between frames, and re-faulting it costs the
-/// two-thread FFB6D preprocessing about a fifth of its time (docs/results.md,
-/// session 10).
+/// two-thread FFB6D preprocessing about a fifth of its time (docs/results.md, "Why
+/// the binary uses mimalloc").
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -1196,7 +1196,7 @@ fn main() -> std::process::ExitCode {
     fusion_net::ffb6d::prefer_inline_elementwise();
     let cli = Cli::parse();
     // A misspelt DKSPOSE_SIMD would silently time the wrong kernels.
-    if let Err(e) = point_sampling::simd::env_cap() {
+    if let Err(e) = ffb6d_prep::simd::env_cap() {
         eprintln!("error: {e}");
         return std::process::ExitCode::FAILURE;
     }

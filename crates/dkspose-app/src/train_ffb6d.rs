@@ -2,7 +2,7 @@
 //!
 //! Frames are resampled once to the network's image size (RGB bilinear, depth and
 //! masks nearest, intrinsics scaled), then every step draws fresh FFB6D inputs per
-//! frame (`point_sampling::prepare_ffb6d`: FFB6D's `choose`, normals, index pyramid),
+//! frame (`ffb6d_prep::prepare_ffb6d`: FFB6D's `choose`, normals, index pyramid),
 //! per-point targets from the visible masks and GT poses, and colour augmentation.
 //! The next batch is prepared on a worker thread while the network runs.
 //!

@@ -107,8 +107,7 @@ fn predict_on_files_equals_predict_on_the_dataset_image() {
 
 #[test]
 fn a_real_ycb_frame_from_files_equals_the_native_loader() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv");
-    assert!(root.is_dir(), "shared YCB-Video frames missing at {}", root.display());
+    let root = dkspose_shared::require("data/ycbv");
     let ds = rgbd_io::YcbDataset::open(&root).unwrap();
     let id = rgbd_io::ycb::YcbFrameId::Real { video: 0, frame: 1 };
     let native = ds.load_ycb_frame(&id).unwrap();
@@ -226,8 +225,7 @@ fn a_packed_model_lists_and_predicts_like_its_run() {
 /// frames with `--ycb-keypoints`: its objects are matched by id, the others skipped.
 #[test]
 fn a_model_of_some_ycb_classes_evaluates_on_the_21_class_dataset() {
-    let ycb = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv");
-    assert!(ycb.is_dir(), "shared YCB-Video data missing at {}", ycb.display());
+    let ycb = dkspose_shared::require("data/ycbv");
     let classes = rgbd_io::ycb::read_list_txt(&ycb.join("image_sets/classes.txt")).unwrap();
     let root = tmp("ycb-subset");
     let names = ["009_gelatin_box", "025_mug", "061_foam_brick"];

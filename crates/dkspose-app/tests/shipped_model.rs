@@ -18,13 +18,7 @@ fn root() -> PathBuf {
 }
 
 fn shared_ycb() -> PathBuf {
-    let p = root().join("../shared/data/ycbv");
-    assert!(
-        p.is_dir(),
-        "{} is missing: the shared test data must be beside the project",
-        p.display()
-    );
-    p
+    dkspose_shared::require("data/ycbv")
 }
 
 #[test]

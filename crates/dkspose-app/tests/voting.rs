@@ -5,7 +5,7 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use dkspose::prep::PrepConfig;
 use dkspose::ObjectSet;
@@ -14,13 +14,8 @@ use hough_vote::VoteConfig;
 use rgbd_io::{self, BopDataset, RgbdDataset};
 
 fn shared() -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared");
-    assert!(
-        p.join("data/ycbv").is_dir(),
-        "../shared/data/ycbv not found next to the workspace ({}): the real-data tests need it",
-        p.display()
-    );
-    p
+    dkspose_shared::require("data/ycbv");
+    dkspose_shared::require("")
 }
 
 #[test]

@@ -1,6 +1,6 @@
 //! Frame → FFB6D network input ([`Ffb6dSample`]): the frame resampled to the
 //! network's image size, FFB6D's point sampling, normals and index pyramid
-//! ([`point_sampling::ffb6d::prepare_ffb6d`]) and, for training, per-point targets.
+//! ([`ffb6d_prep::prepare_ffb6d`]) and, for training, per-point targets.
 
 use dks_geom::{DepthMap, Intrinsics, Mask};
 use fusion_net::ffb6d::train::Ffb6dSample;
@@ -136,19 +136,13 @@ pub fn prepare_resized(
             cfg.width, cfg.height
         )));
     }
-    let ps = point_sampling::ffb6d::Ffb6dConfig {
+    let ps = ffb6d_prep::Ffb6dConfig {
         n_points: cfg.n_points,
-        pyramid: point_sampling::pyramid::PyramidConfig { k: cfg.k_n, ..Default::default() },
+        pyramid: ffb6d_prep::PyramidConfig { k: cfg.k_n, ..Default::default() },
         ..Default::default()
     };
-    let inp = point_sampling::ffb6d::prepare_ffb6d(
-        &frame.depth,
-        &frame.rgb,
-        &frame.intrinsics,
-        &ps,
-        seed,
-    )
-    .map_err(|e| ctx(e.to_string()))?;
+    let inp = ffb6d_prep::prepare_ffb6d(&frame.depth, &frame.rgb, &frame.intrinsics, &ps, seed)
+        .map_err(|e| ctx(e.to_string()))?;
     let pyr = &inp.pyramid;
     if pyr.ds.len() != 4 || pyr.up.len() != 3 {
         return Err(ctx(format!(

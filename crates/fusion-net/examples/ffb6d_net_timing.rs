@@ -17,7 +17,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let runs: usize = args.iter().find_map(|a| a.parse().ok()).unwrap_or(3);
     let train = args.iter().any(|a| a == "--train");
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/parity");
+    let dir = dkspose_shared::path("parity")?;
     let path = dir.join("ffb6d_small.safetensors");
     if !path.is_file() {
         return Err(format!("parity fixture missing: {}", path.display()).into());

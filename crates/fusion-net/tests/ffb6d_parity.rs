@@ -19,8 +19,7 @@ use fusion_net::ffb6d::{
 use serde_json::Value;
 
 fn parity_dir() -> PathBuf {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let dir = root.join("../shared/parity");
+    let dir = dkspose_shared::require("parity");
     assert!(
         dir.join("ffb6d_small.safetensors").is_file() && dir.join("ffb6d_small.json").is_file(),
         "the FFB6D parity fixture is missing: expected {}/ffb6d_small.{{json,safetensors}} \

@@ -7,7 +7,6 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::collections::HashMap;
-use std::path::Path;
 
 use dks_geom::{Intrinsics, Pose};
 use metrics::*;
@@ -25,15 +24,9 @@ fn close(a: f64, b: f64) -> bool {
 }
 
 fn load() -> Value {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/reference/bop_pose_errors.json");
-    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
-        panic!(
-            "reference file {} is missing or unreadable ({e}); the shared folder must sit \
-             next to the workspace root (../shared)",
-            path.display()
-        )
-    });
+    let path = dkspose_shared::require("reference/bop_pose_errors.json");
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("reference file {} is unreadable ({e})", path.display()));
     serde_json::from_str(&text).expect("bop_pose_errors.json is not valid JSON")
 }
 

@@ -7,21 +7,6 @@
 
 use std::num::NonZero;
 
-pub mod ffb6d;
-pub mod grid_knn;
-mod kbest;
-pub mod normalspeed;
-pub mod organized;
-mod pack;
-pub mod pyramid;
-pub mod simd;
-pub mod voxel_knn;
-
-pub use ffb6d::{prepare_ffb6d, Ffb6dConfig, Ffb6dInput};
-pub use grid_knn::{knn_brute_force, ProjectedIndex, Projection};
-pub use normalspeed::{normal_map_ffb6d, normals_at_ffb6d, NormalSpeedParams};
-pub use pyramid::{DsLevel, IndexPyramid, PyramidConfig, UpLevel};
-
 use dks_geom::{DepthMap, Intrinsics, Rgb8};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
@@ -102,7 +87,7 @@ pub enum SampleError {
 }
 
 /// Checks that the depth buffer matches its declared size and the intrinsics.
-pub(crate) fn check_depth(depth: &DepthMap, k: &Intrinsics) -> Result<(), SampleError> {
+pub fn check_depth(depth: &DepthMap, k: &Intrinsics) -> Result<(), SampleError> {
     let (w, h) = (depth.width, depth.height);
     let expected = w.checked_mul(h).ok_or(SampleError::ImageTooLarge(usize::MAX))?;
     if depth.data.len() != expected {
@@ -131,7 +116,7 @@ pub(crate) fn check_depth(depth: &DepthMap, k: &Intrinsics) -> Result<(), Sample
 }
 
 /// Checks that the RGB image matches the depth map size and its own buffer length.
-fn check_rgb(depth: &DepthMap, rgb: &Rgb8) -> Result<(), SampleError> {
+pub fn check_rgb(depth: &DepthMap, rgb: &Rgb8) -> Result<(), SampleError> {
     if rgb.width != depth.width || rgb.height != depth.height {
         return Err(SampleError::RgbSizeMismatch {
             depth_w: depth.width,

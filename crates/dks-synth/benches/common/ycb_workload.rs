@@ -10,8 +10,7 @@ use rgbd_io::{ModelInfo, ObjectModel};
 
 /// The six textured YCB meshes (ids 1..=6), metres; panics when ../shared is missing.
 pub fn ycb_models() -> Vec<ObjectModel> {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv/models");
-    assert!(root.is_dir(), "shared YCB models missing at {}", root.display());
+    let root: PathBuf = dkspose_shared::require("data/ycbv/models");
     let names = [
         "003_cracker_box",
         "004_sugar_box",

@@ -42,7 +42,7 @@ impl Rec {
 /// small network's `xyz_scale = 10` does the same). The forward returns metres in both
 /// modes. Measured effect at `tiny` (200 steps, one seed): keypoint loss 2.82 vs 2.85
 /// over the last 25 steps, held-out ADD(S) 25.9 vs 23.7 and ADD-S 39.9 vs 40.1 —
-/// within run-to-run noise (docs/results.md, session 6).
+/// within run-to-run noise (docs/results.md, "Training design choices").
 pub const CLEAN_OFFSET_UNIT_M: f64 = 0.1;
 
 #[derive(Debug)]

@@ -1,18 +1,13 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-/// `../shared` resolved from the workspace root; panics when it is missing.
+/// The shared directory ([`dkspose_shared`]); panics when it or its `data/` is missing.
 pub fn shared() -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared");
-    assert!(
-        p.join("data").is_dir(),
-        "shared test data not found at {} (expected ../shared next to the workspace root)",
-        p.display()
-    );
-    p
+    dkspose_shared::require("data");
+    dkspose_shared::require("")
 }
 
 /// A fresh, unique, empty directory under the system temp dir.

@@ -14,20 +14,13 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use dks_geom::{DepthMap, Intrinsics, Rgb8};
-use point_sampling::ffb6d::{prepare_ffb6d_from_choose, Ffb6dConfig};
-use point_sampling::grid_knn::dist2_f64;
-use point_sampling::normal_map_ffb6d;
+use ffb6d_prep::grid_knn::dist2_f64;
+use ffb6d_prep::normal_map_ffb6d;
+use ffb6d_prep::{prepare_ffb6d_from_choose, Ffb6dConfig};
 use safetensors::{Dtype, SafeTensors};
 
 fn fixture_path() -> PathBuf {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let p = root.join("../shared/parity/ffb6d_small.safetensors");
-    assert!(
-        p.is_file(),
-        "parity fixture {} is missing: the shared material must sit next to the workspace (../shared)",
-        p.display()
-    );
-    p
+    dkspose_shared::require("parity/ffb6d_small.safetensors")
 }
 
 struct Fixture<'a>(SafeTensors<'a>);

@@ -27,7 +27,7 @@ use dks_geom::{DepthMap, Intrinsics};
 use rayon::prelude::*;
 
 use crate::simd::simd_copies;
-use crate::SampleError;
+use point_sampling::SampleError;
 
 /// Parameters of `normalSpeed.depth_normal`; [`Default`] is FFB6D's call
 /// `(kernel_size 5, distance_threshold 2000 mm, difference_threshold 20 mm, False)`.
@@ -354,7 +354,7 @@ pub fn normal_map_ffb6d(
     k: &Intrinsics,
     params: &NormalSpeedParams,
 ) -> Result<Vec<[f32; 3]>, SampleError> {
-    crate::check_depth(depth, k)?;
+    point_sampling::check_depth(depth, k)?;
     let mm = depth_to_mm_ffb6d(depth);
     let raw = normalspeed_raw(&mm, depth.width, depth.height, k.fx as f32, k.fy as f32, params)?;
     Ok(median3x3(&raw, depth.width, depth.height))
@@ -369,7 +369,7 @@ pub fn normals_at_ffb6d(
     params: &NormalSpeedParams,
     pixels: &[u32],
 ) -> Result<Vec<[f32; 3]>, SampleError> {
-    crate::check_depth(depth, k)?;
+    point_sampling::check_depth(depth, k)?;
     let n_pixels = depth.data.len();
     if let Some(&bad) = pixels.iter().find(|&&p| p as usize >= n_pixels) {
         return Err(SampleError::CandidateOutOfRange { index: bad, n_pixels });

@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use point_sampling::ffb6d::{prepare_ffb6d, Ffb6dConfig};
+use ffb6d_prep::{prepare_ffb6d, Ffb6dConfig};
 
 #[path = "../common/mod.rs"]
 mod common;

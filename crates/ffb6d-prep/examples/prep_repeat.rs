@@ -9,7 +9,7 @@
 
 mod common;
 
-use point_sampling::ffb6d::{prepare_ffb6d, Ffb6dConfig};
+use ffb6d_prep::{prepare_ffb6d, Ffb6dConfig};
 
 fn main() {
     let n: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(3);

@@ -11,8 +11,8 @@
 
 mod common;
 
-use point_sampling::ffb6d::{prepare_ffb6d, Ffb6dConfig};
-use point_sampling::voxel_knn::{knn_rows_voxel, knn_self_rows_voxel, nn_of_grid, VoxelIndex};
+use ffb6d_prep::voxel_knn::{knn_rows_voxel, knn_self_rows_voxel, nn_of_grid, VoxelIndex};
+use ffb6d_prep::{prepare_ffb6d, Ffb6dConfig};
 
 /// Process CPU time (user + system, s) from `/proc/self/stat` (Linux, 1/100 s ticks).
 fn cpu_s() -> f64 {
@@ -39,17 +39,13 @@ fn main() {
         (0..gh * gw).map(|g| map[(g / gw) * s * 640 + (g % gw) * s]).collect()
     };
     let g2 = grid(2);
-    let proj = point_sampling::Projection::from_intrinsics(&k);
+    let proj = ffb6d_prep::Projection::from_intrinsics(&k);
     // Valid full-resolution area of the stride-2 grid (px²), for the scatter window.
     let valid_area = (g2.iter().filter(|p| **p != [0.0; 3]).count() * 4) as f64;
     // The projected index of `pts` (built inside each timed call, like the other indices).
     let projected = |pts: &[[f32; 3]], per_cell: f64| {
-        point_sampling::ProjectedIndex::new(
-            pts,
-            point_sampling::Projection::from_intrinsics(&k),
-            per_cell,
-        )
-        .unwrap()
+        ffb6d_prep::ProjectedIndex::new(pts, ffb6d_prep::Projection::from_intrinsics(&k), per_cell)
+            .unwrap()
     };
     let t = std::time::Instant::now();
     let c0 = cpu_s();
@@ -75,7 +71,7 @@ fn main() {
                 for (q, b) in g2.iter().zip(best.iter_mut()) {
                     let mut m = (f64::INFINITY, 0u32);
                     for (j, p) in inp.xyz[..10].iter().enumerate() {
-                        let d = point_sampling::grid_knn::dist2_f64(p, q);
+                        let d = ffb6d_prep::grid_knn::dist2_f64(p, q);
                         if d < m.0 {
                             m = (d, j as u32);
                         }
@@ -88,24 +84,24 @@ fn main() {
                 prepare_ffb6d(&depth, &rgb, &k, &Ffb6dConfig::default(), 7).unwrap().choose
             }
             "pyramid" => {
-                let p = point_sampling::IndexPyramid::build(
+                let p = ffb6d_prep::IndexPyramid::build(
                     &inp.xyz,
                     &map,
                     640,
                     480,
                     &k,
-                    &point_sampling::PyramidConfig::default(),
+                    &ffb6d_prep::PyramidConfig::default(),
                 )
                 .unwrap();
                 p.ds[0].p2r_idx.clone()
             }
             "self16window" => {
-                point_sampling::grid_knn::knn_self_rows_window(&projected(&inp.xyz, per_cell), 16)
+                ffb6d_prep::grid_knn::knn_self_rows_window(&projected(&inp.xyz, per_cell), 16)
             }
             "self16ring" => {
-                point_sampling::grid_knn::knn_self_rows_ring(&projected(&inp.xyz, per_cell), 16)
+                ffb6d_prep::grid_knn::knn_self_rows_ring(&projected(&inp.xyz, per_cell), 16)
             }
-            "self16tiled" => point_sampling::grid_knn::knn_rows_tiled(
+            "self16tiled" => ffb6d_prep::grid_knn::knn_rows_tiled(
                 &projected(&inp.xyz, per_cell),
                 &[],
                 true,
@@ -113,25 +109,20 @@ fn main() {
                 sub,
                 margin,
             ),
-            // The organised-grid searches of the pyramid (`point_sampling::organized`),
+            // The organised-grid searches of the pyramid (`ffb6d_prep::organized`),
             // the grid wrapped inside the timed call as in the pyramid.
-            "r2porg" => point_sampling::organized::OrganizedGrid::new(&g2, 320, 240, 2, proj)
+            "r2porg" => ffb6d_prep::organized::OrganizedGrid::new(&g2, 320, 240, 2, proj)
                 .unwrap()
                 .knn_rows(&inp.xyz[..3200], 16)
                 .unwrap(),
             "scatter3200" | "scatter800" => {
                 let n = if which == "scatter800" { 800 } else { 3200 };
-                let og =
-                    point_sampling::organized::OrganizedGrid::new(&g2, 320, 240, 2, proj).unwrap();
+                let og = ffb6d_prep::organized::OrganizedGrid::new(&g2, 320, 240, 2, proj).unwrap();
                 let w = 1.5 * (valid_area / n as f64).sqrt();
                 og.nn_of_points(&inp.xyz[..n], &projected(&inp.xyz[..n], 3.0), w)
             }
-            "ring3200" => {
-                point_sampling::grid_knn::knn_rows(&projected(&inp.xyz[..3200], 3.0), &g2, 1)
-            }
-            "ring800" => {
-                point_sampling::grid_knn::knn_rows(&projected(&inp.xyz[..800], 3.0), &g2, 1)
-            }
+            "ring3200" => ffb6d_prep::grid_knn::knn_rows(&projected(&inp.xyz[..3200], 3.0), &g2, 1),
+            "ring800" => ffb6d_prep::grid_knn::knn_rows(&projected(&inp.xyz[..800], 3.0), &g2, 1),
             "p2r3200" => {
                 knn_rows_voxel(&VoxelIndex::new(&inp.xyz[..3200], per_cell).unwrap(), &g2, 1, sub)
             }

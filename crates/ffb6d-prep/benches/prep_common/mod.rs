@@ -2,8 +2,9 @@
 //! allocator, and `ffb6d_prep_mimalloc`, on mimalloc; not a bench itself).
 
 use criterion::Criterion;
-use point_sampling::ffb6d::{prepare_ffb6d, Ffb6dConfig};
-use point_sampling::{backproject_depth, IndexPyramid};
+use ffb6d_prep::IndexPyramid;
+use ffb6d_prep::{prepare_ffb6d, Ffb6dConfig};
+use point_sampling::backproject_depth;
 
 #[path = "../../examples/common/mod.rs"]
 mod frame;
@@ -14,8 +15,8 @@ pub fn bench(c: &mut Criterion, tag: &str, stages: bool) {
     // The figures depend on the CPU class: say which kernels ran (DKSPOSE_SIMD caps it).
     eprintln!(
         "simd: {} (this CPU: {})",
-        point_sampling::simd::active(),
-        point_sampling::simd::SimdLevel::detected()
+        ffb6d_prep::simd::active(),
+        ffb6d_prep::simd::SimdLevel::detected()
     );
     let (rgb, depth) = frame::read_frame();
     let k = frame::intrinsics();
@@ -38,7 +39,7 @@ pub fn bench(c: &mut Criterion, tag: &str, stages: bool) {
     }
     // Stages, for profiling.
     c.bench_function("stage_normal_map_full", |b| {
-        b.iter(|| point_sampling::normal_map_ffb6d(&depth, &k, &cfg.normals).unwrap())
+        b.iter(|| ffb6d_prep::normal_map_ffb6d(&depth, &k, &cfg.normals).unwrap())
     });
     let inp = prepare_ffb6d(&depth, &rgb, &k, &cfg, 7).unwrap();
     let map = backproject_depth(&depth, &k).unwrap();

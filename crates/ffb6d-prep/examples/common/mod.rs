@@ -1,15 +1,12 @@
 //! The real YCB-Video frame 0000/000001 the profiling examples and the `ffb6d_prep`
 //! benches run on (not an example itself).
 
-use std::path::PathBuf;
-
 use dks_geom::{DepthMap, Intrinsics, Rgb8};
 
 /// Reads and decodes the frame's colour and depth PNGs (depth in m, YCB-Video's
 /// `factor_depth` 10000). Panics with the path when `../shared` is missing.
 pub fn read_frame() -> (Rgb8, DepthMap) {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/ycbv/data/0000");
-    assert!(dir.is_dir(), "YCB-Video frames missing at {}", dir.display());
+    let dir = dkspose_shared::require("data/ycbv/data/0000");
     let c = image::open(dir.join("000001-color.png")).unwrap().to_rgb8();
     let rgb = Rgb8 { width: c.width() as usize, height: c.height() as usize, data: c.into_raw() };
     let d = image::open(dir.join("000001-depth.png")).unwrap().to_luma16();

@@ -32,7 +32,7 @@ use rayon::prelude::*;
 use crate::grid_knn::{dist2_f64, knn_rows, knn_self_rows, IndexError, ProjectedIndex, Projection};
 use crate::organized::OrganizedGrid;
 use crate::voxel_knn::{nn_of_grid, VoxelIndex};
-use crate::SampleError;
+use point_sampling::SampleError;
 
 /// Shape of the pyramid. [`Default`] is FFB6D's: k = 16, ratio 4,
 /// `ds_strides = [4, 8, 8, 8]`, `up_strides = [4, 2, 2]`.
@@ -307,7 +307,7 @@ impl IndexPyramid {
         // Every search of the pyramid is independent of the others once the indices
         // exist: all of them are tasks of one scope, a single barrier for the whole
         // frame (on the YCB-Video frame both cores stay busy to within ~0.5 ms of its
-        // end; as fast as the former one barrier per kind of search, session 10).
+        // end; as fast as one barrier per kind of search).
         type Slot<T> = Option<Result<T, SampleError>>;
         let mut nei_interp: Vec<Option<(Vec<u32>, Vec<u32>)>> =
             (0..n_levels).map(|_| None).collect();

@@ -20,7 +20,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::normalspeed::{depth_to_mm_ffb6d, normals_at_mm, NormalSpeedParams};
 use crate::pyramid::{IndexPyramid, PyramidConfig};
-use crate::{check_depth, check_rgb, valid_pixels, SampleError};
+use point_sampling::{check_depth, check_rgb, valid_pixels, SampleError};
 
 /// FFB6D skips frames with fewer valid-depth pixels than this.
 pub const FFB6D_MIN_VALID_PIXELS: usize = 400;
@@ -221,7 +221,7 @@ pub fn prepare_ffb6d_from_choose(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backproject_depth;
+    use point_sampling::backproject_depth;
 
     #[test]
     fn choose_subset_and_wrap_padding() {

@@ -11,12 +11,13 @@
 mod common;
 use std::time::Instant;
 
-use point_sampling::ffb6d::{prepare_ffb6d, Ffb6dConfig};
-use point_sampling::grid_knn::{
+use ffb6d_prep::grid_knn::{
     knn_rows, knn_rows_ring, knn_rows_tiled, knn_self_rows, knn_self_rows_ring,
 };
-use point_sampling::normalspeed::{depth_to_mm_ffb6d, normals_at_mm};
-use point_sampling::{valid_pixels, IndexPyramid, ProjectedIndex, Projection};
+use ffb6d_prep::normalspeed::{depth_to_mm_ffb6d, normals_at_mm};
+use ffb6d_prep::{prepare_ffb6d, Ffb6dConfig};
+use ffb6d_prep::{IndexPyramid, ProjectedIndex, Projection};
+use point_sampling::valid_pixels;
 
 /// Process CPU time (user + system) in seconds; Linux only (clock ticks of 1/100 s).
 fn cpu_s() -> f64 {
@@ -87,7 +88,7 @@ fn main() {
     // What the pyramid now runs for the pixel → point 1-NN (p2r_ds0 and p2r_ds1 are
     // read off the stride-2 results of the same level).
     {
-        use point_sampling::voxel_knn::{nn_of_grid, VoxelIndex};
+        use ffb6d_prep::voxel_knn::{nn_of_grid, VoxelIndex};
         let vx = |n: usize| VoxelIndex::new(&inp.xyz[..n], 2.0).unwrap();
         time("    voxel-bin 3,200 points", iters, || vx(3200));
         let (v1, v2) = (vx(3200), vx(800));
@@ -99,9 +100,9 @@ fn main() {
             nn_of_grid(&v1, &g4, 160, 120)
         });
     }
-    // What the pyramid runs since the organised-grid searches (`point_sampling::organized`).
+    // What the pyramid runs since the organised-grid searches (`ffb6d_prep::organized`).
     {
-        use point_sampling::organized::OrganizedGrid;
+        use ffb6d_prep::organized::OrganizedGrid;
         let og2 = OrganizedGrid::new(&g2, 320, 240, 2, proj).unwrap();
         let og4 = OrganizedGrid::new(&g4, 160, 120, 4, proj).unwrap();
         time("    organise stride-2 grid (76,800)", iters, || {
@@ -127,7 +128,7 @@ fn main() {
     }
     // Voxel-grid sweep (`VOXEL=1`).
     if std::env::var_os("VOXEL").is_some() {
-        use point_sampling::voxel_knn::{knn_rows_voxel, knn_self_rows_voxel, VoxelIndex};
+        use ffb6d_prep::voxel_knn::{knn_rows_voxel, knn_self_rows_voxel, VoxelIndex};
         let g8 = grid(8);
         for per_cell in [1.0, 2.0, 4.0, 8.0] {
             let vx = |p: &[[f32; 3]]| VoxelIndex::new(p, per_cell).unwrap();
