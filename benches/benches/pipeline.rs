@@ -161,35 +161,17 @@ fn bench_vote(c: &mut Criterion) {
     g.finish();
 }
 
-fn random_sample(p: Preset, k: usize) -> fusion_net::compact::Sample {
-    let (h, w, n) = (p.h, p.w, p.n);
-    let mut rng = ChaCha8Rng::seed_from_u64(2);
-    fusion_net::compact::Sample {
-        height: h,
-        width: w,
-        rgb: (0..3 * h * w).map(|_| rng.random_range(-1.0..1.0)).collect(),
-        points: (0..n * 9).map(|_| rng.random_range(-0.5..0.5)).collect(),
-        pix: (0..n).map(|_| rng.random_range(0..(h * w) as u32)).collect(),
-        knn: (0..n * k).map(|_| rng.random_range(0..n as u32)).collect(),
-        labels: Vec::new(),
-        ctr_of: Vec::new(),
-        kp_of: Vec::new(),
-        loss_weights: Vec::new(),
-    }
-}
-
 /// The network forward of the `tiny` network (the one `dkspose train` trains) at both
 /// input sizes; and the total per frame = preprocessing + forward + pose stage (the pose
 /// stage on realistic noisy votes of the same size, since an untrained network's votes
 /// are not realistic), FBP on and off.
 fn bench_network(c: &mut Criterion) {
     let cfg = fusion_net::compact::NetConfig::tiny(7);
-    let k = cfg.knn_k;
     let model = fusion_net::compact::Model::new(cfg.clone(), 0).unwrap();
     let mut g = c.benchmark_group("network");
     g.sample_size(10);
     for p in PRESETS {
-        let sample = random_sample(p, k);
+        let sample = fusion_net::synthetic::compact_scene(&cfg, p.h, p.w, p.n, 2).unwrap();
         g.bench_function(format!("forward_{}_{}x{}_{}pts", p.name, p.h, p.w, p.n), |b| {
             b.iter(|| model.predict(std::slice::from_ref(&sample)).unwrap())
         });
@@ -200,7 +182,7 @@ fn bench_network(c: &mut Criterion) {
     for p in PRESETS {
         let (d, rgb) = scene_depth(p.w, p.h);
         let kk = intrinsics(p.w);
-        let sample = random_sample(p, k);
+        let sample = fusion_net::synthetic::compact_scene(&cfg, p.h, p.w, p.n, 2).unwrap();
         let v = preset_votes(p);
         for fbp in [true, false] {
             let vcfg = VoteConfig { fbp, ..VoteConfig::default() };

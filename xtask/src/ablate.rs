@@ -229,7 +229,7 @@ impl Ctx {
         match self.net {
             Net::Small => args.extend(["--ckpt-every".into(), "50".into()]),
             Net::Ffb6d { paper } => {
-                let preset = if paper { "paper" } else { "tiny" };
+                let preset = if paper { "paper" } else { "ffb6d-tiny" };
                 args.extend(s(&["--preset", preset, "--val-every", "50", "--quiet"]));
             }
         }

@@ -44,7 +44,7 @@ enum Cmd {
         args: Vec<String>,
     },
     /// `dkspose train-ffb6d ...` from the release build: the full FFB6D / DKS-Net
-    /// network (`--preset tiny|paper`).
+    /// network (`--preset ffb6d-tiny|paper`).
     TrainFfb6d {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,

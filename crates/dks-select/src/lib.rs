@@ -28,6 +28,7 @@ impl Default for DksConfig {
 
 /// Input errors of [`select_keypoints`].
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
 pub enum DksError {
     /// `features.len()` is not `n_points · n_channels`.
     #[error("features hold {got} values, expected {n_points} points × {n_channels} channels")]

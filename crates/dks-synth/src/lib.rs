@@ -40,6 +40,7 @@ pub use sensor::SensorConfig;
 
 /// Errors of dks-synth.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum SynthError {
     /// Reading or writing a dataset file failed.
     #[error(transparent)]

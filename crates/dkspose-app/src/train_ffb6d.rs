@@ -57,7 +57,7 @@ pub struct Ffb6dTrainOptions {
     pub objects_dir: PathBuf,
     /// Run directory.
     pub out_dir: PathBuf,
-    /// Network preset (`tiny` / `paper`) unless `net` is given.
+    /// Network preset (`ffb6d-tiny` / `paper`) unless `net` is given.
     pub preset: String,
     /// Full network config (overrides `preset`; `n_classes`/`n_kps` are always taken
     /// from the object set).
@@ -114,7 +114,8 @@ pub struct Ffb6dTrainOptions {
 }
 
 impl Ffb6dTrainOptions {
-    /// Defaults for a preset: `tiny` 120×160 / 1,536 points, `paper` 480×640 / 12,800.
+    /// Defaults for a preset: `ffb6d-tiny` 120×160 / 1,536 points, `paper` 480×640 /
+    /// 12,800.
     pub fn new(dataset: &Path, objects_dir: &Path, out_dir: &Path, preset: &str) -> Self {
         let (image, n_points) = if preset == "paper" {
             ((480, 640), 12_800)
@@ -805,7 +806,7 @@ mod tests {
             progress: false,
             seed: 3,
             bn_recal_batches: 2,
-            ..Ffb6dTrainOptions::new(&ds, &objects_dir, &root.join("a"), "tiny")
+            ..Ffb6dTrainOptions::new(&ds, &objects_dir, &root.join("a"), "ffb6d-tiny")
         };
         // Background paste keeps every object pixel and changes the background.
         {

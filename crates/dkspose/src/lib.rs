@@ -29,6 +29,8 @@
 //! (`x_cam = R·x_model + t`), metres everywhere (millimetres only in BOP files), OpenCV
 //! camera frame, pixel centres at integers, images row-major H×W.
 
+#![warn(missing_docs)]
+
 use std::path::PathBuf;
 
 pub mod objects;
@@ -66,33 +68,74 @@ pub enum Error {
     Vote(#[from] hough_vote::VoteError),
     /// A file could not be read or written.
     #[error("{}: {source}", path.display())]
-    File { path: PathBuf, source: std::io::Error },
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What the operating system said.
+        source: std::io::Error,
+    },
     /// A JSON file could not be parsed or written.
     #[error("{}: invalid JSON: {source}", path.display())]
-    Json { path: PathBuf, source: serde_json::Error },
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// What the parser said.
+        source: serde_json::Error,
+    },
     /// A file or directory is readable but its content is unusable.
     #[error("{}: {problem}", path.display())]
-    Invalid { path: PathBuf, problem: String },
+    Invalid {
+        /// The file or directory.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
     /// An object set packed without meshes was asked for one (ICP, VSD, rendering).
     #[error(
         "{} is missing: this object set ships without meshes; give the directory of the \
          objects' meshes (e.g. YCB-Video's models/, <name>/textured.obj) with --meshes",
         path.display()
     )]
-    MeshesNotShipped { path: PathBuf },
+    MeshesNotShipped {
+        /// The mesh file that was looked for.
+        path: PathBuf,
+    },
     /// A frame cannot be prepared (sizes, masks, ids, no valid depth).
     #[error("scene {scene_id} image {im_id}: {problem}")]
-    Frame { scene_id: u32, im_id: u32, problem: String },
+    Frame {
+        /// Scene of the frame.
+        scene_id: u32,
+        /// Image of the frame within its scene.
+        im_id: u32,
+        /// What is wrong.
+        problem: String,
+    },
     /// A model's object is not among a dataset's objects.
     #[error(
         "object {obj_id} ({name}) of the model's set {} is not in the dataset's objects {}",
         model_dir.display(),
         dataset_dir.display()
     )]
-    ObjectNotInDataset { obj_id: u32, name: String, model_dir: PathBuf, dataset_dir: PathBuf },
+    ObjectNotInDataset {
+        /// The object's id.
+        obj_id: u32,
+        /// Its name in the model's set.
+        name: String,
+        /// The model's objects directory.
+        model_dir: PathBuf,
+        /// The dataset's objects directory.
+        dataset_dir: PathBuf,
+    },
     /// A model and a dataset give one object id different names.
     #[error("object id {obj_id}: the model calls it '{model_name}', the dataset '{dataset_name}'")]
-    ObjectNameMismatch { obj_id: u32, model_name: String, dataset_name: String },
+    ObjectNameMismatch {
+        /// The object's id.
+        obj_id: u32,
+        /// Its name in the model's set.
+        model_name: String,
+        /// Its name in the dataset's set.
+        dataset_name: String,
+    },
     /// A checkpoint predicts other classes or keypoints than its object set has.
     #[error(
         "{}: network has {net_classes} classes / {net_kps} keypoints, object set {} has \
@@ -101,11 +144,17 @@ pub enum Error {
         objects.display()
     )]
     NetworkMismatch {
+        /// The checkpoint.
         checkpoint: PathBuf,
+        /// Classes the network predicts (background included).
         net_classes: usize,
+        /// Keypoints per object the network predicts.
         net_kps: usize,
+        /// The object set's directory.
         objects: PathBuf,
+        /// Classes of the object set (background included).
         obj_classes: usize,
+        /// Keypoints per object of the object set.
         obj_kps: usize,
     },
 }

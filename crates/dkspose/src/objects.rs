@@ -20,7 +20,9 @@ use crate::{Error, Result};
 /// One object of the set.
 #[derive(Debug, Clone)]
 pub struct ObjectEntry {
+    /// The object's id (BOP `obj_id`, YCB-Video class index).
     pub obj_id: u32,
+    /// The object's name (e.g. `025_mug`; `obj_000001` when none is given).
     pub name: String,
     /// Evaluated with ADD-S in ADD(S) (symmetric object).
     pub symmetric: bool,
@@ -31,7 +33,9 @@ pub struct ObjectEntry {
     /// Model points used by the metrics (m): every vertex of the model (ADD-S and MSSD
     /// search them with a KD-tree), as the BOP toolkit and FFB6D evaluate.
     pub metric_points: Vec<Vector3<f64>>,
+    /// Diameter and extent of the model (BOP `models_info.json`, m).
     pub info: ModelInfo,
+    /// The model's mesh (m, model frame); empty when the set was loaded without meshes.
     pub mesh: Mesh,
 }
 
@@ -39,7 +43,9 @@ pub struct ObjectEntry {
 /// `entries[c - 1]`.
 #[derive(Debug, Clone)]
 pub struct ObjectSet {
+    /// The objects directory the set was loaded from.
     pub dir: PathBuf,
+    /// The objects in class order.
     pub entries: Vec<ObjectEntry>,
 }
 

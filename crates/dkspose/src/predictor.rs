@@ -18,6 +18,7 @@ use crate::Result;
 /// One estimated object pose.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PoseEstimate {
+    /// The object's id (see [`crate::ObjectEntry::obj_id`]).
     pub obj_id: u32,
     /// Model → camera, metres.
     pub pose: Pose,
@@ -53,7 +54,9 @@ pub fn flag_estimates(objects: &ObjectSet, k: &dks_geom::Intrinsics, est: &mut [
 /// Inference settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PredictorConfig {
+    /// Preprocessing of the compact network (an FFB6D checkpoint brings its own).
     pub prep: PrepConfig,
+    /// Voting (FBP, MeanShift, instances).
     pub vote: VoteConfig,
     /// Seed of the point sampling.
     pub seed: u64,
@@ -142,7 +145,9 @@ pub struct Predictor {
     /// Input sizes of an FFB6D network (the sizes it was trained at); `None` for the
     /// compact network, whose input sizes are [`PredictorConfig::prep`].
     pub ffb6d_prep: Option<Ffb6dPrepConfig>,
+    /// The objects the network was trained for, in its class order.
     pub objects: ObjectSet,
+    /// Inference settings.
     pub cfg: PredictorConfig,
 }
 

@@ -13,6 +13,7 @@ use crate::{Error, Result};
 
 /// ImageNet mean and standard deviation used to normalise the network's RGB input.
 pub const RGB_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// See [`RGB_MEAN`].
 pub const RGB_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 /// How a frame becomes a network sample.
@@ -24,6 +25,7 @@ pub struct PrepConfig {
     pub knn_k: usize,
     /// Network image size (H × W); frames of another size are resampled.
     pub img_height: usize,
+    /// See `img_height`.
     pub img_width: usize,
     /// Points farther than this (m) are not sampled.
     pub max_depth: f32,
@@ -72,7 +74,9 @@ pub fn resize_rgb(img: &Rgb8, w: usize, h: usize) -> Rgb8 {
 /// `frame.gt` (or `usize::MAX`), for every sampled point.
 #[derive(Debug, Clone)]
 pub struct PointTargets {
+    /// Class per point (0 = background).
     pub labels: Vec<u32>,
+    /// Index in `frame.gt` of each point's instance (`usize::MAX` for background).
     pub instance: Vec<usize>,
 }
 

@@ -21,6 +21,7 @@ pub struct Ffb6dPrepConfig {
     pub k_n: usize,
     /// Network image size H × W (multiples of 8); frames are resampled to it.
     pub height: usize,
+    /// See `height`.
     pub width: usize,
 }
 

@@ -14,6 +14,27 @@
 //! sampling, normals and farthest point sampling are in `point-sampling`, on which this
 //! crate builds. Conventions: metres, OpenCV camera frame, pixel centres at integers,
 //! images row-major H×W. No file I/O.
+//!
+//! # How the searches work
+//!
+//! - `grid_knn`: points bucketed by image position; the self k-NN rows and the k > 1
+//!   rows use one window of cells per query, sized from the previous query and accepted
+//!   only when the k-th distance's bound window lies inside it (else a ring search);
+//!   many-query 1-NN cases use a tiled search with f32 screening and f64 re-ranking.
+//! - `organized`: searches straight on the organised stride-s pixel grids of the fusion
+//!   indices — point → k nearest pixels by growing windows (queries walked in 8×8 tiles
+//!   carrying the previous window and threshold), pixel → nearest point by scattering
+//!   the points — each checked against an exact bound with a fallback to the binned
+//!   index. `voxel_knn`: an exact quadtree pixel → point 1-NN.
+//! - `kbest`: the one shared exact top-k every search ranks its candidates with
+//!   (distance in f64 `total_cmp` order, then ascending index, the query itself first).
+//! - `pack`: the AVX-512 kernels (window candidates left-packed within a threshold, the
+//!   ranked top-k, the scatter of one window block); other CPUs run the scalar loops,
+//!   the sort and the AVX2 or baseline copy of the row update.
+//! - `pyramid`: all searches of a frame are the tasks of one `rayon::scope`; grids
+//!   build their coordinate planes and scatter certificates before the scope (a thread
+//!   waiting on a `OnceLock` sits outside rayon); a grid whose stride is a multiple of a
+//!   smaller one's is copied from it.
 
 mod kbest;
 mod pack;

@@ -14,6 +14,8 @@
 //! The public API speaks plain Rust types (`Vec<f32>`, arrays, paths); candle stays
 //! inside. Units: metres, camera frame; offsets are point − target.
 
+#![warn(missing_docs)]
+
 mod dks;
 mod error;
 mod host;

@@ -101,6 +101,7 @@ pub struct ObjectVote {
 
 /// Input errors of [`vote_objects`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum VoteError {
     /// An input array does not have the length implied by `xyz.len()` and `n_kps`.
     #[error("{what} has {got} entries, expected {expected}")]

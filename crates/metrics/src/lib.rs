@@ -28,6 +28,7 @@ pub use vsd::{ar_vsd, sphere_projections_overlap, vsd, vsd_taus, vsd_thresholds,
 
 /// Errors of the fallible constructors in this crate.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum MetricsError {
     /// The point set is empty.
     #[error("empty point set")]

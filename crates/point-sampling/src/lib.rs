@@ -50,6 +50,7 @@ impl PointCloud {
 
 /// Errors of the sampling functions.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum SampleError {
     /// The depth buffer length is not `width·height`.
     #[error("depth map holds {got} values, expected {width}×{height} = {expected}")]

@@ -6,6 +6,7 @@ use nalgebra::{Matrix6, Rotation3, Vector3, Vector6};
 
 /// Why [`SceneCloud::new`] or [`refine_icp`] failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum IcpError {
     /// `points` and `normals` differ in length.
     #[error("scene has {points} points but {normals} normals")]

@@ -50,6 +50,7 @@ impl std::fmt::Display for PointSet {
 
 /// Why a rigid fit could not be computed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum FitError {
     /// `model`, `scene` (and `weights`, when given) differ in length.
     #[error("length mismatch: {model} model points, {scene} scene points, {weights:?} weights")]

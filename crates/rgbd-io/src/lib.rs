@@ -52,6 +52,7 @@ pub use ycb::{read_meta, YcbMeta};
 
 /// Errors of this crate. The `Display` text always starts with the file path.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum IoError {
     /// The file (or directory) does not exist.
     #[error("{}: file not found", path.display())]

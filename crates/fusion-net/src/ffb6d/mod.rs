@@ -9,6 +9,27 @@
 //!
 //! Units: point coordinates in metres (camera frame), RGB 0..255 in
 //! [`Ffb6dMode::Ffb6dCompatible`]; offsets predicted in metres.
+//!
+//! # Kernels
+//!
+//! candle's CPU ops are slow or missing for some of FFB6D's layers, so the crate has
+//! its own, each tested against the same maths from generic candle ops:
+//! - `host.rs` (crate root): the one f32/f64 dispatch of the custom ops (`FloatOp` /
+//!   `Float<O>` for candle's `CustomOp1/2/3`, `InplaceKernel` for Adam's in-place
+//!   updates), so each kernel is written once;
+//! - `gemm.rs`: GEMM on strided views of host slices (the `gemm` crate behind candle's
+//!   matmul, AVX-512 variants on), and the 1×1 convolution as one op on it;
+//! - `conv.rs`: 3×3 / 7×7 conv — stride-1 convs on large maps as k² GEMMs on shifted
+//!   views of the padded input (no im2col), the others im2col + one GEMM per sample;
+//! - `bn.rs`: BatchNorm as one op (train: f64 batch statistics, analytic backward;
+//!   eval: folded scale and shift), with the following ReLU / LeakyReLU fused;
+//! - `ops.rs`: exact replacements for candle's gaps (bilinear resize and adaptive
+//!   pooling as matmuls, first-max max-pool, mixed-parity stride-2 conv).
+//!
+//! A fresh network (`WeightSource::Random`) draws He-uniform weights, except the last
+//! conv of the two offset heads at 1 % of that scale, so training starts from
+//! centimetre-scale offsets. In clean mode the offset heads' raw outputs are in
+//! decimetres ([`CLEAN_OFFSET_UNIT_M`]); the forward returns metres in both modes.
 
 mod bn;
 mod fused;
@@ -130,13 +151,14 @@ impl Ffb6dConfig {
         }
     }
 
-    /// A preset by name: `"paper"` or `"tiny"`.
+    /// A preset by name: `"paper"` or `"ffb6d-tiny"` (also accepted as `"tiny"`, the
+    /// name runs made before the compact network's `tiny` preset was told apart).
     pub fn preset(name: &str, n_classes: usize) -> Result<Self, NetError> {
         match name {
             "paper" => Ok(Self::paper(n_classes)),
-            "tiny" => Ok(Self::tiny(n_classes)),
+            "ffb6d-tiny" | "tiny" => Ok(Self::tiny(n_classes)),
             _ => Err(NetError::Config(format!(
-                "unknown FFB6D preset '{name}' (expected 'paper' or 'tiny')"
+                "unknown FFB6D preset '{name}' (expected 'paper' or 'ffb6d-tiny')"
             ))),
         }
     }

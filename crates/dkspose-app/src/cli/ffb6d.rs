@@ -18,8 +18,9 @@ pub struct Ffb6dTrainArgs {
     /// Object set directory (`dkspose objects`).
     #[arg(long)]
     pub objects: PathBuf,
-    /// Network preset: tiny (120×160, 1,536 points) or paper (480×640, 12,800).
-    #[arg(long, default_value = "tiny")]
+    /// Network preset: ffb6d-tiny (120×160, 1,536 points; `tiny` is accepted too) or
+    /// paper (480×640, 12,800).
+    #[arg(long, default_value = "ffb6d-tiny")]
     pub preset: String,
     /// Run directory (checkpoints, log.jsonl, loss.png, configs).
     #[arg(long)]
