@@ -65,3 +65,44 @@ fn shipped_model_on_the_real_ycbv_frames() {
     assert!(found.len() >= 3, "found {} instances: {found:?}", found.len());
     assert!(found.iter().all(|d| *d < 0.02), "ADD-S (m) {found:?}");
 }
+
+/// The user's first command: `dkspose predict --model ycbv-synth` on a real frame's
+/// files, with no meshes (the model ships without them) and no training step.
+#[test]
+fn predict_runs_the_shipped_model_on_a_real_frame_without_meshes() {
+    let ycb = shared_ycb();
+    let frame = ycb.join("data/0000");
+    let out = std::env::temp_dir().join(format!("dkspose-shipped-{}.csv", std::process::id()));
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_dkspose"))
+        .current_dir(root())
+        .args(["predict", "--model", "ycbv-synth", "--rgb"])
+        .arg(frame.join("000001-color.png"))
+        .arg("--depth")
+        .arg(frame.join("000001-depth.png"))
+        .args(["--camera", "data/cameras/ycbv-camera1.json", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "predict failed: {}", String::from_utf8_lossy(&st.stderr));
+    let csv = std::fs::read_to_string(&out).unwrap();
+    let _ = std::fs::remove_file(&out);
+    // docs/sim-to-real.md: the mug (YCB-Video class 14) is among the poses, within 2 cm.
+    let gt_t_mm = mug_translation_mm(&ycb);
+    let mug = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .find(|f| f.get(2) == Some(&"14"))
+        .unwrap_or_else(|| panic!("no mug in\n{csv}"));
+    let t: Vec<f64> = mug[5].split_whitespace().map(|v| v.parse().unwrap()).collect();
+    let d = (0..3).map(|i| (t[i] - gt_t_mm[i]).powi(2)).sum::<f64>().sqrt();
+    assert!(d < 20.0, "mug centre {d:.1} mm from the ground truth: {t:?} vs {gt_t_mm:?}");
+}
+
+/// The mug's ground-truth translation (mm) in real frame 0000/000001.
+fn mug_translation_mm(ycb: &Path) -> [f64; 3] {
+    let ds = rgbd_io::YcbDataset::open(ycb).unwrap();
+    let f = ds.load_ycb_frame(&rgbd_io::ycb::YcbFrameId::Real { video: 0, frame: 1 }).unwrap();
+    let g = f.gt.iter().find(|g| g.obj_id == 14).expect("the mug is in the frame");
+    std::array::from_fn(|i| g.pose.t[i] * 1000.0)
+}

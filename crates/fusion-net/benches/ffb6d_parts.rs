@@ -10,7 +10,8 @@
 //!   points, train step on 2,048 points.
 //!
 //! `cargo bench -p fusion-net --bench ffb6d_parts` (about 5 min on 2 cores). The full
-//! network at `paper` is too slow for criterion: `examples/ffb6d_step.rs -- paper 3 1`.
+//! network at `paper` is too slow for criterion: `cargo run --release -p fusion-net
+//! --example profile -- step paper 3 1`.
 
 use std::time::Duration;
 

@@ -249,7 +249,14 @@ pub(crate) fn cmd_predict(a: &PredictArgs) -> Result<()> {
             format!("no objects/ beside {}: give --objects", checkpoint.display())
         })?,
     };
-    let objects = ObjectSet::load_with_meshes(&objects_dir, a.meshes.as_deref())
+    // Meshes are needed only by ICP and the overlay: a model shipped without them
+    // (ycbv-synth) predicts from its keypoints alone.
+    let how = match (&a.meshes, a.icp || a.overlay.is_some()) {
+        (Some(m), _) => dkspose::Meshes::From(m),
+        (None, true) => dkspose::Meshes::Here,
+        (None, false) => dkspose::Meshes::NotNeeded,
+    };
+    let objects = ObjectSet::load_with(&objects_dir, how)
         .with_context(|| format!("loading objects from {}", objects_dir.display()))?;
     let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
     let vote = VoteConfig {

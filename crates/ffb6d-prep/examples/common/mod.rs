@@ -1,5 +1,5 @@
-//! The real YCB-Video frame 0000/000001 the profiling examples and the `ffb6d_prep`
-//! benches run on (not an example itself).
+//! The real YCB-Video frame 0000/000001 the `profile` example and the `ffb6d_prep`
+//! bench run on (not an example itself).
 
 use dks_geom::{DepthMap, Intrinsics, Rgb8};
 

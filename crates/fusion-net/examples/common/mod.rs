@@ -1,11 +1,19 @@
-//! Helpers shared by the fusion-net examples (each includes this file with `mod common;`;
-//! not every example uses every helper).
-#![allow(dead_code)]
+//! Helpers of the `profile` example (not an example itself).
 
 use candle_core::{DType, Device};
 use fusion_net::ffb6d::synthetic::random_sample;
 use fusion_net::ffb6d::train::{Ffb6dBatch, Ffb6dTrainConfig, Ffb6dTrainer};
 use fusion_net::ffb6d::{Ffb6d, Ffb6dConfig, WeightSource};
+
+/// This process's user + system CPU time in ms (`/proc/self/stat`, 100 Hz ticks;
+/// 0 where unreadable): on a loaded machine the wall clock shows the share of the
+/// cores the run got, the CPU time the work done.
+pub fn cpu_ms() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let f: Vec<&str> = s.rsplit(')').next().unwrap_or("").split_whitespace().collect();
+    let t = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (t(11) + t(12)) * 10.0
+}
 
 /// The median of the timings `v` (the upper middle one for an even count); `v` must not
 /// be empty.
