@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What each randomisation of the ycbv-synth recipe buys, at a reduced budget: one
-# training per variant with one thing switched off, all with the same seed and the same
+# training per variant with one thing switched off (or, for depth-only, colour input), all with the same seed and the same
 # number of steps, each evaluated (with --icp) on the recipe's held-out renders and on
 # the real YCB-Video frames of ../shared (test only: nothing is chosen on them).
 #
@@ -36,14 +36,15 @@ synth ycbv test 40 2 999 --preset ycbv
 synth nosensor train 600 5 1 --preset ycbv --sensor off
 synth plainscene train 600 5 1 --preset plain --sensor structured-light
 printf '0000/000001\n0000/000002\n' > "$out/real-list.txt"
-# variant  dataset  augmentation
-variants="full:ycbv:strong no-sensor-model:nosensor:strong basic-augment:ycbv:basic plain-scenes:plainscene:strong"
+# variant  dataset  augmentation  [extra train flag]
+variants="full:ycbv:strong no-sensor-model:nosensor:strong basic-augment:ycbv:basic plain-scenes:plainscene:strong depth-only:ycbv:strong:--depth-only"
 for v in $variants; do
-    IFS=: read -r name data aug <<< "$v"
+    IFS=: read -r name data aug extra <<< "$v"
     run=$out/$name
     [ -f "$run/.done" ] && continue
+    # shellcheck disable=SC2086 # $extra is one optional flag
     $bin train --dataset "$out/ds-$data" --objects "$objects" --out "$run/run" --steps "$steps" \
-        --batch 4 --augment "$aug" --net base --ckpt-every 250 --seed 1 --resume --quiet
+        --batch 4 --augment "$aug" --net base --ckpt-every 250 --seed 1 --resume --quiet $extra
     ck=$run/run/model.safetensors
     $bin eval --dataset "$out/ds-ycbv" --objects "$objects" --checkpoint "$ck" --icp \
         --out "$run/eval-held" --quiet

@@ -304,7 +304,16 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         let st: RunState = serde_json::from_str(&text).map_err(|e| {
             crate::data_err(format!("{}: invalid run state: {e}", state_path.display()))
         })?;
-        (Model::load(&ckpt)?, st.step, st.elapsed_s)
+        let model = Model::load(&ckpt)?;
+        if model.config().color != opts.prep.color {
+            return Err(crate::data_err(format!(
+                "{}: the run was trained {} colour; resume it {}",
+                ckpt.display(),
+                if model.config().color { "with" } else { "without" },
+                if model.config().color { "without --depth-only" } else { "with --depth-only" }
+            )));
+        }
+        (model, st.step, st.elapsed_s)
     } else {
         let net = opts.net.clone().unwrap_or_else(|| {
             let mut n = NetConfig::tiny(objects.n_classes());
@@ -312,6 +321,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             n.knn_k = opts.prep.knn_k;
             n
         });
+        // The checkpoint records whether the network sees colour, so eval and predict
+        // prepare frames the way it was trained.
+        let net = NetConfig { color: opts.prep.color, ..net };
         (Model::new(net, opts.seed)?, 0, 0.0)
     };
     let n_params = model.n_params();

@@ -135,6 +135,32 @@ fn smoke_train_few_steps_then_evaluate() {
     assert!((0.0..=100.0).contains(&seg.miou) && (0.0..=100.0).contains(&seg.background));
 }
 
+/// `train --depth-only`: the checkpoint records that the network takes no colour, the
+/// predictor prepares frames without it, and resuming with colour is refused.
+#[test]
+fn a_depth_only_run_predicts_without_colour() {
+    let (objects_dir, ds_root) = fixture();
+    let out = tmp("depth-only-run");
+    let prep = PrepConfig { n_points: 256, color: false, ..PrepConfig::tiny() };
+    let opts = TrainOptions {
+        prep,
+        ..common::tiny_train_options(ds_root.clone(), objects_dir.clone(), out.clone(), 2)
+    };
+    let s = train(&opts).unwrap();
+    let objects = ObjectSet::load(objects_dir).unwrap();
+    // The caller's PredictorConfig says colour; the checkpoint overrides it.
+    let predictor = Predictor::new(&s.checkpoint, objects, PredictorConfig::default()).unwrap();
+    assert!(!predictor.cfg.prep.color);
+    let frame = BopDataset::open(ds_root).unwrap().load_frame("train", 0, 0).unwrap();
+    let p = predictor.prepare(&frame).unwrap();
+    assert!(p.compact_sample().unwrap().rgb.iter().all(|&x| x == 0.0));
+    predictor.predict(&frame).unwrap();
+    let with_colour =
+        TrainOptions { resume: true, steps: 3, prep: PrepConfig { color: true, ..prep }, ..opts };
+    let e = train(&with_colour).unwrap_err().to_string();
+    assert!(e.contains("without colour"), "{e}");
+}
+
 #[test]
 fn fps8_weights_mark_the_points_nearest_the_mesh_keypoints() {
     let (objects_dir, ds_root) = fixture();

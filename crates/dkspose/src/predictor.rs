@@ -163,7 +163,11 @@ impl Predictor {
             (PoseNet::Compact(_), k) => (
                 None,
                 PredictorConfig {
-                    prep: PrepConfig { knn_k: k.unwrap_or(cfg.prep.knn_k), ..cfg.prep },
+                    prep: PrepConfig {
+                        knn_k: k.unwrap_or(cfg.prep.knn_k),
+                        color: network.uses_color(),
+                        ..cfg.prep
+                    },
                     ..cfg
                 },
             ),

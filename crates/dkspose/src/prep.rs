@@ -29,12 +29,27 @@ pub struct PrepConfig {
     pub img_width: usize,
     /// Points farther than this (m) are not sampled.
     pub max_depth: f32,
+    /// Feed colour to the network. `false` (depth-only input): the network image and
+    /// the points' colour channels are zeros, whatever the frame's RGB.
+    #[serde(default = "yes")]
+    pub color: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl PrepConfig {
     /// The `tiny` preset: 120×160 images, 1,024 points, k = 16.
     pub fn tiny() -> Self {
-        PrepConfig { n_points: 1024, knn_k: 16, img_height: 120, img_width: 160, max_depth: 3.0 }
+        PrepConfig {
+            n_points: 1024,
+            knn_k: 16,
+            img_height: 120,
+            img_width: 160,
+            max_depth: 3.0,
+            color: true,
+        }
     }
 }
 
@@ -208,9 +223,11 @@ pub fn prepare(
     let img = resize_rgb(&frame.rgb, cfg.img_width, cfg.img_height);
     let hw = cfg.img_width * cfg.img_height;
     let mut rgb = vec![0f32; 3 * hw];
-    for i in 0..hw {
-        for c in 0..3 {
-            rgb[c * hw + i] = (img.data[i * 3 + c] as f32 / 255.0 - RGB_MEAN[c]) / RGB_STD[c];
+    if cfg.color {
+        for i in 0..hw {
+            for c in 0..3 {
+                rgb[c * hw + i] = (img.data[i * 3 + c] as f32 / 255.0 - RGB_MEAN[c]) / RGB_STD[c];
+            }
         }
     }
     let sx = cfg.img_width as f64 / frame.depth.width as f64;
@@ -229,7 +246,7 @@ pub fn prepare(
     let mut points = Vec::with_capacity(n * 9);
     for i in 0..n {
         points.extend_from_slice(&cloud.xyz[i]);
-        points.extend_from_slice(&cloud.rgb[i]);
+        points.extend_from_slice(if cfg.color { &cloud.rgb[i] } else { &[0.0; 3] });
         points.extend_from_slice(&cloud.normals[i]);
     }
     let mut sample = Sample {
@@ -284,4 +301,52 @@ pub fn fps8_weights(
     let selected = dks_select::nearest_points(&p.xyz, &group, &targets);
     let fg: Vec<bool> = t.labels.iter().map(|&l| l > 0).collect();
     Ok(dks_select::loss_weights(p.xyz.len(), &selected, &fg, cfg))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 32×24 frame of a tilted plane 0.5–0.6 m away with a colour gradient.
+    fn frame() -> Frame {
+        let k = Intrinsics { fx: 40.0, fy: 40.0, cx: 15.5, cy: 11.5, width: 32, height: 24 };
+        let mut depth = dks_geom::DepthMap::new(32, 24);
+        let mut rgb = Rgb8::new(32, 24);
+        for v in 0..24 {
+            for u in 0..32 {
+                depth.data[v * 32 + u] = 0.5 + 0.003 * u as f32;
+                rgb.data[(v * 32 + u) * 3..][..3].copy_from_slice(&[
+                    (8 * u) as u8,
+                    (10 * v) as u8,
+                    200,
+                ]);
+            }
+        }
+        Frame { scene_id: 0, im_id: 0, rgb, depth, intrinsics: k, gt: Vec::new() }
+    }
+
+    #[test]
+    fn depth_only_input_has_no_colour_and_the_same_geometry() {
+        let objects = ObjectSet { dir: "objects".into(), entries: Vec::new() };
+        let cfg = PrepConfig {
+            n_points: 64,
+            knn_k: 4,
+            img_height: 12,
+            img_width: 16,
+            ..PrepConfig::tiny()
+        };
+        let with = prepare(&frame(), &objects, &cfg, false, 3).unwrap();
+        let without =
+            prepare(&frame(), &objects, &PrepConfig { color: false, ..cfg }, false, 3).unwrap();
+        let (a, b) = (with.compact_sample().unwrap(), without.compact_sample().unwrap());
+        assert!(a.rgb.iter().any(|&x| x != 0.0));
+        assert!(b.rgb.iter().all(|&x| x == 0.0), "the depth-only image must be zeros");
+        for (pa, pb) in a.points.chunks_exact(9).zip(b.points.chunks_exact(9)) {
+            assert_eq!(pa[..3], pb[..3], "same points");
+            assert_eq!(pa[6..], pb[6..], "same normals");
+            assert_eq!(pb[3..6], [0.0; 3], "no point colour");
+        }
+        assert!(a.points.chunks_exact(9).any(|p| p[3..6] != [0.0; 3]));
+        assert_eq!((a.pix.clone(), a.knn.clone()), (b.pix.clone(), b.knn.clone()));
+    }
 }

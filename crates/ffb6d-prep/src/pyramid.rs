@@ -277,7 +277,7 @@ impl IndexPyramid {
             match grid_of(s).1 {
                 // The direct window search (queries in tiles, guesses carried) is as
                 // fast as the binned window search on every grid and saves binning it
-                // (YCB-Video frame, `profile stages`, load ~6: 3,200 × 16-NN at stride 4:
+                // (YCB-Video frame, `prep_profile stages`, load ~6: 3,200 × 16-NN at stride 4:
                 // 5.5 vs 5.5 + 1.3 binning CPU-ms; at stride 2: 6.0 vs 9.5 + 2.5).
                 GridIndex::Organized(o) => o.knn_rows(pts, cfg.k).map_err(to_err),
                 GridIndex::Binned(b) => Ok(knn_rows(b, pts, cfg.k)),
@@ -296,7 +296,7 @@ impl IndexPyramid {
             }
             // The image quadtree wins with many pixels per point (on the YCB-Video
             // frame: 96 per point, 1.4× faster; at 24 per point the projected ring
-            // search is as fast or faster, `profile stages`).
+            // search is as fast or faster, `prep_profile stages`).
             if grid.len() < 50 * n_points[l] {
                 return Ok(knn_rows(&level_idx[l], grid, 1));
             }
@@ -393,7 +393,7 @@ enum GridIndex<'a> {
 }
 
 /// Scatter window of the pixel → point 1-NN in units of the mean point spacing over
-/// the valid pixels (YCB-Video frame, `profile knn pyramid`: 1.0 → 74.5, 1.5 → 70.5,
+/// the valid pixels (YCB-Video frame, `prep_profile knn pyramid`: 1.0 → 74.5, 1.5 → 70.5,
 /// 2.0 → 78.5 CPU-ms per pyramid).
 const P2R_WINDOW_FACTOR: f64 = 1.5;
 

@@ -4,7 +4,7 @@
 //!
 //! `cargo bench -p fusion-net --bench ffb6d`. The `paper` preset (480×640, 12,800
 //! points) takes tens of seconds per step on CPU; time it with
-//! `cargo run --release -p fusion-net --example profile -- step paper`.
+//! `cargo run --release -p fusion-net --example net_profile -- step paper`.
 
 use candle_core::{DType, Device};
 use criterion::{criterion_group, criterion_main, Criterion};

@@ -11,7 +11,7 @@
 //!
 //! `cargo bench -p fusion-net --bench ffb6d_parts` (about 5 min on 2 cores). The full
 //! network at `paper` is too slow for criterion: `cargo run --release -p fusion-net
-//! --example profile -- step paper 3 1`.
+//! --example net_profile -- step paper 3 1`.
 
 use std::time::Duration;
 

@@ -111,6 +111,15 @@ impl PoseNet {
         }
     }
 
+    /// Whether the network takes colour (`false`: a depth-only compact network, see
+    /// [`crate::compact::NetConfig::color`]).
+    pub fn uses_color(&self) -> bool {
+        match self {
+            PoseNet::Compact(m) => m.config().color,
+            PoseNet::Ffb6d(_) => true,
+        }
+    }
+
     /// The FFB6D network's configuration, `None` for the compact network.
     pub fn ffb6d_config(&self) -> Option<&Ffb6dConfig> {
         match self {

@@ -62,6 +62,10 @@ pub(crate) struct TrainArgs {
     /// Network size: `tiny` (153 k parameters) or `base` (wider, 4 stages).
     #[arg(long, default_value = "tiny", value_parser = ["tiny", "base"])]
     net: String,
+    /// Depth-only input: the network sees no colour (image and point colours are
+    /// zeros), only points and normals; recorded in the checkpoint.
+    #[arg(long)]
+    depth_only: bool,
     #[arg(long)]
     quiet: bool,
 }
@@ -129,7 +133,7 @@ pub(crate) struct EvalArgs {
 }
 
 pub(crate) fn cmd_train(a: &TrainArgs) -> Result<()> {
-    let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
+    let prep = PrepConfig { n_points: a.points, color: !a.depth_only, ..PrepConfig::tiny() };
     let opts = TrainOptions {
         dataset: a.dataset.clone(),
         split: a.split.clone(),

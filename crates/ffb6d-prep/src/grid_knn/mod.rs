@@ -96,11 +96,11 @@ pub fn knn_brute_force(
 /// Many 1-NN queries per point (FFB6D's pixel → point searches) use the tiled search
 /// ([`knn_rows_tiled`]), other 1-NN queries one ring search each ([`knn_rows_ring`]),
 /// k > 1 one window per query ([`knn_rows_window`]). On the YCB-Video frame
-/// (`examples/profile.rs stages`, `knn self16window` vs `self16ring`) the window search wins
+/// (`examples/prep_profile.rs stages`, `knn self16window` vs `self16ring`) the window search wins
 /// for k = 16 (12,800 × 16 self-query: 16–18 vs 28–30 CPU-ms; 3,200 × 16 in the
 /// stride-4 grid: 6 vs 8.5) and loses for k = 1 (12,800 × 1 in 3,200 points: 7 vs
 /// 4). All give the same rows. With the fast path of sets without unbinned points
-/// (`query_window_fast`) the 12,800 × 16 self-query takes 14 CPU-ms (`profile stages`,
+/// (`query_window_fast`) the 12,800 × 16 self-query takes 14 CPU-ms (`prep_profile stages`,
 /// 2 threads, load ~3; 18 before, same run).
 pub fn knn_rows(index: &ProjectedIndex, queries: &[[f32; 3]], k: usize) -> Vec<u32> {
     if k <= 1 && queries.len() >= 5 * index.len() {

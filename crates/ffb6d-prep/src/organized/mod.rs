@@ -11,7 +11,7 @@
 //!   point) visits the grid pixels whose nominal position lies in a window around the
 //!   query's projection, the queries taken in 8 × 8-pixel tiles so that each one's
 //!   window and distance threshold come from its predecessor (YCB-Video frame,
-//!   `profile stages`, load ~3: 3,200 × 16-NN at stride 2: 8.0 → 5.5 CPU-ms, at
+//!   `prep_profile stages`, load ~3: 3,200 × 16-NN at stride 2: 8.0 → 5.5 CPU-ms, at
 //!   stride 4: 7.0 → 5.0);
 //! * [`OrganizedGrid::nn_of_points`] (FFB6D's `p2r`: the nearest point of each grid
 //!   pixel) scatters every point to the grid pixels within a window around its

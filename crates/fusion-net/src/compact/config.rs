@@ -37,6 +37,15 @@ pub struct NetConfig {
     /// that object-sized distances (≈ 0.1 m) become O(1); the offset heads' raw outputs
     /// are divided by it (so they are in units of 1/xyz_scale m).
     pub xyz_scale: f32,
+    /// Whether the network sees colour. `false`: a depth-only network, whose input
+    /// image and point colours the preprocessing zeroes (at training and inference).
+    /// Checkpoints written before this field existed saw colour.
+    #[serde(default = "yes")]
+    pub color: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl NetConfig {
@@ -54,6 +63,7 @@ impl NetConfig {
             feat_dim: 128,
             head_hidden: 64,
             xyz_scale: 10.0,
+            color: true,
         }
     }
 

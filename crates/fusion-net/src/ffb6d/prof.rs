@@ -67,7 +67,7 @@ pub(crate) fn scope(name: &'static str) -> Scope {
 /// iterations between ops; on a 2-core machine this competes with the rayon pool
 /// that runs the GEMMs and the custom ops, and under load the spinning thread waits
 /// for a descheduled worker. Measured on the tiny preset (B = 2, 120×160, load ≈ 6.5):
-/// train step 8160 ms with the pool vs 2548 ms without (`examples/profile.rs step`).
+/// train step 8160 ms with the pool vs 2548 ms without (`examples/net_profile.rs step`).
 /// GEMMs and the custom ops keep their rayon parallelism.
 pub fn prefer_inline_elementwise() {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {

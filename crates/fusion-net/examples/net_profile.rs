@@ -30,7 +30,7 @@
 //! `step`, `parts` and `ops` disable candle's element-wise barrier pool first
 //! (`prof::prefer_inline_elementwise`); set `CANDLE_NUM_THREADS=2` to keep it.
 //!
-//! Run: `cargo run --release -p fusion-net --example profile -- <subcommand> [args]`,
+//! Run: `cargo run --release -p fusion-net --example net_profile -- <subcommand> [args]`,
 //! e.g. `-- net-timing 7 --train`.
 
 use std::time::Instant;
@@ -44,7 +44,7 @@ use common::median;
 /// The subcommands' result: any error, printed by `main`.
 type AnyResult<T = ()> = Result<T, Box<dyn std::error::Error>>;
 
-const USAGE: &str = "usage: profile <subcommand> [args]
+const USAGE: &str = "usage: net_profile <subcommand> [args]
 subcommands:
   net-timing [runs] [--train]        FFB6D at the parity fixture's size
   step [tiny|paper] [runs] [batch] [HxWxN]

@@ -23,7 +23,7 @@
 //! former system-allocator variant of `min` is gone). These are profilers; the timing
 //! of record is the criterion bench (`cargo bench -p ffb6d-prep --bench ffb6d_prep`).
 //!
-//! Run: `cargo run --release -p ffb6d-prep --example profile -- <subcommand> [args]`
+//! Run: `cargo run --release -p ffb6d-prep --example prep_profile -- <subcommand> [args]`
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // profiling tool on fixed files
 
@@ -36,7 +36,7 @@ use ffb6d_prep::{prepare_ffb6d, Ffb6dConfig};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-const USAGE: &str = "usage: profile <subcommand> [args]
+const USAGE: &str = "usage: prep_profile <subcommand> [args]
 subcommands:
   stages [iterations]    per-stage wall and CPU time (TILING=1, VOXEL=1: also sweeps)
   knn [mode] [iterations] [per_cell] [sub|tile] [margin]
