@@ -8,13 +8,13 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum NetError {
-    /// The [`crate::NetConfig`] is unusable (zero widths, mismatched stage counts, …).
+    /// The [`crate::compact::NetConfig`] is unusable (zero widths, mismatched stage counts, …).
     #[error("invalid network config: {0}")]
     Config(String),
-    /// The [`crate::TrainConfig`] is unusable (negative learning rate, …).
+    /// The [`crate::compact::TrainConfig`] is unusable (negative learning rate, …).
     #[error("invalid training config: {0}")]
     TrainConfig(String),
-    /// One sample of a batch failed [`crate::Sample::validate`].
+    /// One sample of a batch failed [`crate::compact::Sample::validate`].
     #[error("invalid sample {index}: {reason}")]
     Sample {
         /// Position of the sample in the batch (0 when validated alone).

@@ -124,7 +124,7 @@ impl NetConfig {
     }
 }
 
-/// Optimiser and loss settings of [`crate::Trainer`].
+/// Optimiser and loss settings of [`crate::compact::Trainer`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct TrainConfig {
