@@ -904,7 +904,8 @@ mod tests {
         assert!((1..=8 * 2 * 6).contains(&sel), "FPS8 run selected {sel} points");
 
         // The checkpoint drives the predictor: FFB6D network, the run's input sizes.
-        let pred = dkspose::Predictor::new(&a.checkpoint, objects, Default::default()).unwrap();
+        let pred =
+            dkspose::Predictor::new(&a.checkpoint, objects.clone(), Default::default()).unwrap();
         assert_eq!(pred.network.kind(), fusion_net::NetKind::Ffb6d);
         let prep = pred.ffb6d_prep.unwrap();
         assert_eq!((prep.n_points, prep.k_n, prep.height, prep.width), (512, 8, 120, 160));
@@ -915,6 +916,23 @@ mod tests {
         assert_eq!(out.kp_of.len(), 512 * pred.objects.n_kps());
         // Poses (possibly none from an untrained net) without errors.
         pred.poses(&p, &out).unwrap();
+        // FBP inside the network: the foreground points keep their offsets (to f32
+        // rounding), the background ones are 0, and the labels are the same.
+        let fh = dkspose::PredictorConfig { foreground_heads: true, ..Default::default() };
+        let pred_fh = dkspose::Predictor::new(&a.checkpoint, objects, fh).unwrap();
+        let out_fh = pred_fh.network(&p).unwrap();
+        assert_eq!(out.labels, out_fh.labels);
+        let k = pred.objects.n_kps();
+        for (i, &l) in out.labels.iter().enumerate() {
+            for (a, b) in
+                out.kp_of[i * k..(i + 1) * k].iter().zip(&out_fh.kp_of[i * k..(i + 1) * k])
+            {
+                for d in 0..3 {
+                    let want = if l == 0 { 0.0 } else { a[d] };
+                    assert!((b[d] - want).abs() <= 1e-5, "point {i} label {l}: {} vs {want}", b[d]);
+                }
+            }
+        }
         std::fs::remove_dir_all(&root).unwrap();
     }
 }

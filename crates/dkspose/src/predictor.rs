@@ -63,6 +63,10 @@ pub struct PredictorConfig {
     /// Refine every pose against the frame's depth by ICP ([`crate::refine`]); off by
     /// default.
     pub refine: Option<crate::refine::RefineConfig>,
+    /// FBP inside the network (DKS-Net): an FFB6D network runs its centre and keypoint
+    /// heads only on the points it segments as foreground (same offsets there, less
+    /// work); the compact network ignores it. Off by default (FFB6D's inference).
+    pub foreground_heads: bool,
 }
 
 impl Default for PredictorConfig {
@@ -72,6 +76,7 @@ impl Default for PredictorConfig {
             vote: VoteConfig::default(),
             seed: 0,
             refine: None,
+            foreground_heads: false,
         }
     }
 }
@@ -201,7 +206,7 @@ impl Predictor {
 
     /// Runs the network on a frame prepared by [`Predictor::prepare`].
     pub fn network(&self, p: &Prepared) -> Result<Prediction> {
-        Ok(self.network.predict_one(&p.input)?)
+        Ok(self.network.predict_one_with(&p.input, self.cfg.foreground_heads)?)
     }
 
     /// Poses from a network prediction (FBP: predicted-background points do not vote).

@@ -26,6 +26,12 @@
 //!   convs), `op.*` the custom ops' forward and backward. Prints ms per step.
 //! - `compact-step [steps]`: the compact network on the walking-skeleton size: B = 2,
 //!   120×160 images, 1,536 points, k = 16, `NetConfig::tiny(7)`.
+//! - `fbp [runs] [fg_fraction]`: the eval forward of FFB6D at paper size (33.8 M
+//!   parameters, B = 1, 480×640, 12,800 points, random weights and well-formed random
+//!   inputs) with the centre and keypoint heads on every point (FFB6D) and on a
+//!   `fg_fraction` of them (DKS-Net's FBP; default 0.2, the share of valid-depth pixels
+//!   on objects in YCB-Video frames 0000/000001–2) and on none (what the two offset
+//!   heads cost at most), alternated run by run.
 //!
 //! `step`, `parts` and `ops` disable candle's element-wise barrier pool first
 //! (`prof::prefer_inline_elementwise`); set `CANDLE_NUM_THREADS=2` to keep it.
@@ -53,7 +59,9 @@ subcommands:
                                      image_train H W, point_eval N or point_train N
   ops [tiny|paper] [steps] [batch] [HxWxN] [eval]
                                      per-phase and per-module profile of FFB6D steps
-  compact-step [steps]               the compact network, NetConfig::tiny(7)";
+  compact-step [steps]               the compact network, NetConfig::tiny(7)
+  fbp [runs] [fg_fraction]           FFB6D eval forward at paper size, heads on all points
+                                     vs on the foreground only";
 
 fn main() -> AnyResult {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -64,6 +72,7 @@ fn main() -> AnyResult {
         Some("parts") => parts(rest),
         Some("ops") => ops(rest),
         Some("compact-step") => compact_step(rest),
+        Some("fbp") => fbp(rest),
         Some("-h" | "--help" | "help") => {
             println!("{USAGE}");
             Ok(())
@@ -322,5 +331,60 @@ fn compact_step(args: &[String]) -> AnyResult {
     println!("eval forward (predict), B=2: median {:.1} ms over {steps}", median(fwd));
     println!("training step, B=2:          median {:.1} ms over {steps}", median(step));
     println!("last loss: {last:?}");
+    Ok(())
+}
+
+/// See the module docs: `fbp [runs] [fg_fraction]`.
+fn fbp(args: &[String]) -> AnyResult {
+    use fusion_net::ffb6d::train::Ffb6dBatch;
+    use fusion_net::ffb6d::{synthetic::random_sample, Ffb6d, HeadPoints, WeightSource};
+    let runs: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(5);
+    let frac: f64 = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(0.2);
+    if !(0.0..=1.0).contains(&frac) {
+        usage_error("fg_fraction must be in 0..=1");
+    }
+    prof::prefer_inline_elementwise();
+    let cfg = Ffb6dConfig::paper(22);
+    let (h, w, n) = (480, 640, 12_800);
+    let net = Ffb6d::new(&cfg, &WeightSource::Random { seed: 1 }, DType::F32, &Device::Cpu)?;
+    let b = Ffb6dBatch::from_samples(&[random_sample(&cfg, h, w, n, 7)?], &cfg)?;
+    // Every k-th point, k = 1/fraction: spread over the cloud like an object's points.
+    let n_fg = ((n as f64) * frac).round() as usize;
+    let fg: Vec<u32> = (0..n_fg).map(|i| (i * n / n_fg.max(1)) as u32).collect();
+    let subset = HeadPoints::Given(vec![fg]);
+    // No point at all bounds what the two offset heads cost.
+    let none = HeadPoints::Given(vec![Vec::new()]);
+    net.forward_with(&b.inputs, false, false, &subset)?; // warm-up
+    let (mut all, mut sub, mut zero) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..runs.max(1) {
+        for (heads, v) in [(&HeadPoints::All, &mut all), (&subset, &mut sub), (&none, &mut zero)] {
+            let t = Instant::now();
+            std::hint::black_box(net.forward_with(&b.inputs, false, false, heads)?);
+            v.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    println!(
+        "FFB6D paper size ({} params), B = 1, {h}x{w}, {n} points, {} threads, {} runs:",
+        net.n_params(),
+        rayon::current_num_threads(),
+        all.len()
+    );
+    println!(
+        "  heads on all points:        median {:.1} ms, min {:.1} ms",
+        median(all.clone()),
+        min(&all)
+    );
+    println!(
+        "  heads on {n_fg} points ({:.0} %): median {:.1} ms, min {:.1} ms",
+        100.0 * frac,
+        median(sub.clone()),
+        min(&sub)
+    );
+    println!(
+        "  heads on no point:          median {:.1} ms, min {:.1} ms",
+        median(zero.clone()),
+        min(&zero)
+    );
     Ok(())
 }

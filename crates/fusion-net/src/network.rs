@@ -5,7 +5,7 @@ use std::path::Path;
 
 use crate::compact::{Model, Sample};
 use crate::ffb6d::train::Ffb6dSample;
-use crate::ffb6d::{is_ffb6d_checkpoint, Ffb6dConfig, Ffb6dModel};
+use crate::ffb6d::{is_ffb6d_checkpoint, Ffb6dConfig, Ffb6dModel, HeadPoints};
 use crate::NetError;
 
 /// Network output for one sample of N points.
@@ -131,10 +131,23 @@ impl PoseNet {
     /// Eval-mode forward of one frame (targets are ignored) → its [`Prediction`].
     /// Errors when the sample is for the other kind of network.
     pub fn predict_one(&self, sample: &NetSample) -> Result<Prediction, NetError> {
+        self.predict_one_with(sample, false)
+    }
+
+    /// [`PoseNet::predict_one`]; with `foreground_heads`, the FFB6D network runs its
+    /// centre and keypoint heads only on the points it segments as foreground (DKS-Net's
+    /// FBP inside the network: background offsets are 0). The compact network always
+    /// runs its heads on every point.
+    pub fn predict_one_with(
+        &self,
+        sample: &NetSample,
+        foreground_heads: bool,
+    ) -> Result<Prediction, NetError> {
+        let heads = if foreground_heads { HeadPoints::Predicted } else { HeadPoints::All };
         let preds = match (self, sample) {
             (PoseNet::Compact(m), NetSample::Compact(s)) => m.predict(std::slice::from_ref(s))?,
             (PoseNet::Ffb6d(m), NetSample::Ffb6d(s)) => {
-                m.predict(std::slice::from_ref(s.as_ref()))?
+                m.predict_with(std::slice::from_ref(s.as_ref()), &heads)?
             }
             _ => {
                 return Err(NetError::Batch(format!(

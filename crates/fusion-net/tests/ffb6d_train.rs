@@ -294,3 +294,63 @@ fn batches_reject_mismatched_samples() {
     assert!(Ffb6dBatch::from_samples(&[d], &cfg).is_err());
     assert!(random_sample(&cfg, 47, W, N, 0).is_err());
 }
+
+/// FBP inside the network: the heads on a subset of the points give those points the
+/// offsets of the full forward (the heads are per point in eval mode) and the others 0;
+/// `Predicted` runs them exactly on the points segmented as foreground.
+#[test]
+fn foreground_heads_match_the_full_forward_on_their_points() {
+    use fusion_net::ffb6d::HeadPoints;
+    let cfg = micro();
+    let net =
+        Ffb6d::new(&cfg, &WeightSource::Random { seed: 5 }, DType::F64, &Device::Cpu).unwrap();
+    let b = batch(&cfg, 3);
+    let full = net.forward(&b.inputs, false, false).unwrap();
+    let to3 = |t: &candle_core::Tensor| t.to_vec3::<f64>().unwrap();
+    let to4 = |t: &candle_core::Tensor| t.to_vec3::<f64>().unwrap(); // [B, K, N·3] view below
+    let given: Vec<Vec<u32>> = vec![(0..N as u32).step_by(3).collect(), vec![5, 17, 200]];
+    let sub = net.forward_with(&b.inputs, false, false, &HeadPoints::Given(given.clone())).unwrap();
+    assert_eq!(to3(&full.pred_rgbd_segs), to3(&sub.pred_rgbd_segs), "segmentation unchanged");
+    // kp: [B, K, N, 3], ctr: [B, 1, N, 3].
+    for (name, f, s) in [
+        ("kp", &full.pred_kp_ofs, &sub.pred_kp_ofs),
+        ("ctr", &full.pred_ctr_ofs, &sub.pred_ctr_ofs),
+    ] {
+        let (bs, k, n, _) = f.dims4().unwrap();
+        let f = to4(&f.reshape((bs, k, n * 3)).unwrap());
+        let s = to4(&s.reshape((bs, k, n * 3)).unwrap());
+        for bi in 0..bs {
+            for ki in 0..k {
+                for p in 0..n {
+                    let on = given[bi].contains(&(p as u32));
+                    for d in 0..3 {
+                        let (a, c) = (f[bi][ki][p * 3 + d], s[bi][ki][p * 3 + d]);
+                        if on {
+                            assert!(
+                                (a - c).abs() <= 1e-12 * a.abs().max(1.0),
+                                "{name} {bi} {ki} {p}: {a} vs {c}"
+                            );
+                        } else {
+                            assert_eq!(c, 0.0, "{name} off-subset point {p} must be 0");
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // Predicted = the points whose argmax class is not background.
+    let pred = net.forward_with(&b.inputs, false, false, &HeadPoints::Predicted).unwrap();
+    let labels = full.pred_rgbd_segs.argmax(1).unwrap().to_vec2::<u32>().unwrap();
+    let fg: Vec<Vec<u32>> =
+        labels.iter().map(|l| (0..N as u32).filter(|&i| l[i as usize] != 0).collect()).collect();
+    let again = net.forward_with(&b.inputs, false, false, &HeadPoints::Given(fg)).unwrap();
+    assert_eq!(
+        to4(&pred.pred_kp_ofs.flatten_from(2).unwrap()),
+        to4(&again.pred_kp_ofs.flatten_from(2).unwrap())
+    );
+    // Train mode needs every point (BatchNorm batch statistics).
+    assert!(net.forward_with(&b.inputs, true, false, &HeadPoints::Predicted).is_err());
+    assert!(net
+        .forward_with(&b.inputs, false, false, &HeadPoints::Given(vec![vec![N as u32]; 2]))
+        .is_err());
+}

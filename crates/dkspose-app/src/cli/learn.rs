@@ -109,6 +109,10 @@ pub(crate) struct EvalArgs {
     /// (the paper's Table 3 "w/o FBP").
     #[arg(long)]
     no_fbp: bool,
+    /// FBP inside the network: an FFB6D checkpoint runs its centre and keypoint heads
+    /// only on the points it segments as foreground (DKS-Net; same poses, less work).
+    #[arg(long)]
+    foreground_heads: bool,
     /// Refine every pose by point-to-plane ICP against the frame's depth.
     #[arg(long)]
     icp: bool,
@@ -257,6 +261,7 @@ pub(crate) fn cmd_eval(a: &EvalArgs) -> Result<()> {
                 prep,
                 vote,
                 refine: a.icp.then(Default::default),
+                foreground_heads: a.foreground_heads,
                 ..Default::default()
             },
         )

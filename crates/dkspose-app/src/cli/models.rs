@@ -60,6 +60,10 @@ pub(crate) struct PredictArgs {
     /// Vote with every point, not only predicted foreground (FBP off).
     #[arg(long)]
     no_fbp: bool,
+    /// FBP inside the network: an FFB6D checkpoint runs its centre and keypoint heads
+    /// only on the points it segments as foreground (DKS-Net; same poses, less work).
+    #[arg(long)]
+    foreground_heads: bool,
     /// Refine every pose by point-to-plane ICP against the frame's depth.
     #[arg(long)]
     icp: bool,
@@ -267,7 +271,13 @@ pub(crate) fn cmd_predict(a: &PredictArgs) -> Result<()> {
     let predictor = Predictor::new(
         &checkpoint,
         objects.clone(),
-        PredictorConfig { prep, vote, refine: a.icp.then(Default::default), ..Default::default() },
+        PredictorConfig {
+            prep,
+            vote,
+            refine: a.icp.then(Default::default),
+            foreground_heads: a.foreground_heads,
+            ..Default::default()
+        },
     )
     .with_context(|| format!("loading checkpoint {}", checkpoint.display()))?;
     let ransac = a.ransac.then(pose_fit::RansacConfig::default);

@@ -65,7 +65,7 @@ pub use loss::LossWeights;
 pub use loss::{ffb6d_loss, ffb6d_loss_weighted, Ffb6dLoss};
 #[doc(hidden)]
 pub use net::Ffb6d;
-pub use net::{BN_EPS, CLEAN_OFFSET_UNIT_M, RANDLA_BN_EPS, RANDLA_LEAKY};
+pub use net::{HeadPoints, BN_EPS, CLEAN_OFFSET_UNIT_M, RANDLA_BN_EPS, RANDLA_LEAKY};
 pub use runner::{is_ffb6d_checkpoint, Ffb6dModel};
 pub use weights::{
     formula_state_dict, formula_values, is_resnet_entry, sin_hash, torchvision_resnet_name,

@@ -11,7 +11,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 
 use super::train::{Ffb6dBatch, Ffb6dSample, Ffb6dTrainConfig, Ffb6dTrainer, CKPT_KEY};
-use super::{Ffb6d, Ffb6dConfig, Ffb6dInputs, WeightSource};
+use super::{Ffb6d, Ffb6dConfig, Ffb6dInputs, HeadPoints, WeightSource};
 use crate::{NetError, Prediction};
 
 fn candle(context: &'static str) -> impl Fn(candle_core::Error) -> NetError {
@@ -174,9 +174,19 @@ impl Ffb6dModel {
     /// keypoint offsets (point-major, `N × n_kps` rows for keypoints) and the fused
     /// 128-d feature (point-major `N × 128`).
     pub fn predict(&self, samples: &[Ffb6dSample]) -> Result<Vec<Prediction>, NetError> {
+        self.predict_with(samples, &HeadPoints::All)
+    }
+
+    /// [`Ffb6dModel::predict`] with the centre and keypoint heads only on `heads`' points
+    /// (`HeadPoints::Predicted`: DKS-Net's FBP); the other points' offsets are 0.
+    pub fn predict_with(
+        &self,
+        samples: &[Ffb6dSample],
+        heads: &HeadPoints,
+    ) -> Result<Vec<Prediction>, NetError> {
         let cfg = self.net.config();
         let inputs = Ffb6dInputs::from_samples(samples, cfg)?;
-        let out = self.net.forward(&inputs, false, false)?;
+        let out = self.net.forward_with(&inputs, false, false, heads)?;
         let host = |t: &Tensor, what: &'static str| -> Result<Vec<f32>, NetError> {
             t.to_dtype(DType::F32)
                 .and_then(|t| t.contiguous())

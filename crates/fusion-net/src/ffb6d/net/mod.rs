@@ -48,6 +48,17 @@ pub const CLEAN_OFFSET_UNIT_M: f64 = 0.1;
 mod layers;
 pub(in crate::ffb6d) use layers::*;
 
+/// Which points the centre and keypoint heads run on ([`Ffb6d::forward_with`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum HeadPoints {
+    /// Every point (FFB6D).
+    All,
+    /// The points the segmentation head labels foreground (DKS-Net's FBP).
+    Predicted,
+    /// Given point indices per sample (e.g. ground-truth foreground, for timing).
+    Given(Vec<Vec<u32>>),
+}
+
 /// FFB6D (`ffb6d/models/ffb6d.py::FFB6D`) at its only architecture: ResNet34 backbone
 /// (layer3/4 at stride 1, output stride 8), PSP module (pools 1/2/3/6), 3 PSP up
 /// stages, RandLA-Net (4 encoder blocks, d_out from the config), 4 + 3 fusion stages and
@@ -292,15 +303,70 @@ impl Ffb6d {
         train_bn: bool,
         record: bool,
     ) -> std::result::Result<Ffb6dOutputs, NetError> {
+        self.forward_with(inp, train_bn, record, &HeadPoints::All)
+    }
+
+    /// [`Ffb6d::forward`] with the centre and keypoint heads run only on `heads`' points
+    /// (DKS-Net's foreground-based prediction, FBP). The other points' offsets are 0.
+    /// The heads act on every point alone (1×1 convolutions; BatchNorm on running
+    /// statistics in eval mode), so the offsets of the points they run on equal those of
+    /// [`Ffb6d::forward`]; in train mode BatchNorm's batch statistics would change, so
+    /// only `HeadPoints::All` is allowed there.
+    pub fn forward_with(
+        &self,
+        inp: &Ffb6dInputs,
+        train_bn: bool,
+        record: bool,
+        heads: &HeadPoints,
+    ) -> std::result::Result<Ffb6dOutputs, NetError> {
         inp.validate(&self.cfg)?;
+        if train_bn && !matches!(heads, HeadPoints::All) {
+            return Err(NetError::Config(
+                "FFB6D heads on a subset of the points need eval-mode BatchNorm".into(),
+            ));
+        }
+        if let HeadPoints::Given(g) = heads {
+            let (b, n) = (inp.rgb.dim(0).unwrap_or(0), inp.cld_rgb_nrm.dim(2).unwrap_or(0));
+            if g.len() != b || g.iter().flatten().any(|&i| i as usize >= n) {
+                return Err(NetError::Batch(format!(
+                    "head points: {} index lists for {b} samples, indices must be < {n}",
+                    g.len()
+                )));
+            }
+        }
         let mut rec = Rec { on: record, map: BTreeMap::new() };
-        let out = self.forward_inner(inp, train_bn, &mut rec).map_err(|source| {
+        let out = self.forward_inner(inp, train_bn, heads, &mut rec).map_err(|source| {
             NetError::Candle { context: "running the FFB6D forward pass", source: source.into() }
         })?;
         Ok(Ffb6dOutputs { activations: rec.map, ..out })
     }
 
-    fn forward_inner(&self, inp: &Ffb6dInputs, tr: bool, rec: &mut Rec) -> Result<Ffb6dOutputs> {
+    /// Runs `head` on the points `idx[b]` of each sample of `feat` `[B, C, N]` and returns
+    /// `[B, O, N]` with zeros elsewhere.
+    fn head_on(&self, head: &Head, feat: &Tensor, idx: &[Vec<u32>], o: usize) -> Result<Tensor> {
+        let (bs, _, n) = feat.dims3()?;
+        let mut outs = Vec::with_capacity(bs);
+        for (b, ix) in idx.iter().enumerate() {
+            let zeros = Tensor::zeros((o, n), feat.dtype(), feat.device())?;
+            if ix.is_empty() {
+                outs.push(zeros);
+                continue;
+            }
+            let it = Tensor::from_slice(ix, ix.len(), feat.device())?;
+            let fb = feat.get(b)?.index_select(&it, 1)?.unsqueeze(0)?;
+            let y = head.forward(&fb, false, "", &mut Rec { on: false, map: BTreeMap::new() })?;
+            outs.push(zeros.index_add(&it, &y.squeeze(0)?, 1)?);
+        }
+        Tensor::stack(&outs, 0)
+    }
+
+    fn forward_inner(
+        &self,
+        inp: &Ffb6dInputs,
+        tr: bool,
+        heads: &HeadPoints,
+        rec: &mut Rec,
+    ) -> Result<Ffb6dOutputs> {
         let dt = self.dtype;
         let mut rgb = inp.rgb.to_dtype(dt)?.to_device(&self.device)?;
         let mut cld = inp.cld_rgb_nrm.to_dtype(dt)?.to_device(&self.device)?;
@@ -399,8 +465,29 @@ impl Ffb6d {
         let feat = Tensor::cat(&[&rgb_c, &p_final], 1)?;
         rec.put("rgbd_seg_layer.in", &feat);
         let segs = self.seg.forward(&feat, tr, "rgbd_seg_layer", rec)?;
-        let kp = self.kp.forward(&feat, tr, "kp_ofst_layer", rec)?;
-        let ctr = self.ctr.forward(&feat, tr, "ctr_ofst_layer", rec)?;
+        let subset = match heads {
+            HeadPoints::All => None,
+            HeadPoints::Given(g) => Some(g.to_vec()),
+            HeadPoints::Predicted => {
+                let labels = segs.argmax(1)?.to_dtype(DType::U32)?.to_vec2::<u32>()?;
+                Some(
+                    labels
+                        .iter()
+                        .map(|l| (0..l.len() as u32).filter(|&i| l[i as usize] != 0).collect())
+                        .collect(),
+                )
+            }
+        };
+        let (kp, ctr) = match &subset {
+            None => (
+                self.kp.forward(&feat, tr, "kp_ofst_layer", rec)?,
+                self.ctr.forward(&feat, tr, "ctr_ofst_layer", rec)?,
+            ),
+            Some(ix) => (
+                self.head_on(&self.kp, &feat, ix, 3 * self.cfg.n_kps)?,
+                self.head_on(&self.ctr, &feat, ix, 3)?,
+            ),
+        };
         let (kp, ctr) = match self.cfg.mode {
             Ffb6dMode::Ffb6dCompatible => (kp, ctr),
             Ffb6dMode::Clean => ((kp * CLEAN_OFFSET_UNIT_M)?, (ctr * CLEAN_OFFSET_UNIT_M)?),
