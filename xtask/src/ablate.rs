@@ -1,4 +1,9 @@
-//! `cargo xtask ablate`: the paper's ablations (Tables 3, 4 and 6) on a BOP dataset.
+//! `cargo xtask ablate`: the paper's ablations (Tables 3, 4, 5 and 6) on a BOP dataset.
+//!
+//! As in the paper: FBP off is FFB6D's inference (offset heads on every point), FBP on
+//! runs the FFB6D network's offset heads on the predicted foreground only, and only
+//! predicted-foreground points vote in both; the FPS8 row of Table 4 is FFB6D's own
+//! training (its 8 FPS keypoints, uniform foreground weights, no DKS).
 //!
 //! Every configuration is trained by the release `dkspose train` into its own run
 //! directory and evaluated by `dkspose eval`; a run whose `summary.json` records the
@@ -20,10 +25,9 @@ use crate::{build_release, root, run, s};
 /// One training configuration of the ablations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Variant {
-    /// FFB6D-style offset-loss weights: 1 on foreground, 0 on background.
+    /// FFB6D's training: offset-loss weights 1 on foreground, 0 on background, the
+    /// mesh's 8 FPS keypoints (the paper's "FFB6D" of Table 3 and "FPS8" of Table 4).
     Ffb6d,
-    /// The mesh's 8 FPS keypoints as loss-weighted points (the paper's FPS8 baseline).
-    Fps8,
     /// DKS with K selected points (weights 2 / 0 / 1).
     Dks(usize),
 }
@@ -32,7 +36,6 @@ impl Variant {
     fn name(self) -> String {
         match self {
             Variant::Ffb6d => "ffb6d".into(),
-            Variant::Fps8 => "fps8".into(),
             Variant::Dks(k) => format!("dks{k}"),
         }
     }
@@ -40,7 +43,6 @@ impl Variant {
     fn label(self) -> String {
         match self {
             Variant::Ffb6d => "FFB6D (no DKS)".into(),
-            Variant::Fps8 => "FPS8".into(),
             Variant::Dks(k) => format!("DKS-{k}"),
         }
     }
@@ -48,7 +50,6 @@ impl Variant {
     fn train_args(self) -> Vec<String> {
         match self {
             Variant::Ffb6d => s(&["--no-dks"]),
-            Variant::Fps8 => s(&["--fps8"]),
             Variant::Dks(k) => vec!["--dks-k".into(), k.to_string()],
         }
     }
@@ -132,7 +133,8 @@ fn variants_for(tables: &[u32]) -> Vec<Variant> {
     for t in tables {
         match t {
             3 => v.extend([Variant::Ffb6d, Variant::Dks(25)]),
-            4 => v.extend([Variant::Fps8, Variant::Dks(10), Variant::Dks(25), Variant::Dks(50)]),
+            4 => v.extend([Variant::Ffb6d, Variant::Dks(10), Variant::Dks(25), Variant::Dks(50)]),
+            5 => v.extend([Variant::Ffb6d, Variant::Dks(25)]),
             6 => v.extend([Variant::Ffb6d, Variant::Dks(25)]),
             _ => {}
         }
@@ -172,8 +174,12 @@ struct Ctx {
 /// A command as the reports record it: `dkspose <args>` with paths relative to the
 /// project root (no machine paths in tracked files).
 fn recorded(args: &[String]) -> String {
-    let root = format!("{}/", crate::root().display());
-    format!("dkspose {}", args.join(" ").replace(&root, ""))
+    format!("dkspose {}", relative(&args.join(" ")))
+}
+
+/// `text` with the project root's path removed, so reports name no machine paths.
+fn relative(text: &str) -> String {
+    text.replace(&format!("{}/", crate::root().display()), "")
 }
 
 impl Ctx {
@@ -289,6 +295,9 @@ fn metrics_of(e: &Value) -> Value {
         "adds_auc": mean["adds_auc"],
         "add_s_auc": mean["add_s_auc"],
         "kp_err_cm": e["mean_kp_err"].as_f64().map(|m| m * 100.0),
+        // Test instances without an estimate: the keypoint error is over the others.
+        "n_missed": e["instances"].as_array().map(|v| v.iter().filter(|i| i["adds"].is_null()).count()),
+        "miou": e["segmentation"]["miou"],
         "ms_total": t["median_total_ms"],
         "ms_prep": t["median_prep_ms"],
         "ms_network": t["median_network_ms"],
@@ -425,7 +434,7 @@ pub fn ablate(o: &AblateOptions) -> Result<()> {
          class-mean AUC (YCB-Video protocol, max 0.1 m) on the test split. Timings: median \
          per frame after the first, on this CPU while the machine may be shared (see \
          hardware in the JSON).\n",
-        data.display(),
+        relative(&data.display().to_string()),
         dataset_name,
         o.preset,
         o.steps,
@@ -433,7 +442,7 @@ pub fn ablate(o: &AblateOptions) -> Result<()> {
         seeds_s.join(", ")
     );
     let common = json!({
-        "dataset": data, "preset": o.preset, "steps": o.steps, "batch": o.batch,
+        "dataset": relative(&data.display().to_string()), "preset": o.preset, "steps": o.steps, "batch": o.batch,
         "seeds": o.seeds, "hardware": hardware(),
         "elapsed_s_total": t0.elapsed().as_secs_f64(),
         "train_elapsed_s": train_s.iter().map(|(v, t)| (v.name(), json!(t))).collect::<BTreeMap<_, _>>(),
@@ -470,7 +479,7 @@ pub fn ablate(o: &AblateOptions) -> Result<()> {
                 }
             }
         }
-        md.push_str("- Run time: our network computes its heads on every point either way, so FBP changes only the voting time here.\n");
+        md.push_str("- FBP on and off vote with the same points (the predicted foreground); FBP on runs the FFB6D network's centre and keypoint heads only on them, so the offsets of the voting points, and the poses, are the same by construction (tested), and only the network time can differ. The compact network (`--preset tiny`) runs its heads on every point in both rows.\n");
         let (d, f) = (get(Variant::Dks(25), true), get(Variant::Ffb6d, true));
         if let Some((a, b, word)) = compare(&f, &d, "add_s_auc") {
             md.push_str(&format!(
@@ -483,18 +492,21 @@ pub fn ablate(o: &AblateOptions) -> Result<()> {
 
     if o.tables.contains(&4) {
         let mut md = format!("# Table 4 — keypoint selection: FPS8 vs DKS-10/25/50\n\n{header}\n");
-        md.push_str("Keypoint error: mean distance between the voted and the ground-truth keypoints (the 8 mesh keypoints at the GT pose, smallest over the object's symmetries), over the test instances with an estimate. All rows with FBP.\n\n");
+        md.push_str("FPS8 is FFB6D's training (the mesh's 8 FPS keypoints, offset-loss weight 1 on every foreground point), as in the paper. Keypoint error: mean distance between the voted and the ground-truth keypoints (the 8 mesh keypoints at the GT pose, smallest over the object's symmetries), over the test instances with an estimate; the instances without one are counted in `missed`. All rows with FBP.\n\n");
         md.push_str(
-            "| keypoints | kp error (cm) | ADD-S AUC | ADD(S) AUC |\n|---|---:|---:|---:|\n",
+            "| keypoints | kp error (cm) | missed | ADD-S AUC | ADD(S) AUC |\n|---|---:|---:|---:|---:|\n",
         );
         let mut rows = Vec::new();
-        let vs = [Variant::Fps8, Variant::Dks(10), Variant::Dks(25), Variant::Dks(50)];
+        let vs = [Variant::Ffb6d, Variant::Dks(10), Variant::Dks(25), Variant::Dks(50)];
+        let label =
+            |v: Variant| if v == Variant::Ffb6d { "FPS8 (FFB6D)".to_string() } else { v.label() };
         for v in vs {
             let ps = get(v, true);
             md.push_str(&format!(
-                "| {} | {} | {} | {} |\n",
-                v.label(),
+                "| {} | {} | {} | {} | {} |\n",
+                label(v),
                 agg(&ps, "kp_err_cm", 3).1,
+                agg(&ps, "n_missed", 1).1,
                 agg(&ps, "adds_auc", 2).1,
                 agg(&ps, "add_s_auc", 2).1
             ));
@@ -506,8 +518,8 @@ pub fn ablate(o: &AblateOptions) -> Result<()> {
             .max_by(|a, b| a.1.total_cmp(&b.1));
         md.push_str("\nWhat this shows on this data (the paper finds DKS-25 best, ahead of FPS8, DKS-10 and DKS-50):\n\n");
         if let Some((bv, bx)) = best {
-            md.push_str(&format!("- Highest ADD(S): {} ({bx:.2}).\n", bv.label()));
-            let f = get(Variant::Fps8, true);
+            md.push_str(&format!("- Highest ADD(S): {} ({bx:.2}).\n", label(bv)));
+            let f = get(Variant::Ffb6d, true);
             let d = get(Variant::Dks(25), true);
             if let Some((a, b, word)) = compare(&f, &d, "add_s_auc") {
                 md.push_str(&format!("- DKS-25 vs FPS8, ADD(S): {b:.2} vs {a:.2} — {word}.\n"));
@@ -515,6 +527,27 @@ pub fn ablate(o: &AblateOptions) -> Result<()> {
         }
         let j = json!({ "table": 4, "common": common, "rows": rows });
         write_table(&results, &stem, 4, &md, &j, &cx.commands)?;
+    }
+
+    if o.tables.contains(&5) {
+        let mut md = format!("# Table 5 — point segmentation mIoU\n\n{header}\n");
+        md.push_str("mIoU: mean over the objects of the per-point segmentation IoU on the test split (background not in the mean), with FBP. The paper reports DKS-Net's segmentation above FFB6D's.\n\n");
+        md.push_str("| method | mIoU (%) |\n|---|---:|\n");
+        let mut rows = Vec::new();
+        for v in [Variant::Ffb6d, Variant::Dks(25)] {
+            let ps = get(v, true);
+            md.push_str(&format!("| {} | {} |\n", v.label(), agg(&ps, "miou", 2).1));
+            rows.push(json!({ "variant": v.name(), "per_seed": ps }));
+        }
+        if let Some((a, b, word)) =
+            compare(&get(Variant::Ffb6d, true), &get(Variant::Dks(25), true), "miou")
+        {
+            md.push_str(&format!(
+                "\nWhat this shows on this data: DKS-25 vs FFB6D mIoU {b:.2} vs {a:.2} — {word}.\n"
+            ));
+        }
+        let j = json!({ "table": 5, "common": common, "rows": rows });
+        write_table(&results, &stem, 5, &md, &j, &cx.commands)?;
     }
 
     if o.tables.contains(&6) {
@@ -565,12 +598,12 @@ fn write_table(
     let mut md = md.to_string();
     md.push_str("\n## Commands\n\n```\n");
     for c in commands {
-        md.push_str(c);
+        md.push_str(&relative(c));
         md.push('\n');
     }
     md.push_str("```\n");
     let mut j = j.clone();
-    j["commands"] = json!(commands);
+    j["commands"] = json!(commands.iter().map(|c| relative(c)).collect::<Vec<_>>());
     let base = dir.join(format!("{stem}-table{table}"));
     write_atomic(&base.with_extension("md"), md.as_bytes())?;
     write_atomic(
@@ -590,15 +623,10 @@ mod tests {
     fn tables_need_the_right_variants() {
         assert_eq!(variants_for(&[3]), vec![Variant::Ffb6d, Variant::Dks(25)]);
         assert_eq!(
-            variants_for(&[3, 4, 6]),
-            vec![
-                Variant::Ffb6d,
-                Variant::Fps8,
-                Variant::Dks(10),
-                Variant::Dks(25),
-                Variant::Dks(50)
-            ]
+            variants_for(&[3, 4, 5, 6]),
+            vec![Variant::Ffb6d, Variant::Dks(10), Variant::Dks(25), Variant::Dks(50)]
         );
+        assert_eq!(variants_for(&[5]), vec![Variant::Ffb6d, Variant::Dks(25)]);
     }
 
     #[test]

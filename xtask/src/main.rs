@@ -69,11 +69,11 @@ enum Cmd {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
-    /// The paper's ablations (Tables 3, 4, 6): trains every configuration a table needs
-    /// (resumable, finished runs skipped), evaluates each on the test split and writes
-    /// docs/results/<dataset>-<preset>-table{3,4,6}.md and .json.
+    /// The paper's ablations (Tables 3, 4, 5, 6): trains every configuration a table
+    /// needs (resumable, finished runs skipped), evaluates each on the test split and
+    /// writes docs/results/<dataset>-<preset>-table{3,4,5,6}.md and .json.
     Ablate {
-        /// 3, 4, 6 or all.
+        /// 3, 4, 5, 6 or all.
         #[arg(long, default_value = "all")]
         table: String,
         /// tiny (the small network, 160×120, 1,024 points), ffb6d-tiny (the full FFB6D
@@ -91,9 +91,8 @@ enum Cmd {
         /// Comma-separated training seeds.
         #[arg(long, default_value = "1,2")]
         seeds: String,
-        /// Optimiser steps per training run. The default is the configuration run to the
-        /// end on the 2-core development machine (10 runs for `--table all`; see
-        /// docs/results.md, "Ablations", for its wall time).
+        /// Optimiser steps per training run. `--table all` trains 4 variants per seed
+        /// (docs/results.md, "Ablations", has the wall time of a run at the default).
         #[arg(long, default_value_t = 500)]
         steps: usize,
         #[arg(long, default_value_t = 4)]
@@ -427,12 +426,12 @@ fn main() -> Result<()> {
         Cmd::Predict { args } => run(&build_release()?, &[vec!["predict".into()], args].concat()),
         Cmd::Ablate { table, preset, dataset, objects, seeds, steps, batch, out, results } => {
             let tables = match table.as_str() {
-                "all" => vec![3, 4, 6],
+                "all" => vec![3, 4, 5, 6],
                 t => vec![t
                     .parse::<u32>()
                     .ok()
-                    .filter(|x| [3, 4, 6].contains(x))
-                    .with_context(|| format!("--table {t}: expected 3, 4, 6 or all"))?],
+                    .filter(|x| [3, 4, 5, 6].contains(x))
+                    .with_context(|| format!("--table {t}: expected 3, 4, 5, 6 or all"))?],
             };
             let seeds = seeds
                 .split(',')

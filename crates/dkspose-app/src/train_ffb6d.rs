@@ -904,8 +904,8 @@ mod tests {
         assert!((1..=8 * 2 * 6).contains(&sel), "FPS8 run selected {sel} points");
 
         // The checkpoint drives the predictor: FFB6D network, the run's input sizes.
-        let pred =
-            dkspose::Predictor::new(&a.checkpoint, objects.clone(), Default::default()).unwrap();
+        let all_heads = dkspose::PredictorConfig { foreground_heads: false, ..Default::default() };
+        let pred = dkspose::Predictor::new(&a.checkpoint, objects.clone(), all_heads).unwrap();
         assert_eq!(pred.network.kind(), fusion_net::NetKind::Ffb6d);
         let prep = pred.ffb6d_prep.unwrap();
         assert_eq!((prep.n_points, prep.k_n, prep.height, prep.width), (512, 8, 120, 160));

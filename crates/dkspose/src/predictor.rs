@@ -64,8 +64,9 @@ pub struct PredictorConfig {
     /// default.
     pub refine: Option<crate::refine::RefineConfig>,
     /// FBP inside the network (DKS-Net): an FFB6D network runs its centre and keypoint
-    /// heads only on the points it segments as foreground (same offsets there, less
-    /// work); the compact network ignores it. Off by default (FFB6D's inference).
+    /// heads only on the points it segments as foreground (same offsets there, 0 on the
+    /// background, less work); `false` is FFB6D's inference. The compact network
+    /// ignores it. On by default.
     pub foreground_heads: bool,
 }
 
@@ -76,7 +77,7 @@ impl Default for PredictorConfig {
             vote: VoteConfig::default(),
             seed: 0,
             refine: None,
-            foreground_heads: false,
+            foreground_heads: true,
         }
     }
 }

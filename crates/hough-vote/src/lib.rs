@@ -24,10 +24,11 @@ pub struct VoteConfig {
     /// Classes with fewer voting points are skipped, and an instance needs at least
     /// this many centre votes supporting its mode. Default 5.
     pub min_points: usize,
-    /// FBP (foreground-only voting, the paper's and FFB6D's behaviour): only points
-    /// with a predicted label > 0 vote. `false` (the ablation) adds every
-    /// predicted-background point to the voting set of every predicted class, with
-    /// its own predicted offsets. Default `true`.
+    /// Foreground-only voting (the paper's and FFB6D's behaviour): only points with a
+    /// predicted label > 0 vote. `false`, a stress test that neither method uses, adds
+    /// every predicted-background point to the voting set of every predicted class,
+    /// with its own predicted offsets. (The paper's FBP, the offset heads on foreground
+    /// points only, is in the network: `fusion_net::ffb6d::HeadPoints`.) Default `true`.
     pub fbp: bool,
     /// Maximum number of instances per class (`1` = FFB6D, one pose per class).
     /// Default 1.

@@ -58,9 +58,10 @@ pub struct Ffb6dTrainArgs {
     /// DKS-selected points per frame (K).
     #[arg(long, default_value_t = 25)]
     pub dks_k: usize,
-    /// The paper's FPS8 baseline: the points nearest to the mesh's 8 keypoints weigh 2
-    /// (instead of DKS's selection).
-    #[arg(long)]
+    /// Nearest-keypoint weights instead of DKS's selection: the points nearest to the
+    /// mesh's 8 keypoints weigh 2. Not the paper's FPS8 row (that is FFB6D's own
+    /// training, no DKS). `--fps8` is its former name.
+    #[arg(long = "nearest-kp-weights", alias = "fps8")]
     pub fps8: bool,
     /// Batches over which the final network's BatchNorm statistics are re-estimated
     /// (0: keep the running statistics of training).

@@ -41,9 +41,10 @@ pub(crate) struct TrainArgs {
     /// Train without DKS weights (FFB6D-style: 1 on foreground, 0 on background).
     #[arg(long)]
     no_dks: bool,
-    /// The paper's FPS8 baseline (Table 4) instead of DKS: the point nearest each mesh
-    /// keypoint weighs 2, other foreground 1, background 0.
-    #[arg(long, conflicts_with = "no_dks")]
+    /// Nearest-keypoint weights instead of DKS: the sampled point nearest each mesh
+    /// keypoint weighs 2, other foreground 1, background 0. Not the paper's FPS8 row
+    /// (that is FFB6D's own training, `--no-dks`). `--fps8` is its former name.
+    #[arg(long = "nearest-kp-weights", alias = "fps8", conflicts_with = "no_dks")]
     fps8: bool,
     /// Points sampled per frame.
     #[arg(long, default_value_t = 1024)]
@@ -105,14 +106,16 @@ pub(crate) struct EvalArgs {
     /// Feed ground-truth segmentation and offsets into voting + fitting instead of the network.
     #[arg(long)]
     gt_sanity: bool,
-    /// Vote without FBP: predicted-background points join every class's voting set
-    /// (the paper's Table 3 "w/o FBP").
+    /// FBP off, i.e. FFB6D's own inference: an FFB6D network runs its centre and
+    /// keypoint heads on every point, not only on the predicted foreground (DKS-Net's
+    /// FBP, the default). Only predicted-foreground points vote either way; the
+    /// compact network runs its heads on every point in both cases.
     #[arg(long)]
     no_fbp: bool,
-    /// FBP inside the network: an FFB6D checkpoint runs its centre and keypoint heads
-    /// only on the points it segments as foreground (DKS-Net; same poses, less work).
+    /// A stress test, not FFB6D's or the paper's inference: every predicted-background
+    /// point joins every class's voting set with its own offsets.
     #[arg(long)]
-    foreground_heads: bool,
+    background_votes: bool,
     /// Refine every pose by point-to-plane ICP against the frame's depth.
     #[arg(long)]
     icp: bool,
@@ -213,7 +216,7 @@ pub(crate) fn cmd_eval(a: &EvalArgs) -> Result<()> {
     let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
     let vote = VoteConfig {
         max_instances: a.max_instances.max(1),
-        fbp: !a.no_fbp,
+        fbp: !a.background_votes,
         ..VoteConfig::default()
     };
     let predictor;
@@ -261,7 +264,7 @@ pub(crate) fn cmd_eval(a: &EvalArgs) -> Result<()> {
                 prep,
                 vote,
                 refine: a.icp.then(Default::default),
-                foreground_heads: a.foreground_heads,
+                foreground_heads: !a.no_fbp,
                 ..Default::default()
             },
         )

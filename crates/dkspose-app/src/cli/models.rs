@@ -57,13 +57,16 @@ pub(crate) struct PredictArgs {
     /// Fit with RANSAC over the keypoint correspondences instead of least squares.
     #[arg(long)]
     ransac: bool,
-    /// Vote with every point, not only predicted foreground (FBP off).
+    /// FBP off, i.e. FFB6D's own inference: an FFB6D network runs its centre and
+    /// keypoint heads on every point, not only on the predicted foreground (DKS-Net's
+    /// FBP, the default). Only predicted-foreground points vote either way; the
+    /// compact network runs its heads on every point in both cases.
     #[arg(long)]
     no_fbp: bool,
-    /// FBP inside the network: an FFB6D checkpoint runs its centre and keypoint heads
-    /// only on the points it segments as foreground (DKS-Net; same poses, less work).
+    /// A stress test, not FFB6D's or the paper's inference: every predicted-background
+    /// point joins every class's voting set with its own offsets.
     #[arg(long)]
-    foreground_heads: bool,
+    background_votes: bool,
     /// Refine every pose by point-to-plane ICP against the frame's depth.
     #[arg(long)]
     icp: bool,
@@ -265,7 +268,7 @@ pub(crate) fn cmd_predict(a: &PredictArgs) -> Result<()> {
     let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
     let vote = VoteConfig {
         max_instances: a.max_instances.max(1),
-        fbp: !a.no_fbp,
+        fbp: !a.background_votes,
         ..VoteConfig::default()
     };
     let predictor = Predictor::new(
@@ -275,7 +278,7 @@ pub(crate) fn cmd_predict(a: &PredictArgs) -> Result<()> {
             prep,
             vote,
             refine: a.icp.then(Default::default),
-            foreground_heads: a.foreground_heads,
+            foreground_heads: !a.no_fbp,
             ..Default::default()
         },
     )
