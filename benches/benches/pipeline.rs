@@ -1,7 +1,7 @@
 //! Per-frame run time at the `tiny` (160×120, 1,024 points) and `paper` (640×480,
 //! 12,800 points) input sizes: point preprocessing, the pose stage (voting + fitting on
-//! noisy votes with 20 % background points, FBP on and off), the forward of the `tiny`
-//! network, and the total per frame.
+//! noisy votes with 20 % background points; foreground-only votes, and background
+//! votes too), the forward of the `tiny` network, and the total per frame.
 //!
 //! Run: `cargo bench -p dkspose-benches` (or `cargo xtask bench`).
 
@@ -154,7 +154,8 @@ fn bench_vote(c: &mut Criterion) {
         let v = preset_votes(p);
         for fbp in [true, false] {
             let cfg = VoteConfig { fbp, ..VoteConfig::default() };
-            let name = format!("{}_{}pts_5obj_{}", p.name, p.n, if fbp { "fbp" } else { "nofbp" });
+            let name =
+                format!("{}_{}pts_5obj_{}", p.name, p.n, if fbp { "fg_votes" } else { "bg_votes" });
             g.bench_function(name, |b| b.iter(|| pose_stage(&v, &cfg)));
         }
     }
@@ -164,7 +165,7 @@ fn bench_vote(c: &mut Criterion) {
 /// The network forward of the `tiny` network (the one `dkspose train` trains) at both
 /// input sizes; and the total per frame = preprocessing + forward + pose stage (the pose
 /// stage on realistic noisy votes of the same size, since an untrained network's votes
-/// are not realistic), FBP on and off.
+/// are not realistic), with foreground-only votes and with background votes too.
 fn bench_network(c: &mut Criterion) {
     let cfg = fusion_net::compact::NetConfig::tiny(7);
     let model = fusion_net::compact::Model::new(cfg.clone(), 0).unwrap();
@@ -186,7 +187,8 @@ fn bench_network(c: &mut Criterion) {
         let v = preset_votes(p);
         for fbp in [true, false] {
             let vcfg = VoteConfig { fbp, ..VoteConfig::default() };
-            let name = format!("{}_{}pts_{}", p.name, p.n, if fbp { "fbp" } else { "nofbp" });
+            let name =
+                format!("{}_{}pts_{}", p.name, p.n, if fbp { "fg_votes" } else { "bg_votes" });
             g.bench_function(name, |b| {
                 b.iter(|| {
                     let (xyz, _) = prep(p, &d, &rgb, &kk);
