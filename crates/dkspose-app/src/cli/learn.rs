@@ -9,7 +9,6 @@ use dkspose_app::eval::{evaluate, EvalConfig, Source};
 use dkspose_app::overlay;
 use dkspose_app::train::{train, TrainOptions};
 use fusion_net::DksConfig;
-use hough_vote::VoteConfig;
 use std::path::PathBuf;
 
 #[derive(Args, Debug)]
@@ -100,25 +99,11 @@ pub(crate) struct EvalArgs {
     /// Evaluate a BOP results CSV (scene_id,im_id,obj_id,score,R,t,time) of any method.
     #[arg(long, conflicts_with_all = ["gt_sanity", "checkpoint"])]
     results: Option<PathBuf>,
-    /// Several instances per class (up to this many) when evaluating a checkpoint.
-    #[arg(long, default_value_t = 1)]
-    max_instances: usize,
     /// Feed ground-truth segmentation and offsets into voting + fitting instead of the network.
     #[arg(long)]
     gt_sanity: bool,
-    /// FBP off, i.e. FFB6D's own inference: an FFB6D network runs its centre and
-    /// keypoint heads on every point, not only on the predicted foreground (DKS-Net's
-    /// FBP, the default). Only predicted-foreground points vote either way; the
-    /// compact network runs its heads on every point in both cases.
-    #[arg(long)]
-    no_fbp: bool,
-    /// A stress test, not FFB6D's or the paper's inference: every predicted-background
-    /// point joins every class's voting set with its own offsets.
-    #[arg(long)]
-    background_votes: bool,
-    /// Refine every pose by point-to-plane ICP against the frame's depth.
-    #[arg(long)]
-    icp: bool,
+    #[command(flatten)]
+    inference: InferenceArgs,
     /// Skip BOP's VSD (two model renders per estimate); AR is then the mean of AR_MSSD
     /// and AR_MSPD only.
     #[arg(long)]
@@ -129,8 +114,6 @@ pub(crate) struct EvalArgs {
     /// Number of overlay pictures to write.
     #[arg(long, default_value_t = 4)]
     overlays: usize,
-    #[arg(long, default_value_t = 1024)]
-    points: usize,
     #[arg(long)]
     max_frames: Option<usize>,
     #[arg(long, default_value_t = 0.1)]
@@ -213,12 +196,7 @@ pub(crate) fn cmd_eval(a: &EvalArgs) -> Result<()> {
             println!("eval: LineMOD protocol: objects {changed:?} (eggbox, glue) use ADD-S");
         }
     }
-    let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
-    let vote = VoteConfig {
-        max_instances: a.max_instances.max(1),
-        fbp: !a.background_votes,
-        ..VoteConfig::default()
-    };
+    let PredictorConfig { prep, vote, .. } = a.inference.predictor_config();
     let predictor;
     let results;
     let source = if let Some(csv) = &a.results {
@@ -257,18 +235,8 @@ pub(crate) fn cmd_eval(a: &EvalArgs) -> Result<()> {
             }
             _ => objects.clone(),
         };
-        predictor = Predictor::new(
-            ck,
-            model_objects,
-            PredictorConfig {
-                prep,
-                vote,
-                refine: a.icp.then(Default::default),
-                foreground_heads: !a.no_fbp,
-                ..Default::default()
-            },
-        )
-        .with_context(|| format!("loading checkpoint {}", ck.display()))?;
+        predictor = Predictor::new(ck, model_objects, a.inference.predictor_config())
+            .with_context(|| format!("loading checkpoint {}", ck.display()))?;
         Source::Network(&predictor)
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;

@@ -1,5 +1,8 @@
 //! The `dkspose` commands, one module per group, and what they share.
 
+use clap::Args;
+use dkspose::{PredictorConfig, PrepConfig, VoteConfig};
+
 pub(crate) mod data;
 pub(crate) mod ffb6d;
 pub(crate) mod learn;
@@ -24,4 +27,45 @@ pub(crate) fn bar(n: usize, what: &str, quiet: bool) -> indicatif::ProgressBar {
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     b
+}
+
+/// The inference flags `eval` and `predict` share.
+#[derive(Args, Debug)]
+pub(crate) struct InferenceArgs {
+    /// Several instances per class (up to this many).
+    #[arg(long, default_value_t = 1)]
+    pub(crate) max_instances: usize,
+    /// FBP off, i.e. FFB6D's own inference: an FFB6D network runs its centre and
+    /// keypoint heads on every point, not only on the predicted foreground (DKS-Net's
+    /// FBP, the default). Only predicted-foreground points vote either way; the
+    /// compact network runs its heads on every point in both cases.
+    #[arg(long)]
+    pub(crate) no_fbp: bool,
+    /// A stress test, not FFB6D's or the paper's inference: every predicted-background
+    /// point joins every class's voting set with its own offsets.
+    #[arg(long)]
+    pub(crate) background_votes: bool,
+    /// Refine every pose by point-to-plane ICP against the frame's depth.
+    #[arg(long)]
+    pub(crate) icp: bool,
+    /// Points sampled per frame (compact network; an FFB6D checkpoint brings its own).
+    #[arg(long, default_value_t = 1024)]
+    pub(crate) points: usize,
+}
+
+impl InferenceArgs {
+    /// The predictor settings these flags give.
+    pub(crate) fn predictor_config(&self) -> PredictorConfig {
+        PredictorConfig {
+            prep: PrepConfig { n_points: self.points, ..PrepConfig::tiny() },
+            vote: VoteConfig {
+                max_instances: self.max_instances.max(1),
+                fbp: !self.background_votes,
+                ..VoteConfig::default()
+            },
+            refine: self.icp.then(Default::default),
+            foreground_heads: !self.no_fbp,
+            ..Default::default()
+        }
+    }
 }

@@ -3,10 +3,8 @@
 use super::*;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
-use dkspose::prep::PrepConfig;
 use dkspose::{ObjectSet, Predictor, PredictorConfig};
 use dkspose_app::overlay;
-use hough_vote::VoteConfig;
 use rgbd_io::BopDataset;
 use std::path::{Path, PathBuf};
 
@@ -51,27 +49,11 @@ pub(crate) struct PredictArgs {
     /// Overlay picture of the (first) frame's estimates.
     #[arg(long)]
     overlay: Option<PathBuf>,
-    /// Several instances per class (up to this many).
-    #[arg(long, default_value_t = 1)]
-    max_instances: usize,
     /// Fit with RANSAC over the keypoint correspondences instead of least squares.
     #[arg(long)]
     ransac: bool,
-    /// FBP off, i.e. FFB6D's own inference: an FFB6D network runs its centre and
-    /// keypoint heads on every point, not only on the predicted foreground (DKS-Net's
-    /// FBP, the default). Only predicted-foreground points vote either way; the
-    /// compact network runs its heads on every point in both cases.
-    #[arg(long)]
-    no_fbp: bool,
-    /// A stress test, not FFB6D's or the paper's inference: every predicted-background
-    /// point joins every class's voting set with its own offsets.
-    #[arg(long)]
-    background_votes: bool,
-    /// Refine every pose by point-to-plane ICP against the frame's depth.
-    #[arg(long)]
-    icp: bool,
-    #[arg(long, default_value_t = 1024)]
-    points: usize,
+    #[command(flatten)]
+    inference: InferenceArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -258,31 +240,15 @@ pub(crate) fn cmd_predict(a: &PredictArgs) -> Result<()> {
     };
     // Meshes are needed only by ICP and the overlay: a model shipped without them
     // (ycbv-synth) predicts from its keypoints alone.
-    let how = match (&a.meshes, a.icp || a.overlay.is_some()) {
+    let how = match (&a.meshes, a.inference.icp || a.overlay.is_some()) {
         (Some(m), _) => dkspose::Meshes::From(m),
         (None, true) => dkspose::Meshes::Here,
         (None, false) => dkspose::Meshes::NotNeeded,
     };
     let objects = ObjectSet::load_with(&objects_dir, how)
         .with_context(|| format!("loading objects from {}", objects_dir.display()))?;
-    let prep = PrepConfig { n_points: a.points, ..PrepConfig::tiny() };
-    let vote = VoteConfig {
-        max_instances: a.max_instances.max(1),
-        fbp: !a.background_votes,
-        ..VoteConfig::default()
-    };
-    let predictor = Predictor::new(
-        &checkpoint,
-        objects.clone(),
-        PredictorConfig {
-            prep,
-            vote,
-            refine: a.icp.then(Default::default),
-            foreground_heads: !a.no_fbp,
-            ..Default::default()
-        },
-    )
-    .with_context(|| format!("loading checkpoint {}", checkpoint.display()))?;
+    let predictor = Predictor::new(&checkpoint, objects.clone(), a.inference.predictor_config())
+        .with_context(|| format!("loading checkpoint {}", checkpoint.display()))?;
     let ransac = a.ransac.then(pose_fit::RansacConfig::default);
     let mut frames: Vec<Box<dyn Fn() -> Result<rgbd_io::Frame>>> = Vec::new();
     if let (Some(rgb), Some(depth), Some(cam)) = (&a.rgb, &a.depth, &a.camera) {
