@@ -174,7 +174,8 @@ struct Ctx {
 /// A command as the reports record it: `dkspose <args>` with paths relative to the
 /// project root (no machine paths in tracked files).
 fn recorded(args: &[String]) -> String {
-    format!("dkspose {}", relative(&args.join(" ")))
+    // Made relative where the tables are written (`write_table`), with every command.
+    format!("dkspose {}", args.join(" "))
 }
 
 /// `text` with the project root's path removed, so reports name no machine paths.
@@ -595,15 +596,16 @@ fn write_table(
     j: &Value,
     commands: &[String],
 ) -> Result<()> {
+    let commands: Vec<String> = commands.iter().map(|c| relative(c)).collect();
     let mut md = md.to_string();
     md.push_str("\n## Commands\n\n```\n");
-    for c in commands {
-        md.push_str(&relative(c));
+    for c in &commands {
+        md.push_str(c);
         md.push('\n');
     }
     md.push_str("```\n");
     let mut j = j.clone();
-    j["commands"] = json!(commands.iter().map(|c| relative(c)).collect::<Vec<_>>());
+    j["commands"] = json!(commands);
     let base = dir.join(format!("{stem}-table{table}"));
     write_atomic(&base.with_extension("md"), md.as_bytes())?;
     write_atomic(
