@@ -144,8 +144,8 @@ fn members_inherit_from_the_workspace() {
             }
             let is_dep_section = section.ends_with("dependencies]");
             if is_dep_section && !line.is_empty() && !line.starts_with('#') {
-                let inherited =
-                    line.contains(".workspace = true") || line.contains("workspace = true");
+                // `x.workspace = true` and `x = { workspace = true, … }` both.
+                let inherited = line.contains("workspace = true");
                 if !inherited {
                     bad.push(format!(
                         "{rel} {section}: `{line}` is not from [workspace.dependencies]"
