@@ -120,6 +120,21 @@ enum Cmd {
         #[arg(long)]
         ship: Option<PathBuf>,
     },
+    /// The recipe of the `lmo-synth` model: the same as `ycbv-synth` for the 8 LM-O
+    /// objects of ../shared/data/lmo/models (BOP ids, vertex colours, eggbox and glue
+    /// symmetric from models_info.json), rendered with LM-O's camera (scaled to
+    /// 320×240), 2,048 points per frame (LM-O's objects cover a quarter of the pixels
+    /// YCB-Video's do at the same distance: half the focal length).
+    LmoSynth {
+        /// Training budget in minutes.
+        #[arg(long, default_value_t = 95.0)]
+        minutes: f64,
+        #[arg(long, default_value = "runs/lmo")]
+        out: PathBuf,
+        /// Model directory to write at the end, e.g. data/models/lmo-synth.
+        #[arg(long)]
+        ship: Option<PathBuf>,
+    },
     /// Run the per-frame criterion benchmarks (`benches/benches/pipeline.rs`, bench profile);
     /// extra arguments go to criterion, e.g. `-- --warm-up-time 1 --measurement-time 3`.
     Bench {
@@ -128,66 +143,92 @@ enum Cmd {
     },
 }
 
-/// See [`Cmd::YcbvSynth`].
-fn ycbv_synth(minutes: f64, out: &Path, ship: Option<&Path>) -> Result<()> {
+/// A shipped-model recipe: which models, how they are rendered and trained.
+struct SynthRecipe {
+    /// `dkspose objects` arguments naming the models (without `--out`).
+    objects: Vec<String>,
+    /// `dkspose synth` arguments naming the models and camera.
+    synth: Vec<String>,
+    /// Points per frame for training.
+    points: &'static str,
+    description: &'static str,
+    data: &'static str,
+}
+
+impl SynthRecipe {
+    fn ycbv() -> Result<Self> {
+        let shared = dkspose_shared::path("data/ycbv")
+            .map_err(|e| anyhow::anyhow!("{e} (the textured YCB meshes live there)"))?;
+        let models = p(&shared.join("models"));
+        let classes = p(&shared.join("image_sets/classes.txt"));
+        Ok(SynthRecipe {
+            objects: s(&["--obj-models", &models, "--classes", &classes, "--symmetric", "061_foam_brick"]),
+            synth: s(&["--obj-models", &models, "--classes", &classes]),
+            points: "1024",
+            description: "DKS-Net (small `base` network) for the 14 textured YCB-Video objects, trained only on dkspose synth renders",
+            data: "cargo xtask ycbv-synth: dkspose synth --preset ycbv of ../shared/data/ycbv/models (14 textured meshes), 320x240, 600 scenes x 5 views (seed 1)",
+        })
+    }
+
+    fn lmo() -> Result<Self> {
+        let shared = dkspose_shared::path("data/lmo")
+            .map_err(|e| anyhow::anyhow!("{e} (LM-O's models live there)"))?;
+        let models = p(&shared.join("models"));
+        let camera = p(&shared.join("camera.json"));
+        Ok(SynthRecipe {
+            objects: s(&["--bop-models", &models]),
+            synth: s(&["--bop-models", &models, "--camera", &camera]),
+            points: "2048",
+            description: "DKS-Net (small `base` network) for the 8 LM-O objects, trained only on dkspose synth renders",
+            data: "cargo xtask lmo-synth: dkspose synth --preset ycbv --camera lmo/camera.json of ../shared/data/lmo/models (8 vertex-coloured meshes), 320x240, 600 scenes x 5 views (seed 1)",
+        })
+    }
+}
+
+fn p(x: &Path) -> String {
+    x.to_string_lossy().into_owned()
+}
+
+/// See [`Cmd::YcbvSynth`] and [`Cmd::LmoSynth`].
+fn synth_recipe(r: &SynthRecipe, minutes: f64, out: &Path, ship: Option<&Path>) -> Result<()> {
     let bin = build_release()?;
-    let shared = dkspose_shared::path("data/ycbv")
-        .map_err(|e| anyhow::anyhow!("{e} (the textured YCB meshes live there)"))?;
-    let p = |x: &Path| x.to_string_lossy().into_owned();
-    let models = p(&shared.join("models"));
-    let classes = p(&shared.join("image_sets/classes.txt"));
     let objects = out.join("objects");
     let ds = out.join("ds");
     if !objects.join("objects.json").is_file() {
-        run(
-            &bin,
-            &s(&[
-                "objects",
-                "--obj-models",
-                &models,
-                "--classes",
-                &classes,
-                "--symmetric",
-                "061_foam_brick",
-                "--out",
-                &p(&objects),
-            ]),
-        )?;
+        let mut a = s(&["objects"]);
+        a.extend(r.objects.iter().cloned());
+        a.extend(s(&["--out", &p(&objects)]));
+        run(&bin, &a)?;
     }
     for (split, scenes, views, seed) in [("train", "600", "5", "1"), ("test", "40", "2", "999")] {
         if ds.join(split).join(".done").is_file() {
             continue;
         }
-        run(
-            &bin,
-            &s(&[
-                "synth",
-                "--obj-models",
-                &models,
-                "--classes",
-                &classes,
-                "--preset",
-                "ycbv",
-                "--width",
-                "320",
-                "--height",
-                "240",
-                "--min-objects",
-                "3",
-                "--max-objects",
-                "7",
-                "--scenes",
-                scenes,
-                "--views",
-                views,
-                "--seed",
-                seed,
-                "--split",
-                split,
-                "--out",
-                &p(&ds),
-            ]),
-        )?;
+        let mut a = s(&["synth"]);
+        a.extend(r.synth.iter().cloned());
+        a.extend(s(&[
+            "--preset",
+            "ycbv",
+            "--width",
+            "320",
+            "--height",
+            "240",
+            "--min-objects",
+            "3",
+            "--max-objects",
+            "7",
+            "--scenes",
+            scenes,
+            "--views",
+            views,
+            "--seed",
+            seed,
+            "--split",
+            split,
+            "--out",
+            &p(&ds),
+        ]));
+        run(&bin, &a)?;
         std::fs::write(ds.join(split).join(".done"), b"")
             .with_context(|| format!("marking {split} done"))?;
     }
@@ -208,6 +249,8 @@ fn ycbv_synth(minutes: f64, out: &Path, ship: Option<&Path>) -> Result<()> {
             &minutes.to_string(),
             "--batch",
             "4",
+            "--points",
+            r.points,
             "--augment",
             "strong",
             "--net",
@@ -236,15 +279,11 @@ fn ycbv_synth(minutes: f64, out: &Path, ship: Option<&Path>) -> Result<()> {
         ]),
     )?;
     if let Some(dir) = ship {
-        run(
-            &bin,
-            &s(&[
-                "models", "pack", "--run", &p(&run_dir), "--out", &p(dir), "--no-meshes", "--description",
-                "DKS-Net (small `base` network) for the 14 textured YCB-Video objects, trained only on dkspose synth renders",
-                "--data", "cargo xtask ycbv-synth: dkspose synth --preset ycbv of ../shared/data/ycbv/models (14 textured meshes), 320x240, 600 scenes x 5 views (seed 1)",
-                "--eval", &format!("own held-out renders (40 scenes x 2 views, seed 999)={}", p(&held)),
-            ]),
-        )?;
+        let eval = format!("own held-out renders (40 scenes x 2 views, seed 999)={}", p(&held));
+        // The meshes' licences are not ours: predict --meshes takes the user's copy.
+        let mut a = s(&["models", "pack", "--run", &p(&run_dir), "--out", &p(dir), "--no-meshes"]);
+        a.extend(s(&["--description", r.description, "--data", r.data, "--eval", &eval]));
+        run(&bin, &a)?;
     }
     Ok(())
 }
@@ -406,7 +445,12 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Demo { minutes, out, seed } => demo(minutes, &out, seed),
-        Cmd::YcbvSynth { minutes, out, ship } => ycbv_synth(minutes, &out, ship.as_deref()),
+        Cmd::YcbvSynth { minutes, out, ship } => {
+            synth_recipe(&SynthRecipe::ycbv()?, minutes, &out, ship.as_deref())
+        }
+        Cmd::LmoSynth { minutes, out, ship } => {
+            synth_recipe(&SynthRecipe::lmo()?, minutes, &out, ship.as_deref())
+        }
         Cmd::Objects => {
             let bin = build_release()?;
             run(&bin, &s(&["objects", "--out", &root().join("data/objects").to_string_lossy()]))

@@ -133,6 +133,23 @@ fn smoke_train_few_steps_then_evaluate() {
     assert!(!seg.per_object.is_empty());
     assert!(seg.per_object.iter().all(|(_, _, iou)| (0.0..=100.0).contains(iou)));
     assert!((0.0..=100.0).contains(&seg.miou) && (0.0..=100.0).contains(&seg.background));
+
+    // The CLI on a BOP dataset without --objects: the run's objects name what the model
+    // predicts, the dataset's models/ score it.
+    let o = Command::new(env!("CARGO_BIN_EXE_dkspose"))
+        .args(["eval", "--quiet", "--no-vsd", "--dataset"])
+        .arg(ds_root)
+        .arg("--checkpoint")
+        .arg(&s.checkpoint)
+        .arg("--out")
+        .arg(out.join("eval-cli"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval-cli/eval.json")).unwrap())
+            .unwrap();
+    assert_eq!(j["n_instances"].as_u64(), Some(r.n_instances as u64));
 }
 
 /// `train --depth-only`: the checkpoint records that the network takes no colour, the
@@ -365,4 +382,111 @@ fn results_csv_evaluates_on_a_split_without_images() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(name) && err.contains(words), "{err}");
     }
+}
+
+/// `objects --bop-models` and `synth --camera` on LM-O's models and camera: ids and
+/// symmetries from models_info.json, colours kept, the camera scaled to the size asked.
+#[test]
+fn objects_and_synth_from_bop_models_with_their_camera() {
+    let lmo = dkspose_shared::require("data/lmo");
+    let root = tmp("bop-models");
+    let bin = env!("CARGO_BIN_EXE_dkspose");
+    let o = Command::new(bin)
+        .args(["objects", "--bop-models"])
+        .arg(lmo.join("models"))
+        .arg("--out")
+        .arg(root.join("objects"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let set = ObjectSet::load(&root.join("objects")).unwrap();
+    let ids: Vec<u32> = set.entries.iter().map(|e| e.obj_id).collect();
+    assert_eq!(ids, [1, 5, 6, 8, 9, 10, 11, 12]);
+    let sym: Vec<u32> = set.entries.iter().filter(|e| e.symmetric).map(|e| e.obj_id).collect();
+    assert_eq!(sym, [10, 11], "eggbox and glue carry BOP symmetries");
+    for e in &set.entries {
+        assert_eq!(e.keypoints.len(), 8, "{}", e.name);
+        assert!(e.mesh.colors.is_some(), "{}: vertex colours lost", e.name);
+        assert!(e.info.diameter > 0.09 && e.info.diameter < 0.3, "{}: {}", e.name, e.info.diameter);
+    }
+
+    let synth = |w: &str, h: &str, camera: &Path, out: &str| {
+        Command::new(bin)
+            .args(["synth", "--objects"])
+            .arg(root.join("objects"))
+            .arg("--camera")
+            .arg(camera)
+            .args(["--width", w, "--height", h, "--scenes", "1", "--views", "1", "--out"])
+            .arg(root.join(out))
+            .output()
+            .unwrap()
+    };
+    let o = synth("160", "120", &lmo.join("camera.json"), "ds");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cam = rgbd_io::read_camera_json(&lmo.join("camera.json")).unwrap().intrinsics();
+    let got = rgbd_io::read_camera_json(&root.join("ds/camera.json")).unwrap().intrinsics();
+    assert_eq!((got.width, got.height), (160, 120));
+    assert!((got.fx - cam.fx / 4.0).abs() < 1e-9 && (got.fy - cam.fy / 4.0).abs() < 1e-9);
+    assert!((got.cx - ((cam.cx + 0.5) / 4.0 - 0.5)).abs() < 1e-9, "{got:?}");
+    assert!((got.cy - ((cam.cy + 0.5) / 4.0 - 0.5)).abs() < 1e-9, "{got:?}");
+    let ds = BopDataset::open(&root.join("ds")).unwrap();
+    let frame = ds.load_frame("train", 0, 0).unwrap();
+    assert!(!frame.gt.is_empty() && frame.gt.iter().all(|g| ids.contains(&g.obj_id)));
+
+    // --backgrounds: a one-colour photo shows wherever no object is; a corrupt image
+    // or an empty directory is an error naming it.
+    let bg = root.join("backgrounds");
+    std::fs::create_dir_all(&bg).unwrap();
+    let mut img = dks_geom::Rgb8::new(64, 48);
+    img.data.chunks_exact_mut(3).for_each(|p| p.copy_from_slice(&[7, 201, 99]));
+    rgbd_io::write_rgb_png(&bg.join("a.png"), &img).unwrap();
+    let with_bg = |out: &str| {
+        Command::new(bin)
+            .args(["synth", "--objects"])
+            .arg(root.join("objects"))
+            .arg("--backgrounds")
+            .arg(&bg)
+            .args(["--width", "160", "--height", "120", "--scenes", "1", "--views", "1", "--out"])
+            .arg(root.join(out))
+            .output()
+            .unwrap()
+    };
+    let o = with_bg("ds-bg");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = BopDataset::open(&root.join("ds-bg")).unwrap().load_frame("train", 0, 0).unwrap();
+    let masks: Vec<_> = (0..f.gt.len())
+        .map(|i| {
+            BopDataset::open(&root.join("ds-bg"))
+                .unwrap()
+                .load_mask("train", 0, 0, i, true)
+                .unwrap()
+        })
+        .collect();
+    let (mut bg_px, mut photo) = (0, 0);
+    for i in 0..160 * 120 {
+        if masks.iter().any(|m| m.data[i]) {
+            continue;
+        }
+        bg_px += 1;
+        photo += usize::from(f.rgb.data[i * 3..i * 3 + 3] == [7, 201, 99]);
+    }
+    assert!(bg_px > 0 && photo == bg_px, "{photo} of {bg_px} background pixels from the photo");
+    std::fs::write(bg.join("b.png"), b"\x89PNG\r\n\x1a\n broken").unwrap();
+    let o = with_bg("ds-bg2");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("b.png"), "{err}");
+    std::fs::remove_file(bg.join("a.png")).unwrap();
+    std::fs::remove_file(bg.join("b.png")).unwrap();
+    let o = with_bg("ds-bg3");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("no .png"), "{err}");
+
+    // Another aspect ratio than the camera's, and a missing camera: clear errors.
+    let o = synth("160", "100", &lmo.join("camera.json"), "ds2");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("aspect ratio"), "{err}");
+    let o = synth("160", "120", &root.join("nope.json"), "ds3");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("nope.json"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
 }

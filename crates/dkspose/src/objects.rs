@@ -54,8 +54,8 @@ pub struct ObjectSet {
 pub enum Meshes<'a> {
     /// `models/obj_ID.ply` of the directory (an error names a missing one).
     Here,
-    /// `models/obj_ID.ply` where present, else `<dir>/<name>/textured.obj` or
-    /// `<dir>/<name>.obj` (metres).
+    /// `models/obj_ID.ply` where present, else `<dir>/obj_ID.ply` (a BOP models
+    /// directory, mm), `<dir>/<name>/textured.obj` or `<dir>/<name>.obj` (metres).
     From(&'a Path),
     /// Names, keypoints and model info only: absent meshes stay empty (no vertices,
     /// no metric points). For object sets used only to match a model's objects by id.
@@ -78,8 +78,9 @@ impl ObjectSet {
 
     /// [`ObjectSet::load`], taking the mesh of an object whose `models/obj_ID.ply` is
     /// absent (a model shipped without meshes, whose licence is not ours) from
-    /// `meshes`: `<name>/textured.obj` or `<name>.obj` in metres (YCB-Video's
-    /// `models/` layout), `<name>` from objects.json. Errors name the missing files.
+    /// `meshes`: `obj_ID.ply` (a BOP models directory, mm), else `<name>/textured.obj`
+    /// or `<name>.obj` in metres (YCB-Video's `models/` layout), `<name>` from
+    /// objects.json. Errors name the missing files.
     pub fn load_with_meshes(dir: &Path, meshes: Option<&Path>) -> Result<Self> {
         Self::load_with(dir, meshes.map_or(Meshes::Here, Meshes::From))
     }
@@ -107,8 +108,16 @@ impl ObjectSet {
         let mut entries = Vec::new();
         for (&obj_id, info) in &infos {
             let ply = models_dir.join(format!("obj_{obj_id:06}.ply"));
+            let bop_ply = match meshes {
+                Meshes::From(m) => Some(m.join(format!("obj_{obj_id:06}.ply"))),
+                _ => None,
+            };
             let mesh = match (ply.is_file(), meshes, names.get(&obj_id)) {
                 (false, Meshes::NotNeeded, _) => Mesh::default(),
+                (false, Meshes::From(_), _) if bop_ply.as_ref().is_some_and(|p| p.is_file()) => {
+                    let p = bop_ply.as_ref().map(PathBuf::as_path).unwrap_or(&ply);
+                    rgbd_io::read_ply(p, LengthUnit::Millimetre)?
+                }
                 (false, Meshes::From(m), Some((name, _))) => {
                     let tex = m.join(name).join("textured.obj");
                     let obj = if tex.is_file() { tex } else { m.join(format!("{name}.obj")) };
@@ -116,7 +125,8 @@ impl ObjectSet {
                         return Err(Error::invalid(
                             dir,
                             format!(
-                                "no mesh for object {obj_id} ({name}): neither {} nor {}",
+                                "no mesh for object {obj_id} ({name}): neither {}, {} nor {}",
+                                m.join(format!("obj_{obj_id:06}.ply")).display(),
                                 m.join(name).join("textured.obj").display(),
                                 obj.display()
                             ),
@@ -218,6 +228,47 @@ impl ObjectSet {
     /// The entry of an object id.
     pub fn by_id(&self, obj_id: u32) -> Option<&ObjectEntry> {
         self.entries.iter().find(|e| e.obj_id == obj_id)
+    }
+
+    /// A BOP dataset's own models for the objects of a model's set `model` (e.g. a
+    /// shipped model's compact objects): `root/models/models_info.json` and
+    /// `obj_ID.ply` (mm) for the metrics and ICP, the model's keypoints, centres and
+    /// names, symmetric when the model says so or models_info.json lists symmetries.
+    /// For scoring a model on a BOP dataset that has no keypoint files. Errors name an
+    /// id the dataset lacks and the missing or broken file.
+    pub fn from_bop_models(root: &Path, model: &ObjectSet) -> Result<Self> {
+        let models_dir = root.join("models");
+        let info_path = models_dir.join("models_info.json");
+        let infos = rgbd_io::read_models_info(&info_path)?;
+        let mut entries = Vec::new();
+        for m in &model.entries {
+            let Some(info) = infos.get(&m.obj_id) else {
+                return Err(Error::ObjectNotInDataset {
+                    obj_id: m.obj_id,
+                    name: m.name.clone(),
+                    model_dir: model.dir.clone(),
+                    dataset_dir: root.to_path_buf(),
+                });
+            };
+            let ply = models_dir.join(format!("obj_{:06}.ply", m.obj_id));
+            let mesh = rgbd_io::read_ply(&ply, LengthUnit::Millimetre)?;
+            if mesh.vertices.len() < 4 {
+                return Err(Error::invalid(&ply, "fewer than 4 vertices"));
+            }
+            entries.push(ObjectEntry {
+                obj_id: m.obj_id,
+                name: m.name.clone(),
+                symmetric: m.symmetric
+                    || !info.symmetries_continuous.is_empty()
+                    || !info.symmetries_discrete.is_empty(),
+                keypoints: m.keypoints.clone(),
+                center: m.center,
+                metric_points: mesh.vertices.iter().map(dks_geom::v3).collect(),
+                info: info.clone(),
+                mesh,
+            });
+        }
+        Ok(ObjectSet { dir: models_dir, entries })
     }
 
     /// The YCB-Video classes as an object set: `models/<name>/points.xyz` of the
@@ -463,6 +514,14 @@ mod tests {
         let err =
             ObjectSet::load_with_meshes(&root.join("d"), Some(&meshes)).unwrap_err().to_string();
         assert!(err.contains("no mesh for object") && err.contains(&set.entries[0].name), "{err}");
+        // A BOP models directory (obj_ID.ply, mm) serves as well: c/models is one.
+        let bop =
+            ObjectSet::load_with_meshes(&root.join("d"), Some(&root.join("c").join("models")))
+                .unwrap_or_else(|e| panic!("{e}"));
+        for (x, y) in bop.entries.iter().zip(&c.entries) {
+            assert_eq!(x.mesh.faces, y.mesh.faces, "{}", x.name);
+            assert_eq!(x.mesh.vertices, y.mesh.vertices, "{}", x.name);
+        }
         let ids = ObjectSet::load_with(&root.join("d"), Meshes::NotNeeded)
             .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(ids.entries.len(), set.entries.len());
@@ -478,6 +537,25 @@ mod tests {
                 assert!((a - b).norm() < 1e-6, "{a:?} vs {b:?}");
             }
         }
+        // A BOP dataset root whose models/ is c's: the model's keypoints, the models' meshes.
+        let mut model = ObjectSet::load_with(&root.join("d"), Meshes::NotNeeded)
+            .unwrap_or_else(|e| panic!("{e}"));
+        model.entries.truncate(2);
+        model.entries[1].keypoints[0].x += 0.5;
+        let scored =
+            ObjectSet::from_bop_models(&root.join("c"), &model).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(scored.entries.len(), 2);
+        for (x, y) in scored.entries.iter().zip(&model.entries) {
+            assert_eq!((x.obj_id, &x.name, &x.keypoints), (y.obj_id, &y.name, &y.keypoints));
+            assert_eq!(
+                x.mesh.vertices,
+                c.by_id(x.obj_id).map(|o| o.mesh.vertices.clone()).unwrap_or_default()
+            );
+            assert!(!x.metric_points.is_empty());
+        }
+        model.entries[0].obj_id = 999;
+        let err = ObjectSet::from_bop_models(&root.join("c"), &model).unwrap_err().to_string();
+        assert!(err.contains("999"), "{err}");
         // LineMOD's eggbox (10) and glue (11): symmetric under its protocol.
         let mut lm = set.clone();
         lm.entries[0].obj_id = 10;

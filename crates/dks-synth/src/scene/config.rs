@@ -95,6 +95,12 @@ pub struct SynthConfig {
     pub light_color_jitter: f64,
     /// User images for the table texture (tiled); empty → procedural checkers only.
     pub table_images: ImageList,
+    /// User images pasted behind the rendered scene (FFB6D's trick for its synthetic
+    /// frames): in every view every pixel that shows neither an object nor a distractor
+    /// (table, backdrop) takes the colour of a random image of the list, scaled to
+    /// cover the frame (1–1.5× the covering scale), randomly placed and flipped. The
+    /// depth stays the rendered table's. Empty (default) → no pasting.
+    pub backgrounds: ImageList,
     /// Drop the objects with rapier3d (physically resting clutter) instead of the
     /// non-colliding upright placement. Default `None`.
     pub physics: Option<DropConfig>,
@@ -150,6 +156,7 @@ impl Default for SynthConfig {
             point_light_prob: 0.5,
             light_color_jitter: 0.15,
             table_images: ImageList::default(),
+            backgrounds: ImageList::default(),
             physics: None,
             sensor: SensorConfig::default(),
             write_policy: WritePolicy::fast(),
@@ -232,6 +239,9 @@ impl SynthConfig {
         }
         if self.table_images.0.iter().any(|i| i.width == 0 || i.height == 0) {
             return bad("table_images contains an empty image");
+        }
+        if self.backgrounds.0.iter().any(|i| i.width == 0 || i.height == 0) {
+            return bad("backgrounds contains an empty image");
         }
         if let Some(p) = &self.physics {
             let pos = [p.half_extent_m, p.dt_s, p.drop_height_m];

@@ -1,10 +1,11 @@
 //! Rendering one view of a scene with its BOP ground truth (poses, visible and full
 //! masks, boxes, pixel counts).
 
-use dks_geom::Mask;
+use dks_geom::{Mask, Rgb8};
+use rand::Rng;
 use rgbd_io::{GtEntry, GtInfo, ObjectModel};
 
-use super::rng::{rng_for, TAG_VIEW};
+use super::rng::{rng_for, uniform, TAG_BACKGROUND, TAG_VIEW};
 use super::view::sample_view;
 use super::{PlacedObject, SceneLayout, SynthConfig, SynthFrame};
 use crate::raster::{self, Backdrop, GroundPlane, PlaneTexture, RenderInstance, RenderOptions};
@@ -101,6 +102,10 @@ pub fn render_view_with(
         .collect();
     let (mut out, full) =
         raster::render_with_full_masks_of(&cfg.k, &instances, placed.len(), &opts);
+    if !cfg.backgrounds.0.is_empty() {
+        let mut brng = rng_for(cfg.seed, TAG_BACKGROUND, scene as u64, view as u64);
+        paste_background(&mut out.rgb, &out.instance, &cfg.backgrounds, &mut brng);
+    }
     // Sensor effects first, so px_count_valid sees the final depth.
     let c0 = crate::stage_timer::now();
     let mut srng = rng_for(cfg.seed, TAG_VIEW, scene as u64, view as u64 ^ (1 << 62));
@@ -179,4 +184,48 @@ pub fn render_view_with(
         .collect();
     crate::stage_timer::add(10, c0);
     SynthFrame { rgb: out.rgb, depth: out.depth, gt }
+}
+
+/// Replaces the pixels of `rgb` whose `instance` id is 0 (nothing but table and
+/// backdrop) by a random image of `images` (see [`SynthConfig::backgrounds`]), sampled
+/// bilinearly at pixel centres. `instance` is row-major, one id per pixel of `rgb`.
+pub(crate) fn paste_background(
+    rgb: &mut Rgb8,
+    instance: &[u16],
+    images: &super::ImageList,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) {
+    let Some(img) = images.0.get(rng.random_range(0..images.0.len().max(1))) else { return };
+    let (w, h) = (rgb.width, rgb.height);
+    if img.width == 0 || img.height == 0 || instance.len() != w * h {
+        return;
+    }
+    // Frame pixel (x, y) ↦ image point (x0 + x·step, y0 + y·step): the frame covers a
+    // random window of the image, 1/zoom of the largest window of the frame's shape.
+    let cover = (img.width as f64 / w as f64).min(img.height as f64 / h as f64);
+    let step = cover / uniform(rng, (1.0, 1.5));
+    let x0 = uniform(rng, (0.0, (img.width as f64 - w as f64 * step).max(0.0)));
+    let y0 = uniform(rng, (0.0, (img.height as f64 - h as f64 * step).max(0.0)));
+    let flip = rng.random_bool(0.5);
+    let (iw, ih) = (img.width, img.height);
+    let px = |x: usize, y: usize, c: usize| img.data[(y * iw + x) * 3 + c] as f64;
+    for y in 0..h {
+        let fy = (y0 + (y as f64 + 0.5) * step - 0.5).clamp(0.0, (ih - 1) as f64);
+        let (ya, ay) = (fy.floor() as usize, fy - fy.floor());
+        let yb = (ya + 1).min(ih - 1);
+        for x in 0..w {
+            if instance[y * w + x] != 0 {
+                continue;
+            }
+            let xs = if flip { w - 1 - x } else { x };
+            let fx = (x0 + (xs as f64 + 0.5) * step - 0.5).clamp(0.0, (iw - 1) as f64);
+            let (xa, ax) = (fx.floor() as usize, fx - fx.floor());
+            let xb = (xa + 1).min(iw - 1);
+            for c in 0..3 {
+                let top = px(xa, ya, c) * (1.0 - ax) + px(xb, ya, c) * ax;
+                let bot = px(xa, yb, c) * (1.0 - ax) + px(xb, yb, c) * ax;
+                rgb.data[(y * w + x) * 3 + c] = (top * (1.0 - ay) + bot * ay).round() as u8;
+            }
+        }
+    }
 }

@@ -20,6 +20,7 @@ pub(super) fn rng_for(seed: u64, tag: u64, a: u64, b: u64) -> ChaCha8Rng {
 pub(super) const TAG_LAYOUT: u64 = 1;
 pub(super) const TAG_VIEW: u64 = 2;
 pub(super) const TAG_DISTRACTOR: u64 = 3;
+pub(super) const TAG_BACKGROUND: u64 = 4;
 
 pub(super) fn uniform(rng: &mut ChaCha8Rng, (lo, hi): (f64, f64)) -> f64 {
     if hi > lo {

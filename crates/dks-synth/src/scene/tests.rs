@@ -555,3 +555,56 @@ fn projected_model_vertices_fall_inside_the_written_visible_masks() {
     );
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn pasted_backgrounds_cover_exactly_the_pixels_without_objects() {
+    use std::sync::Arc;
+    let ms = models();
+    let cfg = SynthConfig { seed: 3, ..Default::default() };
+    // Left half magenta, right half cyan: which half shows depends on crop and flip.
+    let (iw, ih) = (400, 300);
+    let mut img = dks_geom::Rgb8::new(iw, ih);
+    for y in 0..ih {
+        for x in 0..iw {
+            let c = if x < iw / 2 { [255, 0, 255] } else { [0, 255, 255] };
+            img.data[(y * iw + x) * 3..(y * iw + x) * 3 + 3].copy_from_slice(&c);
+        }
+    }
+    let pasted = SynthConfig { backgrounds: ImageList(vec![Arc::new(img)]), ..cfg.clone() };
+    pasted.validate().unwrap();
+    let lay = sample_layout(&cfg, &ms, 0);
+    let (w, h) = (cfg.width, cfg.height);
+    let mut seen = std::collections::BTreeSet::new();
+    for view in 0..4 {
+        let plain = render_view(&cfg, &ms, &lay, 0, view);
+        let f = render_view(&pasted, &ms, &lay, 0, view);
+        assert_eq!(f.depth.data, plain.depth.data, "depth must stay the rendered scene's");
+        assert_eq!(f.gt.len(), plain.gt.len());
+        let on_object = |i: usize| f.gt.iter().any(|g| g.2.data[i]);
+        let (mut bg, mut obj_same) = (0, 0);
+        for i in 0..w * h {
+            let px = &f.rgb.data[i * 3..i * 3 + 3];
+            if on_object(i) {
+                // Objects keep their rendered colours.
+                obj_same += usize::from(px == &plain.rgb.data[i * 3..i * 3 + 3]);
+            } else {
+                bg += 1;
+                // Bilinear sampling blends the two halves only along the seam.
+                assert!(px[1] > 120 || px[0] > 120, "pixel {i}: {px:?} is not from the image");
+                assert!(px[2] == 255, "pixel {i}: {px:?}");
+                seen.insert(px[0] > 127);
+            }
+        }
+        let n_obj = w * h - bg;
+        assert!(bg > 0 && n_obj > 0);
+        assert_eq!(obj_same, n_obj, "view {view}: object pixels changed");
+    }
+    assert_eq!(seen.len(), 2, "four views should show both halves of the image");
+    // Deterministic per view.
+    let again = render_view(&pasted, &ms, &lay, 0, 1);
+    assert_eq!(again.rgb, render_view(&pasted, &ms, &lay, 0, 1).rgb);
+    // An empty image is refused by validation.
+    let bad =
+        SynthConfig { backgrounds: ImageList(vec![Arc::new(dks_geom::Rgb8::new(0, 0))]), ..cfg };
+    assert!(bad.validate().is_err());
+}

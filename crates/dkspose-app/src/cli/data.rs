@@ -38,8 +38,13 @@ pub(crate) struct ObjectsArgs {
     out: PathBuf,
     #[command(flatten)]
     obj: ObjModelArgs,
-    /// Names (as in the OBJ directory) of objects evaluated as symmetric (ADD-S),
-    /// comma-separated, e.g. 061_foam_brick.
+    /// A BOP models directory (models_info.json + obj_XXXXXX.ply, mm, e.g. LM-O's
+    /// models/) instead of OBJ meshes: ids and symmetries as in models_info.json,
+    /// vertex colours kept, names `obj_XXXXXX`.
+    #[arg(long, conflicts_with = "obj_models")]
+    bop_models: Option<PathBuf>,
+    /// Names (as in the OBJ directory, or `obj_XXXXXX` for BOP models) of objects
+    /// evaluated as symmetric (ADD-S), comma-separated, e.g. 061_foam_brick.
     #[arg(long, value_delimiter = ',')]
     symmetric: Vec<String>,
     /// Seed of the surface sampling behind the farthest-point keypoints.
@@ -112,9 +117,21 @@ pub(crate) struct SynthArgs {
     /// In-plane camera rotation, uniform in ±DEG.
     #[arg(long)]
     cam_roll: Option<f64>,
+    /// Camera intrinsics to render with: a camera.json (BOP's or dkspose's: fx, fy, cx,
+    /// cy, width, height), scaled to --width × --height, which must keep its aspect
+    /// ratio; e.g. LM-O's camera.json for LM-O-like renders. Default: YCB-Video's
+    /// camera 1, scaled.
+    #[arg(long)]
+    camera: Option<PathBuf>,
     /// A directory of images tiled as table textures (instead of procedural checkers).
     #[arg(long)]
     table_images: Option<PathBuf>,
+    /// A directory of images (PNG/JPEG, e.g. photos of your robot's workspace without
+    /// the objects) pasted behind the rendered objects: every pixel that shows no
+    /// object or distractor takes a random crop of one of them (FFB6D's trick for its
+    /// synthetic frames). Depth stays the rendered table's.
+    #[arg(long)]
+    backgrounds: Option<PathBuf>,
     /// Drop the objects with rigid-body physics (rapier3d) instead of upright placement.
     #[arg(long)]
     physics: bool,
@@ -149,7 +166,17 @@ pub(crate) struct SynthArgs {
 
 pub(crate) fn cmd_objects(a: &ObjectsArgs) -> Result<()> {
     let out = &a.out;
-    let Some(models) = a.obj.load()? else {
+    let bop = match &a.bop_models {
+        Some(dir) => Some(
+            dks_synth::models::load_bop_models(dir)
+                .with_context(|| format!("loading BOP models from {}", dir.display()))?
+                .into_iter()
+                .map(|m| (format!("obj_{:06}", m.obj_id), m))
+                .collect(),
+        ),
+        None => None,
+    };
+    let Some(models) = bop.or(a.obj.load()?) else {
         if !a.symmetric.is_empty() {
             bail!("--symmetric applies to --obj-models; the built-in objects set their own");
         }
@@ -190,7 +217,23 @@ pub(crate) fn cmd_objects(a: &ObjectsArgs) -> Result<()> {
 pub(crate) fn synth_config(a: &SynthArgs) -> Result<dks_synth::scene::SynthConfig> {
     use dks_synth::scene::SynthConfig;
     let base = SynthConfig::default();
-    let k = base.k.scaled(a.width as f64 / base.width as f64);
+    let cam = match &a.camera {
+        Some(p) => rgbd_io::read_camera_json(p)
+            .with_context(|| format!("reading camera {}", p.display()))?
+            .intrinsics(),
+        None => base.k,
+    };
+    let s = a.width as f64 / cam.width as f64;
+    if ((cam.height as f64 * s) - a.height as f64).abs() > 1.0 {
+        bail!(
+            "--width {} --height {}: not the aspect ratio of the camera ({}×{}); scale both alike",
+            a.width,
+            a.height,
+            cam.width,
+            cam.height
+        );
+    }
+    let k = cam.scaled(s);
     let base = if a.preset == "ycbv" { base.ycbv_like() } else { base };
     let mut cfg = SynthConfig {
         width: a.width,
@@ -226,6 +269,13 @@ pub(crate) fn synth_config(a: &SynthArgs) -> Result<dks_synth::scene::SynthConfi
     if let Some(dir) = &a.table_images {
         cfg.table_images = dks_synth::scene::ImageList::load_dir(dir)
             .with_context(|| format!("loading table images from {}", dir.display()))?;
+    }
+    if let Some(dir) = &a.backgrounds {
+        cfg.backgrounds = dks_synth::scene::ImageList::load_dir(dir)
+            .with_context(|| format!("loading background images from {}", dir.display()))?;
+        if cfg.backgrounds.0.is_empty() {
+            bail!("--backgrounds {}: no .png/.jpg/.jpeg images there", dir.display());
+        }
     }
     cfg.validate().context("synth options")?;
     Ok(cfg)

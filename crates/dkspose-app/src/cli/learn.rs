@@ -76,10 +76,13 @@ pub(crate) struct EvalArgs {
     #[arg(long)]
     dataset: PathBuf,
     /// Objects directory (models/, keypoints/, objects.json), e.g. data/objects.
-    #[arg(long, required_unless_present = "ycb_keypoints", conflicts_with = "ycb_keypoints")]
+    /// Optional with a checkpoint that has its objects beside it (a run or shipped
+    /// model) on a BOP dataset: the dataset's models/ then score the poses.
+    #[arg(long, conflicts_with = "ycb_keypoints")]
     objects: Option<PathBuf>,
-    /// The meshes of a model shipped without them (`<name>/textured.obj`, e.g.
-    /// YCB-Video's models/), for `--icp`; without it ICP uses the dataset's models.
+    /// The meshes of a model shipped without them (BOP `obj_ID.ply`, or
+    /// `<name>/textured.obj`, e.g. YCB-Video's models/), for `--icp`; without it ICP
+    /// uses the dataset's models.
     #[arg(long)]
     meshes: Option<PathBuf>,
     /// YCB-Video: build the object set from the dataset's points.xyz and FFB6D's
@@ -182,7 +185,19 @@ pub(crate) fn cmd_eval(a: &EvalArgs) -> Result<()> {
         (None, Some(kp)) => ObjectSet::from_ycb(&open_ycb()?, kp).with_context(|| {
             format!("building YCB-Video objects with keypoints from {}", kp.display())
         })?,
-        (None, None) => bail!("give --objects or --ycb-keypoints"),
+        // A model with its own objects on a BOP dataset: the dataset's models score it.
+        (None, None) => match a.checkpoint.as_deref().and_then(dkspose::objects::objects_beside) {
+            Some(dir) => {
+                let m = ObjectSet::load_with(&dir, dkspose::objects::Meshes::NotNeeded)
+                    .with_context(|| format!("loading the model's objects {}", dir.display()))?;
+                ObjectSet::from_bop_models(&a.dataset, &m).with_context(|| {
+                    format!("the models of {} for {}", a.dataset.display(), dir.display())
+                })?
+            }
+            None => bail!(
+                "give --objects or --ycb-keypoints (or a checkpoint with its objects beside it)"
+            ),
+        },
     };
     let ds: Box<dyn rgbd_io::RgbdDataset> = if a.list.is_some() || a.ycb_keypoints.is_some() {
         Box::new(open_ycb()?)

@@ -20,7 +20,8 @@ pub(crate) struct PredictArgs {
     /// Objects directory; default: the `objects/` stored beside the checkpoint.
     #[arg(long)]
     objects: Option<PathBuf>,
-    /// The objects' meshes, for a model shipped without them (`ycbv-synth`): a
+    /// The objects' meshes, for a model shipped without them (`ycbv-synth`,
+    /// `lmo-synth`): a BOP models directory (`obj_ID.ply`, e.g. LM-O's `models/`) or a
     /// directory of `<name>/textured.obj` (e.g. YCB-Video's `models/`) or `<name>.obj`.
     #[arg(long)]
     meshes: Option<PathBuf>,
