@@ -1,7 +1,8 @@
-//! The training loop: frames of a BOP split → fresh point samples every step (a new
+//! The training loop: frames of one or more datasets → fresh point samples every step (a new
 //! random subset of points each time, plus colour jitter) → DKS-weighted losses →
-//! AdamW with warm-up and cosine decay. Checkpoints are written atomically; a rerun
-//! with `resume` continues from the last checkpoint's weights and step count.
+//! AdamW with warm-up and cosine decay. Checkpoints (weights, optimiser state, step)
+//! are written atomically; a rerun with `resume` continues from the last checkpoint
+//! exactly: same weights, AdamW moments, data order and per-step randomness.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -9,11 +10,12 @@ use std::time::Instant;
 
 use fusion_net::compact::{Model, NetConfig, Sample, TrainConfig, Trainer};
 use fusion_net::DksConfig;
-use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use rgbd_io::{BopDataset, Frame};
+
+use crate::data::{load_sources, DataSource, Sampler};
 use serde::{Deserialize, Serialize};
 
 use anyhow::Result;
@@ -24,8 +26,8 @@ use fusion_net::NetSample;
 /// Everything a training run needs; saved as `train_config.json` beside the checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainOptions {
-    pub dataset: PathBuf,
-    pub split: String,
+    /// The datasets to train on, with their splits, lists and weights.
+    pub data: Vec<DataSource>,
     pub objects_dir: PathBuf,
     pub out_dir: PathBuf,
     /// Optimiser steps (upper bound).
@@ -45,7 +47,7 @@ pub struct TrainOptions {
     pub net: Option<NetConfig>,
     pub resume: bool,
     pub progress: bool,
-    /// Maximum frames used (all when `None`).
+    /// Maximum frames used per dataset (all when `None`).
     pub max_frames: Option<usize>,
     /// FPS8 baseline weights (paper Table 4) instead of DKS: the point nearest each mesh
     /// keypoint weighs 2 (used only when `dks` is `None`).
@@ -54,6 +56,10 @@ pub struct TrainOptions {
     /// Train-time augmentation on top of the colour jitter (default: none).
     #[serde(default)]
     pub augment: Augment,
+    /// Stop this call after this step (checkpointed; `resume` continues) while the
+    /// learning-rate schedule still follows `steps`.
+    #[serde(default)]
+    pub stop_at: Option<usize>,
 }
 
 /// Train-time augmentation of each frame before its points are sampled.
@@ -151,6 +157,11 @@ struct RunState {
     /// Training wall time up to `step`, summed over the sessions of a resumed run (s).
     #[serde(default)]
     elapsed_s: f64,
+}
+
+/// Path of the optimiser state (AdamW moments) of a run's latest checkpoint.
+pub fn optimizer_path(out_dir: &Path) -> PathBuf {
+    out_dir.join("optimizer.safetensors")
 }
 
 /// Path of the latest checkpoint of a run directory.
@@ -280,15 +291,14 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let t_start = Instant::now();
     std::fs::create_dir_all(&opts.out_dir).map_err(io_err(&opts.out_dir))?;
     let objects = ObjectSet::load(&opts.objects_dir)?;
-    let ds = BopDataset::open(&opts.dataset)?;
-    let frames = load_split(&ds, &opts.split, opts.max_frames)?;
-    if frames.is_empty() {
-        return Err(crate::data_err(format!(
-            "{}: split '{}' has no frames with ground-truth objects",
-            opts.dataset.display(),
-            opts.split
-        )));
+    let data = load_sources(&opts.data, &objects, opts.max_frames)?;
+    if data.dropped_instances > 0 && opts.progress {
+        eprintln!(
+            "train: {} instances of objects outside the set are background",
+            data.dropped_instances
+        );
     }
+    let frames = &data.frames;
     // Fail early, naming the frame, if any frame cannot be prepared.
     for f in frames.iter().take(4) {
         prepare(f, &objects, &opts.prep, true, 0)?;
@@ -333,7 +343,25 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         dks: opts.dks,
         ..TrainConfig::default()
     };
+    let tcfg_again = tcfg.clone();
     let mut trainer = Trainer::new(model, tcfg)?;
+    // The AdamW moments of the checkpoint's step, so that a resumed run continues
+    // exactly (runs written before the state was saved resume with fresh moments).
+    let opt_path = optimizer_path(&opts.out_dir);
+    if start_step > 0 && opt_path.exists() {
+        // A run killed between writing the optimiser state and the run state leaves
+        // them a checkpoint apart: then the moments restart (rare, and only slower).
+        let t = trainer.load_optimizer(&opt_path)?;
+        if t != start_step {
+            eprintln!(
+                "train: {} is of step {t}, the run state of step {start_step}; AdamW restarts its moments",
+                opt_path.display()
+            );
+            trainer = Trainer::new(trainer.into_model(), tcfg_again)?;
+        }
+    } else if start_step > 0 && opts.progress {
+        eprintln!("train: no optimiser state beside the checkpoint; AdamW restarts its moments");
+    }
     let log_path = opts.out_dir.join("log.jsonl");
     truncate_log(&log_path, start_step)?;
     let mut log = std::fs::OpenOptions::new()
@@ -357,12 +385,14 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
 
     let budget_s = opts.max_minutes * 60.0;
     let t_loop = Instant::now();
-    let mut order: Vec<usize> = Vec::new();
-    let mut cursor = 0usize;
-    let mut epoch = 0u64;
+    let sizes: Vec<usize> = data.ranges.iter().map(|r| r.len()).collect();
+    let weights: Vec<f64> = opts.data.iter().map(|d| d.weight).collect();
+    let mut sampler = Sampler::new(&sizes, &weights, opts.seed)?;
+    sampler.skip((start_step * opts.batch) as u64);
     let mut step = start_step;
     let mut last_loss = f32::NAN;
     let save = |trainer: &Trainer, step: usize| -> Result<()> {
+        trainer.save_optimizer(&opt_path)?;
         trainer.model().save(&ckpt)?;
         let elapsed_s = prior_s + t_start.elapsed().as_secs_f64();
         let st = serde_json::to_vec(&RunState { step, elapsed_s })
@@ -370,27 +400,25 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         rgbd_io::atomic_write(&state_path, &st)?;
         Ok(())
     };
-    while step < opts.steps {
+    let end = opts.stop_at.map_or(opts.steps, |s| s.min(opts.steps));
+    let mut out_of_time = false;
+    while step < end {
         let elapsed = t_loop.elapsed().as_secs_f64();
         if budget_s > 0.0 && elapsed >= budget_s {
+            out_of_time = true;
             break;
         }
         let p_steps = step as f64 / opts.steps as f64;
         let p_time = if budget_s > 0.0 { elapsed / budget_s } else { 0.0 };
         trainer.set_lr(lr_at(opts.lr, p_steps.max(p_time)));
-        let mut idx = Vec::with_capacity(opts.batch);
-        while idx.len() < opts.batch {
-            if cursor >= order.len() {
-                order = (0..frames.len()).collect();
-                order.shuffle(&mut ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(epoch)));
-                epoch += 1;
-                cursor = 0;
-            }
-            idx.push(order[cursor]);
-            cursor += 1;
-        }
+        let idx: Vec<usize> = (0..opts.batch)
+            .map(|_| {
+                let (s, i) = sampler.next_frame();
+                data.ranges[s].start + i
+            })
+            .collect();
         let batch = make_batch(
-            &frames,
+            frames,
             &idx,
             &objects,
             &opts.prep,
@@ -437,7 +465,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         n_frames: frames.len(),
         n_params,
     };
-    write_json(&summary_path(&opts.out_dir), &summary)?;
+    // The summary marks a finished run: not one stopped early by `stop_at`.
+    if step >= opts.steps || out_of_time {
+        write_json(&summary_path(&opts.out_dir), &summary)?;
+    }
     Ok(summary)
 }
 

@@ -35,11 +35,12 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use rgbd_io::{BopDataset, Frame};
+use rgbd_io::Frame;
 use serde::{Deserialize, Serialize};
 
+use crate::data::{load_sources, DataSource, Sampler};
 use crate::plot::{LineChart, Series, PALETTE};
-use crate::train::{io_err, load_split, write_json};
+use crate::train::{io_err, write_json};
 use anyhow::Result;
 use dkspose::objects::ObjectSet;
 use dkspose::prep::fps8_weights;
@@ -49,10 +50,8 @@ use fusion_net::NetSample;
 /// Options of an FFB6D training run (saved as `train_ffb6d.json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Ffb6dTrainOptions {
-    /// BOP dataset root.
-    pub dataset: PathBuf,
-    /// Split to train on (validation frames are held out of it).
-    pub split: String,
+    /// The datasets to train on (validation frames are held out of them).
+    pub data: Vec<DataSource>,
     /// Object set directory.
     pub objects_dir: PathBuf,
     /// Run directory.
@@ -123,8 +122,7 @@ impl Ffb6dTrainOptions {
             (fusion_net::ffb6d::TINY_IMAGE, fusion_net::ffb6d::TINY_POINTS)
         };
         Self {
-            dataset: dataset.to_path_buf(),
-            split: "train".into(),
+            data: vec![DataSource::bop(dataset, "train")],
             objects_dir: objects_dir.to_path_buf(),
             out_dir: out_dir.to_path_buf(),
             preset: preset.into(),
@@ -345,17 +343,6 @@ fn mix(x: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// Frame index of global sample `s` (epoch-wise shuffles seeded with `seed + epoch`).
-fn frame_of(s: u64, n: usize, seed: u64, cache: &mut Option<(u64, Vec<usize>)>) -> usize {
-    let epoch = s / n as u64;
-    if cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
-        let mut order: Vec<usize> = (0..n).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed.wrapping_add(epoch)));
-        *cache = Some((epoch, order));
-    }
-    cache.as_ref().map(|(_, o)| o[(s % n as u64) as usize]).unwrap_or(0)
-}
-
 #[derive(Debug, Serialize)]
 struct LogLine {
     step: u64,
@@ -392,24 +379,38 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     net_cfg.n_kps = objects.n_kps();
     net_cfg.validate()?;
     let (h, w) = opts.image;
-    let ds = BopDataset::open(&opts.dataset)?;
-    let mut frames = load_split(&ds, &opts.split, opts.max_frames)?;
-    if frames.len() <= opts.val_frames {
+    let data = load_sources(&opts.data, &objects, opts.max_frames)?;
+    let n_frames = data.frames.len();
+    if n_frames <= opts.val_frames {
         return Err(crate::data_err(format!(
-            "{}: split '{}' has {} frames with objects; need more than the {} validation frames",
-            opts.dataset.display(),
-            opts.split,
-            frames.len(),
+            "{} frames with objects in {}; need more than the {} validation frames",
+            n_frames,
+            opts.data.iter().map(DataSource::describe).collect::<Vec<_>>().join(" + "),
             opts.val_frames
         )));
     }
-    frames = frames.par_iter().map(|f| resize_frame(f, w, h)).collect();
+    let frames: Vec<Frame> = data.frames.par_iter().map(|f| resize_frame(f, w, h)).collect();
     // Disjoint validation split: a seeded shuffle, the first `val_frames` held out.
     let mut ids: Vec<usize> = (0..frames.len()).collect();
     ids.shuffle(&mut ChaCha8Rng::seed_from_u64(opts.seed ^ 0x0005_EED0_F7A1));
     let val_ids: Vec<usize> = ids[..opts.val_frames].to_vec();
     let mut train_ids: Vec<usize> = ids[opts.val_frames..].to_vec();
     train_ids.sort_unstable();
+    // Per source, its training frames (global indices), for the weighted sampler.
+    let train_by_source: Vec<Vec<usize>> = data
+        .ranges
+        .iter()
+        .map(|r| train_ids.iter().copied().filter(|i| r.contains(i)).collect())
+        .collect();
+    if let Some(s) = train_by_source.iter().position(Vec::is_empty) {
+        return Err(crate::data_err(format!(
+            "{}: every frame went to validation; lower --val-frames",
+            opts.data[s].describe()
+        )));
+    }
+    let sizes: Vec<usize> = train_by_source.iter().map(Vec::len).collect();
+    let weights: Vec<f64> = opts.data.iter().map(|d| d.weight).collect();
+    let sampler = Sampler::new(&sizes, &weights, opts.seed)?;
     let k_n = net_cfg.k_n;
     // Fail early, naming the frame, if a frame cannot be prepared.
     frame_sample(&frames[train_ids[0]], &objects, opts.n_points, k_n, 0)?;
@@ -510,14 +511,15 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     let result = std::thread::scope(|scope| -> Result<()> {
         let frames = &frames;
         let objects = &objects;
-        let train_ids = &train_ids;
+        let train_by_source = &train_by_source;
+        let mut sampler = sampler;
+        sampler.skip(start * batch as u64);
         scope.spawn(move || {
-            let mut cache = None;
             for step in start..end {
                 let picks: Vec<(u64, usize)> = (0..batch as u64)
                     .map(|j| {
-                        let s = step * batch as u64 + j;
-                        (s, train_ids[frame_of(s, train_ids.len(), seed, &mut cache)])
+                        let (src, i) = sampler.next_frame();
+                        (step * batch as u64 + j, train_by_source[src][i])
                     })
                     .collect();
                 let samples = picks
@@ -677,6 +679,7 @@ pub fn plot_log(log: &Path, png: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rgbd_io::BopDataset;
 
     fn tmp(name: &str) -> PathBuf {
         let p = std::env::temp_dir().join(format!("dkspose-ffb6d-{}-{name}", std::process::id()));

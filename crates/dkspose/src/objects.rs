@@ -115,7 +115,7 @@ impl ObjectSet {
             let mesh = match (ply.is_file(), meshes, names.get(&obj_id)) {
                 (false, Meshes::NotNeeded, _) => Mesh::default(),
                 (false, Meshes::From(_), _) if bop_ply.as_ref().is_some_and(|p| p.is_file()) => {
-                    let p = bop_ply.as_ref().map(PathBuf::as_path).unwrap_or(&ply);
+                    let p = bop_ply.as_deref().unwrap_or(&ply);
                     rgbd_io::read_ply(p, LengthUnit::Millimetre)?
                 }
                 (false, Meshes::From(m), Some((name, _))) => {

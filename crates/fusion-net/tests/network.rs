@@ -172,6 +172,52 @@ fn save_load_roundtrip_keeps_weights_and_bn_statistics() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
+/// A run stopped after step 2 and resumed from its checkpoint and optimiser state
+/// ends bit-identical to one that ran 4 steps straight; without the optimiser state
+/// (fresh AdamW moments) it does not.
+#[test]
+fn resuming_with_the_optimiser_state_continues_exactly() {
+    let cfg = small_cfg();
+    let samples = batch(&cfg, &[4, 5]);
+    let tc = TrainConfig::default();
+    let mut straight = Trainer::new(Model::new(cfg.clone(), 3).unwrap(), tc.clone()).unwrap();
+    for _ in 0..4 {
+        straight.step(&samples).unwrap();
+    }
+    let dir = tmp_dir("resume-exact");
+    let mut first = Trainer::new(Model::new(cfg.clone(), 3).unwrap(), tc.clone()).unwrap();
+    for _ in 0..2 {
+        first.step(&samples).unwrap();
+    }
+    first.model().save(&dir.join("model.safetensors")).unwrap();
+    first.save_optimizer(&dir.join("optimizer.safetensors")).unwrap();
+    let resume = |with_state: bool| {
+        let m = Model::load(&dir.join("model.safetensors")).unwrap();
+        let mut t = Trainer::new(m, tc.clone()).unwrap();
+        if with_state {
+            assert_eq!(t.load_optimizer(&dir.join("optimizer.safetensors")).unwrap(), 2);
+            assert_eq!(t.steps(), 2);
+        }
+        for _ in 0..2 {
+            t.step(&samples).unwrap();
+        }
+        t.into_model().predict(&samples).unwrap()
+    };
+    let want = straight.into_model().predict(&samples).unwrap();
+    assert_eq!(resume(true), want);
+    assert_ne!(resume(false)[0].feature, want[0].feature);
+
+    // A model's checkpoint is not an optimiser state; another network's state does not fit.
+    let mut t = Trainer::new(Model::new(cfg.clone(), 3).unwrap(), tc.clone()).unwrap();
+    let e = t.load_optimizer(&dir.join("model.safetensors")).unwrap_err().to_string();
+    assert!(e.contains("model.safetensors") && e.contains("not an optimiser"), "{e}");
+    let other = NetConfig { feat_dim: cfg.feat_dim * 2, ..cfg.clone() };
+    let mut t = Trainer::new(Model::new(other, 3).unwrap(), tc).unwrap();
+    let e = t.load_optimizer(&dir.join("optimizer.safetensors")).unwrap_err().to_string();
+    assert!(e.contains("optimizer.safetensors"), "{e}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
 #[test]
 fn bad_checkpoints_give_errors_naming_the_file() {
     let dir = tmp_dir("badckpt");

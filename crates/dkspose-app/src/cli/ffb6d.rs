@@ -1,6 +1,6 @@
 //! `dkspose train-ffb6d`: the command line of [`dkspose_app::train_ffb6d`].
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use dkspose_app::train_ffb6d::{train_ffb6d, Ffb6dTrainOptions};
@@ -9,12 +9,9 @@ use fusion_net::ffb6d::{Ffb6dConfig, Ffb6dMode, LossWeights};
 /// `dkspose train-ffb6d`: command-line options (every config field overridable).
 #[derive(Debug, Clone, clap::Args)]
 pub struct Ffb6dTrainArgs {
-    /// BOP dataset root.
-    #[arg(long)]
-    pub dataset: PathBuf,
-    /// Split to train on (validation frames are held out of it).
-    #[arg(long, default_value = "train")]
-    pub split: String,
+    /// The training data (validation frames are held out of it).
+    #[command(flatten)]
+    pub data: super::DataArgs,
     /// Object set directory (`dkspose objects`).
     #[arg(long)]
     pub objects: PathBuf,
@@ -120,7 +117,8 @@ pub struct Ffb6dTrainArgs {
 
 /// Runs `dkspose train-ffb6d` and prints the summary.
 pub fn run_cli(a: &Ffb6dTrainArgs) -> Result<()> {
-    let mut o = Ffb6dTrainOptions::new(&a.dataset, &a.objects, &a.out, &a.preset);
+    let mut o = Ffb6dTrainOptions::new(Path::new(""), &a.objects, &a.out, &a.preset);
+    o.data = a.data.sources()?;
     let mut net = Ffb6dConfig::preset(&a.preset, 2)?;
     if let Some(d) = &a.d_out {
         net.d_out = [d[0], d[1], d[2], d[3]];
@@ -140,7 +138,6 @@ pub fn run_cli(a: &Ffb6dTrainArgs) -> Result<()> {
         m => anyhow::bail!("--mode {m}: expected ffb6d or clean"),
     };
     o.net = Some(net);
-    o.split = a.split.clone();
     o.steps = a.steps;
     o.stop_at = a.stop_at;
     o.batch = a.batch;

@@ -13,14 +13,12 @@ use std::path::PathBuf;
 
 #[derive(Args, Debug)]
 pub(crate) struct TrainArgs {
-    #[arg(long)]
-    dataset: PathBuf,
+    #[command(flatten)]
+    data: DataArgs,
     #[arg(long)]
     objects: PathBuf,
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value = "train")]
-    split: String,
     #[arg(long, default_value_t = 2000)]
     steps: usize,
     /// Wall-clock budget in minutes (0 = none).
@@ -50,6 +48,10 @@ pub(crate) struct TrainArgs {
     points: usize,
     #[arg(long, default_value_t = 200)]
     ckpt_every: usize,
+    /// Stop after this step (checkpointed; `--resume` continues) while the
+    /// learning-rate schedule follows --steps: a long run in chunks.
+    #[arg(long)]
+    stop_at: Option<usize>,
     /// Continue from the run directory's last checkpoint.
     #[arg(long)]
     resume: bool,
@@ -128,8 +130,7 @@ pub(crate) struct EvalArgs {
 pub(crate) fn cmd_train(a: &TrainArgs) -> Result<()> {
     let prep = PrepConfig { n_points: a.points, color: !a.depth_only, ..PrepConfig::tiny() };
     let opts = TrainOptions {
-        dataset: a.dataset.clone(),
-        split: a.split.clone(),
+        data: a.data.sources()?,
         objects_dir: a.objects.clone(),
         out_dir: a.out.clone(),
         steps: a.steps,
@@ -156,6 +157,7 @@ pub(crate) fn cmd_train(a: &TrainArgs) -> Result<()> {
         progress: !a.quiet,
         max_frames: a.max_frames,
         augment: a.augment,
+        stop_at: a.stop_at,
     };
     let s = train(&opts).with_context(|| format!("training into {}", a.out.display()))?;
     println!(

@@ -29,6 +29,37 @@ pub(crate) fn bar(n: usize, what: &str, quiet: bool) -> indicatif::ProgressBar {
     b
 }
 
+/// The training data of `train` and `train-ffb6d`.
+#[derive(Args, Debug, Clone)]
+pub struct DataArgs {
+    /// A dataset to train on, repeatable for a mix: `ROOT[:key=value,…]` with `split=`
+    /// (BOP split, YCB-Video `data`/`data_syn`), `list=` (YCB-Video: a frame list
+    /// relative to ROOT such as image_sets/train.txt or FFB6D's train_data_list.txt;
+    /// LineMOD: `train` or `test`) and `weight=` (sources are drawn in proportion to
+    /// their weights, default 1), e.g. `--dataset ycbv:list=image_sets/train.txt
+    /// --dataset runs/synth:weight=3`. Layouts: BOP, YCB-Video native, LineMOD
+    /// (DenseFusion/PVN3D/FFB6D preprocessed). Instances of objects outside --objects
+    /// are background.
+    #[arg(long = "dataset", required = true)]
+    pub datasets: Vec<String>,
+    /// Split of the datasets that name none (BOP default: train; other layouts:
+    /// every frame of the list).
+    #[arg(long)]
+    pub split: Option<String>,
+}
+
+impl DataArgs {
+    /// The sources, parsed and with their splits filled in.
+    pub fn sources(&self) -> anyhow::Result<Vec<dkspose_app::data::DataSource>> {
+        self.datasets
+            .iter()
+            .map(|d| {
+                dkspose_app::data::DataSource::parse(d)?.with_default_split(self.split.as_deref())
+            })
+            .collect()
+    }
+}
+
 /// The inference flags `eval` and `predict` share.
 #[derive(Args, Debug)]
 pub(crate) struct InferenceArgs {

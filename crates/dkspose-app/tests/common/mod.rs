@@ -31,8 +31,7 @@ pub fn tiny_train_options(
     steps: usize,
 ) -> TrainOptions {
     TrainOptions {
-        dataset,
-        split: "train".into(),
+        data: vec![dkspose_app::data::DataSource::bop(&dataset, "train")],
         objects_dir,
         out_dir,
         steps,
@@ -50,5 +49,6 @@ pub fn tiny_train_options(
         max_frames: None,
         fps8: false,
         augment: Default::default(),
+        stop_at: None,
     }
 }

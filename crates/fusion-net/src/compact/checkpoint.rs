@@ -130,7 +130,7 @@ impl Model {
 }
 
 /// Writes `data` to `<path>.tmp-<pid>` next to `path`, syncs it and renames it over `path`.
-fn write_atomic(path: &Path, data: &[u8]) -> Result<(), NetError> {
+pub(crate) fn write_atomic(path: &Path, data: &[u8]) -> Result<(), NetError> {
     let file_name =
         path.file_name().ok_or_else(|| ckpt_err(path, "path has no file name"))?.to_os_string();
     let mut tmp_name = file_name;

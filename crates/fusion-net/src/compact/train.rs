@@ -1,7 +1,11 @@
 //! [`Trainer`]: one AdamW step per batch on focal + offset L1 losses.
 
+use std::collections::HashMap;
+use std::path::Path;
+
 use candle_core::{Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::ParamsAdamW;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use crate::compact::inputs::{build_inputs, validate_batch, Sample};
 use crate::compact::layers::{is_buffer, sorted_vars};
@@ -26,7 +30,68 @@ pub struct LossTerms {
     pub n_selected: usize,
 }
 
-/// Trains a [`Model`] in place with AdamW (candle-nn).
+/// AdamW, op for op the update of `candle_nn::AdamW` (so results are the same), with
+/// its moments and step count readable: candle-nn keeps them private, and a resumed
+/// run needs them to continue exactly where it stopped.
+struct AdamW {
+    /// `(name, variable, first moment, second moment)`, sorted by name.
+    vars: Vec<(String, Var, Var, Var)>,
+    params: ParamsAdamW,
+    step_t: usize,
+}
+
+impl AdamW {
+    fn new(vars: Vec<(String, Var)>, params: ParamsAdamW) -> candle_core::Result<Self> {
+        let vars = vars
+            .into_iter()
+            .filter(|(_, v)| v.dtype().is_float())
+            .map(|(n, v)| {
+                let m = Var::zeros(v.shape(), v.dtype(), v.device())?;
+                let s = Var::zeros(v.shape(), v.dtype(), v.device())?;
+                Ok((n, v, m, s))
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(AdamW { vars, params, step_t: 0 })
+    }
+
+    fn backward_step(&mut self, loss: &Tensor) -> candle_core::Result<()> {
+        let grads = loss.backward()?;
+        self.step_t += 1;
+        let p = &self.params;
+        let (lr, beta1, beta2) = (p.lr, p.beta1, p.beta2);
+        let lr_lambda = lr * p.weight_decay;
+        let scale_m = 1f64 / (1f64 - beta1.powi(self.step_t as i32));
+        let scale_v = 1f64 / (1f64 - beta2.powi(self.step_t as i32));
+        for (_, theta, m, v) in &self.vars {
+            if let Some(g) = grads.get(theta) {
+                let next_m = ((m.as_tensor() * beta1)? + (g * (1.0 - beta1))?)?;
+                let next_v = ((v.as_tensor() * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
+                let m_hat = (&next_m * scale_m)?;
+                let v_hat = (&next_v * scale_v)?;
+                let next_theta = (theta.as_tensor() * (1f64 - lr_lambda))?;
+                let adjusted_grad = (m_hat / (v_hat.sqrt()? + p.eps)?)?;
+                let next_theta = (next_theta - (adjusted_grad * lr)?)?;
+                m.set(&next_m)?;
+                v.set(&next_v)?;
+                theta.set(&next_theta)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Metadata key of an optimiser-state file; its value is the JSON of [`OptHeader`].
+const OPT_KEY: &str = "fusion_net_adamw";
+const OPT_FORMAT: &str = "dkspose-adamw/1";
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct OptHeader {
+    format: String,
+    /// Optimiser steps taken.
+    step_t: usize,
+}
+
+/// Trains a [`Model`] in place with AdamW.
 pub struct Trainer {
     model: Model,
     cfg: TrainConfig,
@@ -48,11 +113,10 @@ impl Trainer {
     /// Wraps `model`; the optimiser sees every trainable variable (not BN running stats).
     pub fn new(model: Model, cfg: TrainConfig) -> Result<Self, NetError> {
         cfg.validate()?;
-        let vars: Vec<Var> = sorted_vars(&model.varmap)
+        let vars: Vec<(String, Var)> = sorted_vars(&model.varmap)
             .ctx("collecting variables")?
             .into_iter()
             .filter(|(n, _)| !is_buffer(n))
-            .map(|(_, v)| v)
             .collect();
         let params =
             ParamsAdamW { lr: cfg.lr, weight_decay: cfg.weight_decay, ..Default::default() };
@@ -152,13 +216,107 @@ impl Trainer {
 
     /// Sets the learning rate of the following steps.
     pub fn set_lr(&mut self, lr: f64) {
-        self.opt.set_learning_rate(lr);
+        self.opt.params.lr = lr;
         self.cfg.lr = lr;
     }
 
-    /// Number of completed steps.
+    /// Number of completed steps (of this trainer, plus those of a loaded
+    /// optimiser state).
     pub fn steps(&self) -> usize {
         self.steps
+    }
+
+    /// Writes the optimiser's state (AdamW moments of every trainable variable, f32,
+    /// and its step count) to `path` (safetensors, atomic), for
+    /// [`Trainer::load_optimizer`] to resume from.
+    pub fn save_optimizer(&self, path: &Path) -> Result<(), NetError> {
+        let mut blobs: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        for (name, _, m, v) in &self.opt.vars {
+            for (tag, t) in [("m", m), ("v", v)] {
+                let vals = t
+                    .as_tensor()
+                    .flatten_all()
+                    .and_then(|t| t.to_vec1::<f32>())
+                    .ctx("reading the optimiser state")?;
+                let bytes = vals.iter().flat_map(|x| x.to_le_bytes()).collect();
+                blobs.push((format!("{tag}/{name}"), t.dims().to_vec(), bytes));
+            }
+        }
+        let bad = |r: String| NetError::Checkpoint { path: path.to_path_buf(), reason: r };
+        let views = blobs
+            .iter()
+            .map(|(n, shape, bytes)| {
+                TensorView::new(Dtype::F32, shape.clone(), bytes)
+                    .map(|v| (n.as_str(), v))
+                    .map_err(|e| bad(format!("tensor {n}: {e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let header = OptHeader { format: OPT_FORMAT.into(), step_t: self.opt.step_t };
+        let header = serde_json::to_string(&header).map_err(|e| bad(e.to_string()))?;
+        let meta = HashMap::from([(OPT_KEY.to_string(), header)]);
+        let data = safetensors::serialize(views, Some(meta))
+            .map_err(|e| bad(format!("cannot serialise: {e}")))?;
+        crate::compact::checkpoint::write_atomic(path, &data)
+    }
+
+    /// Restores the optimiser's state written by [`Trainer::save_optimizer`] for the
+    /// same network; returns its step count (also [`Trainer::steps`] from now on).
+    /// Errors name the file: unreadable, not such a file, or moments that do not match
+    /// this network's variables.
+    pub fn load_optimizer(&mut self, path: &Path) -> Result<usize, NetError> {
+        let bad = |r: String| NetError::Checkpoint { path: path.to_path_buf(), reason: r };
+        let bytes = std::fs::read(path)
+            .map_err(|e| NetError::Io { path: path.to_path_buf(), source: e })?;
+        let st = SafeTensors::deserialize(&bytes)
+            .map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
+        let (_, meta) = SafeTensors::read_metadata(&bytes)
+            .map_err(|e| bad(format!("unreadable metadata ({e})")))?;
+        let header: OptHeader = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(OPT_KEY))
+            .ok_or_else(|| bad("no optimiser header: not an optimiser-state file".into()))
+            .and_then(|h| serde_json::from_str(h).map_err(|e| bad(format!("bad header: {e}"))))?;
+        if header.format != OPT_FORMAT {
+            return Err(bad(format!("format {:?}, expected {OPT_FORMAT:?}", header.format)));
+        }
+        if st.len() != 2 * self.opt.vars.len() {
+            return Err(bad(format!(
+                "{} tensors, this network's optimiser has {}",
+                st.len(),
+                2 * self.opt.vars.len()
+            )));
+        }
+        let mut staged = Vec::with_capacity(st.len());
+        for (name, _, m, v) in &self.opt.vars {
+            for (tag, var) in [("m", m), ("v", v)] {
+                let key = format!("{tag}/{name}");
+                let view = st.tensor(&key).map_err(|_| bad(format!("no tensor {key}")))?;
+                if view.dtype() != Dtype::F32 || view.shape() != var.dims() {
+                    return Err(bad(format!(
+                        "tensor {key}: {:?} {:?}, expected F32 {:?}",
+                        view.dtype(),
+                        view.shape(),
+                        var.dims()
+                    )));
+                }
+                let vals: Vec<f32> = view
+                    .data()
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect();
+                let t = Tensor::from_vec(vals, var.dims(), &Device::Cpu)
+                    .ctx("building the optimiser state")?;
+                staged.push((var.clone(), t));
+            }
+        }
+        // Set only once every tensor checked out, so a bad file changes nothing.
+        for (var, t) in staged {
+            var.set(&t).ctx("restoring the optimiser state")?;
+        }
+        self.opt.step_t = header.step_t;
+        self.steps = header.step_t;
+        Ok(header.step_t)
     }
 
     /// The training configuration.
