@@ -31,6 +31,11 @@ pub struct DataSource {
     /// or `test` (every object's `train.txt` / `test.txt`). `None`: every frame.
     #[serde(default)]
     pub list: Option<String>,
+    /// Rendered frames (FFB6D's `data_syn`, `dkspose synth` output): with FFB6D's
+    /// treatment (`--augment ffb6d`) they get its synthetic-frame augmentation and
+    /// the background of a random frame of the sources that are not synthetic.
+    #[serde(default)]
+    pub synthetic: bool,
     /// Relative sampling weight (> 0): sources are drawn in proportion to it,
     /// whatever their sizes (FFB6D's YCB-Video recipe draws real and `data_syn`
     /// frames about 1 : 3 this way).
@@ -45,10 +50,16 @@ fn one() -> f64 {
 impl DataSource {
     /// A BOP split with weight 1.
     pub fn bop(root: &Path, split: &str) -> Self {
-        DataSource { root: root.to_path_buf(), split: Some(split.into()), list: None, weight: 1.0 }
+        DataSource {
+            root: root.to_path_buf(),
+            split: Some(split.into()),
+            list: None,
+            synthetic: false,
+            weight: 1.0,
+        }
     }
 
-    /// Parses `ROOT[:key=value,…]` with keys `split`, `list`, `weight`, e.g.
+    /// Parses `ROOT[:key=value,…]` with keys `split`, `list`, `synthetic`, `weight`, e.g.
     /// `ycbv:list=image_sets/train.txt,weight=1` (a root containing `:` cannot take
     /// options; without options the whole string is the root).
     pub fn parse(s: &str) -> Result<Self> {
@@ -56,14 +67,27 @@ impl DataSource {
             Some((r, o)) if o.contains('=') => (r, Some(o)),
             _ => (s, None),
         };
-        let mut d = DataSource { root: root.into(), split: None, list: None, weight: 1.0 };
+        let mut d = DataSource {
+            root: root.into(),
+            split: None,
+            list: None,
+            synthetic: false,
+            weight: 1.0,
+        };
         for kv in opts.into_iter().flat_map(|o| o.split(',')) {
             let Some((k, v)) = kv.split_once('=') else {
-                bail!("--dataset {s}: '{kv}' is not key=value (split, list, weight)");
+                bail!("--dataset {s}: '{kv}' is not key=value (split, list, synthetic, weight)");
             };
             match k {
                 "split" => d.split = Some(v.into()),
                 "list" => d.list = Some(v.into()),
+                "synthetic" => {
+                    d.synthetic = match v {
+                        "1" | "true" | "yes" => true,
+                        "0" | "false" | "no" => false,
+                        _ => bail!("--dataset {s}: synthetic={v} is not 1 or 0"),
+                    }
+                }
                 "weight" => {
                     d.weight = v
                         .parse()
@@ -71,7 +95,7 @@ impl DataSource {
                         .filter(|w: &f64| w.is_finite() && *w > 0.0)
                         .with_context(|| format!("--dataset {s}: weight '{v}' is not > 0"))?
                 }
-                _ => bail!("--dataset {s}: unknown option '{k}' (split, list, weight)"),
+                _ => bail!("--dataset {s}: unknown option '{k}' (split, list, synthetic, weight)"),
             }
         }
         Ok(d)
@@ -140,6 +164,9 @@ impl DataSource {
         let mut parts = Vec::new();
         parts.extend(self.split.as_ref().map(|s| format!("split {s}")));
         parts.extend(self.list.as_ref().map(|l| format!("list {l}")));
+        if self.synthetic {
+            parts.push("synthetic".into());
+        }
         if self.weight != 1.0 {
             parts.push(format!("weight {}", self.weight));
         }
@@ -362,7 +389,11 @@ mod tests {
         assert_eq!((d.root, d.split, d.weight), (PathBuf::from("runs/ds"), None, 1.0));
         let d = DataSource::parse("ds:split=train_pbr").unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(d.split.as_deref(), Some("train_pbr"));
-        for bad in ["ds:weight=0", "ds:weight=x", "ds:colour=red", "ds:split=a,oops"] {
+        let d = DataSource::parse("syn:synthetic=1,weight=4").unwrap_or_else(|e| panic!("{e}"));
+        assert!(d.synthetic && d.weight == 4.0);
+        for bad in
+            ["ds:weight=0", "ds:weight=x", "ds:colour=red", "ds:split=a,oops", "ds:synthetic=maybe"]
+        {
             assert!(DataSource::parse(bad).is_err(), "{bad}");
         }
     }

@@ -12,6 +12,7 @@
 //! - [`overlay`], [`plot`]: pictures of estimated poses and curves;
 //! - [`depth_stats`]: real or rendered depth against the GT models' rendered depth.
 
+pub mod augment;
 pub mod data;
 pub mod depth_stats;
 pub mod eval;

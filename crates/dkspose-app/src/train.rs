@@ -75,6 +75,10 @@ pub enum Augment {
     /// of a structured-light sensor (0.8: σ 0.5–1.5 mm + 1.2 mm·z², smooth ±1–4 mm,
     /// 0–2 % blob holes, edge dropout).
     Strong,
+    /// FFB6D's treatment ([`crate::augment`]): ColorJitter(0.2, 0.2, 0.2, 0.05) on
+    /// every frame instead of the gain/offset; frames of `synthetic` sources also get
+    /// FFB6D's synthetic-frame effects and a real frame's background.
+    Ffb6d,
 }
 
 impl std::str::FromStr for Augment {
@@ -83,7 +87,8 @@ impl std::str::FromStr for Augment {
         match s {
             "basic" => Ok(Augment::Basic),
             "strong" => Ok(Augment::Strong),
-            _ => Err(format!("unknown augmentation '{s}' (basic, strong)")),
+            "ffb6d" => Ok(Augment::Ffb6d),
+            _ => Err(format!("unknown augmentation '{s}' (basic, strong, ffb6d)")),
         }
     }
 }
@@ -210,6 +215,54 @@ fn jitter(rgb: &mut dks_geom::Rgb8, rng: &mut ChaCha8Rng) {
     }
 }
 
+/// What FFB6D's treatment needs besides the frame: which frames are synthetic, and
+/// the real frames (with their object masks) whose backgrounds are pasted.
+pub(crate) struct Backgrounds {
+    synthetic: Vec<bool>,
+    real: Vec<(usize, Option<dks_geom::Mask>)>,
+}
+
+impl Backgrounds {
+    /// `frames` in the source ranges `ranges` of `sources`.
+    pub(crate) fn new(
+        frames: &[Frame],
+        ranges: &[std::ops::Range<usize>],
+        sources: &[DataSource],
+    ) -> Self {
+        let mut synthetic = vec![false; frames.len()];
+        let mut real = Vec::new();
+        for (r, src) in ranges.iter().zip(sources) {
+            for i in r.clone() {
+                synthetic[i] = src.synthetic;
+                if !src.synthetic {
+                    real.push((i, crate::augment::object_mask(&frames[i])));
+                }
+            }
+        }
+        Backgrounds { synthetic, real }
+    }
+
+    /// Keeps only the real frames whose index passes `keep`.
+    pub(crate) fn retain_real(&mut self, keep: impl Fn(usize) -> bool) {
+        self.real.retain(|(i, _)| keep(*i));
+    }
+
+    /// FFB6D's treatment of frame `fi` (a copy of `frames[fi]` in `f`).
+    pub(crate) fn apply(&self, frames: &[Frame], fi: usize, f: &mut Frame, rng: &mut ChaCha8Rng) {
+        crate::augment::color_jitter(&mut f.rgb, rng);
+        if self.synthetic.get(fi) == Some(&true) {
+            let bg = if self.real.is_empty() {
+                None
+            } else {
+                let (j, m) = &self.real[rng.random_range(0..self.real.len())];
+                Some((&frames[*j], m.as_ref()))
+            };
+            crate::augment::ffb6d_synthetic(f, bg, rng);
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
 fn make_batch(
     frames: &[Frame],
     idx: &[usize],
@@ -218,15 +271,20 @@ fn make_batch(
     seed: u64,
     fps8: bool,
     augment: Augment,
+    backgrounds: &Backgrounds,
 ) -> Result<Vec<Sample>> {
     idx.par_iter()
         .enumerate()
         .map(|(j, &fi)| {
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((j as u64 + 1) << 40));
             let mut f = frames[fi].clone();
-            jitter(&mut f.rgb, &mut rng);
-            if augment == Augment::Strong {
-                augment_strong(&mut f, &mut rng);
+            match augment {
+                Augment::Basic => jitter(&mut f.rgb, &mut rng),
+                Augment::Strong => {
+                    jitter(&mut f.rgb, &mut rng);
+                    augment_strong(&mut f, &mut rng);
+                }
+                Augment::Ffb6d => backgrounds.apply(frames, fi, &mut f, &mut rng),
             }
             let p = prepare(&f, objects, prep, true, rng.random())?;
             let w = if fps8 {
@@ -299,6 +357,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         );
     }
     let frames = &data.frames;
+    let backgrounds = Backgrounds::new(frames, &data.ranges, &opts.data);
     // Fail early, naming the frame, if any frame cannot be prepared.
     for f in frames.iter().take(4) {
         prepare(f, &objects, &opts.prep, true, 0)?;
@@ -425,6 +484,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             opts.seed.wrapping_mul(0x9E37_79B9).wrapping_add(step as u64),
             opts.fps8 && opts.dks.is_none(),
             opts.augment,
+            &backgrounds,
         )?;
         let l = trainer.step(&batch)?;
         if !l.total.is_finite() {

@@ -106,6 +106,11 @@ pub struct Ffb6dTrainOptions {
     pub max_frames: Option<usize>,
     /// Colour jitter and pixel noise on training frames.
     pub augment: bool,
+    /// FFB6D's own treatment instead ([`crate::augment`]): ColorJitter on every
+    /// frame, its synthetic-frame effects and real-background paste on the frames of
+    /// `synthetic` sources.
+    #[serde(default)]
+    pub augment_ffb6d: bool,
     /// A torchvision ResNet34 state dict (`.pth` or safetensors) for the ResNet of a
     /// fresh run (ImageNet initialisation, as in the paper); the rest is random.
     #[serde(default)]
@@ -147,6 +152,7 @@ impl Ffb6dTrainOptions {
             progress: true,
             max_frames: None,
             augment: true,
+            augment_ffb6d: false,
             init_backbone: None,
         }
     }
@@ -508,8 +514,13 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     let end = opts.stop_at.map_or(opts.steps, |s| s.min(opts.steps));
     let (batch, seed, n_pts, aug, fps8) =
         (opts.batch, opts.seed, opts.n_points, opts.augment, opts.fps8);
+    let ffb6d_aug = opts.augment_ffb6d;
+    // Backgrounds come from training frames only, never from validation frames.
+    let mut backgrounds = crate::train::Backgrounds::new(&frames, &data.ranges, &opts.data);
+    backgrounds.retain_real(|i| train_ids.binary_search(&i).is_ok());
     let result = std::thread::scope(|scope| -> Result<()> {
         let frames = &frames;
+        let backgrounds = &backgrounds;
         let objects = &objects;
         let train_by_source = &train_by_source;
         let mut sampler = sampler;
@@ -527,7 +538,11 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
                     .map(|&(s, fi)| {
                         let ps = mix(seed ^ mix(s));
                         let mut rng = ChaCha8Rng::seed_from_u64(ps);
-                        if aug {
+                        if ffb6d_aug {
+                            let mut f = frames[fi].clone();
+                            backgrounds.apply(frames, fi, &mut f, &mut rng);
+                            frame_sample_weighted(&f, objects, n_pts, k_n, rng.random(), fps8)
+                        } else if aug {
                             let mut f = frames[fi].clone();
                             augment(&mut f, &mut rng);
                             frame_sample_weighted(&f, objects, n_pts, k_n, rng.random(), fps8)

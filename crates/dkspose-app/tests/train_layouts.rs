@@ -243,6 +243,36 @@ fn bop_and_a_mix_of_sources_train_with_targets_from_the_masks() {
     // miniature), and a source with no usable frame is an error naming it.
     let heavy = DataSource { weight: 3.0, ..bop.clone() };
     train_a_few_steps(vec![bop.clone(), heavy], &root.join("objects"), &root.join("run"));
+    // The full FFB6D network (a micro config) on a real + synthetic mix with FFB6D's
+    // own augmentation: the synthetic frames get the other source's backgrounds.
+    let micro = fusion_net::ffb6d::Ffb6dConfig {
+        k_n: 8,
+        d_out: [4, 4, 8, 8],
+        width_div: 8,
+        resnet_blocks: [1, 1, 1, 1],
+        ..fusion_net::ffb6d::Ffb6dConfig::tiny(2)
+    };
+    let synthetic = DataSource { synthetic: true, ..bop.clone() };
+    let f = dkspose_app::train_ffb6d::train_ffb6d(&dkspose_app::train_ffb6d::Ffb6dTrainOptions {
+        data: vec![bop.clone(), synthetic],
+        net: Some(micro),
+        n_points: 512,
+        steps: 2,
+        batch: 2,
+        val_frames: 1,
+        val_every: 0,
+        progress: false,
+        bn_recal_batches: 0,
+        augment_ffb6d: true,
+        ..dkspose_app::train_ffb6d::Ffb6dTrainOptions::new(
+            &ds,
+            &root.join("objects"),
+            &root.join("ffb6d"),
+            "ffb6d-tiny",
+        )
+    })
+    .unwrap();
+    assert_eq!(f.steps, 2);
     let empty = DataSource { split: Some("test".into()), ..bop };
     let err = load_sources(&[empty], &objects, None).unwrap_err();
     assert!(format!("{err:#}").contains("ds"), "{err:#}");
@@ -321,7 +351,8 @@ fn ycbv_native_and_a_mixed_run_train_resume_exactly_and_evaluate() {
     dks_synth::scene::write_dataset_root(&synth, &cfg, &objects.models()).unwrap();
     dks_synth::scene::generate_dataset(&cfg, &objects.models(), &synth.join("train"), &|_, _| {})
         .unwrap();
-    let rendered = DataSource::bop(&synth, "train");
+    let rendered = DataSource { synthetic: true, ..DataSource::bop(&synth, "train") };
+    let syn = DataSource { synthetic: true, ..syn };
     let mix = vec![real, syn, rendered];
     let run = |out: &str, stop_at: Option<usize>, resume: bool| {
         let opts = TrainOptions {
@@ -330,6 +361,7 @@ fn ycbv_native_and_a_mixed_run_train_resume_exactly_and_evaluate() {
             ckpt_every: 1,
             stop_at,
             resume,
+            augment: dkspose_app::train::Augment::Ffb6d,
             ..common::tiny_train_options(PathBuf::new(), objects_dir.clone(), root.join(out), 4)
         };
         train(&opts).unwrap()

@@ -106,6 +106,12 @@ pub struct Ffb6dTrainArgs {
     /// No colour jitter / pixel noise.
     #[arg(long)]
     pub no_augment: bool,
+    /// FFB6D's own augmentation instead: ColorJitter(0.2, 0.2, 0.2, 0.05) on every
+    /// frame; on the frames of `synthetic=1` datasets HSV scaling, sharpen, motion
+    /// and Gaussian blur, noise and a real training frame's background pasted into
+    /// colour and missing depth.
+    #[arg(long, conflicts_with = "no_augment")]
+    pub augment_ffb6d: bool,
     /// Initialise the ResNet34 from torchvision's ImageNet weights: the state dict file
     /// torchvision downloads (`resnet34-b627a593.pth`, a zip `torch.save` file), or a
     /// safetensors file with torchvision's names. Files in PyTorch's pre-1.6 format are
@@ -160,6 +166,7 @@ pub fn run_cli(a: &Ffb6dTrainArgs) -> Result<()> {
     o.progress = !a.quiet;
     o.max_frames = a.max_frames;
     o.augment = !a.no_augment;
+    o.augment_ffb6d = a.augment_ffb6d;
     o.init_backbone = a.init_backbone.clone();
     let s = train_ffb6d(&o).with_context(|| format!("training FFB6D into {}", a.out.display()))?;
     let num =

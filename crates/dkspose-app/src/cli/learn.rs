@@ -57,8 +57,11 @@ pub(crate) struct TrainArgs {
     resume: bool,
     #[arg(long)]
     max_frames: Option<usize>,
-    /// Train-time augmentation: `basic` (colour gain/offset) or `strong` (plus colour,
-    /// blur, noise, grey, random erasing and depth-sensor noise; for real frames).
+    /// Train-time augmentation: `basic` (colour gain/offset), `strong` (plus colour,
+    /// blur, noise, grey, random erasing and depth-sensor noise; for real frames) or
+    /// `ffb6d` (FFB6D's: ColorJitter on every frame; on the frames of
+    /// `synthetic=1` datasets its synthetic-frame effects and a real frame's
+    /// background pasted into colour and missing depth).
     #[arg(long, default_value = "basic")]
     augment: dkspose_app::train::Augment,
     /// Network size: `tiny` (153 k parameters) or `base` (wider, 4 stages).

@@ -1,0 +1,317 @@
+//! FFB6D's training-data treatment (its `ycb_dataset.py`, as summarised in
+//! ../shared/docs/ffb6d-reference.md): ColorJitter(0.2, 0.2, 0.2, 0.05) on every
+//! frame; on synthetic frames also HSV scaling (S ×1.25–1.45, V ×1.15–1.35), sharpen,
+//! motion blur and Gaussian blur (p = 0.2 each), Gaussian noise (σ < 15, or σ < 25
+//! with p = 0.2), a real frame's background pasted into the pixels without an object
+//! (colour) and into the missing depth, and a second noise pass (p = 0.2). No
+//! geometric augmentation. All effects are seeded by the caller's RNG.
+
+use dks_geom::{Mask, Rgb8};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use rgbd_io::Frame;
+
+/// The union of a frame's visible GT masks (W×H), `None` when it has none of its size.
+pub fn object_mask(frame: &Frame) -> Option<Mask> {
+    let (w, h) = (frame.rgb.width, frame.rgb.height);
+    let mut out: Option<Mask> = None;
+    for m in frame.gt.iter().filter_map(|g| g.mask_visib.as_ref()) {
+        if m.width != w || m.height != h {
+            continue;
+        }
+        let o = out.get_or_insert_with(|| Mask::new(w, h));
+        for (a, &b) in o.data.iter_mut().zip(&m.data) {
+            *a |= b;
+        }
+    }
+    out
+}
+
+fn rgb_to_hsv(p: [f32; 3]) -> [f32; 3] {
+    let (r, g, b) = (p[0] / 255.0, p[1] / 255.0, p[2] / 255.0);
+    let max = r.max(g).max(b);
+    let min = r.min(g).min(b);
+    let d = max - min;
+    let h = if d <= 0.0 {
+        0.0
+    } else if max == r {
+        ((g - b) / d).rem_euclid(6.0) / 6.0
+    } else if max == g {
+        ((b - r) / d + 2.0) / 6.0
+    } else {
+        ((r - g) / d + 4.0) / 6.0
+    };
+    let s = if max <= 0.0 { 0.0 } else { d / max };
+    [h, s, max]
+}
+
+fn hsv_to_rgb([h, s, v]: [f32; 3]) -> [f32; 3] {
+    let h6 = h.rem_euclid(1.0) * 6.0;
+    let c = v * s;
+    let x = c * (1.0 - ((h6 % 2.0) - 1.0).abs());
+    let (r, g, b) = match h6 as u32 {
+        0 => (c, x, 0.0),
+        1 => (x, c, 0.0),
+        2 => (0.0, c, x),
+        3 => (0.0, x, c),
+        4 => (x, 0.0, c),
+        _ => (c, 0.0, x),
+    };
+    let m = v - c;
+    [(r + m) * 255.0, (g + m) * 255.0, (b + m) * 255.0]
+}
+
+fn to_u8(x: f32) -> u8 {
+    x.round().clamp(0.0, 255.0) as u8
+}
+
+/// torchvision's ColorJitter(0.2, 0.2, 0.2, 0.05), in its fixed order: brightness,
+/// contrast (about the mean grey), saturation, hue (a shift of ±0.05 of a turn).
+pub fn color_jitter(rgb: &mut Rgb8, rng: &mut ChaCha8Rng) {
+    let bright = rng.random_range(0.8f32..1.2);
+    let contrast = rng.random_range(0.8f32..1.2);
+    let sat = rng.random_range(0.8f32..1.2);
+    let hue = rng.random_range(-0.05f32..0.05);
+    let grey = |p: &[f32]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
+    let mut img: Vec<f32> = rgb.data.iter().map(|&x| (x as f32 * bright).min(255.0)).collect();
+    let n = (img.len() / 3).max(1) as f32;
+    let mean = img.chunks_exact(3).map(grey).sum::<f32>() / n;
+    for px in img.chunks_exact_mut(3) {
+        for c in px.iter_mut() {
+            *c = ((*c - mean) * contrast + mean).clamp(0.0, 255.0);
+        }
+        let g = grey(px);
+        for c in px.iter_mut() {
+            *c = (g + (*c - g) * sat).clamp(0.0, 255.0);
+        }
+        let [h, s, v] = rgb_to_hsv([px[0], px[1], px[2]]);
+        px.copy_from_slice(&hsv_to_rgb([h + hue, s, v]));
+    }
+    for (o, x) in rgb.data.iter_mut().zip(&img) {
+        *o = to_u8(*x);
+    }
+}
+
+/// 3×3 convolution of every channel with `k` (row-major), borders clamped.
+fn convolve3(rgb: &mut Rgb8, k: &[f32; 9]) {
+    let (w, h) = (rgb.width, rgb.height);
+    let src = rgb.data.clone();
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                let mut acc = 0.0f32;
+                for (i, kv) in k.iter().enumerate() {
+                    let xx = (x as i64 + (i % 3) as i64 - 1).clamp(0, w as i64 - 1) as usize;
+                    let yy = (y as i64 + (i / 3) as i64 - 1).clamp(0, h as i64 - 1) as usize;
+                    acc += kv * src[(yy * w + xx) * 3 + c] as f32;
+                }
+                rgb.data[(y * w + x) * 3 + c] = to_u8(acc);
+            }
+        }
+    }
+}
+
+/// Averages `len` pixels along a line at `angle` (radians) through each pixel.
+fn motion_blur(rgb: &mut Rgb8, len: usize, angle: f32) {
+    let (w, h) = (rgb.width, rgb.height);
+    let src = rgb.data.clone();
+    let (dx, dy) = (angle.cos(), angle.sin());
+    let half = (len as f32 - 1.0) / 2.0;
+    for y in 0..h {
+        for x in 0..w {
+            let mut acc = [0f32; 3];
+            for t in 0..len {
+                let s = t as f32 - half;
+                let xx = (x as f32 + s * dx).round().clamp(0.0, (w - 1) as f32) as usize;
+                let yy = (y as f32 + s * dy).round().clamp(0.0, (h - 1) as f32) as usize;
+                for (c, a) in acc.iter_mut().enumerate() {
+                    *a += src[(yy * w + xx) * 3 + c] as f32;
+                }
+            }
+            for (c, a) in acc.iter().enumerate() {
+                rgb.data[(y * w + x) * 3 + c] = to_u8(a / len as f32);
+            }
+        }
+    }
+}
+
+fn gaussian_noise(rgb: &mut Rgb8, sigma: f32, rng: &mut ChaCha8Rng) {
+    if let Ok(n) = Normal::new(0.0f32, sigma.max(1e-6)) {
+        for x in rgb.data.iter_mut() {
+            *x = to_u8(*x as f32 + n.sample(rng));
+        }
+    }
+}
+
+/// FFB6D's treatment of a synthetic training frame (module docs), in place. With
+/// `background` (a real frame and its [`object_mask`]), pixels of `frame` outside
+/// its objects take the real frame's colour, black where the real frame shows an
+/// object (FFB6D masks those out), and pixels without depth take the real frame's
+/// background depth. The ground truth is untouched.
+pub fn ffb6d_synthetic(
+    frame: &mut Frame,
+    background: Option<(&Frame, Option<&Mask>)>,
+    rng: &mut ChaCha8Rng,
+) {
+    let s_gain = rng.random_range(1.25f32..1.45);
+    let v_gain = rng.random_range(1.15f32..1.35);
+    for px in frame.rgb.data.chunks_exact_mut(3) {
+        let [h, s, v] = rgb_to_hsv([px[0] as f32, px[1] as f32, px[2] as f32]);
+        let out = hsv_to_rgb([h, (s * s_gain).min(1.0), (v * v_gain).min(1.0)]);
+        for (o, x) in px.iter_mut().zip(out) {
+            *o = to_u8(x);
+        }
+    }
+    if rng.random_bool(0.2) {
+        convolve3(&mut frame.rgb, &[-1.0, -1.0, -1.0, -1.0, 9.0, -1.0, -1.0, -1.0, -1.0]);
+    }
+    if rng.random_bool(0.2) {
+        let len = rng.random_range(3..=7usize);
+        let angle = rng.random_range(0.0f32..std::f32::consts::TAU);
+        motion_blur(&mut frame.rgb, len, angle);
+    }
+    if rng.random_bool(0.2) {
+        // OpenCV's 3×3 Gaussian for σ = 0 (0.25, 0.5, 0.25 per axis).
+        let k = [1.0, 2.0, 1.0, 2.0, 4.0, 2.0, 1.0, 2.0, 1.0].map(|v: f32| v / 16.0);
+        convolve3(&mut frame.rgb, &k);
+    }
+    let sigma_max = if rng.random_bool(0.2) { 25.0 } else { 15.0 };
+    let sigma = rng.random_range(0.0f32..sigma_max);
+    gaussian_noise(&mut frame.rgb, sigma, rng);
+    if let Some((bg, bg_mask)) = background {
+        paste_real_background(frame, bg, bg_mask);
+    }
+    if rng.random_bool(0.2) {
+        let sigma = rng.random_range(0.0f32..15.0);
+        gaussian_noise(&mut frame.rgb, sigma, rng);
+    }
+}
+
+/// The background paste of [`ffb6d_synthetic`]; a background of another size is
+/// sampled at the nearest pixel.
+pub fn paste_real_background(frame: &mut Frame, bg: &Frame, bg_mask: Option<&Mask>) {
+    let (w, h) = (frame.rgb.width, frame.rgb.height);
+    let (bw, bh) = (bg.rgb.width, bg.rgb.height);
+    if w == 0 || h == 0 || bw == 0 || bh == 0 || bg.depth.data.len() != bw * bh {
+        return;
+    }
+    let own = object_mask(frame);
+    for y in 0..h {
+        let by = ((y as f64 + 0.5) * bh as f64 / h as f64) as usize;
+        for x in 0..w {
+            let bx = ((x as f64 + 0.5) * bw as f64 / w as f64) as usize;
+            let (i, j) = (y * w + x, by.min(bh - 1) * bw + bx.min(bw - 1));
+            let bg_is_object = bg_mask.is_some_and(|m| m.data.get(j) == Some(&true));
+            if !own.as_ref().is_some_and(|m| m.data[i]) {
+                for c in 0..3 {
+                    frame.rgb.data[i * 3 + c] =
+                        if bg_is_object { 0 } else { bg.rgb.data[j * 3 + c] };
+                }
+            }
+            if frame.depth.data.get(i) == Some(&0.0) {
+                frame.depth.data[i] = if bg_is_object { 0.0 } else { bg.depth.data[j] };
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dks_geom::{DepthMap, Intrinsics};
+    use rand::SeedableRng;
+
+    fn frame(w: usize, h: usize, color: [u8; 3], z: f32) -> Frame {
+        let k = Intrinsics { fx: 50.0, fy: 50.0, cx: 7.5, cy: 5.5, width: w, height: h };
+        let mut rgb = Rgb8::new(w, h);
+        rgb.data.chunks_exact_mut(3).for_each(|p| p.copy_from_slice(&color));
+        let depth = DepthMap { width: w, height: h, data: vec![z; w * h] };
+        Frame { scene_id: 0, im_id: 0, rgb, depth, intrinsics: k, gt: Vec::new() }
+    }
+
+    fn with_object(mut f: Frame, x0: usize, x1: usize) -> Frame {
+        let (w, h) = (f.rgb.width, f.rgb.height);
+        let mut m = Mask::new(w, h);
+        for y in 0..h {
+            for x in x0..x1 {
+                m.data[y * w + x] = true;
+            }
+        }
+        f.gt.push(rgbd_io::GtInstance {
+            obj_id: 1,
+            gt_index: 0,
+            pose: dks_geom::Pose::identity(),
+            visib_fract: Some(1.0),
+            mask_visib: Some(m),
+        });
+        f
+    }
+
+    #[test]
+    fn hsv_round_trips() {
+        for p in [[0.0, 0.0, 0.0], [255.0, 0.0, 0.0], [10.0, 200.0, 90.0], [255.0, 255.0, 255.0]] {
+            let q = hsv_to_rgb(rgb_to_hsv(p));
+            assert!((0..3).all(|c| (p[c] - q[c]).abs() < 1e-3), "{p:?} → {q:?}");
+        }
+    }
+
+    #[test]
+    fn jitter_is_seeded_bounded_and_keeps_grey_grey_under_hue_shift() {
+        let base = frame(16, 12, [120, 120, 120], 1.0);
+        let run = |seed| {
+            let mut f = base.clone();
+            color_jitter(&mut f.rgb, &mut ChaCha8Rng::seed_from_u64(seed));
+            f.rgb
+        };
+        assert_eq!(run(1), run(1));
+        for seed in 0..10 {
+            let img = run(seed);
+            // Brightness 0.8–1.2 of 120; a grey image has no saturation or hue to change.
+            assert!(img.data.chunks_exact(3).all(|p| p[0] == p[1] && p[1] == p[2]));
+            assert!(img.data.iter().all(|&v| (95..=145).contains(&v)), "seed {seed}");
+        }
+        assert!((0..10).any(|s| run(s) != base.rgb));
+    }
+
+    #[test]
+    fn real_background_fills_colour_off_the_objects_and_missing_depth() {
+        let (w, h) = (16, 12);
+        // Synthetic: object in columns 4..8 (red), no depth off the object.
+        let mut syn = with_object(frame(w, h, [200, 0, 0], 0.0), 4, 8);
+        for y in 0..h {
+            for x in 4..8 {
+                syn.depth.data[y * w + x] = 0.7;
+            }
+        }
+        // Real: green, depth 1.5 m, its own object in columns 10..12.
+        let real = with_object(frame(w, h, [0, 150, 0], 1.5), 10, 12);
+        let m = object_mask(&real);
+        paste_real_background(&mut syn, &real, m.as_ref());
+        for y in 0..h {
+            for x in 0..w {
+                let (i, px) = (y * w + x, &syn.rgb.data[(y * w + x) * 3..(y * w + x) * 3 + 3]);
+                let z = syn.depth.data[i];
+                match x {
+                    4..8 => assert!(px == [200, 0, 0] && z == 0.7, "object kept at {x}"),
+                    10..12 => assert!(px == [0, 0, 0] && z == 0.0, "real object masked at {x}"),
+                    _ => assert!(px == [0, 150, 0] && z == 1.5, "background pasted at {x}"),
+                }
+            }
+        }
+        // The whole treatment is seeded and leaves the ground truth alone.
+        let base = with_object(frame(w, h, [90, 60, 30], 0.0), 4, 8);
+        let run = |seed| {
+            let mut f = base.clone();
+            ffb6d_synthetic(
+                &mut f,
+                Some((&real, m.as_ref())),
+                &mut ChaCha8Rng::seed_from_u64(seed),
+            );
+            f
+        };
+        assert_eq!(run(5).rgb, run(5).rgb);
+        assert_eq!(run(5).gt, base.gt);
+        assert!(run(5).depth.data.iter().filter(|&&z| z == 1.5).count() > 0);
+    }
+}
