@@ -9,6 +9,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
 mod ablate;
+mod recipe;
 
 #[derive(Parser, Debug)]
 #[command(name = "xtask", about = "dkspose project tasks")]
@@ -38,7 +39,9 @@ enum Cmd {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
-    /// `dkspose train ...` from the release build.
+    /// `dkspose train ...` from the release build; with `--recipe ycbv|linemod` the
+    /// paper's recipe for the full network (`--root`, `--objects`, `--out`,
+    /// `--backbone`, `--scale full|cpu`, `--dry-run`; see xtask/src/recipe.rs).
     Train {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
@@ -456,6 +459,26 @@ fn main() -> Result<()> {
             run(&bin, &s(&["objects", "--out", &root().join("data/objects").to_string_lossy()]))
         }
         Cmd::Synth { args } => run(&build_release()?, &[vec!["synth".into()], args].concat()),
+        Cmd::Train { args }
+            if args.iter().any(|a| a == "--recipe" || a.starts_with("--recipe=")) =>
+        {
+            #[derive(Parser)]
+            struct RecipeCli {
+                #[command(flatten)]
+                r: recipe::RecipeArgs,
+            }
+            let r =
+                RecipeCli::try_parse_from(std::iter::once("xtask train".to_string()).chain(args))
+                    .map_err(|e| anyhow::anyhow!("{e}"))?
+                    .r;
+            let cmd = recipe::command(&r)?;
+            if r.dry_run {
+                println!("dkspose {}", cmd.join(" "));
+                Ok(())
+            } else {
+                run(&build_release()?, &cmd)
+            }
+        }
         Cmd::Train { args } => run(&build_release()?, &[vec!["train".into()], args].concat()),
         Cmd::TrainFfb6d { args } => {
             run(&build_release()?, &[vec!["train-ffb6d".into()], args].concat())
