@@ -131,8 +131,33 @@ pub fn poses_from_offsets(
     kp_of: &[[f32; 3]],
     vote: &VoteConfig,
 ) -> Result<Vec<PoseEstimate>> {
-    let votes = hough_vote::vote_objects(xyz, labels, ctr_of, kp_of, objects.n_kps(), vote)?;
+    let radii = class_radii(objects);
+    let input = hough_vote::VoteInput {
+        xyz,
+        labels,
+        ctr_offsets: ctr_of,
+        kp_offsets: kp_of,
+        n_kps: objects.n_kps(),
+        class_radius: &radii,
+    };
+    let votes = hough_vote::vote_instances(&input, vote)?;
     Ok(fit_votes(objects, &votes, None))
+}
+
+/// `(class, radius)` of every object for FFB6D's centre-cluster filter: class `c` is
+/// `objects.entries[c − 1]`, radius half its bounding-box diagonal (m), as FFB6D's
+/// `radius.txt`. Objects with a degenerate box are left out (never filter targets).
+pub fn class_radii(objects: &ObjectSet) -> Vec<(u32, f32)> {
+    objects
+        .entries
+        .iter()
+        .enumerate()
+        .filter_map(|(i, e)| {
+            let s = e.info.size;
+            let r = 0.5 * (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
+            (r.is_finite() && r > 0.0).then_some((i as u32 + 1, r as f32))
+        })
+        .collect()
 }
 
 /// Ground-truth labels and offsets of a prepared frame as `(labels, ctr_of, kp_of)`.
@@ -268,4 +293,80 @@ pub fn ffb6d_prep_of_run(checkpoint: &Path, net: &Ffb6dConfig) -> Result<Ffb6dPr
         });
     }
     Ok(Ffb6dPrepConfig::for_net(net, net.width_div == 1))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::objects::ObjectEntry;
+
+    fn cube_entry(obj_id: u32) -> ObjectEntry {
+        let kps: Vec<Vector3<f64>> = (0..8)
+            .map(|i| {
+                let c = |b: usize| if i & b == 0 { -0.05 } else { 0.05 };
+                Vector3::new(c(1), c(2), c(4))
+            })
+            .collect();
+        ObjectEntry {
+            obj_id,
+            name: format!("cube{obj_id}"),
+            symmetric: false,
+            keypoints: kps.clone(),
+            center: Vector3::zeros(),
+            metric_points: kps,
+            info: rgbd_io::ModelInfo {
+                diameter: 0.173,
+                min: [-0.05; 3],
+                size: [0.1; 3],
+                symmetries_discrete: Vec::new(),
+                symmetries_continuous: Vec::new(),
+            },
+            mesh: Default::default(),
+        }
+    }
+
+    /// FFB6D's centre-cluster filter in the facade: points labelled class 2 whose
+    /// centre votes land on class 1's centre are handed to class 1.
+    #[test]
+    fn centre_filter_uses_the_objects_radii() {
+        let objects = ObjectSet { dir: "mem".into(), entries: vec![cube_entry(7), cube_entry(9)] };
+        let r = class_radii(&objects);
+        assert_eq!(r.len(), 2);
+        assert!((r[0].1 - 0.5 * 0.03f32.sqrt()).abs() < 1e-6 && r[1].0 == 2);
+        let centres = [[0.0f32, 0.0, 1.0], [0.3, 0.0, 1.0]];
+        let (mut xyz, mut labels, mut ctr, mut kp) = (vec![], vec![], vec![], vec![]);
+        let mut push = |p: [f32; 3], obj: usize, label: u32| {
+            let c = centres[obj];
+            xyz.push(p);
+            labels.push(label);
+            ctr.push([p[0] - c[0], p[1] - c[1], p[2] - c[2]]);
+            for k in &objects.entries[obj].keypoints {
+                let q = [c[0] + k.x as f32, c[1] + k.y as f32, c[2] + k.z as f32];
+                kp.push([p[0] - q[0], p[1] - q[1], p[2] - q[2]]);
+            }
+        };
+        for obj in 0..2 {
+            for i in 0..100 {
+                let a = i as f32 * 0.37;
+                let c = centres[obj];
+                push(
+                    [c[0] + 0.04 * a.cos(), c[1] + 0.04 * a.sin(), c[2] - 0.03],
+                    obj,
+                    obj as u32 + 1,
+                );
+            }
+        }
+        // Ten points of object 1 that the segmentation called class 2.
+        for i in 0..10 {
+            push([0.01 * i as f32, 0.02, 0.97], 0, 2);
+        }
+        let count = |filter: Option<f32>| {
+            let vote = VoteConfig { center_filter: filter, ..VoteConfig::default() };
+            let est = poses_from_offsets(&objects, &xyz, &labels, &ctr, &kp, &vote).unwrap();
+            let by = |id: u32| est.iter().find(|e| e.obj_id == id).map(|e| e.n_points);
+            (by(7), by(9))
+        };
+        assert_eq!(count(None), (Some(100), Some(110)));
+        assert_eq!(count(Some(0.8)), (Some(110), Some(100)));
+    }
 }

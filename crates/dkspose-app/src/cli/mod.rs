@@ -68,8 +68,10 @@ pub(crate) struct InferenceArgs {
     pub(crate) max_instances: usize,
     /// FBP off, i.e. FFB6D's own inference: an FFB6D network runs its centre and
     /// keypoint heads on every point, not only on the predicted foreground (DKS-Net's
-    /// FBP, the default). Only predicted-foreground points vote either way; the
-    /// compact network runs its heads on every point in both cases.
+    /// FBP, the default), and voting applies FFB6D's centre-cluster filter (points
+    /// whose centre vote lies within 0.8 · radius of another class's centre join that
+    /// class). Only predicted-foreground points vote either way; the compact network
+    /// runs its heads on every point in both cases.
     #[arg(long)]
     pub(crate) no_fbp: bool,
     /// A stress test, not FFB6D's or the paper's inference: every predicted-background
@@ -92,6 +94,7 @@ impl InferenceArgs {
             vote: VoteConfig {
                 max_instances: self.max_instances.max(1),
                 fbp: !self.background_votes,
+                center_filter: self.no_fbp.then_some(0.8),
                 ..VoteConfig::default()
             },
             refine: self.icp.then(Default::default),
