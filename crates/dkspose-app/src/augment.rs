@@ -1,10 +1,10 @@
-//! FFB6D's training-data treatment (its `ycb_dataset.py`, as summarised in
-//! ../shared/docs/ffb6d-reference.md): ColorJitter(0.2, 0.2, 0.2, 0.05) on every
-//! frame; on synthetic frames also HSV scaling (S ×1.25–1.45, V ×1.15–1.35), sharpen,
-//! motion blur and Gaussian blur (p = 0.2 each), Gaussian noise (σ < 15, or σ < 25
-//! with p = 0.2), a real frame's background pasted into the pixels without an object
-//! (colour) and into the missing depth, and a second noise pass (p = 0.2). No
-//! geometric augmentation. All effects are seeded by the caller's RNG.
+//! FFB6D's training-data treatment (its YCB-Video loader, `ycb_dataset.py`):
+//! ColorJitter(0.2, 0.2, 0.2, 0.05) on every frame; on synthetic frames also
+//! [`rgb_add_noise`] (HSV scaling, sharpen, motion and Gaussian blur, noise), a real
+//! frame's background pasted into the pixels without an object (colour) and into the
+//! missing depth, and with p = 0.2 a second [`rgb_add_noise`]. No geometric
+//! augmentation. Not done: FFB6D's depth completion (`fill_missing`, ip_basic) of
+//! every frame. All effects are seeded by the caller's RNG.
 
 use dks_geom::{Mask, Rgb8};
 use rand::Rng;
@@ -112,17 +112,18 @@ fn convolve3(rgb: &mut Rgb8, k: &[f32; 9]) {
     }
 }
 
-/// Averages `len` pixels along a line at `angle` (radians) through each pixel.
+/// Averages the pixels on a line of `len` px at `angle` (radians) starting at each
+/// pixel (FFB6D's kernel: a line from the kernel centre, one-sided).
 fn motion_blur(rgb: &mut Rgb8, len: usize, angle: f32) {
     let (w, h) = (rgb.width, rgb.height);
     let src = rgb.data.clone();
     let (dx, dy) = (angle.cos(), angle.sin());
-    let half = (len as f32 - 1.0) / 2.0;
+    let n = len + 1;
     for y in 0..h {
         for x in 0..w {
             let mut acc = [0f32; 3];
-            for t in 0..len {
-                let s = t as f32 - half;
+            for t in 0..n {
+                let s = t as f32;
                 let xx = (x as f32 + s * dx).round().clamp(0.0, (w - 1) as f32) as usize;
                 let yy = (y as f32 + s * dy).round().clamp(0.0, (h - 1) as f32) as usize;
                 for (c, a) in acc.iter_mut().enumerate() {
@@ -130,7 +131,7 @@ fn motion_blur(rgb: &mut Rgb8, len: usize, angle: f32) {
                 }
             }
             for (c, a) in acc.iter().enumerate() {
-                rgb.data[(y * w + x) * 3 + c] = to_u8(a / len as f32);
+                rgb.data[(y * w + x) * 3 + c] = to_u8(a / n as f32);
             }
         }
     }
@@ -144,19 +145,50 @@ fn gaussian_noise(rgb: &mut Rgb8, sigma: f32, rng: &mut ChaCha8Rng) {
     }
 }
 
-/// FFB6D's treatment of a synthetic training frame (module docs), in place. With
-/// `background` (a real frame and its [`object_mask`]), pixels of `frame` outside
-/// its objects take the real frame's colour, black where the real frame shows an
-/// object (FFB6D masks those out), and pixels without depth take the real frame's
-/// background depth. The ground truth is untouched.
-pub fn ffb6d_synthetic(
-    frame: &mut Frame,
-    background: Option<(&Frame, Option<&Mask>)>,
-    rng: &mut ChaCha8Rng,
-) {
+/// Gaussian blur with a `size`×`size` kernel (3 or 5) of standard deviation `sigma`
+/// (px; ≤ 0: OpenCV's default for the size, 0.3·((size − 1)/2 − 1) + 0.8).
+fn gaussian_blur(rgb: &mut Rgb8, size: usize, sigma: f32) {
+    let half = (size / 2) as i64;
+    let sigma = if sigma > 0.0 { sigma } else { 0.3 * ((size as f32 - 1.0) / 2.0 - 1.0) + 0.8 };
+    let k: Vec<f32> =
+        (-half..=half).map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp()).collect();
+    let sum: f32 = k.iter().sum();
+    let k: Vec<f32> = k.iter().map(|v| v / sum).collect();
+    let (w, h) = (rgb.width, rgb.height);
+    let mut tmp = vec![0f32; w * h * 3];
+    let clamp = |v: i64, n: usize| v.clamp(0, n as i64 - 1) as usize;
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                tmp[(y * w + x) * 3 + c] = (-half..=half)
+                    .map(|i| {
+                        k[(i + half) as usize]
+                            * rgb.data[(y * w + clamp(x as i64 + i, w)) * 3 + c] as f32
+                    })
+                    .sum();
+            }
+        }
+    }
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                let v: f32 = (-half..=half)
+                    .map(|i| k[(i + half) as usize] * tmp[(clamp(y as i64 + i, h) * w + x) * 3 + c])
+                    .sum();
+                rgb.data[(y * w + x) * 3 + c] = to_u8(v);
+            }
+        }
+    }
+}
+
+/// FFB6D's `rgb_add_noise` (YCB-Video): HSV scaling (S ×1.25–1.45, V ×1.15–1.35);
+/// p = 0.2 each: sharpen (−1 around a centre of 9–12, normalised), motion blur
+/// (1–15 px at a random angle), Gaussian blur (3×3, or 5×5 with p = 0.2, σ < 1);
+/// Gaussian noise of σ = 0–14 (0–24 with p = 0.2); p = 0.2: more noise of σ = 7.
+pub fn rgb_add_noise(rgb: &mut Rgb8, rng: &mut ChaCha8Rng) {
     let s_gain = rng.random_range(1.25f32..1.45);
     let v_gain = rng.random_range(1.15f32..1.35);
-    for px in frame.rgb.data.chunks_exact_mut(3) {
+    for px in rgb.data.chunks_exact_mut(3) {
         let [h, s, v] = rgb_to_hsv([px[0] as f32, px[1] as f32, px[2] as f32]);
         let out = hsv_to_rgb([h, (s * s_gain).min(1.0), (v * v_gain).min(1.0)]);
         for (o, x) in px.iter_mut().zip(out) {
@@ -164,27 +196,44 @@ pub fn ffb6d_synthetic(
         }
     }
     if rng.random_bool(0.2) {
-        convolve3(&mut frame.rgb, &[-1.0, -1.0, -1.0, -1.0, 9.0, -1.0, -1.0, -1.0, -1.0]);
+        let centre = rng.random_range(9.0f32..12.0);
+        let sum = centre - 8.0;
+        let mut k = [-1.0 / sum; 9];
+        k[4] = centre / sum;
+        convolve3(rgb, &k);
     }
     if rng.random_bool(0.2) {
-        let len = rng.random_range(3..=7usize);
-        let angle = rng.random_range(0.0f32..std::f32::consts::TAU);
-        motion_blur(&mut frame.rgb, len, angle);
+        let angle = (rng.random_range(0..360u32) as f32).to_radians();
+        let len = rng.random_range(1..=15usize);
+        motion_blur(rgb, len, angle);
     }
     if rng.random_bool(0.2) {
-        // OpenCV's 3×3 Gaussian for σ = 0 (0.25, 0.5, 0.25 per axis).
-        let k = [1.0, 2.0, 1.0, 2.0, 4.0, 2.0, 1.0, 2.0, 1.0].map(|v: f32| v / 16.0);
-        convolve3(&mut frame.rgb, &k);
+        let size = if rng.random_bool(0.8) { 3 } else { 5 };
+        gaussian_blur(rgb, size, rng.random_range(0.0f32..1.0));
     }
-    let sigma_max = if rng.random_bool(0.2) { 25.0 } else { 15.0 };
-    let sigma = rng.random_range(0.0f32..sigma_max);
-    gaussian_noise(&mut frame.rgb, sigma, rng);
+    let sigma =
+        if rng.random_bool(0.8) { rng.random_range(0..15u32) } else { rng.random_range(0..25u32) };
+    gaussian_noise(rgb, sigma as f32, rng);
+    if rng.random_bool(0.2) {
+        gaussian_noise(rgb, 7.0, rng);
+    }
+}
+
+/// FFB6D's treatment of a synthetic training frame (YCB-Video's `data_syn`), in
+/// place: [`rgb_add_noise`]; with `background` (a real frame and its
+/// [`object_mask`]), [`paste_real_background`]; p = 0.2: [`rgb_add_noise`] again.
+/// The ground truth is untouched.
+pub fn ffb6d_synthetic(
+    frame: &mut Frame,
+    background: Option<(&Frame, Option<&Mask>)>,
+    rng: &mut ChaCha8Rng,
+) {
+    rgb_add_noise(&mut frame.rgb, rng);
     if let Some((bg, bg_mask)) = background {
         paste_real_background(frame, bg, bg_mask);
     }
     if rng.random_bool(0.2) {
-        let sigma = rng.random_range(0.0f32..15.0);
-        gaussian_noise(&mut frame.rgb, sigma, rng);
+        rgb_add_noise(&mut frame.rgb, rng);
     }
 }
 
@@ -246,6 +295,25 @@ mod tests {
             mask_visib: Some(m),
         });
         f
+    }
+
+    #[test]
+    fn filters_keep_flat_images_flat_and_blur_spreads_a_dot() {
+        let mut flat = frame(9, 7, [100, 50, 200], 1.0).rgb;
+        let orig = flat.clone();
+        let mut k = [-1.0 / 2.5; 9];
+        k[4] = 10.5 / 2.5;
+        convolve3(&mut flat, &k);
+        gaussian_blur(&mut flat, 5, 0.7);
+        motion_blur(&mut flat, 6, 0.4);
+        assert_eq!(flat, orig, "normalised kernels keep a flat image");
+        let mut dot = frame(9, 7, [0, 0, 0], 1.0).rgb;
+        dot.put(4, 3, [255, 255, 255]);
+        gaussian_blur(&mut dot, 3, 0.0);
+        let at = |x: usize, y: usize| dot.data[(y * 9 + x) * 3] as i32;
+        assert!(at(4, 3) > at(5, 3) && at(5, 3) > at(6, 3) && at(6, 3) == 0, "{dot:?}");
+        let total: i32 = dot.data.iter().step_by(3).map(|&v| v as i32).sum();
+        assert!((total - 255).abs() <= 6, "{total}");
     }
 
     #[test]
