@@ -3,7 +3,8 @@
 //! ../shared/docs/ffb6d-reference.md records it: the full network (33.8 M
 //! parameters, 480×640, 12,800 points), Adam with CyclicLR 1e-5…1e-3, FFB6D's
 //! augmentation with real backgrounds pasted into synthetic frames, real : synthetic
-//! drawn 0.2 : 0.8 (YCB-Video) or 0.3 : 0.7 (LineMOD), DKS weights (the paper), the
+//! drawn 0.2 : 0.8 (YCB-Video) or 0.3 : 0.7 (LineMOD: renders 60 %, fused 40 % of the
+//! synthetic draws), DKS weights (the paper), the
 //! ResNet34 initialised from ImageNet. FFB6D ran 25 "epochs" of len(list)/3
 //! iterations at batch 3 on each of 8 GPUs; one process here takes the 8 GPUs'
 //! batch (24) per step. `--scale cpu` is the same recipe at the `ffb6d-tiny` size
@@ -43,8 +44,8 @@ pub struct RecipeArgs {
     /// data_syn = 96,189; LineMOD: the object's train.txt plus its renders).
     #[arg(long)]
     pub frames: Option<u64>,
-    /// LineMOD: synthetic datasets of the object (e.g. `dkspose synth` output; FFB6D's
-    /// renders/ and fuse/ pickles are not read yet), repeatable.
+    /// LineMOD: synthetic datasets of the object (e.g. `dkspose synth` output)
+    /// instead of FFB6D's `renders/` and `fuse/` beside `data/`, repeatable.
     #[arg(long)]
     pub synthetic: Vec<PathBuf>,
     /// `full` (the paper's size, for a GPU machine once the CUDA path exists) or `cpu`.
@@ -75,16 +76,23 @@ pub fn command(a: &RecipeArgs) -> Result<Vec<String>> {
             (96_189u64, 3u64)
         }
         "linemod" => {
-            v.extend(["--dataset".into(), format!("{root}:list=train,weight=0.3")]);
+            v.extend(["--dataset".into(), format!("{root}:split=data,list=train,weight=0.3")]);
             if a.synthetic.is_empty() {
-                bail!("--recipe linemod: give the object's synthetic frames with --synthetic DIR");
-            }
-            let w = 0.7 / a.synthetic.len() as f64;
-            for s in &a.synthetic {
+                // FFB6D's renders/ and fuse/ beside data/: synthetic draws 60 % / 40 %.
                 v.extend([
                     "--dataset".into(),
-                    format!("{}:synthetic=1,weight={w}", s.to_string_lossy()),
+                    format!("{root}:split=renders,synthetic=1,weight=0.42"),
+                    "--dataset".into(),
+                    format!("{root}:split=fuse,synthetic=1,weight=0.28"),
                 ]);
+            } else {
+                let w = 0.7 / a.synthetic.len() as f64;
+                for s in &a.synthetic {
+                    v.extend([
+                        "--dataset".into(),
+                        format!("{}:synthetic=1,weight={w}", s.to_string_lossy()),
+                    ]);
+                }
             }
             (10_000u64, 3u64)
         }
@@ -160,12 +168,14 @@ mod tests {
             "{c}"
         );
         let c = command(&args("linemod", "full")).unwrap_or_else(|e| panic!("{e}")).join(" ");
-        assert!(
-            c.contains("YCB:list=train,weight=0.3") && c.contains("syn:synthetic=1,weight=0.7")
-        );
+        assert!(c.contains("YCB:split=data,list=train,weight=0.3"), "{c}");
+        assert!(c.contains("syn:synthetic=1,weight=0.7"), "{c}");
+        let own = RecipeArgs { synthetic: vec![], ..args("linemod", "cpu") };
+        let c = command(&own).unwrap_or_else(|e| panic!("{e}")).join(" ");
+        assert!(c.contains("YCB:split=renders,synthetic=1,weight=0.42"), "{c}");
+        assert!(c.contains("YCB:split=fuse,synthetic=1,weight=0.28"), "{c}");
         let no_bb = RecipeArgs { backbone: None, ..args("ycbv", "full") };
         assert!(command(&no_bb).is_err());
         assert!(command(&args("tless", "full")).is_err());
-        assert!(command(&RecipeArgs { synthetic: vec![], ..args("linemod", "cpu") }).is_err());
     }
 }

@@ -24,6 +24,7 @@ mod keypoints;
 pub mod linemod;
 pub mod mat;
 pub mod obj;
+pub mod pickle;
 mod ply;
 pub mod ycb;
 

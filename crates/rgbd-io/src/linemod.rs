@@ -12,7 +12,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use dks_geom::{Intrinsics, Mask, Mesh, Pose};
+use dks_geom::{DepthMap, Intrinsics, Mask, Mesh, Pose, Rgb8};
 use nalgebra::Vector3;
 use yaml_rust2::{Yaml, YamlLoader};
 
@@ -406,6 +406,134 @@ impl LinemodDataset {
     }
 }
 
+/// FFB6D's LineMOD object names and ids (`obj_dict` of its LineMOD loader), for the
+/// folders of `renders/` and `fuse/`.
+pub const LINEMOD_NAMES: [(&str, u32); 15] = [
+    ("ape", 1),
+    ("benchvise", 2),
+    ("bowl", 3),
+    ("cam", 4),
+    ("can", 5),
+    ("cat", 6),
+    ("cup", 7),
+    ("driller", 8),
+    ("duck", 9),
+    ("eggbox", 10),
+    ("glue", 11),
+    ("holepuncher", 12),
+    ("iron", 13),
+    ("lamp", 14),
+    ("phone", 15),
+];
+
+/// The splits of FFB6D's synthetic LineMOD frames: `renders/<name>/N.pkl` (one object
+/// rendered on a background) and `fuse/<name>/N.pkl` (several objects cut out and
+/// pasted together), written by ethnhe/raster_triangle.
+pub const SYNTHETIC_SPLITS: [&str; 2] = ["renders", "fuse"];
+
+impl LinemodDataset {
+    /// `root/<split>/<name>/`, for a split of [`SYNTHETIC_SPLITS`] and an object id.
+    fn synthetic_dir(&self, split: &str, obj: u32) -> Option<PathBuf> {
+        let name = LINEMOD_NAMES.iter().find(|(_, id)| *id == obj)?.0;
+        Some(self.root.join(split).join(name))
+    }
+
+    /// The frame numbers `N` of `root/<split>/<name>/N.pkl`, sorted.
+    fn synthetic_frames(&self, split: &str, obj: u32) -> Result<Vec<u32>> {
+        let Some(dir) = self.synthetic_dir(split, obj).filter(|d| d.is_dir()) else {
+            return Ok(Vec::new());
+        };
+        let mut out: Vec<u32> = crate::bop::read_dir_sorted(&dir)?
+            .iter()
+            .filter(|p| p.extension().is_some_and(|x| x == "pkl"))
+            .filter_map(|p| p.file_stem()?.to_str()?.parse().ok())
+            .collect();
+        out.sort_unstable();
+        Ok(out)
+    }
+
+    /// Loads FFB6D's synthetic frame `root/<split>/<name>/<im>.pkl`: a pickled dict
+    /// of `rgb` (H×W×3 uint8), `depth` (H×W, metres), `mask` (H×W uint8: the
+    /// object > 0 in renders, the object's id in fused frames), `K` (3×3), `RT`
+    /// (3×4 model→camera, metres) and `rnd_typ`. One GT instance: the object.
+    pub fn load_synthetic(&self, split: &str, obj: u32, im: u32) -> Result<Frame> {
+        let dir = self
+            .synthetic_dir(split, obj)
+            .ok_or_else(|| IoError::invalid(&self.root, format!("no LineMOD object {obj}")))?;
+        let path = dir.join(format!("{im}.pkl"));
+        let v = crate::pickle::read_pickle(&path)?;
+        let field =
+            |k: &str| v.get(k).ok_or_else(|| IoError::invalid(&path, format!("no '{k}' entry")));
+        let array = |k: &str| -> Result<&crate::pickle::NdArray> {
+            match field(k)? {
+                crate::pickle::Value::Array(a) => Ok(a),
+                _ => Err(IoError::invalid(&path, format!("'{k}' is not a numpy array"))),
+            }
+        };
+        let floats = |k: &str| -> Result<(Vec<usize>, Vec<f64>)> {
+            let a = array(k)?;
+            let v = a.to_f64().ok_or_else(|| {
+                IoError::invalid(&path, format!("'{k}' has element type {}", a.dtype))
+            })?;
+            Ok((a.shape.clone(), v))
+        };
+        let (ds, depth) = floats("depth")?;
+        let (rs, rgb) = floats("rgb")?;
+        let (ms, mask) = floats("mask")?;
+        let (ks, k) = floats("K")?;
+        let (ts, rt) = floats("RT")?;
+        let [h, w] = ds[..] else {
+            return Err(IoError::invalid(&path, format!("depth has shape {ds:?}, not H×W")));
+        };
+        if rs != [h, w, 3] && rs.get(..2) != Some(&[h, w][..]) {
+            return Err(IoError::invalid(&path, format!("rgb has shape {rs:?}, depth {ds:?}")));
+        }
+        let channels = rs.get(2).copied().unwrap_or(0);
+        if channels < 3 || rs.len() != 3 {
+            return Err(IoError::invalid(&path, format!("rgb has shape {rs:?}, not H×W×3")));
+        }
+        if ms[..] != [h, w] && ms.get(..2) != Some(&[h, w][..]) {
+            return Err(IoError::invalid(&path, format!("mask has shape {ms:?}, depth {ds:?}")));
+        }
+        if ks != [3, 3] || ts != [3, 4] {
+            return Err(IoError::invalid(
+                &path,
+                format!("K is {ks:?} and RT {ts:?}; need 3×3 and 3×4"),
+            ));
+        }
+        if depth.iter().any(|z| !z.is_finite() || *z < 0.0) {
+            return Err(IoError::invalid(&path, "depth holds negative or non-finite values"));
+        }
+        let fuse = matches!(field("rnd_typ"), Ok(crate::pickle::Value::Str(t)) if t == "fuse");
+        let mut img = Rgb8::new(w, h);
+        for (i, px) in img.data.chunks_exact_mut(3).enumerate() {
+            for c in 0..3 {
+                px[c] = rgb[i * channels + c].clamp(0.0, 255.0) as u8;
+            }
+        }
+        let mchan = ms.get(2).copied().unwrap_or(1);
+        let mut m = Mask::new(w, h);
+        for (i, o) in m.data.iter_mut().enumerate() {
+            let l = mask[i * mchan];
+            *o = if fuse { l == obj as f64 } else { l > 0.0 };
+        }
+        let r =
+            nalgebra::Matrix3::new(rt[0], rt[1], rt[2], rt[4], rt[5], rt[6], rt[8], rt[9], rt[10]);
+        let t = nalgebra::Vector3::new(rt[3], rt[7], rt[11]);
+        let intrinsics = Intrinsics { fx: k[0], fy: k[4], cx: k[2], cy: k[5], width: w, height: h };
+        let depth =
+            DepthMap { width: w, height: h, data: depth.iter().map(|&z| z as f32).collect() };
+        let gt = vec![GtInstance {
+            obj_id: obj,
+            gt_index: 0,
+            pose: Pose { r, t },
+            mask_visib: Some(m),
+            visib_fract: None,
+        }];
+        Ok(Frame { scene_id: obj, im_id: im, rgb: img, depth, intrinsics, gt })
+    }
+}
+
 impl crate::dataset::RgbdDataset for LinemodDataset {
     fn name(&self) -> &str {
         "linemod"
@@ -416,7 +544,9 @@ impl crate::dataset::RgbdDataset for LinemodDataset {
     }
 
     /// Split `data`, scene = object folder number, image = index; all `gt.yml`
-    /// images, or the `train.txt` / `test.txt` ones after `with_split`.
+    /// images, or the `train.txt` / `test.txt` ones after `with_split`. Then FFB6D's
+    /// synthetic frames where present: splits `renders` and `fuse` (scene = object
+    /// id, image = N of `N.pkl`; lists do not apply to them).
     fn frame_ids(&self) -> Result<Vec<crate::dataset::FrameId>> {
         let mut out = Vec::new();
         for (&obj, (gt, _)) in &self.objects {
@@ -430,17 +560,25 @@ impl crate::dataset::RgbdDataset for LinemodDataset {
                 image,
             }));
         }
+        for split in SYNTHETIC_SPLITS {
+            for (_, obj) in LINEMOD_NAMES {
+                for image in self.synthetic_frames(split, obj)? {
+                    out.push(crate::dataset::FrameId { split: split.into(), scene: obj, image });
+                }
+            }
+        }
         Ok(out)
     }
 
     fn load_frame(&self, id: &crate::dataset::FrameId) -> Result<Frame> {
-        if id.split != "data" {
-            return Err(IoError::invalid(
+        match id.split.as_str() {
+            "data" => self.load(id.scene, id.image),
+            s if SYNTHETIC_SPLITS.contains(&s) => self.load_synthetic(s, id.scene, id.image),
+            _ => Err(IoError::invalid(
                 &self.root,
-                format!("frame {id}: LineMOD frames have split \"data\""),
-            ));
+                format!("frame {id}: LineMOD frames have split data, renders or fuse"),
+            )),
         }
-        self.load(id.scene, id.image)
     }
 
     /// The object folders `data/NN/`.

@@ -350,3 +350,76 @@ fn check_lists_every_problem_of_a_broken_bop_dataset() {
     assert!(find("depth/000004.png", &["size mismatch"]), "{rep}");
     assert_eq!(rep.problems.len(), 4, "{rep}");
 }
+
+/// FFB6D's synthetic LineMOD frames (`renders/<name>/N.pkl`, `fuse/<name>/N.pkl`,
+/// pickled by numpy; the fixtures come from tests/data/make_ffb6d_pickles.py) load
+/// through the trait as splits `renders` and `fuse`, with the values the script wrote.
+#[test]
+fn ffb6d_renders_and_fused_frames_load_from_their_pickles() {
+    let root = temp_dir("linemod-pkl");
+    write_linemod_fixture(&root);
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/ffb6d_linemod");
+    for rel in ["renders/ape/0.pkl", "fuse/ape/3.pkl"] {
+        std::fs::create_dir_all(root.join(rel).parent().unwrap()).unwrap();
+        std::fs::copy(data.join(rel), root.join(rel)).unwrap();
+    }
+    let ds = open_dataset(&root).unwrap();
+    let ids: Vec<String> = ds.frame_ids().unwrap().iter().map(|i| i.to_string()).collect();
+    assert_eq!(ids[3..], ["renders/000001/000000", "fuse/000001/000003"]);
+    let (h, w) = (6usize, 8usize);
+    for (split, im) in [("renders", 0), ("fuse", 3)] {
+        let f = ds.load_frame(&FrameId { split: split.into(), scene: 1, image: im }).unwrap();
+        assert_eq!((f.rgb.width, f.rgb.height), (w, h));
+        assert_eq!(
+            f.intrinsics,
+            Intrinsics {
+                fx: 572.4114,
+                fy: 573.57043,
+                cx: 325.2611,
+                cy: 242.04899,
+                width: w,
+                height: h
+            }
+        );
+        assert_eq!(f.gt.len(), 1);
+        let g = &f.gt[0];
+        assert_eq!(g.obj_id, 1);
+        assert!((g.pose.t - Vector3::new(0.05, -0.02, 0.8)).norm() < 1e-12);
+        assert!((g.pose.r[(0, 1)] + 1.0).abs() < 1e-12 && (g.pose.r[(1, 0)] - 1.0).abs() < 1e-12);
+        let m = g.mask_visib.as_ref().unwrap();
+        for v in 0..h {
+            for u in 0..w {
+                let i = v * w + u;
+                let on = (2..6).contains(&u);
+                assert_eq!(f.rgb.data[i * 3..i * 3 + 3], [(u * 30) as u8, (v * 40) as u8, 77]);
+                // Fused frames: only the pixels labelled with the object's own id.
+                assert_eq!(m.data[i], on, "{split} mask at ({u}, {v})");
+                let z = 0.5 + 0.01 * i as f64;
+                let want = if on || (split == "fuse" && u >= 6) { z } else { 0.0 };
+                assert!(
+                    (f.depth.data[i] as f64 - want).abs() < 1e-6,
+                    "{split} depth at ({u}, {v})"
+                );
+            }
+        }
+    }
+    // A broken pickle and a missing entry are errors naming the file.
+    std::fs::write(root.join("renders/ape/0.pkl"), b"\x80\x02}q\x00(X\x05\x00\x00\x00dep").unwrap();
+    let e = ds
+        .load_frame(&FrameId { split: "renders".into(), scene: 1, image: 0 })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("0.pkl") && e.contains("truncated"), "{e}");
+    std::fs::write(root.join("renders/ape/0.pkl"), b"\x80\x02}q\x00.").unwrap();
+    let e = ds
+        .load_frame(&FrameId { split: "renders".into(), scene: 1, image: 0 })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("0.pkl") && e.contains("'depth'"), "{e}");
+    std::fs::write(root.join("renders/ape/0.pkl"), b"\x80\x05}.").unwrap();
+    let e = ds
+        .load_frame(&FrameId { split: "renders".into(), scene: 1, image: 0 })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("protocol 5"), "{e}");
+}
