@@ -197,7 +197,34 @@ fn linemod_preprocessed_trains_with_targets_from_its_masks_and_poses() {
         fg_total += fg;
     }
     assert!(fg_total > 20, "{fg_total} foreground points in all");
-    train_a_few_steps(vec![src], &root.join("objects"), &root.join("run"));
+    train_a_few_steps(vec![src.clone()], &root.join("objects"), &root.join("run"));
+
+    // FFB6D's synthetic LineMOD frames beside data/: renders/ape/0.pkl and
+    // fuse/ape/3.pkl (rgbd-io's numpy-written fixtures, 8×6, the ape = object 1 in
+    // columns 2..6), trained on with FFB6D's augmentation beside the real frames.
+    let pkl = Path::new(env!("CARGO_MANIFEST_DIR")).join("../rgbd-io/tests/data/ffb6d_linemod");
+    for rel in ["renders/ape/0.pkl", "fuse/ape/3.pkl"] {
+        std::fs::create_dir_all(ds.join(rel).parent().unwrap()).unwrap();
+        std::fs::copy(pkl.join(rel), ds.join(rel)).unwrap();
+    }
+    let mut mix = vec![src];
+    for split in ["renders", "fuse"] {
+        let s = DataSource::parse(&format!("{}:split={split},synthetic=1", ds.display())).unwrap();
+        let d = load_sources(std::slice::from_ref(&s), &objects, None).unwrap();
+        assert_eq!(d.frames.len(), 1, "{split}");
+        let ape_columns = |p: usize| if (2..6).contains(&(p % 8)) { 1 } else { 0 };
+        let (_, fg) = check_targets(&d.frames[0], &objects, &ape_columns);
+        assert!(fg > 0, "{split}");
+        mix.push(s);
+    }
+    let opts = TrainOptions {
+        data: mix,
+        batch: 2,
+        augment: dkspose_app::train::Augment::Ffb6d,
+        ..common::tiny_train_options(PathBuf::new(), root.join("objects"), root.join("run-mix"), 3)
+    };
+    assert_eq!(train(&opts).unwrap().steps, 3);
+    let _ = std::fs::remove_dir_all(&root);
 }
 
 #[test]
@@ -276,6 +303,7 @@ fn bop_and_a_mix_of_sources_train_with_targets_from_the_masks() {
     let empty = DataSource { split: Some("test".into()), ..bop };
     let err = load_sources(&[empty], &objects, None).unwrap_err();
     assert!(format!("{err:#}").contains("ds"), "{err:#}");
+    let _ = std::fs::remove_dir_all(&root);
 }
 
 #[test]
@@ -392,4 +420,5 @@ fn ycbv_native_and_a_mixed_run_train_resume_exactly_and_evaluate() {
         serde_json::from_str(&std::fs::read_to_string(root.join("eval/eval.json")).unwrap())
             .unwrap();
     assert_eq!(j["n_instances"].as_u64(), Some(4), "gelatin box and mug in two real frames");
+    let _ = std::fs::remove_dir_all(&root);
 }
