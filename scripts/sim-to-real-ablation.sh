@@ -35,9 +35,11 @@ synth ycbv train 600 5 1 --preset ycbv
 synth ycbv test 40 2 999 --preset ycbv
 synth nosensor train 600 5 1 --preset ycbv --sensor off
 synth plainscene train 600 5 1 --preset plain --sensor structured-light
+synth nodistract train 600 5 1 --preset ycbv --distractors 0
+synth noroll train 600 5 1 --preset ycbv --cam-roll 0
 printf '0000/000001\n0000/000002\n' > "$out/real-list.txt"
 # variant  dataset  augmentation  [extra train flag]
-variants="full:ycbv:strong no-sensor-model:nosensor:strong basic-augment:ycbv:basic plain-scenes:plainscene:strong depth-only:ycbv:strong:--depth-only"
+variants="full:ycbv:strong no-sensor-model:nosensor:strong basic-augment:ycbv:basic plain-scenes:plainscene:strong depth-only:ycbv:strong:--depth-only no-distractors:nodistract:strong no-camera-roll:noroll:strong"
 for v in $variants; do
     IFS=: read -r name data aug extra <<< "$v"
     run=$out/$name

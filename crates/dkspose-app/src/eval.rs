@@ -228,11 +228,19 @@ pub struct EvalConfig {
     /// Compute VSD (two renders of the model per estimate) where the frame has depth
     /// and the model has faces.
     pub vsd: bool,
+    /// Only these `(scene, image)` frames (a BOP test-targets file's); all when `None`.
+    pub frames: Option<std::collections::BTreeSet<(u32, u32)>>,
 }
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        EvalConfig { split: "test".into(), min_visib_fract: 0.1, max_frames: None, vsd: true }
+        EvalConfig {
+            split: "test".into(),
+            min_visib_fract: 0.1,
+            max_frames: None,
+            vsd: true,
+            frames: None,
+        }
     }
 }
 
@@ -516,8 +524,12 @@ pub fn evaluate(
     cfg: &EvalConfig,
     mut on_frame: impl FnMut(usize, usize, &Frame, &[PoseEstimate]),
 ) -> Result<EvalReport> {
-    let mut ids: Vec<rgbd_io::FrameId> =
-        ds.frame_ids()?.into_iter().filter(|f| f.split == cfg.split).collect();
+    let mut ids: Vec<rgbd_io::FrameId> = ds
+        .frame_ids()?
+        .into_iter()
+        .filter(|f| f.split == cfg.split)
+        .filter(|f| cfg.frames.as_ref().is_none_or(|s| s.contains(&(f.scene, f.image))))
+        .collect();
     if let Some(m) = cfg.max_frames {
         ids.truncate(m);
     }

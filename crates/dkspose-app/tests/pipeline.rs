@@ -433,6 +433,60 @@ fn objects_and_synth_from_bop_models_with_their_camera() {
     let frame = ds.load_frame("train", 0, 0).unwrap();
     assert!(!frame.gt.is_empty() && frame.gt.iter().all(|g| ids.contains(&g.obj_id)));
 
+    // eval --targets: LM-O's BOP19 targets list its 200 test images; a targets file of
+    // image 3 alone (the one whose RGB-D the shared copy holds) evaluates that image.
+    // A results CSV of its GT poses scores 100 there and, with the BOP19 targets,
+    // counts the other 199 images' instances as misses.
+    let bop = BopDataset::open(&lmo).unwrap();
+    let gt = bop.load_gt_frame("test", 2, 3).unwrap();
+    let rows: Vec<rgbd_io::BopResult> = gt
+        .gt
+        .iter()
+        .map(|g| rgbd_io::BopResult {
+            scene_id: 2,
+            im_id: 3,
+            obj_id: g.obj_id,
+            score: 1.0,
+            pose: g.pose,
+            time_s: 0.0,
+        })
+        .collect();
+    rgbd_io::write_results_csv(&root.join("gt.csv"), &rows).unwrap();
+    let targets: Vec<serde_json::Value> = rows
+        .iter()
+        .map(
+            |r| serde_json::json!({"scene_id": 2, "im_id": 3, "obj_id": r.obj_id, "inst_count": 1}),
+        )
+        .collect();
+    std::fs::write(root.join("targets-im3.json"), serde_json::to_vec(&targets).unwrap()).unwrap();
+    let csv_eval = |targets: bool, out: &str| {
+        let mut c = Command::new(bin);
+        c.args(["eval", "--quiet", "--no-vsd", "--dataset"])
+            .arg(&lmo)
+            .arg("--objects")
+            .arg(root.join("objects"))
+            .arg("--results")
+            .arg(root.join("gt.csv"))
+            .arg("--out")
+            .arg(root.join(out));
+        c.arg("--targets");
+        if targets {
+            c.arg(root.join("targets-im3.json"));
+        } else {
+            c.arg("test_targets_bop19.json");
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let p = root.join(out).join("eval.json");
+        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let j = csv_eval(true, "lmo-targets");
+    assert_eq!((j["n_frames"].as_u64(), j["n_instances"].as_u64()), (Some(1), Some(8)));
+    assert!(j["table"]["mean"]["add_s_auc"].as_f64().unwrap() > 99.9, "{j}");
+    let j = csv_eval(false, "lmo-all");
+    assert_eq!(j["n_frames"].as_u64(), Some(200));
+    assert!(j["table"]["mean"]["add_s_auc"].as_f64().unwrap() < 10.0);
+
     // --backgrounds: a one-colour photo shows wherever no object is; a corrupt image
     // or an empty directory is an error naming it.
     let bg = root.join("backgrounds");

@@ -112,6 +112,10 @@ pub(crate) struct EvalArgs {
     gt_sanity: bool,
     #[command(flatten)]
     inference: InferenceArgs,
+    /// BOP: evaluate only the images of a test-targets file (relative to the dataset
+    /// root, e.g. test_targets_bop19.json, or a path), as the BOP challenge does.
+    #[arg(long)]
+    targets: Option<PathBuf>,
     /// Skip BOP's VSD (two model renders per estimate); AR is then the mean of AR_MSSD
     /// and AR_MSPD only.
     #[arg(long)]
@@ -260,11 +264,22 @@ pub(crate) fn cmd_eval(a: &EvalArgs) -> Result<()> {
         Source::Network(&predictor)
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let frames = match &a.targets {
+        Some(t) => {
+            let bop = rgbd_io::BopDataset::open(&a.dataset).with_context(|| {
+                format!("--targets needs a BOP dataset: {}", a.dataset.display())
+            })?;
+            let list = bop.test_targets(&t.to_string_lossy())?;
+            Some(list.iter().map(|t| (t.scene_id, t.im_id)).collect())
+        }
+        None => None,
+    };
     let cfg = EvalConfig {
         split: a.split.clone(),
         min_visib_fract: a.min_visib_fract,
         max_frames: a.max_frames,
         vsd: !a.no_vsd,
+        frames,
     };
     let mut b: Option<indicatif::ProgressBar> = None;
     let mut written = 0usize;
