@@ -178,34 +178,119 @@ impl DataSource {
     }
 }
 
-/// The frames of a run's sources, in memory.
-#[derive(Debug)]
+type Dataset = Box<dyn RgbdDataset + Send + Sync>;
+/// A per-frame transform applied when a frame is loaded (e.g. resizing to the
+/// network's input size).
+pub type FrameMap = Box<dyn Fn(Frame) -> Frame + Send + Sync>;
+
+enum Store {
+    /// Every frame, read once.
+    Memory(Vec<Frame>),
+    /// Frames read from disk when drawn: `(dataset, frame id)` per frame.
+    Disk { datasets: Vec<Dataset>, ids: Vec<(usize, FrameId)>, map: Option<FrameMap> },
+}
+
+/// The frames of a run's sources: in memory, or (for datasets too large for memory)
+/// read from disk each time one is drawn. Frame `i` of the run is the same frame
+/// either way; [`TrainFrames::frame`] drops the instances of objects outside the set
+/// (and those without a visible mask) in both.
 pub struct TrainFrames {
-    /// Every frame kept, source by source.
-    pub frames: Vec<Frame>,
-    /// Per source: the range of its frames in `frames`.
+    store: Store,
+    /// Object ids of the set.
+    keep: Vec<u32>,
+    /// Per source: the range of its frames.
     pub ranges: Vec<std::ops::Range<usize>>,
-    /// Ground-truth instances dropped: objects outside the object set, and instances
-    /// without a visible mask (their points are background to the network).
+    /// Ground-truth instances dropped when the frames were read into memory: objects
+    /// outside the object set, and instances without a visible mask (their points are
+    /// background to the network). 0 when streaming (counted as frames are read).
     pub dropped_instances: usize,
 }
 
-/// Loads every frame of every source (in parallel within a source), at most
-/// `max_frames` per source. Instances of objects not in `objects` are dropped (a
-/// model of a subset of a dataset's objects sees the others as background), and so
-/// are instances without a visible mask; frames left without an instance are
-/// skipped. Errors when a source has no usable frame.
-pub fn load_sources(
+impl std::fmt::Debug for TrainFrames {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TrainFrames")
+            .field("frames", &self.len())
+            .field("streaming", &self.is_streaming())
+            .field("ranges", &self.ranges)
+            .finish_non_exhaustive()
+    }
+}
+
+fn keep_known(f: &mut Frame, keep: &[u32]) -> usize {
+    let before = f.gt.len();
+    // LineMOD's folder 02 lists the other objects of its frames without masks:
+    // without a visible mask an instance cannot label points, so it goes too.
+    f.gt.retain(|g| keep.contains(&g.obj_id) && g.mask_visib.is_some());
+    before - f.gt.len()
+}
+
+impl TrainFrames {
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        match &self.store {
+            Store::Memory(f) => f.len(),
+            Store::Disk { ids, .. } => ids.len(),
+        }
+    }
+
+    /// Whether there is no frame.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Whether frames are read from disk when drawn.
+    pub fn is_streaming(&self) -> bool {
+        matches!(self.store, Store::Disk { .. })
+    }
+
+    /// Frame `i`: borrowed from memory, or read (and mapped) from disk.
+    pub fn frame(&self, i: usize) -> Result<std::borrow::Cow<'_, Frame>> {
+        match &self.store {
+            Store::Memory(f) => f
+                .get(i)
+                .map(std::borrow::Cow::Borrowed)
+                .with_context(|| format!("frame {i} of {}", f.len())),
+            Store::Disk { datasets, ids, map } => {
+                let (d, id) = ids.get(i).with_context(|| format!("frame {i} of {}", ids.len()))?;
+                let mut f = datasets[*d]
+                    .load_frame(id)
+                    .with_context(|| format!("loading training frame {id}"))?;
+                keep_known(&mut f, &self.keep);
+                Ok(std::borrow::Cow::Owned(match map {
+                    Some(m) => m(f),
+                    None => f,
+                }))
+            }
+        }
+    }
+
+    /// Applies `map` to every frame: now in memory, on each read when streaming.
+    pub fn map_frames(self, map: FrameMap) -> Self {
+        let store = match self.store {
+            Store::Memory(f) => Store::Memory(f.into_par_iter().map(&map).collect()),
+            Store::Disk { datasets, ids, map: old } => {
+                let map: FrameMap = match old {
+                    Some(o) => Box::new(move |f| map(o(f))),
+                    None => map,
+                };
+                Store::Disk { datasets, ids, map: Some(map) }
+            }
+        };
+        TrainFrames { store, ..self }
+    }
+}
+
+/// The frame ids of every source (`max_frames` at most per source), with the opened
+/// datasets.
+fn list_sources(
     sources: &[DataSource],
-    objects: &ObjectSet,
     max_frames: Option<usize>,
-) -> Result<TrainFrames> {
+) -> Result<(Vec<Dataset>, Vec<Vec<FrameId>>)> {
     if sources.is_empty() {
         bail!("no training dataset given");
     }
-    let mut frames = Vec::new();
-    let mut ranges = Vec::new();
-    let mut dropped = 0usize;
+    let mut datasets = Vec::new();
+    let mut lists = Vec::new();
     for src in sources {
         let ds = src.open()?;
         let mut ids: Vec<FrameId> = ds
@@ -217,6 +302,79 @@ pub fn load_sources(
         if let Some(m) = max_frames {
             ids.truncate(m);
         }
+        if ids.is_empty() {
+            bail!("{}: no frames listed", src.describe());
+        }
+        datasets.push(ds);
+        lists.push(ids);
+    }
+    Ok((datasets, lists))
+}
+
+/// The sources' frames for a run: read into memory when their estimated size (RGB,
+/// depth and masks of the first frame of each source, times its frame count) fits
+/// `memory_limit_bytes`, else streamed from disk. In memory, frames without an
+/// instance of the set are skipped; streamed, they stay (background-only samples:
+/// telling them apart would mean reading every frame first).
+pub fn open_sources(
+    sources: &[DataSource],
+    objects: &ObjectSet,
+    max_frames: Option<usize>,
+    memory_limit_bytes: u64,
+) -> Result<TrainFrames> {
+    let (datasets, lists) = list_sources(sources, max_frames)?;
+    let mut estimate = 0u64;
+    for ((ds, ids), src) in datasets.iter().zip(&lists).zip(sources) {
+        let f = ds
+            .load_frame(&ids[0])
+            .with_context(|| format!("loading the first frame of {}", src.describe()))?;
+        let px = (f.rgb.width * f.rgb.height) as u64;
+        estimate += ids.len() as u64 * px * (3 + 4 + f.gt.len() as u64);
+    }
+    if estimate <= memory_limit_bytes {
+        return load_listed(sources, objects, datasets, lists);
+    }
+    let keep = objects.entries.iter().map(|e| e.obj_id).collect();
+    let mut ids = Vec::new();
+    let mut ranges = Vec::new();
+    for (d, list) in lists.into_iter().enumerate() {
+        let start = ids.len();
+        ids.extend(list.into_iter().map(|id| (d, id)));
+        ranges.push(start..ids.len());
+    }
+    Ok(TrainFrames {
+        store: Store::Disk { datasets, ids, map: None },
+        keep,
+        ranges,
+        dropped_instances: 0,
+    })
+}
+
+/// Loads every frame of every source into memory (in parallel within a source), at
+/// most `max_frames` per source. Instances of objects not in `objects` are dropped (a
+/// model of a subset of a dataset's objects sees the others as background), and so
+/// are instances without a visible mask; frames left without an instance are
+/// skipped. Errors when a source has no usable frame.
+pub fn load_sources(
+    sources: &[DataSource],
+    objects: &ObjectSet,
+    max_frames: Option<usize>,
+) -> Result<TrainFrames> {
+    let (datasets, lists) = list_sources(sources, max_frames)?;
+    load_listed(sources, objects, datasets, lists)
+}
+
+fn load_listed(
+    sources: &[DataSource],
+    objects: &ObjectSet,
+    datasets: Vec<Dataset>,
+    lists: Vec<Vec<FrameId>>,
+) -> Result<TrainFrames> {
+    let keep: Vec<u32> = objects.entries.iter().map(|e| e.obj_id).collect();
+    let mut frames = Vec::new();
+    let mut ranges = Vec::new();
+    let mut dropped = 0usize;
+    for ((ds, ids), src) in datasets.iter().zip(&lists).zip(sources) {
         let loaded: Vec<Frame> = ids
             .par_iter()
             .map(|id| ds.load_frame(id).map_err(anyhow::Error::from))
@@ -224,11 +382,7 @@ pub fn load_sources(
             .with_context(|| format!("loading {}", src.describe()))?;
         let start = frames.len();
         for mut f in loaded {
-            let before = f.gt.len();
-            // LineMOD's folder 02 lists the other objects of its frames without masks:
-            // without a visible mask an instance cannot label points, so it goes too.
-            f.gt.retain(|g| objects.class_of(g.obj_id).is_some() && g.mask_visib.is_some());
-            dropped += before - f.gt.len();
+            dropped += keep_known(&mut f, &keep);
             if !f.gt.is_empty() {
                 frames.push(f);
             }
@@ -243,7 +397,7 @@ pub fn load_sources(
         }
         ranges.push(start..frames.len());
     }
-    Ok(TrainFrames { frames, ranges, dropped_instances: dropped })
+    Ok(TrainFrames { store: Store::Memory(frames), keep, ranges, dropped_instances: dropped })
 }
 
 /// SplitMix64 finaliser.

@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use rgbd_io::{BopDataset, Frame};
 
-use crate::data::{load_sources, DataSource, Sampler};
+use crate::data::{open_sources, DataSource, Sampler, TrainFrames};
 use serde::{Deserialize, Serialize};
 
 use anyhow::Result;
@@ -60,6 +60,15 @@ pub struct TrainOptions {
     /// learning-rate schedule still follows `steps`.
     #[serde(default)]
     pub stop_at: Option<usize>,
+    /// Frames are read into memory when they take at most this many GiB (estimated
+    /// from each source's first frame), else read from disk each time one is drawn.
+    #[serde(default = "default_memory_gb")]
+    pub memory_gb: f64,
+}
+
+/// Default of [`TrainOptions::memory_gb`].
+pub fn default_memory_gb() -> f64 {
+    4.0
 }
 
 /// Train-time augmentation of each frame before its points are sampled.
@@ -216,26 +225,27 @@ fn jitter(rgb: &mut dks_geom::Rgb8, rng: &mut ChaCha8Rng) {
 }
 
 /// What FFB6D's treatment needs besides the frame: which frames are synthetic, and
-/// the real frames (with their object masks) whose backgrounds are pasted.
+/// the real frames whose backgrounds are pasted (their object masks are made when a
+/// frame is drawn: storing them would cost a W×H mask per real frame).
 pub(crate) struct Backgrounds {
     synthetic: Vec<bool>,
-    real: Vec<(usize, Option<dks_geom::Mask>)>,
+    real: Vec<usize>,
 }
 
 impl Backgrounds {
     /// `frames` in the source ranges `ranges` of `sources`.
     pub(crate) fn new(
-        frames: &[Frame],
+        n_frames: usize,
         ranges: &[std::ops::Range<usize>],
         sources: &[DataSource],
     ) -> Self {
-        let mut synthetic = vec![false; frames.len()];
+        let mut synthetic = vec![false; n_frames];
         let mut real = Vec::new();
         for (r, src) in ranges.iter().zip(sources) {
             for i in r.clone() {
                 synthetic[i] = src.synthetic;
                 if !src.synthetic {
-                    real.push((i, crate::augment::object_mask(&frames[i])));
+                    real.push(i);
                 }
             }
         }
@@ -244,27 +254,34 @@ impl Backgrounds {
 
     /// Keeps only the real frames whose index passes `keep`.
     pub(crate) fn retain_real(&mut self, keep: impl Fn(usize) -> bool) {
-        self.real.retain(|(i, _)| keep(*i));
+        self.real.retain(|&i| keep(i));
     }
 
     /// FFB6D's treatment of frame `fi` (a copy of `frames[fi]` in `f`).
-    pub(crate) fn apply(&self, frames: &[Frame], fi: usize, f: &mut Frame, rng: &mut ChaCha8Rng) {
+    pub(crate) fn apply(
+        &self,
+        frames: &TrainFrames,
+        fi: usize,
+        f: &mut Frame,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<()> {
         crate::augment::color_jitter(&mut f.rgb, rng);
         if self.synthetic.get(fi) == Some(&true) {
-            let bg = if self.real.is_empty() {
-                None
+            if self.real.is_empty() {
+                crate::augment::ffb6d_synthetic(f, None, rng);
             } else {
-                let (j, m) = &self.real[rng.random_range(0..self.real.len())];
-                Some((&frames[*j], m.as_ref()))
-            };
-            crate::augment::ffb6d_synthetic(f, bg, rng);
+                let bg = frames.frame(self.real[rng.random_range(0..self.real.len())])?;
+                let mask = crate::augment::object_mask(&bg);
+                crate::augment::ffb6d_synthetic(f, Some((&bg, mask.as_ref())), rng);
+            }
         }
+        Ok(())
     }
 }
 
 #[allow(clippy::too_many_arguments)]
 fn make_batch(
-    frames: &[Frame],
+    frames: &TrainFrames,
     idx: &[usize],
     objects: &ObjectSet,
     prep: &PrepConfig,
@@ -277,14 +294,14 @@ fn make_batch(
         .enumerate()
         .map(|(j, &fi)| {
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((j as u64 + 1) << 40));
-            let mut f = frames[fi].clone();
+            let mut f = frames.frame(fi)?.into_owned();
             match augment {
                 Augment::Basic => jitter(&mut f.rgb, &mut rng),
                 Augment::Strong => {
                     jitter(&mut f.rgb, &mut rng);
                     augment_strong(&mut f, &mut rng);
                 }
-                Augment::Ffb6d => backgrounds.apply(frames, fi, &mut f, &mut rng),
+                Augment::Ffb6d => backgrounds.apply(frames, fi, &mut f, &mut rng)?,
             }
             let p = prepare(&f, objects, prep, true, rng.random())?;
             let w = if fps8 {
@@ -349,18 +366,29 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let t_start = Instant::now();
     std::fs::create_dir_all(&opts.out_dir).map_err(io_err(&opts.out_dir))?;
     let objects = ObjectSet::load(&opts.objects_dir)?;
-    let data = load_sources(&opts.data, &objects, opts.max_frames)?;
+    let data = open_sources(
+        &opts.data,
+        &objects,
+        opts.max_frames,
+        (opts.memory_gb.max(0.0) * (1u64 << 30) as f64) as u64,
+    )?;
     if data.dropped_instances > 0 && opts.progress {
         eprintln!(
             "train: {} instances of objects outside the set are background",
             data.dropped_instances
         );
     }
-    let frames = &data.frames;
-    let backgrounds = Backgrounds::new(frames, &data.ranges, &opts.data);
+    if data.is_streaming() && opts.progress {
+        eprintln!(
+            "train: {} frames are more than --memory-gb holds; reading them from disk as drawn",
+            data.len()
+        );
+    }
+    let frames = &data;
+    let backgrounds = Backgrounds::new(frames.len(), &data.ranges, &opts.data);
     // Fail early, naming the frame, if any frame cannot be prepared.
-    for f in frames.iter().take(4) {
-        prepare(f, &objects, &opts.prep, true, 0)?;
+    for i in 0..frames.len().min(4) {
+        prepare(&*frames.frame(i)?, &objects, &opts.prep, true, 0)?;
     }
     write_json(&opts.out_dir.join("train_config.json"), opts)?;
     // The run carries its object set, so eval/predict need no --objects.

@@ -38,7 +38,7 @@ use rayon::prelude::*;
 use rgbd_io::Frame;
 use serde::{Deserialize, Serialize};
 
-use crate::data::{load_sources, DataSource, Sampler};
+use crate::data::{open_sources, DataSource, Sampler, TrainFrames};
 use crate::plot::{LineChart, Series, PALETTE};
 use crate::train::{io_err, write_json};
 use anyhow::Result;
@@ -111,6 +111,10 @@ pub struct Ffb6dTrainOptions {
     /// `synthetic` sources.
     #[serde(default)]
     pub augment_ffb6d: bool,
+    /// Frames are read into memory when they take at most this many GiB (estimated
+    /// from each source's first frame), else read from disk each time one is drawn.
+    #[serde(default = "crate::train::default_memory_gb")]
+    pub memory_gb: f64,
     /// A torchvision ResNet34 state dict (`.pth` or safetensors) for the ResNet of a
     /// fresh run (ImageNet initialisation, as in the paper); the rest is random.
     #[serde(default)]
@@ -153,6 +157,7 @@ impl Ffb6dTrainOptions {
             max_frames: None,
             augment: true,
             augment_ffb6d: false,
+            memory_gb: crate::train::default_memory_gb(),
             init_backbone: None,
         }
     }
@@ -198,7 +203,7 @@ pub struct Ffb6dTrainSummary {
 /// `seed_of(batch index, slot, fi)`.
 #[allow(clippy::too_many_arguments)]
 fn fixed_batches(
-    frames: &[Frame],
+    frames: &TrainFrames,
     ids: &[usize],
     objects: &ObjectSet,
     opts: &Ffb6dTrainOptions,
@@ -213,7 +218,8 @@ fn fixed_batches(
                 .par_iter()
                 .enumerate()
                 .map(|(j, &fi)| {
-                    frame_sample(&frames[fi], objects, opts.n_points, k_n, seed_of(bi, j, fi))
+                    let f = frames.frame(fi)?;
+                    frame_sample(&f, objects, opts.n_points, k_n, seed_of(bi, j, fi))
                 })
                 .collect::<Result<Vec<_>>>()?;
             Ok(Ffb6dBatch::from_samples(&s, net_cfg)?)
@@ -385,8 +391,13 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     net_cfg.n_kps = objects.n_kps();
     net_cfg.validate()?;
     let (h, w) = opts.image;
-    let data = load_sources(&opts.data, &objects, opts.max_frames)?;
-    let n_frames = data.frames.len();
+    let data = open_sources(
+        &opts.data,
+        &objects,
+        opts.max_frames,
+        (opts.memory_gb.max(0.0) * (1u64 << 30) as f64) as u64,
+    )?;
+    let n_frames = data.len();
     if n_frames <= opts.val_frames {
         return Err(crate::data_err(format!(
             "{} frames with objects in {}; need more than the {} validation frames",
@@ -395,7 +406,8 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
             opts.val_frames
         )));
     }
-    let frames: Vec<Frame> = data.frames.par_iter().map(|f| resize_frame(f, w, h)).collect();
+    let ranges = data.ranges.clone();
+    let frames = data.map_frames(Box::new(move |f| resize_frame(&f, w, h)));
     // Disjoint validation split: a seeded shuffle, the first `val_frames` held out.
     let mut ids: Vec<usize> = (0..frames.len()).collect();
     ids.shuffle(&mut ChaCha8Rng::seed_from_u64(opts.seed ^ 0x0005_EED0_F7A1));
@@ -403,8 +415,7 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     let mut train_ids: Vec<usize> = ids[opts.val_frames..].to_vec();
     train_ids.sort_unstable();
     // Per source, its training frames (global indices), for the weighted sampler.
-    let train_by_source: Vec<Vec<usize>> = data
-        .ranges
+    let train_by_source: Vec<Vec<usize>> = ranges
         .iter()
         .map(|r| train_ids.iter().copied().filter(|i| r.contains(i)).collect())
         .collect();
@@ -419,7 +430,7 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     let sampler = Sampler::new(&sizes, &weights, opts.seed)?;
     let k_n = net_cfg.k_n;
     // Fail early, naming the frame, if a frame cannot be prepared.
-    frame_sample(&frames[train_ids[0]], &objects, opts.n_points, k_n, 0)?;
+    frame_sample(&*frames.frame(train_ids[0])?, &objects, opts.n_points, k_n, 0)?;
     let val_batches =
         fixed_batches(&frames, &val_ids, &objects, opts, k_n, &net_cfg, |_, _, fi| mix(fi as u64))?;
 
@@ -516,7 +527,7 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
         (opts.batch, opts.seed, opts.n_points, opts.augment, opts.fps8);
     let ffb6d_aug = opts.augment_ffb6d;
     // Backgrounds come from training frames only, never from validation frames.
-    let mut backgrounds = crate::train::Backgrounds::new(&frames, &data.ranges, &opts.data);
+    let mut backgrounds = crate::train::Backgrounds::new(frames.len(), &ranges, &opts.data);
     backgrounds.retain_real(|i| train_ids.binary_search(&i).is_ok());
     let result = std::thread::scope(|scope| -> Result<()> {
         let frames = &frames;
@@ -538,17 +549,17 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
                     .map(|&(s, fi)| {
                         let ps = mix(seed ^ mix(s));
                         let mut rng = ChaCha8Rng::seed_from_u64(ps);
+                        let frame = frames.frame(fi)?;
                         if ffb6d_aug {
-                            let mut f = frames[fi].clone();
-                            backgrounds.apply(frames, fi, &mut f, &mut rng);
+                            let mut f = frame.into_owned();
+                            backgrounds.apply(frames, fi, &mut f, &mut rng)?;
                             frame_sample_weighted(&f, objects, n_pts, k_n, rng.random(), fps8)
                         } else if aug {
-                            let mut f = frames[fi].clone();
+                            let mut f = frame.into_owned();
                             augment(&mut f, &mut rng);
                             frame_sample_weighted(&f, objects, n_pts, k_n, rng.random(), fps8)
                         } else {
-                            let f = &frames[fi];
-                            frame_sample_weighted(f, objects, n_pts, k_n, rng.random(), fps8)
+                            frame_sample_weighted(&frame, objects, n_pts, k_n, rng.random(), fps8)
                         }
                     })
                     .collect::<Result<Vec<_>>>();

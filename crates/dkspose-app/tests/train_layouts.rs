@@ -14,9 +14,14 @@ mod common;
 use dks_geom::{Mesh, Rgb8};
 use dkspose::prep::{prepare, PrepConfig};
 use dkspose::ObjectSet;
-use dkspose_app::data::{load_sources, DataSource};
+use dkspose_app::data::{load_sources, open_sources, DataSource, TrainFrames};
 use dkspose_app::train::{train, TrainOptions};
 use rgbd_io::{Frame, LengthUnit};
+
+/// Every frame of `d`, owned.
+fn frames_of(d: &TrainFrames) -> Vec<Frame> {
+    (0..d.len()).map(|i| d.frame(i).unwrap().into_owned()).collect()
+}
 
 fn tmp(name: &str) -> PathBuf {
     let p = std::env::temp_dir().join(format!("dkspose-layouts-{}-{name}", std::process::id()));
@@ -184,9 +189,9 @@ fn linemod_preprocessed_trains_with_targets_from_its_masks_and_poses() {
     let src = src.with_default_split(None).unwrap();
     let data = load_sources(std::slice::from_ref(&src), &objects, None).unwrap();
     let n_listed: usize = folders.values().map(Vec::len).sum();
-    assert_eq!(data.frames.len(), n_listed);
+    assert_eq!(data.len(), n_listed);
     let mut fg_total = 0;
-    for f in &data.frames {
+    for f in &frames_of(&data) {
         let obj = f.scene_id; // LineMOD: the folder is the object
         assert_eq!(f.gt.len(), 1);
         let mask = rgbd_io::linemod::read_linemod_mask(
@@ -211,9 +216,9 @@ fn linemod_preprocessed_trains_with_targets_from_its_masks_and_poses() {
     for split in ["renders", "fuse"] {
         let s = DataSource::parse(&format!("{}:split={split},synthetic=1", ds.display())).unwrap();
         let d = load_sources(std::slice::from_ref(&s), &objects, None).unwrap();
-        assert_eq!(d.frames.len(), 1, "{split}");
+        assert_eq!(d.len(), 1, "{split}");
         let ape_columns = |p: usize| if (2..6).contains(&(p % 8)) { 1 } else { 0 };
-        let (_, fg) = check_targets(&d.frames[0], &objects, &ape_columns);
+        let (_, fg) = check_targets(&d.frame(0).unwrap(), &objects, &ape_columns);
         assert!(fg > 0, "{split}");
         mix.push(s);
     }
@@ -243,9 +248,9 @@ fn bop_and_a_mix_of_sources_train_with_targets_from_the_masks() {
     dks_synth::scene::generate_dataset(&cfg, &models, &ds.join("train_pbr"), &|_, _| {}).unwrap();
     let bop = DataSource::parse(&format!("{}:split=train_pbr", ds.display())).unwrap();
     let data = load_sources(std::slice::from_ref(&bop), &objects, None).unwrap();
-    assert_eq!(data.frames.len(), 3);
+    assert_eq!(data.len(), 3);
     let reader = rgbd_io::BopDataset::open(&ds).unwrap();
-    for f in &data.frames {
+    for f in &frames_of(&data) {
         let masks: Vec<_> = (0..f.gt.len())
             .map(|i| reader.load_mask("train_pbr", f.scene_id, f.im_id, i, true).unwrap())
             .collect();
@@ -262,6 +267,24 @@ fn bop_and_a_mix_of_sources_train_with_targets_from_the_masks() {
         let (_, fg) = check_targets(f, &objects, &owner);
         assert!(fg > 0);
     }
+    // Streamed from disk (a memory budget of 0) the run sees the same frames, and
+    // trains to a byte-identical checkpoint.
+    let streamed = open_sources(std::slice::from_ref(&bop), &objects, None, 0).unwrap();
+    assert!(streamed.is_streaming() && !data.is_streaming());
+    assert_eq!(frames_of(&streamed), frames_of(&data));
+    let in_memory = open_sources(std::slice::from_ref(&bop), &objects, None, 1 << 30).unwrap();
+    assert!(!in_memory.is_streaming());
+    let run = |out: &str, memory_gb: f64| {
+        let o = TrainOptions {
+            data: vec![bop.clone()],
+            batch: 2,
+            memory_gb,
+            ..common::tiny_train_options(PathBuf::new(), root.join("objects"), root.join(out), 3)
+        };
+        train(&o).unwrap();
+        std::fs::read(root.join(out).join("model.safetensors")).unwrap()
+    };
+    assert!(run("mem", 4.0) == run("disk", 0.0), "streaming changed the training");
     // Without a split a BOP source is refused; with the default it is `train`.
     assert!(DataSource::parse(&ds.display().to_string()).unwrap().open().is_err());
     let d = DataSource::parse(&ds.display().to_string()).unwrap().with_default_split(None).unwrap();
@@ -348,7 +371,7 @@ fn ycbv_native_and_a_mixed_run_train_resume_exactly_and_evaluate() {
         .sum();
     assert!(others >= 3, "{others}");
     assert_eq!(data.dropped_instances, others);
-    for (i, f) in data.frames.iter().enumerate() {
+    for (i, f) in frames_of(&data).iter().enumerate() {
         let prefix = if data.ranges[1].contains(&i) {
             ycb.join(format!("data_syn/{:06}", f.im_id))
         } else {

@@ -112,6 +112,10 @@ pub struct Ffb6dTrainArgs {
     /// colour and missing depth.
     #[arg(long, conflicts_with = "no_augment")]
     pub augment_ffb6d: bool,
+    /// Read the frames into memory when they take at most this many GiB (estimated),
+    /// else read each frame from disk when it is drawn (datasets like YCB-Video's).
+    #[arg(long, default_value_t = dkspose_app::train::default_memory_gb())]
+    pub memory_gb: f64,
     /// Initialise the ResNet34 from torchvision's ImageNet weights: the state dict file
     /// torchvision downloads (`resnet34-b627a593.pth`, a zip `torch.save` file), or a
     /// safetensors file with torchvision's names. Files in PyTorch's pre-1.6 format are
@@ -167,6 +171,7 @@ pub fn run_cli(a: &Ffb6dTrainArgs) -> Result<()> {
     o.max_frames = a.max_frames;
     o.augment = !a.no_augment;
     o.augment_ffb6d = a.augment_ffb6d;
+    o.memory_gb = a.memory_gb;
     o.init_backbone = a.init_backbone.clone();
     let s = train_ffb6d(&o).with_context(|| format!("training FFB6D into {}", a.out.display()))?;
     let num =

@@ -48,6 +48,10 @@ pub(crate) struct TrainArgs {
     points: usize,
     #[arg(long, default_value_t = 200)]
     ckpt_every: usize,
+    /// Read the frames into memory when they take at most this many GiB (estimated),
+    /// else read each frame from disk when it is drawn (datasets like YCB-Video's).
+    #[arg(long, default_value_t = dkspose_app::train::default_memory_gb())]
+    memory_gb: f64,
     /// Stop after this step (checkpointed; `--resume` continues) while the
     /// learning-rate schedule follows --steps: a long run in chunks.
     #[arg(long)]
@@ -165,6 +169,7 @@ pub(crate) fn cmd_train(a: &TrainArgs) -> Result<()> {
         max_frames: a.max_frames,
         augment: a.augment,
         stop_at: a.stop_at,
+        memory_gb: a.memory_gb,
     };
     let s = train(&opts).with_context(|| format!("training into {}", a.out.display()))?;
     println!(

@@ -50,5 +50,6 @@ pub fn tiny_train_options(
         fps8: false,
         augment: Default::default(),
         stop_at: None,
+        memory_gb: dkspose_app::train::default_memory_gb(),
     }
 }
