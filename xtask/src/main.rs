@@ -129,8 +129,8 @@ enum Cmd {
     /// 320×240), 2,048 points per frame (LM-O's objects cover a quarter of the pixels
     /// YCB-Video's do at the same distance: half the focal length).
     LmoSynth {
-        /// Training budget in minutes.
-        #[arg(long, default_value_t = 95.0)]
+        /// Training budget in minutes (the shipped model: 85).
+        #[arg(long, default_value_t = 85.0)]
         minutes: f64,
         #[arg(long, default_value = "runs/lmo")]
         out: PathBuf,
@@ -182,8 +182,8 @@ impl SynthRecipe {
             objects: s(&["--bop-models", &models]),
             synth: s(&["--bop-models", &models, "--camera", &camera]),
             points: "2048",
-            description: "DKS-Net (small `base` network) for the 8 LM-O objects, trained only on dkspose synth renders",
-            data: "cargo xtask lmo-synth: dkspose synth --preset ycbv --camera lmo/camera.json of ../shared/data/lmo/models (8 vertex-coloured meshes), 320x240, 600 scenes x 5 views (seed 1)",
+            description: "DKS-Net (small base network, 829 k parameters) for the 8 LM-O objects, trained only on dkspose synth renders; use predict --icp --meshes LMO_MODELS",
+            data: "cargo xtask lmo-synth: dkspose objects --bop-models lmo/models; dkspose synth --preset ycbv --camera lmo/camera.json 320x240, 600 scenes x 5 views, seed 1; dkspose train --net base --augment strong --points 2048 --minutes 85 --seed 1",
         })
     }
 }

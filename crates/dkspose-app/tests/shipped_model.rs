@@ -108,3 +108,42 @@ fn mug_translation_mm(ycb: &Path) -> [f64; 3] {
     let g = f.gt.iter().find(|g| g.obj_id == 14).expect("the mug is in the frame");
     std::array::from_fn(|i| g.pose.t[i] * 1000.0)
 }
+
+/// The shipped `data/models/lmo-synth` model: its manifest names the checkpoint, it
+/// ships no meshes, and from a fresh clone `dkspose eval` scores it on the real LM-O
+/// frame of ../shared (test only) with no `--objects` (LM-O's models score it, and
+/// serve ICP through `--meshes`) and no training step, keeping what
+/// docs/sim-to-real.md reports.
+#[test]
+fn shipped_lmo_model_on_the_real_lmo_frame() {
+    let dir = root().join("data/models/lmo-synth");
+    let bytes = std::fs::read(dir.join("model.safetensors")).unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    let sha: String = sha2::Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
+    assert_eq!(manifest["model_sha256"], sha.as_str());
+    assert!(!dir.join("objects/models/obj_000001.ply").exists(), "no meshes shipped");
+    let lmo = dkspose_shared::require("data/lmo");
+    let out = std::env::temp_dir().join(format!("dkspose-lmo-shipped-{}", std::process::id()));
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_dkspose"))
+        .current_dir(root())
+        .args(["eval", "--quiet", "--no-vsd", "--max-frames", "1", "--overlays", "0", "--dataset"])
+        .arg(&lmo)
+        .args(["--icp", "--meshes"])
+        .arg(lmo.join("models"))
+        .args(["--checkpoint", "data/models/lmo-synth/model.safetensors", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
+    let _ = std::fs::remove_dir_all(&out);
+    assert_eq!((j["n_frames"].as_u64(), j["n_instances"].as_u64()), (Some(1), Some(8)));
+    let found: Vec<f64> =
+        j["instances"].as_array().unwrap().iter().filter_map(|i| i["adds"].as_f64()).collect();
+    // docs/sim-to-real.md: all 8 objects get an estimate, 4 of them (can, cat, duck,
+    // hole puncher) with ADD-S under 2 cm after ICP.
+    assert_eq!(found.len(), 8, "found {}: {found:?}", found.len());
+    assert!(found.iter().filter(|d| **d < 0.02).count() >= 4, "ADD-S (m) {found:?}");
+}

@@ -264,7 +264,7 @@ pub(crate) fn cmd_eval(a: &EvalArgs) -> Result<()> {
             }
             _ => objects.clone(),
         };
-        predictor = Predictor::new(ck, model_objects, a.inference.predictor_config())
+        predictor = Predictor::new(ck, model_objects, a.inference.predictor_config_for(Some(ck)))
             .with_context(|| format!("loading checkpoint {}", ck.display()))?;
         Source::Network(&predictor)
     };

@@ -82,15 +82,41 @@ pub(crate) struct InferenceArgs {
     #[arg(long)]
     pub(crate) icp: bool,
     /// Points sampled per frame (compact network; an FFB6D checkpoint brings its own).
-    #[arg(long, default_value_t = 1024)]
-    pub(crate) points: usize,
+    /// Default: the number the model was trained with (its run's train_config.json or
+    /// its shipped manifest), else 1,024.
+    #[arg(long)]
+    pub(crate) points: Option<usize>,
+}
+
+/// The points per frame a compact model was trained with, from `train_config.json`
+/// (a run directory) or `manifest.json` (a shipped model) beside the checkpoint.
+fn trained_points(checkpoint: &std::path::Path) -> Option<usize> {
+    let dir = checkpoint.parent()?;
+    let read = |name: &str| -> Option<serde_json::Value> {
+        serde_json::from_str(&std::fs::read_to_string(dir.join(name)).ok()?).ok()
+    };
+    let n =
+        read("train_config.json").and_then(|v| v["prep"]["n_points"].as_u64()).or_else(|| {
+            read("manifest.json").and_then(|v| v["train_config"]["prep"]["n_points"].as_u64())
+        })?;
+    usize::try_from(n).ok().filter(|&n| n > 0)
 }
 
 impl InferenceArgs {
-    /// The predictor settings these flags give.
+    /// The predictor settings these flags give (for no particular checkpoint).
     pub(crate) fn predictor_config(&self) -> PredictorConfig {
+        self.predictor_config_for(None)
+    }
+
+    /// The predictor settings these flags give for `checkpoint`, whose training
+    /// point count is the default of `--points`.
+    pub(crate) fn predictor_config_for(
+        &self,
+        checkpoint: Option<&std::path::Path>,
+    ) -> PredictorConfig {
+        let n_points = self.points.or_else(|| checkpoint.and_then(trained_points)).unwrap_or(1024);
         PredictorConfig {
-            prep: PrepConfig { n_points: self.points, ..PrepConfig::tiny() },
+            prep: PrepConfig { n_points, ..PrepConfig::tiny() },
             vote: VoteConfig {
                 max_instances: self.max_instances.max(1),
                 fbp: !self.background_votes,

@@ -248,7 +248,8 @@ pub(crate) fn cmd_predict(a: &PredictArgs) -> Result<()> {
     };
     let objects = ObjectSet::load_with(&objects_dir, how)
         .with_context(|| format!("loading objects from {}", objects_dir.display()))?;
-    let predictor = Predictor::new(&checkpoint, objects.clone(), a.inference.predictor_config())
+    let cfg = a.inference.predictor_config_for(Some(&checkpoint));
+    let predictor = Predictor::new(&checkpoint, objects.clone(), cfg)
         .with_context(|| format!("loading checkpoint {}", checkpoint.display()))?;
     let ransac = a.ransac.then(pose_fit::RansacConfig::default);
     let mut frames: Vec<Box<dyn Fn() -> Result<rgbd_io::Frame>>> = Vec::new();
