@@ -429,6 +429,11 @@ fn scale(c: [u8; 3], s: f64) -> [u8; 3] {
 
 /// HSV (h in turns, s, v ∈ [0, 1]) to sRGB bytes.
 pub(crate) fn hsv(h: f64, s: f64, v: f64) -> [u8; 3] {
+    hsv_to_rgb(h, s, v).map(|ch| ch.round().clamp(0.0, 255.0) as u8)
+}
+
+/// HSV (h in turns, s, v ∈ [0, 1]) to RGB in 0–255, unrounded.
+pub fn hsv_to_rgb(h: f64, s: f64, v: f64) -> [f64; 3] {
     let h6 = h.rem_euclid(1.0) * 6.0;
     let c = v * s;
     let x = c * (1.0 - ((h6 % 2.0) - 1.0).abs());
@@ -441,7 +446,7 @@ pub(crate) fn hsv(h: f64, s: f64, v: f64) -> [u8; 3] {
         _ => (c, 0.0, x),
     };
     let m = v - c;
-    [r, g, b].map(|ch| ((ch + m) * 255.0).round().clamp(0.0, 255.0) as u8)
+    [r, g, b].map(|ch| (ch + m) * 255.0)
 }
 
 /// A random distractor primitive (m, origin at the bbox centre, closed and outward

@@ -46,20 +46,9 @@ fn rgb_to_hsv(p: [f32; 3]) -> [f32; 3] {
     [h, s, max]
 }
 
+/// [`dks_synth::objects::hsv_to_rgb`] on f32 triples (h in turns, RGB 0–255).
 fn hsv_to_rgb([h, s, v]: [f32; 3]) -> [f32; 3] {
-    let h6 = h.rem_euclid(1.0) * 6.0;
-    let c = v * s;
-    let x = c * (1.0 - ((h6 % 2.0) - 1.0).abs());
-    let (r, g, b) = match h6 as u32 {
-        0 => (c, x, 0.0),
-        1 => (x, c, 0.0),
-        2 => (0.0, c, x),
-        3 => (0.0, x, c),
-        4 => (x, 0.0, c),
-        _ => (c, 0.0, x),
-    };
-    let m = v - c;
-    [(r + m) * 255.0, (g + m) * 255.0, (b + m) * 255.0]
+    dks_synth::objects::hsv_to_rgb(h as f64, s as f64, v as f64).map(|c| c as f32)
 }
 
 fn to_u8(x: f32) -> u8 {

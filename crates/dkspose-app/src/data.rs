@@ -313,15 +313,16 @@ fn list_sources(
 
 /// The sources' frames for a run: read into memory when their estimated size (RGB,
 /// depth and masks of the first frame of each source, times its frame count) fits
-/// `memory_limit_bytes`, else streamed from disk. In memory, frames without an
+/// `memory_gb` GiB, else streamed from disk. In memory, frames without an
 /// instance of the set are skipped; streamed, they stay (background-only samples:
 /// telling them apart would mean reading every frame first).
 pub fn open_sources(
     sources: &[DataSource],
     objects: &ObjectSet,
     max_frames: Option<usize>,
-    memory_limit_bytes: u64,
+    memory_gb: f64,
 ) -> Result<TrainFrames> {
+    let memory_limit_bytes = (memory_gb.max(0.0) * (1u64 << 30) as f64) as u64;
     let (datasets, lists) = list_sources(sources, max_frames)?;
     let mut estimate = 0u64;
     for ((ds, ids), src) in datasets.iter().zip(&lists).zip(sources) {

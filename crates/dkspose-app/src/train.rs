@@ -366,12 +366,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let t_start = Instant::now();
     std::fs::create_dir_all(&opts.out_dir).map_err(io_err(&opts.out_dir))?;
     let objects = ObjectSet::load(&opts.objects_dir)?;
-    let data = open_sources(
-        &opts.data,
-        &objects,
-        opts.max_frames,
-        (opts.memory_gb.max(0.0) * (1u64 << 30) as f64) as u64,
-    )?;
+    let data = open_sources(&opts.data, &objects, opts.max_frames, opts.memory_gb)?;
     if data.dropped_instances > 0 && opts.progress {
         eprintln!(
             "train: {} instances of objects outside the set are background",

@@ -391,12 +391,7 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     net_cfg.n_kps = objects.n_kps();
     net_cfg.validate()?;
     let (h, w) = opts.image;
-    let data = open_sources(
-        &opts.data,
-        &objects,
-        opts.max_frames,
-        (opts.memory_gb.max(0.0) * (1u64 << 30) as f64) as u64,
-    )?;
+    let data = open_sources(&opts.data, &objects, opts.max_frames, opts.memory_gb)?;
     let n_frames = data.len();
     if n_frames <= opts.val_frames {
         return Err(crate::data_err(format!(

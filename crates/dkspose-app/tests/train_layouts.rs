@@ -269,10 +269,10 @@ fn bop_and_a_mix_of_sources_train_with_targets_from_the_masks() {
     }
     // Streamed from disk (a memory budget of 0) the run sees the same frames, and
     // trains to a byte-identical checkpoint.
-    let streamed = open_sources(std::slice::from_ref(&bop), &objects, None, 0).unwrap();
+    let streamed = open_sources(std::slice::from_ref(&bop), &objects, None, 0.0).unwrap();
     assert!(streamed.is_streaming() && !data.is_streaming());
     assert_eq!(frames_of(&streamed), frames_of(&data));
-    let in_memory = open_sources(std::slice::from_ref(&bop), &objects, None, 1 << 30).unwrap();
+    let in_memory = open_sources(std::slice::from_ref(&bop), &objects, None, 1.0).unwrap();
     assert!(!in_memory.is_streaming());
     let run = |out: &str, memory_gb: f64| {
         let o = TrainOptions {

@@ -44,28 +44,11 @@ impl Model {
     /// renamed over `path`, so a crash never leaves a half-written checkpoint.
     pub fn save(&self, path: &Path) -> Result<(), NetError> {
         let vars = sorted_vars(&self.varmap).ctx("collecting variables")?;
-        let mut blobs: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(vars.len());
-        for (name, var) in vars {
-            let t = var.as_tensor();
-            let vals = t.flatten_all().and_then(|t| t.to_vec1::<f32>()).ctx("reading weights")?;
-            let bytes = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
-            blobs.push((name, t.dims().to_vec(), bytes));
-        }
-        let views = blobs
-            .iter()
-            .map(|(n, shape, bytes)| {
-                TensorView::new(Dtype::F32, shape.clone(), bytes)
-                    .map(|v| (n.as_str(), v))
-                    .map_err(|e| ckpt_err(path, format!("tensor {n}: {e}")))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
         let header = Header { format: FORMAT.to_string(), net_config: self.cfg.clone() };
         let header = serde_json::to_string(&header)
             .map_err(|e| ckpt_err(path, format!("cannot encode config: {e}")))?;
-        let meta = HashMap::from([(KEY.to_string(), header)]);
-        let data = safetensors::serialize(views, Some(meta))
-            .map_err(|e| ckpt_err(path, format!("cannot serialise: {e}")))?;
-        write_atomic(path, &data)
+        let tensors = vars.iter().map(|(n, v)| (n.clone(), v.as_tensor())).collect();
+        write_f32_safetensors(path, tensors, (KEY, header), "reading weights")
     }
 
     /// Reads a checkpoint written by [`Model::save`].
@@ -117,12 +100,8 @@ impl Model {
                     ),
                 ));
             }
-            let vals: Vec<f32> = view
-                .data()
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            let t = Tensor::from_vec(vals, view.shape(), &Device::Cpu).ctx("loading a tensor")?;
+            let t = Tensor::from_vec(view_f32(&view), view.shape(), &Device::Cpu)
+                .ctx("loading a tensor")?;
             var.set(&t).map_err(|e| ckpt_err(path, format!("tensor {name}: {e}")))?;
         }
         Ok(model)
@@ -130,6 +109,39 @@ impl Model {
 }
 
 /// Writes `data` to `<path>.tmp-<pid>` next to `path`, syncs it and renames it over `path`.
+/// Writes `tensors` (f32, in the given order) and one metadata entry `(key, value)` as
+/// a safetensors file, atomically; `what` names the tensors in a read error.
+pub(crate) fn write_f32_safetensors(
+    path: &Path,
+    tensors: Vec<(String, &Tensor)>,
+    (key, value): (&str, String),
+    what: &'static str,
+) -> Result<(), NetError> {
+    let mut blobs: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let vals = t.flatten_all().and_then(|t| t.to_vec1::<f32>()).ctx(what)?;
+        let bytes = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
+        blobs.push((name, t.dims().to_vec(), bytes));
+    }
+    let views = blobs
+        .iter()
+        .map(|(n, shape, bytes)| {
+            TensorView::new(Dtype::F32, shape.clone(), bytes)
+                .map(|v| (n.as_str(), v))
+                .map_err(|e| ckpt_err(path, format!("tensor {n}: {e}")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let meta = HashMap::from([(key.to_string(), value)]);
+    let data = safetensors::serialize(views, Some(meta))
+        .map_err(|e| ckpt_err(path, format!("cannot serialise: {e}")))?;
+    write_atomic(path, &data)
+}
+
+/// The values of an F32 safetensors view (little-endian).
+pub(crate) fn view_f32(view: &safetensors::tensor::TensorView<'_>) -> Vec<f32> {
+    view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+}
+
 pub(crate) fn write_atomic(path: &Path, data: &[u8]) -> Result<(), NetError> {
     let file_name =
         path.file_name().ok_or_else(|| ckpt_err(path, "path has no file name"))?.to_os_string();

@@ -1,11 +1,10 @@
 //! [`Trainer`]: one AdamW step per batch on focal + offset L1 losses.
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{Device, Tensor, Var};
 use candle_nn::ParamsAdamW;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensors};
 
 use crate::compact::inputs::{build_inputs, validate_batch, Sample};
 use crate::compact::layers::{is_buffer, sorted_vars};
@@ -230,33 +229,22 @@ impl Trainer {
     /// and its step count) to `path` (safetensors, atomic), for
     /// [`Trainer::load_optimizer`] to resume from.
     pub fn save_optimizer(&self, path: &Path) -> Result<(), NetError> {
-        let mut blobs: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        let mut tensors = Vec::with_capacity(2 * self.opt.vars.len());
         for (name, _, m, v) in &self.opt.vars {
-            for (tag, t) in [("m", m), ("v", v)] {
-                let vals = t
-                    .as_tensor()
-                    .flatten_all()
-                    .and_then(|t| t.to_vec1::<f32>())
-                    .ctx("reading the optimiser state")?;
-                let bytes = vals.iter().flat_map(|x| x.to_le_bytes()).collect();
-                blobs.push((format!("{tag}/{name}"), t.dims().to_vec(), bytes));
-            }
+            tensors.push((format!("m/{name}"), m.as_tensor()));
+            tensors.push((format!("v/{name}"), v.as_tensor()));
         }
-        let bad = |r: String| NetError::Checkpoint { path: path.to_path_buf(), reason: r };
-        let views = blobs
-            .iter()
-            .map(|(n, shape, bytes)| {
-                TensorView::new(Dtype::F32, shape.clone(), bytes)
-                    .map(|v| (n.as_str(), v))
-                    .map_err(|e| bad(format!("tensor {n}: {e}")))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
         let header = OptHeader { format: OPT_FORMAT.into(), step_t: self.opt.step_t };
-        let header = serde_json::to_string(&header).map_err(|e| bad(e.to_string()))?;
-        let meta = HashMap::from([(OPT_KEY.to_string(), header)]);
-        let data = safetensors::serialize(views, Some(meta))
-            .map_err(|e| bad(format!("cannot serialise: {e}")))?;
-        crate::compact::checkpoint::write_atomic(path, &data)
+        let header = serde_json::to_string(&header).map_err(|e| NetError::Checkpoint {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        crate::compact::checkpoint::write_f32_safetensors(
+            path,
+            tensors,
+            (OPT_KEY, header),
+            "reading the optimiser state",
+        )
     }
 
     /// Restores the optimiser's state written by [`Trainer::save_optimizer`] for the
@@ -300,11 +288,7 @@ impl Trainer {
                         var.dims()
                     )));
                 }
-                let vals: Vec<f32> = view
-                    .data()
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect();
+                let vals = crate::compact::checkpoint::view_f32(&view);
                 let t = Tensor::from_vec(vals, var.dims(), &Device::Cpu)
                     .ctx("building the optimiser state")?;
                 staged.push((var.clone(), t));
