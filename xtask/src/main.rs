@@ -471,12 +471,22 @@ fn main() -> Result<()> {
                 RecipeCli::try_parse_from(std::iter::once("xtask train".to_string()).chain(args))
                     .map_err(|e| anyhow::anyhow!("{e}"))?
                     .r;
-            let cmd = recipe::command(&r)?;
-            if r.dry_run {
-                println!("dkspose {}", cmd.join(" "));
-                Ok(())
-            } else {
-                run(&build_release()?, &cmd)
+            let (launcher, cmd) = recipe::launch(&r)?;
+            match (launcher, r.dry_run) {
+                (None, true) => {
+                    println!("dkspose {}", cmd.join(" "));
+                    Ok(())
+                }
+                (None, false) => run(&build_release()?, &cmd),
+                (Some(l), true) => {
+                    println!("bash {l} {}", cmd.join(" "));
+                    Ok(())
+                }
+                // the launcher runs the CUDA build (scripts/cuda-toolchain.sh)
+                (Some(l), false) => run(
+                    std::path::Path::new("bash"),
+                    &[vec![root().join(l).to_string_lossy().into_owned()], cmd].concat(),
+                ),
             }
         }
         Cmd::Train { args } => run(&build_release()?, &[vec!["train".into()], args].concat()),

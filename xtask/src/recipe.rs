@@ -6,9 +6,11 @@
 //! drawn 0.2 : 0.8 (YCB-Video) or 0.3 : 0.7 (LineMOD: renders 60 %, fused 40 % of the
 //! synthetic draws), DKS weights (the paper), the
 //! ResNet34 initialised from ImageNet. FFB6D ran 25 "epochs" of len(list)/3
-//! iterations at batch 3 on each of 8 GPUs; one process here takes the 8 GPUs'
-//! batch (24) per step. `--scale cpu` is the same recipe at the `ffb6d-tiny` size
-//! and 1/400 of the steps: a check that it runs, not the paper's result.
+//! iterations at batch 3 on each of 8 GPUs: one step here is that iteration, batch 24
+//! in one process, or split over `--gpus N` data-parallel processes
+//! (`scripts/train-multi-gpu.sh`, a CUDA + NCCL build). `--scale cpu` is the same
+//! recipe at the `ffb6d-tiny` size and 1/400 of the steps: a check that it runs, not
+//! the paper's result.
 
 use std::path::PathBuf;
 
@@ -48,9 +50,14 @@ pub struct RecipeArgs {
     /// instead of FFB6D's `renders/` and `fuse/` beside `data/`, repeatable.
     #[arg(long)]
     pub synthetic: Vec<PathBuf>,
-    /// `full` (the paper's size, for a GPU machine once the CUDA path exists) or `cpu`.
+    /// `full` (the paper's size, for GPUs) or `cpu`.
     #[arg(long, default_value = "full")]
     pub scale: String,
+    /// Train on this many GPUs of this machine, one data-parallel process each
+    /// (`scripts/train-multi-gpu.sh`; a `--features nccl` build): the batch is split
+    /// between them. 0: one process on the CPU.
+    #[arg(long, default_value_t = 0)]
+    pub gpus: usize,
     /// Print the command instead of running it.
     #[arg(long)]
     pub dry_run: bool,
@@ -106,6 +113,12 @@ pub fn command(a: &RecipeArgs) -> Result<Vec<String>> {
     } else {
         ("paper", full_steps, 24)
     };
+    // the global batch split over the GPUs (FFB6D: 3 on each of 8)
+    let batch = match a.gpus {
+        0 => batch,
+        g if batch % g == 0 => batch / g,
+        g => bail!("--gpus {g}: the recipe's batch of {batch} must split evenly over the GPUs"),
+    };
     v.extend([
         "--objects".into(),
         a.objects.to_string_lossy().into_owned(),
@@ -135,6 +148,22 @@ pub fn command(a: &RecipeArgs) -> Result<Vec<String>> {
     Ok(v)
 }
 
+/// The program and arguments that run a recipe: `dkspose` itself, or the multi-GPU
+/// launcher with the GPU count first.
+pub fn launch(a: &RecipeArgs) -> Result<(Option<String>, Vec<String>)> {
+    let cmd = command(a)?;
+    Ok(if a.gpus == 0 {
+        (None, cmd)
+    } else {
+        // the launcher adds --device, --world-size, --rank and --dist-init per process
+        let flags = cmd.into_iter().skip(1);
+        (
+            Some("scripts/train-multi-gpu.sh".into()),
+            std::iter::once(a.gpus.to_string()).chain(flags).collect(),
+        )
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -150,6 +179,7 @@ mod tests {
             frames: None,
             synthetic: vec!["syn".into()],
             scale: scale.into(),
+            gpus: 0,
             dry_run: true,
         }
     }
@@ -177,5 +207,12 @@ mod tests {
         let no_bb = RecipeArgs { backbone: None, ..args("ycbv", "full") };
         assert!(command(&no_bb).is_err());
         assert!(command(&args("tless", "full")).is_err());
+        // 8 GPUs: FFB6D's batch of 3 on each, through the launcher
+        let (prog, l) = launch(&RecipeArgs { gpus: 8, ..args("ycbv", "full") })
+            .unwrap_or_else(|e| panic!("{e}"));
+        let l = l.join(" ");
+        assert_eq!(prog.as_deref(), Some("scripts/train-multi-gpu.sh"));
+        assert!(l.starts_with("8 --dataset") && l.contains("--steps 801575 --batch 3"), "{l}");
+        assert!(command(&RecipeArgs { gpus: 5, ..args("ycbv", "full") }).is_err());
     }
 }

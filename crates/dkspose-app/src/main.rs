@@ -32,6 +32,9 @@ enum Cmd {
     /// Train the full FFB6D / DKS-Net network (`--preset ffb6d-tiny|paper`) on a BOP split:
     /// Adam + CyclicLR, DKS weights, validation split, checkpoints, log and loss curve.
     TrainFfb6d(cli::ffb6d::Ffb6dTrainArgs),
+    /// Check the FFB6D network on a device (a GPU in a `--features cuda` build) against
+    /// PyTorch's references (the parity fixture) and time it.
+    DeviceCheck(cli::ffb6d::DeviceCheckArgs),
     /// Evaluate a checkpoint (or ground-truth offsets) on a BOP split.
     Eval(EvalArgs),
     /// Estimate poses in one RGB-D frame (files) or in the frames of a BOP scene, and
@@ -110,6 +113,7 @@ fn run(cli: &Cli) -> Result<()> {
         Cmd::Synth(a) => cmd_synth(a),
         Cmd::Train(a) => cmd_train(a),
         Cmd::TrainFfb6d(a) => cli::ffb6d::run_cli(a),
+        Cmd::DeviceCheck(a) => cli::ffb6d::device_check(a),
         Cmd::Eval(a) => cmd_eval(a),
     }
 }

@@ -119,6 +119,26 @@ pub struct Ffb6dTrainOptions {
     /// fresh run (ImageNet initialisation, as in the paper); the rest is random.
     #[serde(default)]
     pub init_backbone: Option<PathBuf>,
+    /// Where the network trains: the CPU or a CUDA GPU (a `--features cuda` build).
+    /// Data preparation and DKS stay on the CPU; a checkpoint resumes on any device.
+    #[serde(default)]
+    pub device: fusion_net::ComputeDevice,
+    /// Data-parallel training: the number of processes (one per GPU, each with its own
+    /// `device`), 1 for a plain run. Each step draws `batch` frames per rank.
+    #[serde(default = "one")]
+    pub world_size: usize,
+    /// This process's rank, `0..world_size`; rank 0 alone validates and writes logs,
+    /// checkpoints and plots.
+    #[serde(default)]
+    pub rank: usize,
+    /// The file through which the ranks of a data-parallel run find each other (rank
+    /// 0 writes NCCL's id there): a fresh path that every rank can read.
+    #[serde(default)]
+    pub dist_init: Option<PathBuf>,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Ffb6dTrainOptions {
@@ -159,6 +179,10 @@ impl Ffb6dTrainOptions {
             augment_ffb6d: false,
             memory_gb: crate::train::default_memory_gb(),
             init_backbone: None,
+            device: fusion_net::ComputeDevice::Cpu,
+            world_size: 1,
+            rank: 0,
+            dist_init: None,
         }
     }
 }
@@ -429,17 +453,27 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     let val_batches =
         fixed_batches(&frames, &val_ids, &objects, opts, k_n, &net_cfg, |_, _, fi| mix(fi as u64))?;
 
-    write_json(&opts.out_dir.join("ffb6d_config.json"), &net_cfg)?;
-    // The options as run: the network config with the object set's class and
-    // keypoint counts filled in, not the preset's placeholders.
-    let as_run = Ffb6dTrainOptions { net: Some(net_cfg.clone()), ..opts.clone() };
-    write_json(&opts.out_dir.join("train_ffb6d.json"), &as_run)?;
+    if opts.world_size == 0 || opts.rank >= opts.world_size {
+        return Err(crate::data_err(format!(
+            "train-ffb6d: rank {} of a world of {} processes",
+            opts.rank, opts.world_size
+        )));
+    }
+    let (world, rank) = (opts.world_size as u64, opts.rank as u64);
+    let lead = rank == 0;
+    if lead {
+        write_json(&opts.out_dir.join("ffb6d_config.json"), &net_cfg)?;
+        // The options as run: the network config with the object set's class and
+        // keypoint counts filled in, not the preset's placeholders.
+        let as_run = Ffb6dTrainOptions { net: Some(net_cfg.clone()), rank: 0, ..opts.clone() };
+        write_json(&opts.out_dir.join("train_ffb6d.json"), &as_run)?;
+    }
 
     let cdir = CheckpointDir::new(&opts.out_dir.join("checkpoints"), opts.keep)?;
     let mut recalibrated = false;
     let mut trainer = match (opts.resume, cdir.latest()?) {
         (true, Some(p)) => {
-            let (t, extra) = Ffb6dTrainer::load_cpu(&p)?;
+            let (t, extra) = Ffb6dTrainer::load_on(&p, opts.device)?;
             recalibrated = extra["bn_recalibrated"].as_bool() == Some(true);
             if t.net().config() != &net_cfg {
                 return Err(crate::data_err(format!(
@@ -468,16 +502,30 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
                 seed: opts.seed,
             };
             match &opts.init_backbone {
-                None => Ffb6dTrainer::new_cpu(&net_cfg, tcfg, opts.seed)?,
+                None => Ffb6dTrainer::new_on(
+                    &net_cfg,
+                    tcfg,
+                    &fusion_net::ffb6d::WeightSource::Random { seed: opts.seed },
+                    opts.device,
+                )?,
                 Some(b) => {
                     let src = fusion_net::ffb6d::WeightSource::RandomWithBackbone {
                         seed: opts.seed,
                         backbone: b.clone(),
                     };
-                    Ffb6dTrainer::new_cpu_from(&net_cfg, tcfg, &src)?
+                    Ffb6dTrainer::new_on(&net_cfg, tcfg, &src, opts.device)?
                 }
             }
         }
+    };
+    // a group of one rank through NCCL too when --dist-init is given (to test it)
+    let group = if opts.world_size > 1 || opts.dist_init.is_some() {
+        let init = opts.dist_init.as_deref().ok_or_else(|| {
+            crate::data_err("train-ffb6d: a data-parallel run needs --dist-init FILE".into())
+        })?;
+        trainer.nccl_group(opts.rank, opts.world_size, init, 600.0)?
+    } else {
+        fusion_net::ffb6d::dist::Collective::single()
     };
     let n_params = trainer.net().n_params();
     let start = trainer.step_count();
@@ -488,7 +536,7 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
         .open(&log_path)
         .map_err(io_err(&log_path))?;
 
-    let bar = if opts.progress {
+    let bar = if opts.progress && lead {
         indicatif::ProgressBar::new(opts.steps)
     } else {
         indicatif::ProgressBar::hidden()
@@ -530,15 +578,18 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
         let objects = &objects;
         let train_by_source = &train_by_source;
         let mut sampler = sampler;
-        sampler.skip(start * batch as u64);
+        // rank r of W takes samples (step·W + r)·batch … + batch − 1 of the sequence
+        let b64 = batch as u64;
+        sampler.skip((start * world + rank) * b64);
         scope.spawn(move || {
             for step in start..end {
-                let picks: Vec<(u64, usize)> = (0..batch as u64)
+                let picks: Vec<(u64, usize)> = (0..b64)
                     .map(|j| {
                         let (src, i) = sampler.next_frame();
-                        (step * batch as u64 + j, train_by_source[src][i])
+                        ((step * world + rank) * b64 + j, train_by_source[src][i])
                     })
                     .collect();
+                sampler.skip((world - 1) * b64);
                 let samples = picks
                     .par_iter()
                     .map(|&(s, fi)| {
@@ -573,9 +624,13 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
                 b.loss_weights = Some(weights);
             }
             let ts = Instant::now();
-            let s = trainer.step(&b)?;
+            let s = trainer.step_synced(&b, &group)?;
             let dt = ts.elapsed().as_secs_f64();
             let done = step + 1;
+            last = Some(s.all);
+            if !lead {
+                continue;
+            }
             let validate = (opts.val_every > 0 && done % opts.val_every == 0) || done == end;
             let (val, val_acc) = if validate && !val_batches.is_empty() {
                 let (l, a) = evaluate(&trainer)?;
@@ -605,7 +660,6 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
                     last_val = val;
                 }
             }
-            last = Some(s.all);
             bar.set_position(done);
             bar.set_message(format!(
                 "loss {:.3} seg {:.3} kp {:.4} ctr {:.4} lr {:.1e}",
@@ -619,7 +673,7 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
     bar.finish_and_clear();
     // A resumed checkpoint's re-estimation counts only if no step ran since.
     let recalibrated = recalibrated && trainer.step_count() == start;
-    if trainer.step_count() == opts.steps && opts.bn_recal_batches > 0 && !recalibrated {
+    if lead && trainer.step_count() == opts.steps && opts.bn_recal_batches > 0 && !recalibrated {
         // Precise BN for the final network: running statistics averaged over training
         // batches (no augmentation, fixed seeds) with the final weights.
         let picks: Vec<usize> = (0..opts.bn_recal_batches * opts.batch)
@@ -647,7 +701,9 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
         }
     }
     let new_steps = trainer.step_count() - start;
-    plot_log(&log_path, &opts.out_dir.join("loss.png"))?;
+    if lead {
+        plot_log(&log_path, &opts.out_dir.join("loss.png"))?;
+    }
     let checkpoint = cdir.latest()?.unwrap_or_else(|| cdir.path_of(trainer.step_count()));
     let summary = Ffb6dTrainSummary {
         steps: trainer.step_count(),
@@ -662,7 +718,9 @@ pub fn train_ffb6d(opts: &Ffb6dTrainOptions) -> Result<Ffb6dTrainSummary> {
         n_params,
         checkpoint,
     };
-    write_json(&opts.out_dir.join("summary.json"), &summary)?;
+    if lead {
+        write_json(&opts.out_dir.join("summary.json"), &summary)?;
+    }
     Ok(summary)
 }
 
@@ -910,6 +968,23 @@ mod tests {
             ta.state_values().unwrap().iter().zip(tb.state_values().unwrap().iter())
         {
             assert!(x == y, "{n} differs between the straight and the resumed run");
+        }
+
+        // Data-parallel options: a rank outside the world, and (without the `nccl`
+        // feature) a multi-rank run, are errors that say what is wrong.
+        let bad =
+            Ffb6dTrainOptions { out_dir: root.join("d"), world_size: 2, rank: 2, ..base.clone() };
+        let e = train_ffb6d(&bad).unwrap_err().to_string();
+        assert!(e.contains("rank 2 of a world of 2"), "{e}");
+        let dp = Ffb6dTrainOptions {
+            out_dir: root.join("d"),
+            world_size: 2,
+            dist_init: Some(root.join("nccl-id")),
+            ..base.clone()
+        };
+        let e = format!("{:#}", train_ffb6d(&dp).unwrap_err());
+        if !cfg!(feature = "nccl") {
+            assert!(e.contains("--features nccl"), "{e}");
         }
 
         // FPS8 weights reach the trainer (its selected-point count is theirs).

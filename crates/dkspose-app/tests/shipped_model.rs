@@ -101,6 +101,37 @@ fn predict_runs_the_shipped_model_on_a_real_frame_without_meshes() {
     assert!(d < 50.0, "mug centre {d:.1} mm from the ground truth: {t:?} vs {gt_t_mm:?}");
 }
 
+/// `--device`: an unknown name and, in a build without the `cuda` feature, `cuda` are
+/// errors before any work, saying what to do; the shipped (compact) model on a GPU is an
+/// error in any build, since that network's kernels are host code.
+#[test]
+fn predict_device_errors_say_what_to_do() {
+    let frame = shared_ycb().join("data/0000");
+    let run = |device: &str| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_dkspose"))
+            .current_dir(root())
+            .args(["predict", "--model", "ycbv-synth", "--device", device, "--rgb"])
+            .arg(frame.join("000001-color.png"))
+            .arg("--depth")
+            .arg(frame.join("000001-depth.png"))
+            .args(["--camera", "data/cameras/ycbv-camera1.json", "--out"])
+            .arg(std::env::temp_dir().join("dkspose-device-never-written.csv"))
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "--device {device} succeeded");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let e = run("tpu");
+    assert!(e.contains("unknown device") && e.contains("cuda:N"), "{e}");
+    let e = run("cuda");
+    let expected = if cfg!(feature = "cuda") {
+        "the compact network runs on the CPU only" // or no GPU: "no usable CUDA device"
+    } else {
+        "rebuild with `--features cuda`"
+    };
+    assert!(e.contains(expected) || e.contains("no usable CUDA device"), "{e}");
+}
+
 /// The mug's ground-truth translation (mm) in real frame 0000/000001.
 fn mug_translation_mm(ycb: &Path) -> [f64; 3] {
     let ds = rgbd_io::YcbDataset::open(ycb).unwrap();

@@ -40,7 +40,7 @@ pub mod prep_ffb6d;
 pub mod refine;
 
 pub use dks_geom::{DepthMap, Intrinsics, Mask, Pose, Rgb8};
-pub use fusion_net::{NetKind, NetSample, PoseNet, Prediction};
+pub use fusion_net::{ComputeDevice, NetKind, NetSample, PoseNet, Prediction};
 pub use hough_vote::VoteConfig;
 pub use objects::{Meshes, ObjectEntry, ObjectSet};
 pub use pose_fit::{PoseFlags, RansacConfig};

@@ -68,6 +68,9 @@ pub struct PredictorConfig {
     /// background, less work); `false` is FFB6D's inference. The compact network
     /// ignores it. On by default.
     pub foreground_heads: bool,
+    /// Where the network runs: the CPU (default) or a CUDA GPU (FFB6D network only,
+    /// CUDA builds only). Sampling, voting and fitting stay on the CPU.
+    pub device: fusion_net::ComputeDevice,
 }
 
 impl Default for PredictorConfig {
@@ -78,6 +81,7 @@ impl Default for PredictorConfig {
             seed: 0,
             refine: None,
             foreground_heads: true,
+            device: fusion_net::ComputeDevice::Cpu,
         }
     }
 }
@@ -188,7 +192,7 @@ impl Predictor {
     /// from the run's `train_ffb6d.json` beside the `checkpoints/` directory, else the
     /// preset's).
     pub fn new(checkpoint: &Path, objects: ObjectSet, cfg: PredictorConfig) -> Result<Self> {
-        let network = PoseNet::load(checkpoint)?;
+        let network = PoseNet::load_on(checkpoint, cfg.device)?;
         let (ffb6d_prep, cfg) = match (&network, network.knn_k()) {
             (PoseNet::Ffb6d(m), _) => (Some(ffb6d_prep_of_run(checkpoint, m.config())?), cfg),
             (PoseNet::Compact(_), k) => (

@@ -54,6 +54,9 @@ pub enum NetError {
     /// The loss of a training step was NaN or infinite; the update was skipped.
     #[error("non-finite training loss ({0}); step skipped")]
     NonFiniteLoss(String),
+    /// The compute device asked for is unknown, not built in, or not usable.
+    #[error("device: {0}")]
+    Device(String),
     /// Dynamic keypoint selection (crate `dks-select`) failed.
     #[error("keypoint selection failed: {0}")]
     Dks(String),

@@ -16,6 +16,7 @@
 
 #![warn(missing_docs)]
 
+mod device;
 mod dks;
 mod error;
 mod host;
@@ -24,6 +25,7 @@ mod network;
 pub mod compact;
 pub mod ffb6d;
 
+pub use device::ComputeDevice;
 pub use dks::{dks_weights, DksConfig, DksWeights};
 pub use error::{BackendError, NetError};
 pub use network::{NetKind, NetSample, PoseNet, Prediction};

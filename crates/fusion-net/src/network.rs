@@ -6,7 +6,7 @@ use std::path::Path;
 use crate::compact::{Model, Sample};
 use crate::ffb6d::train::Ffb6dSample;
 use crate::ffb6d::{is_ffb6d_checkpoint, Ffb6dConfig, Ffb6dModel, HeadPoints};
-use crate::NetError;
+use crate::{ComputeDevice, NetError};
 
 /// Network output for one sample of N points.
 #[derive(Debug, Clone, PartialEq)]
@@ -63,8 +63,21 @@ pub enum PoseNet {
 impl PoseNet {
     /// Loads a `.safetensors` checkpoint of either network, told apart by its metadata.
     pub fn load(path: &Path) -> Result<Self, NetError> {
+        Self::load_on(path, ComputeDevice::Cpu)
+    }
+
+    /// [`PoseNet::load`] onto `device`. Only the FFB6D network runs off the CPU: a
+    /// compact checkpoint on a CUDA device is an error saying so.
+    pub fn load_on(path: &Path, device: ComputeDevice) -> Result<Self, NetError> {
         Ok(if is_ffb6d_checkpoint(path)? {
-            PoseNet::Ffb6d(Box::new(Ffb6dModel::load(path)?))
+            PoseNet::Ffb6d(Box::new(Ffb6dModel::load_on(path, device)?))
+        } else if device != ComputeDevice::Cpu {
+            device.candle()?; // a build without CUDA, or no GPU, says so first
+            return Err(NetError::Device(format!(
+                "{}: the compact network runs on the CPU only (its kernels are host code); \
+                 use --device cpu, or train the FFB6D network (train-ffb6d) for {device}",
+                path.display()
+            )));
         } else {
             PoseNet::Compact(Box::new(Model::load(path)?))
         })

@@ -13,8 +13,8 @@ use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
 use fusion_net::ffb6d::{
-    ffb6d_loss, formula_state_dict, Ffb6d, Ffb6dConfig, Ffb6dInputs, Ffb6dOutputs, ParamKind,
-    WeightSource,
+    ffb6d_loss, formula_state_dict, with_portable, Ffb6d, Ffb6dConfig, Ffb6dInputs, Ffb6dOutputs,
+    ParamKind, WeightSource,
 };
 use serde_json::Value;
 
@@ -231,6 +231,13 @@ fn eval_f32_matches_pytorch_f32() {
     run_eval(DType::F32);
 }
 
+/// The portable path (candle's own ops in place of the host kernels: what runs on a
+/// CUDA device), taken on the CPU, against the same PyTorch references.
+#[test]
+fn eval_f64_portable_path_matches_pytorch_f64() {
+    with_portable(|| run_eval(DType::F64));
+}
+
 fn run_train_bn(dtype: DType) {
     let (json, tensors) = fixture();
     let net = Ffb6d::new(&cfg(), &WeightSource::Formula, dtype, &Device::Cpu).unwrap();
@@ -368,6 +375,14 @@ fn train_bn_f64_matches_pytorch_f64() {
 #[ignore]
 fn train_bn_f32_matches_pytorch_f32() {
     run_train_bn(DType::F32);
+}
+
+/// The portable path's train-mode outputs, loss and every parameter gradient (what a
+/// CUDA device runs), in f64 against PyTorch's f64 run: ≈ 25 s on 2 cores (candle's
+/// own f64 ops are faster here than the host kernels' backward), so it runs in CI.
+#[test]
+fn train_bn_f64_portable_path_matches_pytorch_f64() {
+    with_portable(|| run_train_bn(DType::F64));
 }
 
 /// Weights written as an FFB6D-named safetensors state dict (with the alias and a

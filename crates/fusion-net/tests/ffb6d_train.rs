@@ -11,7 +11,7 @@ use fusion_net::ffb6d::train::{
     BnMomentum, CheckpointDir, Ffb6dBatch, Ffb6dTrainConfig, Ffb6dTrainer, LrSchedule,
 };
 use fusion_net::ffb6d::{
-    ffb6d_loss, ffb6d_loss_weighted, Ffb6d, Ffb6dConfig, LossWeights, WeightSource,
+    ffb6d_loss, ffb6d_loss_weighted, with_portable, Ffb6d, Ffb6dConfig, LossWeights, WeightSource,
 };
 use fusion_net::DksConfig;
 
@@ -353,4 +353,168 @@ fn foreground_heads_match_the_full_forward_on_their_points() {
     assert!(net
         .forward_with(&b.inputs, false, false, &HeadPoints::Given(vec![vec![N as u32]; 2]))
         .is_err());
+}
+
+/// The portable path (candle's own ops, what a CUDA device runs), taken on the CPU in
+/// f64, trains like the host kernels: the same losses step by step and the same
+/// parameters, running statistics and Adam moments after three steps (DKS, BatchNorm
+/// in train mode, the cyclic learning rate), and the same eval-mode forward.
+#[test]
+fn portable_path_trains_like_the_host_kernels() {
+    let cfg = micro();
+    let dev = Device::Cpu;
+    let batches: Vec<Ffb6dBatch> = (0..3).map(|i| batch(&cfg, 200 + i)).collect();
+    let fresh = || {
+        let net = Ffb6d::new(&cfg, &WeightSource::Random { seed: 5 }, DType::F64, &dev).unwrap();
+        Ffb6dTrainer::new(net, train_cfg()).unwrap()
+    };
+    let run = |tr: &mut Ffb6dTrainer| -> Vec<(f64, usize)> {
+        batches
+            .iter()
+            .map(|b| {
+                let s = tr.step(b).unwrap();
+                (s.all, s.n_selected)
+            })
+            .collect()
+    };
+    let (mut host, mut port) = (fresh(), fresh());
+    let lh = run(&mut host);
+    let lp = with_portable(|| run(&mut port));
+    for (i, ((a, na), (b, nb))) in lh.iter().zip(&lp).enumerate() {
+        assert_eq!(na, nb, "step {i}: DKS selected {na} vs {nb} points");
+        assert!((a - b).abs() <= 1e-9 * a.abs(), "step {i}: loss {a} vs {b}");
+    }
+    let f64s = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    let close = |what: &str, x: &[f64], y: &[f64]| {
+        let scale = x.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
+        let d = x.iter().zip(y).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(d <= 1e-8 * scale, "{what}: max difference {d:e} (scale {scale:e})");
+    };
+    // Running statistics follow the batches alone: equal to rounding. Parameters and
+    // moments went through Adam, which scales even rounding noise of a near-zero
+    // gradient up to a step of size lr: equal to 1e-7 absolute (lr ≤ 1e-2).
+    for ((n, a), (_, b)) in host.net().state_tensors().iter().zip(port.net().state_tensors()) {
+        if n.contains("running") {
+            close(n, &f64s(a), &f64s(&b));
+        } else {
+            let d = f64s(a).iter().zip(f64s(&b)).fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+            assert!(d <= 1e-7, "{n}: parameters differ by {d:e} after 3 steps");
+        }
+    }
+    let ((_, th), (_, tp)) = (host.optimizer().state(), port.optimizer().state());
+    assert_eq!(th, tp);
+    // gradients of one train-mode forward, and one Adam update from equal states
+    let grads_of = |net: &Ffb6d| {
+        let b = &batches[1];
+        let out = net.forward(&b.inputs, true, false).unwrap();
+        let l = ffb6d_loss(&out, &b.labels, &b.kp_targ_ofst, &b.ctr_targ_ofst).unwrap();
+        l.all.backward().unwrap()
+    };
+    let net = Ffb6d::new(&cfg, &WeightSource::Random { seed: 9 }, DType::F64, &dev).unwrap();
+    let (gh, gp) = (grads_of(&net), with_portable(|| grads_of(&net)));
+    let scale = net
+        .named_vars()
+        .iter()
+        .filter_map(|(_, v)| gh.get(v))
+        .fold(0.0f64, |m, g| f64s(g).iter().fold(m, |m, v| m.max(v.abs())));
+    let mut n_grads = 0;
+    for (n, v) in net.named_vars() {
+        let (Some(a), Some(b)) = (gh.get(v), gp.get(v)) else { continue };
+        let d = f64s(a).iter().zip(f64s(b)).fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+        assert!(
+            d <= 1e-10 * scale,
+            "gradient of {n}: differs by {d:e} (largest gradient {scale:e})"
+        );
+        n_grads += 1;
+    }
+    assert_eq!(n_grads, net.named_vars().len(), "every parameter gets a gradient on both paths");
+    let init = net.state_tensors();
+    // two Adam updates from equal nets and gradients, host kernels vs portable
+    let adam = |portable: bool| {
+        let net = Ffb6d::new(&cfg, &WeightSource::Random { seed: 9 }, DType::F64, &dev).unwrap();
+        let g = grads_of(&net);
+        let mut opt = fusion_net::ffb6d::optim::Adam::new(
+            net.named_vars().to_vec(),
+            fusion_net::ffb6d::optim::AdamConfig { weight_decay: 1e-3, ..Default::default() },
+        )
+        .unwrap();
+        let mut steps = || {
+            opt.step(&g, 1e-3).unwrap();
+            opt.step(&g, 1e-3).unwrap();
+        };
+        if portable {
+            with_portable(steps)
+        } else {
+            steps()
+        }
+        (net.state_tensors(), opt.state().0)
+    };
+    let ((wh, mh), (wp, mp)) = (adam(false), adam(true));
+    let moved = wh.iter().zip(&init).filter(|((_, a), (_, b))| f64s(a) != f64s(b)).count();
+    assert!(moved > wh.len() / 2, "Adam moved only {moved} of {} tensors", wh.len());
+    for ((n, a), (_, b)) in wh.iter().zip(&wp).chain(mh.iter().zip(&mp)) {
+        close(n, &f64s(a), &f64s(b));
+    }
+    let (eh, ep) = (
+        host.evaluate(&batches[0]).unwrap(),
+        with_portable(|| port.evaluate(&batches[0]).unwrap()),
+    );
+    assert!((eh.all - ep.all).abs() <= 1e-9 * eh.all.abs(), "eval loss {} vs {}", eh.all, ep.all);
+}
+
+/// Data-parallel steps (two ranks as threads): with the same batch on both ranks the
+/// run equals a single-process run bit for bit (the average of two equal gradients is
+/// exact); with different batches the ranks stay identical to each other and differ
+/// from either rank alone.
+#[test]
+fn data_parallel_ranks_average_gradients_and_stay_in_step() {
+    use fusion_net::ffb6d::dist::Collective;
+    let cfg = micro();
+    let dev = Device::Cpu;
+    let batches: Vec<Ffb6dBatch> = (0..4).map(|i| batch(&cfg, 300 + i)).collect();
+    let fresh = || {
+        let net = Ffb6d::new(&cfg, &WeightSource::Random { seed: 3 }, DType::F32, &dev).unwrap();
+        Ffb6dTrainer::new(net, train_cfg()).unwrap()
+    };
+    let single = Collective::single();
+    assert_eq!((single.rank(), single.world_size()), (0, 1));
+    let alone = |ids: &[usize]| {
+        let mut t = fresh();
+        for &i in ids {
+            t.step(&batches[i]).unwrap();
+        }
+        weights(&t)
+    };
+    // rank r steps on batches[pick(r, step)]
+    let parallel = |pick: fn(usize, usize) -> usize| {
+        let group = Collective::threads(2);
+        std::thread::scope(|s| {
+            let hs: Vec<_> = group
+                .into_iter()
+                .map(|g| {
+                    let batches = &batches;
+                    s.spawn(move || {
+                        let mut t = fresh();
+                        let mut losses = Vec::new();
+                        for step in 0..2 {
+                            losses.push(
+                                t.step_synced(&batches[pick(g.rank(), step)], &g).unwrap().all,
+                            );
+                        }
+                        (weights(&t), losses)
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect::<Vec<_>>()
+        })
+    };
+    let same = parallel(|_, step| step);
+    let reference = alone(&[0, 1]);
+    for (w, _) in &same {
+        assert!(*w == reference, "equal batches on both ranks must equal one process");
+    }
+    let diff = parallel(|rank, step| 2 * step + rank);
+    assert!(diff[0].0 == diff[1].0, "ranks drifted apart");
+    assert_eq!(diff[0].1, diff[1].1, "both ranks report the mean loss");
+    assert!(diff[0].0 != alone(&[0, 2]) && diff[0].0 != alone(&[1, 3]));
 }

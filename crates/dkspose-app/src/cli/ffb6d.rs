@@ -123,6 +123,23 @@ pub struct Ffb6dTrainArgs {
     /// (`--preset paper` or `--width-div 1`) and ResNet34 depth (3,4,6,3).
     #[arg(long)]
     pub init_backbone: Option<std::path::PathBuf>,
+    /// Where the network trains: cpu, cuda or cuda:N (a build with `--features cuda`;
+    /// see scripts/cuda-toolchain.sh). Resuming may change the device.
+    #[arg(long, default_value = "cpu")]
+    pub device: fusion_net::ComputeDevice,
+    /// Data-parallel training over this many processes, one per GPU (a build with
+    /// `--features nccl`); start one process per rank with its own `--rank` and
+    /// `--device`, the same `--dist-init` and the same other flags, e.g. with
+    /// `scripts/train-multi-gpu.sh`. The batch is per rank.
+    #[arg(long, default_value_t = 1)]
+    pub world_size: usize,
+    /// This process's rank in `0..world-size` (rank 0 writes logs and checkpoints).
+    #[arg(long, default_value_t = 0)]
+    pub rank: usize,
+    /// A fresh file path every rank can read, through which the ranks meet (with
+    /// `--world-size 1` it runs the one rank through NCCL too, as a check).
+    #[arg(long)]
+    pub dist_init: Option<std::path::PathBuf>,
 }
 
 /// Runs `dkspose train-ffb6d` and prints the summary.
@@ -173,6 +190,10 @@ pub fn run_cli(a: &Ffb6dTrainArgs) -> Result<()> {
     o.augment_ffb6d = a.augment_ffb6d;
     o.memory_gb = a.memory_gb;
     o.init_backbone = a.init_backbone.clone();
+    o.device = a.device;
+    o.world_size = a.world_size;
+    o.rank = a.rank;
+    o.dist_init = a.dist_init.clone();
     let s = train_ffb6d(&o).with_context(|| format!("training FFB6D into {}", a.out.display()))?;
     let num =
         |v: Option<f64>| v.filter(|x| x.is_finite()).map_or("—".into(), |x| format!("{x:.4}"));
@@ -190,5 +211,108 @@ pub fn run_cli(a: &Ffb6dTrainArgs) -> Result<()> {
         s.n_params,
         s.checkpoint.display()
     );
+    Ok(())
+}
+
+/// `dkspose device-check`: the FFB6D network on a device, against PyTorch and timed.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DeviceCheckArgs {
+    /// The device to check: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cuda")]
+    pub device: fusion_net::ComputeDevice,
+    /// The parity fixture's directory (FFB6D's PyTorch references: ffb6d_small.*).
+    #[arg(long)]
+    pub parity: PathBuf,
+    /// Only the eval-mode forward (skip the train-mode loss and gradients).
+    #[arg(long)]
+    pub no_train: bool,
+    /// Sizes to time, `B,H,W,N` each (repeatable); none: no timing.
+    #[arg(long, value_delimiter = ';')]
+    pub time: Vec<String>,
+    /// Timed repetitions per operation.
+    #[arg(long, default_value_t = 10)]
+    pub reps: usize,
+    /// On the CPU, take the portable path (candle's own ops: what a GPU runs).
+    #[arg(long)]
+    pub portable: bool,
+    /// Write report.json and report.md here.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Runs the check, prints the report, and fails when any comparison is out of
+/// tolerance.
+pub fn device_check(a: &DeviceCheckArgs) -> Result<()> {
+    use fusion_net::ffb6d::device_check::{parity, timing};
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let run = || -> Result<_> {
+        let t0 = std::time::Instant::now();
+        let rows = parity(&a.parity, a.device, !a.no_train)
+            .with_context(|| format!("parity on {}", a.device))?;
+        let parity_s = t0.elapsed().as_secs_f64();
+        let mut times = Vec::new();
+        for spec in &a.time {
+            let v: Vec<usize> = spec
+                .split(',')
+                .map(|x| x.trim().parse::<usize>())
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("--time {spec}: expected B,H,W,N"))?;
+            let [b, h, w, n] = v[..] else { anyhow::bail!("--time {spec}: expected B,H,W,N") };
+            let cfg = Ffb6dConfig::paper(22);
+            times.extend(
+                timing(a.device, &cfg, (b, h, w, n), a.reps)
+                    .with_context(|| format!("timing {spec} on {}", a.device))?,
+            );
+        }
+        Ok((rows, parity_s, times))
+    };
+    let (rows, parity_s, times) =
+        if a.portable { fusion_net::ffb6d::with_portable(run)? } else { run()? };
+    let failed: Vec<&str> = rows.iter().filter(|r| !r.pass).map(|r| r.what.as_str()).collect();
+    let mut md = format!(
+        "# device check: {}{}\n\nParity with PyTorch FFB6D (fixture B = 2, 120×160, 1,536 points, \
+         paper widths; error = max |a − r| / max |r|), {parity_s:.1} s:\n\n| compared | error | \
+         tolerance | |\n|---|---:|---:|---|\n",
+        a.device,
+        if a.portable { " (portable path)" } else { "" }
+    );
+    for r in &rows {
+        md += &format!(
+            "| {} | {:.3e} | {:.0e} | {} |\n",
+            r.what,
+            r.error,
+            r.tol,
+            if r.pass { "ok" } else { "FAIL" }
+        );
+    }
+    if !times.is_empty() {
+        md += "\n| timed (f32, random weights) | size | median ms | min ms | reps |\n|---|---|---:|---:|---:|\n";
+        for t in &times {
+            md += &format!(
+                "| {} | {} | {:.1} | {:.1} | {} |\n",
+                t.what, t.size, t.median_ms, t.min_ms, t.reps
+            );
+        }
+    }
+    print!("{md}");
+    let json = serde_json::json!({
+        "device": a.device.to_string(),
+        "portable": a.portable,
+        "parity": rows,
+        "parity_s": parity_s,
+        "timing": times,
+    });
+    std::fs::write(a.out.join("report.md"), &md)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    std::fs::write(a.out.join("report.json"), serde_json::to_string_pretty(&json)?)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    if !failed.is_empty() {
+        anyhow::bail!(
+            "{} of {} comparisons out of tolerance: {}",
+            failed.len(),
+            rows.len(),
+            failed.join(", ")
+        );
+    }
     Ok(())
 }

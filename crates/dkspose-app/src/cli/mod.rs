@@ -86,6 +86,10 @@ pub(crate) struct InferenceArgs {
     /// its shipped manifest), else 1,024.
     #[arg(long)]
     pub(crate) points: Option<usize>,
+    /// Where the network runs: cpu, cuda or cuda:N (the FFB6D network in a build with
+    /// `--features cuda`; sampling, voting and fitting stay on the CPU).
+    #[arg(long, default_value = "cpu")]
+    pub(crate) device: dkspose::ComputeDevice,
 }
 
 /// The points per frame a compact model was trained with, from `train_config.json`
@@ -125,6 +129,7 @@ impl InferenceArgs {
             },
             refine: self.icp.then(Default::default),
             foreground_heads: !self.no_fbp,
+            device: self.device,
             ..Default::default()
         }
     }

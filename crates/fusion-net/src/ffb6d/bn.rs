@@ -241,6 +241,9 @@ impl FloatOp<3> for BnTrain {
 /// computed in f64), affine `γ`, `β` `[C]`; output `[B, C, L]` in `x`'s dtype (f32/f64).
 #[cfg(test)]
 pub fn batch_norm_train(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
+    if super::portable::active(x) {
+        return Ok(super::portable::batch_norm_train(x, gamma, beta, eps, None)?.0);
+    }
     x.contiguous()?.apply_op3(
         &gamma.contiguous()?,
         &beta.contiguous()?,
@@ -258,6 +261,9 @@ pub fn batch_norm_train_stats(
     eps: f64,
     act: Option<f64>,
 ) -> Result<(Tensor, Vec<(f64, f64)>)> {
+    if super::portable::active(x) {
+        return super::portable::batch_norm_train(x, gamma, beta, eps, act);
+    }
     let sink = Arc::new(Mutex::new(Vec::new()));
     let op = Float(BnTrain { eps, sink: Some(sink.clone()), saved: Mutex::new(Vec::new()), act });
     let y = x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)?;
@@ -363,6 +369,9 @@ pub fn batch_norm_eval(
     beta: &Tensor,
     act: Option<f64>,
 ) -> Result<Tensor> {
+    if super::portable::active(x) {
+        return super::portable::batch_norm_eval(x, alpha, beta, act);
+    }
     x.contiguous()?.apply_op3(&alpha.contiguous()?, &beta.contiguous()?, Float(BnEval { act }))
 }
 

@@ -496,6 +496,9 @@ pub fn conv2d_bias(
     if k != k2 || pad >= k || stride == 0 {
         candle_core::bail!("conv2d: kernel {k}x{k2}, padding {pad}, stride {stride} unsupported");
     }
+    if super::portable::active(x) {
+        return super::portable::conv2d(x, w, bias, pad, stride);
+    }
     let (x, w) = (x.contiguous()?, w.contiguous()?);
     match bias {
         Some(b) => x.apply_op3(&w, &b.contiguous()?, Float(Conv2dOp { pad, stride })),

@@ -122,11 +122,17 @@ impl FloatOp<1> for Leaky {
 
 /// ReLU whose gradient at exactly 0 is 0 (PyTorch). Any shape.
 pub fn relu(x: &Tensor) -> Result<Tensor> {
+    if super::portable::active(x) {
+        return super::portable::leaky_relu(x, 0.0);
+    }
     x.contiguous()?.apply_op1(Float(Leaky { a: 0.0 }))
 }
 
 /// LeakyReLU: `x` for x ≥ 0, `a·x` below (gradient 1 / `a`). Any shape.
 pub fn leaky_relu(x: &Tensor, a: f64) -> Result<Tensor> {
+    if super::portable::active(x) {
+        return super::portable::leaky_relu(x, a);
+    }
     x.contiguous()?.apply_op1(Float(Leaky { a }))
 }
 
@@ -163,6 +169,9 @@ impl FloatOp<2> for Prelu {
 pub fn prelu(x: &Tensor, a: &Tensor) -> Result<Tensor> {
     if a.elem_count() != 1 {
         candle_core::bail!("prelu: one slope expected, got shape {:?}", a.dims());
+    }
+    if super::portable::active(x) {
+        return super::portable::prelu(x, a);
     }
     x.contiguous()?.apply_op2(&a.contiguous()?, Float(Prelu))
 }
@@ -256,6 +265,9 @@ impl FloatOp<2> for AttPool {
 /// `Σ_k x_k · softmax_k(s)` (softmax over the last dimension, max subtracted,
 /// accumulated in f64). Exact backward for both operands.
 pub fn att_pool(x: &Tensor, s: &Tensor) -> Result<Tensor> {
+    if super::portable::active(x) {
+        return super::portable::att_pool(x, s);
+    }
     x.contiguous()?.apply_op2(&s.contiguous()?, Float(AttPool))
 }
 

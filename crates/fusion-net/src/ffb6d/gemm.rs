@@ -306,6 +306,9 @@ impl FloatOp<3> for PointwiseBias {
 /// `y[b, o, ·] = Σ_c w[o, c]·x[b, c, ·] + bias[o]`. One custom op with an exact
 /// backward (see the module docs); f32 / f64, CPU.
 pub fn pointwise(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    if super::portable::active(x) {
+        return super::portable::pointwise(x, w, bias);
+    }
     let (x, w) = (x.contiguous()?, w.contiguous()?);
     match bias {
         Some(b) => x.apply_op3(&w, &b.contiguous()?, Float(PointwiseBias)),

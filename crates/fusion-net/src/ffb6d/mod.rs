@@ -32,15 +32,22 @@
 //! decimetres ([`CLEAN_OFFSET_UNIT_M`]); the forward returns metres in both modes.
 
 mod bn;
+#[doc(hidden)]
+pub mod device_check;
+pub mod dist;
 mod fused;
 mod gemm;
 mod loss;
 mod net;
+mod portable;
 mod runner;
 mod weights;
 
 pub mod optim;
 pub mod train;
+
+#[doc(hidden)]
+pub use portable::with_portable;
 
 // Tensor-level pieces (candle types) for the crate's own tests, benchmarks and
 // profilers; not part of the supported API.
@@ -263,6 +270,25 @@ impl Ffb6dInputs {
             p2r_ds_nei_idx: many("p2r_ds_nei_idx", 4)?,
             r2p_up_nei_idx: many("r2p_up_nei_idx", 3)?,
             p2r_up_nei_idx: many("p2r_up_nei_idx", 3)?,
+        })
+    }
+
+    /// Every tensor copied to `dev`.
+    pub fn to_device(&self, dev: &candle_core::Device) -> candle_core::Result<Self> {
+        let one = |t: &Tensor| t.to_device(dev);
+        let all = |v: &[Tensor]| v.iter().map(one).collect::<candle_core::Result<Vec<_>>>();
+        Ok(Self {
+            rgb: one(&self.rgb)?,
+            cld_rgb_nrm: one(&self.cld_rgb_nrm)?,
+            choose: one(&self.choose)?,
+            cld_xyz: all(&self.cld_xyz)?,
+            cld_nei_idx: all(&self.cld_nei_idx)?,
+            cld_sub_idx: all(&self.cld_sub_idx)?,
+            cld_interp_idx: all(&self.cld_interp_idx)?,
+            r2p_ds_nei_idx: all(&self.r2p_ds_nei_idx)?,
+            p2r_ds_nei_idx: all(&self.p2r_ds_nei_idx)?,
+            r2p_up_nei_idx: all(&self.r2p_up_nei_idx)?,
+            p2r_up_nei_idx: all(&self.p2r_up_nei_idx)?,
         })
     }
 

@@ -99,6 +99,22 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             let g = g.contiguous().map_err(&e)?;
             let th = var.as_tensor();
+            if super::portable::active(th) {
+                let (th, m, v) = super::portable::adam_update(
+                    th,
+                    &g,
+                    &self.m[i],
+                    &self.v[i],
+                    (c.beta1, c.beta2, c.weight_decay),
+                    lr / bc1,
+                    1.0 / bc2.sqrt(),
+                    c.eps,
+                )
+                .map_err(&e)?;
+                var.set(&th).map_err(&e)?;
+                (self.m[i], self.v[i]) = (m, v);
+                continue;
+            }
             self.m[i].inplace_op3(&g, th, &mom1).map_err(&e)?;
             self.v[i].inplace_op3(&g, th, &mom2).map_err(&e)?;
             th.inplace_op3(&self.m[i], &self.v[i], &upd).map_err(&e)?;

@@ -2,7 +2,8 @@
 //! (the `dkspose` facade): a CPU trainer built from a config or a checkpoint, and an
 //! inference model returning the same [`Prediction`] as the small network.
 //!
-//! Everything here runs on the CPU in f32. Inputs are [`Ffb6dSample`]s (host vectors);
+//! Everything here runs in f32, on the CPU unless a [`ComputeDevice`] says otherwise
+//! (`*_on` constructors; CUDA needs the crate's `cuda` feature). Inputs are [`Ffb6dSample`]s (host vectors);
 //! outputs are host vectors in the conventions of [`Prediction`]: per point (N rows),
 //! offsets `point − target` in metres, camera frame.
 
@@ -12,7 +13,7 @@ use candle_core::{DType, Device, Tensor};
 
 use super::train::{Ffb6dBatch, Ffb6dSample, Ffb6dTrainConfig, Ffb6dTrainer, CKPT_KEY};
 use super::{Ffb6d, Ffb6dConfig, Ffb6dInputs, HeadPoints, WeightSource};
-use crate::{NetError, Prediction};
+use crate::{ComputeDevice, NetError, Prediction};
 
 fn candle(context: &'static str) -> impl Fn(candle_core::Error) -> NetError {
     move |source| NetError::Candle { context, source: source.into() }
@@ -48,6 +49,44 @@ impl Ffb6dTrainer {
     /// [`Ffb6dTrainer::load`] on the CPU.
     pub fn load_cpu(path: &Path) -> Result<(Self, serde_json::Value), NetError> {
         Ffb6dTrainer::load(path, &Device::Cpu)
+    }
+
+    /// A fresh f32 trainer on `device` with weights from `src`.
+    pub fn new_on(
+        net_cfg: &Ffb6dConfig,
+        train_cfg: Ffb6dTrainConfig,
+        src: &WeightSource,
+        device: ComputeDevice,
+    ) -> Result<Self, NetError> {
+        let net = Ffb6d::new(net_cfg, src, DType::F32, &device.candle()?)?;
+        Ffb6dTrainer::new(net, train_cfg)
+    }
+
+    /// [`Ffb6dTrainer::load`] onto `device` (a checkpoint written on any device).
+    pub fn load_on(
+        path: &Path,
+        device: ComputeDevice,
+    ) -> Result<(Self, serde_json::Value), NetError> {
+        Ffb6dTrainer::load(path, &device.candle()?)
+    }
+
+    /// The device the network lives on.
+    pub fn device(&self) -> ComputeDevice {
+        ComputeDevice::of(self.net().device())
+    }
+
+    /// Joins a data-parallel run as rank `rank` of `world` (one process per GPU, NCCL on
+    /// this trainer's device; see [`super::dist::Collective`]). `id_file`: a fresh path
+    /// every rank can read, written by rank 0; the others wait up to `wait_s` seconds.
+    /// An error in a build without the `nccl` feature or off a CUDA device.
+    pub fn nccl_group(
+        &self,
+        rank: usize,
+        world: usize,
+        id_file: &Path,
+        wait_s: f64,
+    ) -> Result<super::dist::Collective, NetError> {
+        super::dist::Collective::nccl(rank, world, id_file, self.net().device(), wait_s)
     }
 
     /// One step on host samples (stacked with [`Ffb6dBatch::from_samples`]).
@@ -139,14 +178,33 @@ pub struct Ffb6dModel {
 impl Ffb6dModel {
     /// Loads the network of a training checkpoint ([`Ffb6dTrainer::save`]).
     pub fn load(path: &Path) -> Result<Self, NetError> {
-        let (t, _) = Ffb6dTrainer::load_cpu(path)?;
+        Self::load_on(path, ComputeDevice::Cpu)
+    }
+
+    /// [`Ffb6dModel::load`] onto `device`.
+    pub fn load_on(path: &Path, device: ComputeDevice) -> Result<Self, NetError> {
+        let (t, _) = Ffb6dTrainer::load_on(path, device)?;
         Ok(Self { net: t.into_net() })
+    }
+
+    /// The device the network lives on.
+    pub fn device(&self) -> ComputeDevice {
+        ComputeDevice::of(self.net.device())
     }
 
     /// Builds `cfg` with weights from `src` (e.g. FFB6D's released `.pth` via
     /// [`WeightSource::Pth`] or a safetensors `state_dict`).
     pub fn from_source(cfg: &Ffb6dConfig, src: &WeightSource) -> Result<Self, NetError> {
-        Ok(Self { net: Ffb6d::new(cfg, src, DType::F32, &Device::Cpu)? })
+        Self::from_source_on(cfg, src, ComputeDevice::Cpu)
+    }
+
+    /// [`Ffb6dModel::from_source`] on `device`.
+    pub fn from_source_on(
+        cfg: &Ffb6dConfig,
+        src: &WeightSource,
+        device: ComputeDevice,
+    ) -> Result<Self, NetError> {
+        Ok(Self { net: Ffb6d::new(cfg, src, DType::F32, &device.candle()?)? })
     }
 
     /// Wraps a trained network.

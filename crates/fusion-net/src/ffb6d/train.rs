@@ -453,6 +453,7 @@ impl Ffb6dTrainer {
         };
         let (b, n) = (batch.len(), batch.host_labels.first().map(|l| l.len()).unwrap_or(0));
         let mut n_selected = 0;
+        let dev = self.net.device();
         let point_w = match (&batch.loss_weights, &self.cfg.dks) {
             (Some(w), _) => {
                 if w.len() != b || w.iter().any(|v| v.len() != n) {
@@ -464,7 +465,7 @@ impl Ffb6dTrainer {
                 }
                 let flat: Vec<f32> = w.iter().flatten().copied().collect();
                 n_selected = flat.iter().filter(|&&x| x > 1.0).count();
-                Some(Tensor::from_vec(flat, (b, n), &Device::Cpu).map_err(e("loss weights"))?)
+                Some(Tensor::from_vec(flat, (b, n), dev).map_err(e("loss weights"))?)
             }
             (None, None) => None,
             (None, Some(dcfg)) => {
@@ -485,14 +486,22 @@ impl Ffb6dTrainer {
                     n_selected += d.selected.len();
                     w.extend(d.weights);
                 }
-                Some(Tensor::from_vec(w, (b, n), &Device::Cpu).map_err(e("DKS weights"))?)
+                Some(Tensor::from_vec(w, (b, n), dev).map_err(e("DKS weights"))?)
+            }
+        };
+        // targets are stacked on the host; the loss runs where the network does
+        let on = |t: &Tensor| -> Result<Tensor, NetError> {
+            if t.device().same_device(dev) {
+                Ok(t.clone()) // shares the storage
+            } else {
+                t.to_device(dev).map_err(e("copying the targets"))
             }
         };
         let loss = ffb6d_loss_weighted(
             &out,
-            &batch.labels,
-            &batch.kp_targ_ofst,
-            &batch.ctr_targ_ofst,
+            &on(&batch.labels)?,
+            &on(&batch.kp_targ_ofst)?,
+            &on(&batch.ctr_targ_ofst)?,
             point_w.as_ref(),
             &self.cfg.loss,
         )?;
@@ -544,6 +553,115 @@ impl Ffb6dTrainer {
         let _p = super::prof::scope("step.4 adam");
         self.opt.step(&grads, lr)?;
         self.step += 1;
+        stats.lr = lr;
+        Ok(stats)
+    }
+
+    /// One data-parallel step: as [`Ffb6dTrainer::step`] on this rank's `batch`, with
+    /// the gradients, BatchNorm running statistics and loss terms averaged over the
+    /// ranks of `group` before the update (every rank must call it with the same
+    /// network, in step). A non-finite loss on any rank skips the update on all of them
+    /// (the running statistics stay averaged). [`Collective::single`] is
+    /// [`Ffb6dTrainer::step`].
+    ///
+    /// [`Collective::single`]: super::dist::Collective::single
+    /// The returned losses and accuracy are the ranks' means; `n_selected` is this
+    /// rank's.
+    pub fn step_synced(
+        &mut self,
+        batch: &Ffb6dBatch,
+        group: &super::dist::Collective,
+    ) -> Result<StepStats, NetError> {
+        if group.is_single() {
+            return self.step(batch);
+        }
+        let e = |context| {
+            move |source: candle_core::Error| NetError::Candle { context, source: source.into() }
+        };
+        let lr = self.cfg.lr.lr(self.step);
+        let m = match self.cfg.bn_momentum {
+            BnMomentum::Constant(m) => m,
+            BnMomentum::Ffb6d => ffb6d_bn_momentum(self.step, batch.len()),
+        };
+        self.net.set_bn_momentum(m);
+        let (loss, mut stats) = self.losses(batch, true)?;
+        let finite = stats.all.is_finite();
+        let mut grads = if finite {
+            Some(loss.all.backward().map_err(e("FFB6D backward pass"))?)
+        } else {
+            None
+        };
+        let dev = self.net.device().clone();
+        let vars = self.net.named_vars().to_vec();
+        let buffers = self.net.named_buffers().to_vec();
+        let mut parts = Vec::with_capacity(vars.len() + buffers.len() + 1);
+        for (_, v) in &vars {
+            let g = grads.as_ref().and_then(|g| g.get(v.as_tensor()));
+            parts.push(
+                match g {
+                    Some(g) => g.flatten_all().and_then(|g| g.to_dtype(DType::F32)),
+                    None => Tensor::zeros(v.elem_count(), DType::F32, &dev),
+                }
+                .map_err(e("flattening the gradients"))?,
+            );
+        }
+        for (_, b) in &buffers {
+            parts.push(
+                b.as_tensor()
+                    .flatten_all()
+                    .and_then(|t| t.to_dtype(DType::F32))
+                    .map_err(e("flattening the running statistics"))?,
+            );
+        }
+        let tail: Vec<f32> = if finite {
+            [stats.all, stats.seg, stats.kp, stats.ctr, stats.acc, 0.0].map(|x| x as f32).to_vec()
+        } else {
+            vec![0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+        };
+        parts.push(Tensor::from_vec(tail, 6, &dev).map_err(e("the loss terms"))?);
+        let flat = Tensor::cat(&parts, 0).map_err(e("flattening the gradients"))?;
+        let sum = group.sum(&flat)?;
+        let n = flat.dim(0).map_err(e("the gradient buffer"))?;
+        let w = group.world_size() as f64;
+        let tail = sum
+            .narrow(0, n - 6, 6)
+            .and_then(|t| t.to_vec1::<f32>())
+            .map_err(e("reading the loss terms"))?;
+        let avg = sum.affine(1.0 / w, 0.0).map_err(e("averaging the gradients"))?;
+        let mut off = 0;
+        let mut take = |len: usize, shape: &[usize], dtype: DType| {
+            let t = avg
+                .narrow(0, off, len)
+                .and_then(|t| t.reshape(shape))
+                .and_then(|t| t.to_dtype(dtype));
+            off += len;
+            t.map_err(e("splitting the averaged gradients"))
+        };
+        let mut avg_grads = Vec::with_capacity(vars.len());
+        for (_, v) in &vars {
+            avg_grads.push(take(v.elem_count(), v.dims(), v.dtype())?);
+        }
+        for (_, b) in &buffers {
+            let t = take(b.elem_count(), b.dims(), b.dtype())?;
+            b.set(&t).map_err(e("setting the averaged running statistics"))?;
+        }
+        if tail[5] > 0.0 {
+            return Err(NetError::NonFiniteLoss(format!(
+                "on {} of {} data-parallel ranks ({stats:?} here); update skipped on all",
+                tail[5], w
+            )));
+        }
+        let Some(g) = grads.as_mut() else {
+            return Err(NetError::NonFiniteLoss(format!("{stats:?}")));
+        };
+        for ((_, v), a) in vars.iter().zip(avg_grads) {
+            g.insert(v.as_tensor(), a);
+        }
+        self.opt.step(g, lr)?;
+        self.step += 1;
+        let mean = |i: usize| f64::from(tail[i]) / w;
+        (stats.all, stats.seg, stats.kp, stats.ctr, stats.acc) =
+            (mean(0), mean(1), mean(2), mean(3), mean(4));
         stats.lr = lr;
         Ok(stats)
     }

@@ -294,6 +294,11 @@ impl Ffb6d {
         &self.cfg
     }
 
+    /// The device its parameters live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
     /// Forward pass. `train_bn`: BatchNorm uses batch statistics (Dropout is identity
     /// in both modes). `record`: keep the intermediate activations under FFB6D module
     /// names (`<module>.in` / `.out`) in [`Ffb6dOutputs::activations`].
@@ -319,6 +324,14 @@ impl Ffb6d {
         record: bool,
         heads: &HeadPoints,
     ) -> std::result::Result<Ffb6dOutputs, NetError> {
+        if !inp.rgb.device().same_device(&self.device) {
+            // inputs are stacked on the host: one copy to the network's device
+            let moved = inp.to_device(&self.device).map_err(|source| NetError::Candle {
+                context: "copying the inputs to the network's device",
+                source: source.into(),
+            })?;
+            return self.forward_with(&moved, train_bn, record, heads);
+        }
         inp.validate(&self.cfg)?;
         if train_bn && !matches!(heads, HeadPoints::All) {
             return Err(NetError::Config(
