@@ -19,8 +19,9 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$root/target}"
 bash scripts/cuda-toolchain.sh cargo build -p dkspose-app --features nccl
 bin="$CARGO_TARGET_DIR/debug/dkspose"
 echo "cuda-build-check: --features nccl built in $(( $(date +%s) - start )) s"
-# the CUDA-only code (NCCL, device plumbing) is linted too
-bash scripts/cuda-toolchain.sh cargo clippy -p fusion-net -p dkspose-app --features nccl --all-targets -- -D warnings
+# Not linted here: `cargo clippy --features nccl` reruns candle's kernel build (+13 min);
+# lint the CUDA-only code locally with
+# `bash scripts/cuda-toolchain.sh cargo clippy --release -p fusion-net -p dkspose-app --features nccl --all-targets -- -D warnings`.
 shared="${DKSPOSE_SHARED:-$root/../shared}"
 frame=(--rgb "$shared/data/ycbv/data/0000/000001-color.png" --depth "$shared/data/ycbv/data/0000/000001-depth.png"
        --camera data/cameras/ycbv-camera1.json)

@@ -9,6 +9,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
 mod ablate;
+mod bench_net;
 mod recipe;
 
 #[derive(Parser, Debug)]
@@ -140,6 +141,8 @@ enum Cmd {
     },
     /// Run the per-frame criterion benchmarks (`benches/benches/pipeline.rs`, bench profile);
     /// extra arguments go to criterion, e.g. `-- --warm-up-time 1 --measurement-time 3`.
+    /// `bench net [REPS]`: the FFB6D network's forward and training step beside PyTorch's
+    /// (benches/reference/pytorch-ffb6d-cpu.json).
     Bench {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
@@ -527,6 +530,13 @@ fn main() -> Result<()> {
                 out,
                 results,
             })
+        }
+        Cmd::Bench { args } if args.first().map(String::as_str) == Some("net") => {
+            let reps = match args.get(1) {
+                Some(r) => r.parse().with_context(|| format!("bench net {r}: repetitions"))?,
+                None => 3,
+            };
+            bench_net::bench_net(reps, &root().join("target/bench-net"))
         }
         Cmd::Bench { args } => {
             let st = Command::new(cargo())

@@ -221,8 +221,11 @@ pub struct DeviceCheckArgs {
     #[arg(long, default_value = "cuda")]
     pub device: fusion_net::ComputeDevice,
     /// The parity fixture's directory (FFB6D's PyTorch references: ffb6d_small.*).
+    #[arg(long, required_unless_present = "no_parity")]
+    pub parity: Option<PathBuf>,
+    /// Timing only, no parity check.
     #[arg(long)]
-    pub parity: PathBuf,
+    pub no_parity: bool,
     /// Only the eval-mode forward (skip the train-mode loss and gradients).
     #[arg(long)]
     pub no_train: bool,
@@ -247,8 +250,11 @@ pub fn device_check(a: &DeviceCheckArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let run = || -> Result<_> {
         let t0 = std::time::Instant::now();
-        let rows = parity(&a.parity, a.device, !a.no_train)
-            .with_context(|| format!("parity on {}", a.device))?;
+        let rows = match (&a.parity, a.no_parity) {
+            (Some(dir), false) => parity(dir, a.device, !a.no_train)
+                .with_context(|| format!("parity on {}", a.device))?,
+            _ => Vec::new(),
+        };
         let parity_s = t0.elapsed().as_secs_f64();
         let mut times = Vec::new();
         for spec in &a.time {
@@ -270,12 +276,17 @@ pub fn device_check(a: &DeviceCheckArgs) -> Result<()> {
         if a.portable { fusion_net::ffb6d::with_portable(run)? } else { run()? };
     let failed: Vec<&str> = rows.iter().filter(|r| !r.pass).map(|r| r.what.as_str()).collect();
     let mut md = format!(
-        "# device check: {}{}\n\nParity with PyTorch FFB6D (fixture B = 2, 120×160, 1,536 points, \
-         paper widths; error = max |a − r| / max |r|), {parity_s:.1} s:\n\n| compared | error | \
-         tolerance | |\n|---|---:|---:|---|\n",
+        "# device check: {}{}\n",
         a.device,
         if a.portable { " (portable path)" } else { "" }
     );
+    if !rows.is_empty() {
+        md += &format!(
+            "\nParity with PyTorch FFB6D (fixture B = 2, 120×160, 1,536 points, paper widths; \
+             error = max |a − r| / max |r|), {parity_s:.1} s:\n\n| compared | error | tolerance \
+             | |\n|---|---:|---:|---|\n"
+        );
+    }
     for r in &rows {
         md += &format!(
             "| {} | {:.3e} | {:.0e} | {} |\n",
