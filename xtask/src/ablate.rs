@@ -144,9 +144,9 @@ fn variants_for(tables: &[u32]) -> Vec<Variant> {
     v
 }
 
-/// Hardware and load, for the reports.
-fn hardware() -> Value {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+/// The CPU's model name from /proc/cpuinfo ("unknown" where there is none).
+pub(crate) fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|t| {
             t.lines()
@@ -154,7 +154,12 @@ fn hardware() -> Value {
                 .and_then(|l| l.split(':').nth(1))
                 .map(|x| x.trim().to_string())
         })
-        .unwrap_or_else(|| "unknown".into());
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// Hardware and load, for the reports.
+fn hardware() -> Value {
+    let cpu = cpu_model();
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     json!({ "cpu": cpu, "cores": cores, "loadavg_at_report": load.trim(), "gpu": "none (CPU only)" })

@@ -10,23 +10,12 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 use serde_json::Value;
 
+use crate::ablate::cpu_model;
 use crate::{build_release, root, run};
 
 /// The sizes of the reference: FFB6D's widths at the parity fixture's size and at the
 /// paper's, B = 2 (PyTorch's train-mode BatchNorm of the 1×1 PSP pool needs B ≥ 2).
 const SIZES: &str = "2,120,160,1536;2,480,640,12800";
-
-fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|s| s.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into())
-}
 
 /// Runs the benchmark with `reps` repetitions per operation and prints the table.
 pub fn bench_net(reps: usize, out: &Path) -> Result<()> {

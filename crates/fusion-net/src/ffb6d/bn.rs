@@ -185,7 +185,7 @@ fn backward<T: WithDType>(
 }
 
 /// `[B, C, L…]` as (B, C, L = the product of the trailing dims).
-fn bcl(dims: &[usize]) -> Result<(usize, usize, usize)> {
+pub(super) fn bcl(dims: &[usize]) -> Result<(usize, usize, usize)> {
     match dims {
         [b, c, rest @ ..] => Ok((*b, *c, rest.iter().product())),
         _ => candle_core::bail!("batch_norm: input {dims:?} must be [B, C, …]"),

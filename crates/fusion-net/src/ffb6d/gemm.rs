@@ -151,7 +151,7 @@ pub(crate) fn bias_filled<T: WithDType>(
 }
 
 /// `[B, C, L…]` and `[O, C, 1…]` (+ `[O]`) → (B, C, L, O).
-fn pw_dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize, usize)> {
+pub(super) fn pw_dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize, usize)> {
     if x.len() < 2 || w.len() < 2 || w[2..].iter().any(|&d| d != 1) || w[1] != x[1] {
         candle_core::bail!("pointwise: input {x:?} and weight {w:?} do not match");
     }

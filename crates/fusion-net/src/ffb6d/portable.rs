@@ -40,14 +40,6 @@ pub fn with_portable<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// `[B, C, L…]` → (B, C, L = product of the trailing dims).
-fn bcl(x: &Tensor, what: &str) -> Result<(usize, usize, usize)> {
-    match x.dims() {
-        [b, c, rest @ ..] => Ok((*b, *c, rest.iter().product())),
-        d => candle_core::bail!("{what}: input {d:?} must be [B, C, …]"),
-    }
-}
-
 /// Per-channel view `[1, C, 1]` of a `[C]` (or any C-element) tensor.
 fn per_channel(t: &Tensor, c: usize) -> Result<Tensor> {
     t.reshape((1, c, 1))
@@ -77,15 +69,8 @@ pub(crate) fn att_pool(x: &Tensor, s: &Tensor) -> Result<Tensor> {
 
 /// 1×1 convolution: `x` `[B, C, L…]`, `w` `[O, C, 1…]`, `bias` `[O]` → `[B, O, L…]`.
 pub(crate) fn pointwise(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    let (b, c, l) = bcl(x, "pointwise")?;
-    let o = w.dim(0)?;
-    if w.elem_count() != o * c {
-        candle_core::bail!(
-            "pointwise: input {:?} and weight {:?} do not match",
-            x.dims(),
-            w.dims()
-        );
-    }
+    // the host kernel's shape check and error
+    let (b, c, l, o) = super::gemm::pw_dims(x.dims(), w.dims())?;
     let y = w.reshape((o, c))?.broadcast_left(b)?.matmul(&x.reshape((b, c, l))?)?;
     let y = match bias {
         Some(bs) => y.broadcast_add(&per_channel(bs, o)?)?,
@@ -125,7 +110,7 @@ pub(crate) fn batch_norm_train(
     eps: f64,
     act: Option<f64>,
 ) -> Result<(Tensor, Vec<(f64, f64)>)> {
-    let (b, c, l) = bcl(x, "batch_norm")?;
+    let (b, c, l) = super::bn::bcl(x.dims())?;
     if gamma.elem_count() != c || beta.elem_count() != c {
         candle_core::bail!("batch_norm: {c} channels vs γ/β of {:?}", gamma.dims());
     }
@@ -155,7 +140,7 @@ pub(crate) fn batch_norm_eval(
     beta: &Tensor,
     act: Option<f64>,
 ) -> Result<Tensor> {
-    let (b, c, l) = bcl(x, "batch_norm")?;
+    let (b, c, l) = super::bn::bcl(x.dims())?;
     let z = x
         .reshape((b, c, l))?
         .broadcast_mul(&per_channel(alpha, c)?)?

@@ -9,7 +9,7 @@
 
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 
 use super::train::{Ffb6dBatch, Ffb6dSample, Ffb6dTrainConfig, Ffb6dTrainer, CKPT_KEY};
 use super::{Ffb6d, Ffb6dConfig, Ffb6dInputs, HeadPoints, WeightSource};
@@ -26,13 +26,12 @@ impl Ffb6dTrainer {
         train_cfg: Ffb6dTrainConfig,
         init_seed: u64,
     ) -> Result<Self, NetError> {
-        let net = Ffb6d::new(
+        Self::new_on(
             net_cfg,
+            train_cfg,
             &WeightSource::Random { seed: init_seed },
-            DType::F32,
-            &Device::Cpu,
-        )?;
-        Ffb6dTrainer::new(net, train_cfg)
+            ComputeDevice::Cpu,
+        )
     }
 
     /// A fresh CPU f32 trainer with weights from `src` (e.g.
@@ -42,13 +41,12 @@ impl Ffb6dTrainer {
         train_cfg: Ffb6dTrainConfig,
         src: &WeightSource,
     ) -> Result<Self, NetError> {
-        let net = Ffb6d::new(net_cfg, src, DType::F32, &Device::Cpu)?;
-        Ffb6dTrainer::new(net, train_cfg)
+        Self::new_on(net_cfg, train_cfg, src, ComputeDevice::Cpu)
     }
 
     /// [`Ffb6dTrainer::load`] on the CPU.
     pub fn load_cpu(path: &Path) -> Result<(Self, serde_json::Value), NetError> {
-        Ffb6dTrainer::load(path, &Device::Cpu)
+        Self::load_on(path, ComputeDevice::Cpu)
     }
 
     /// A fresh f32 trainer on `device` with weights from `src`.

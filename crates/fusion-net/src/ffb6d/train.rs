@@ -529,17 +529,23 @@ impl Ffb6dTrainer {
         Ok((loss, stats))
     }
 
-    /// One optimiser step on `batch`: BatchNorm in train mode (running statistics
-    /// updated with the scheduled momentum), loss, backward, Adam at the scheduled
-    /// rate. A non-finite loss is reported and nothing is updated but the running
-    /// statistics.
-    pub fn step(&mut self, batch: &Ffb6dBatch) -> Result<StepStats, NetError> {
-        let lr = self.cfg.lr.lr(self.step);
+    /// The scheduled learning rate of the next step; sets the scheduled BatchNorm
+    /// momentum for `batch`'s train-mode forward.
+    fn schedule(&self, batch: &Ffb6dBatch) -> f64 {
         let m = match self.cfg.bn_momentum {
             BnMomentum::Constant(m) => m,
             BnMomentum::Ffb6d => ffb6d_bn_momentum(self.step, batch.len()),
         };
         self.net.set_bn_momentum(m);
+        self.cfg.lr.lr(self.step)
+    }
+
+    /// One optimiser step on `batch`: BatchNorm in train mode (running statistics
+    /// updated with the scheduled momentum), loss, backward, Adam at the scheduled
+    /// rate. A non-finite loss is reported and nothing is updated but the running
+    /// statistics.
+    pub fn step(&mut self, batch: &Ffb6dBatch) -> Result<StepStats, NetError> {
+        let lr = self.schedule(batch);
         let (loss, mut stats) = self.losses(batch, true)?;
         if !stats.all.is_finite() {
             return Err(NetError::NonFiniteLoss(format!("{stats:?}")));
@@ -562,11 +568,10 @@ impl Ffb6dTrainer {
     /// ranks of `group` before the update (every rank must call it with the same
     /// network, in step). A non-finite loss on any rank skips the update on all of them
     /// (the running statistics stay averaged). [`Collective::single`] is
-    /// [`Ffb6dTrainer::step`].
+    /// [`Ffb6dTrainer::step`]. The returned losses and accuracy are the ranks' means;
+    /// `n_selected` is this rank's.
     ///
     /// [`Collective::single`]: super::dist::Collective::single
-    /// The returned losses and accuracy are the ranks' means; `n_selected` is this
-    /// rank's.
     pub fn step_synced(
         &mut self,
         batch: &Ffb6dBatch,
@@ -578,12 +583,7 @@ impl Ffb6dTrainer {
         let e = |context| {
             move |source: candle_core::Error| NetError::Candle { context, source: source.into() }
         };
-        let lr = self.cfg.lr.lr(self.step);
-        let m = match self.cfg.bn_momentum {
-            BnMomentum::Constant(m) => m,
-            BnMomentum::Ffb6d => ffb6d_bn_momentum(self.step, batch.len()),
-        };
-        self.net.set_bn_momentum(m);
+        let lr = self.schedule(batch);
         let (loss, mut stats) = self.losses(batch, true)?;
         let finite = stats.all.is_finite();
         let mut grads = if finite {
