@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # What each randomisation of the ycbv-synth recipe buys, at a reduced budget: one
-# training per variant with one thing switched off (or, for depth-only, colour input), all with the same seed and the same
+# training per variant with one thing switched off (or, for depth-only, colour input;
+# for the last three rows, one thing added: mixed table patterns, `--augment wide`,
+# both), all with the same seed and the same
 # number of steps, each evaluated (with --icp) on the recipe's held-out renders and on
 # the real YCB-Video frames of ../shared (test only: nothing is chosen on them).
 #
@@ -31,15 +33,17 @@ synth() { # name split scenes views seed extra...
         --split "$split" --out "$ds" "$@"
     touch "$ds/$split/.done"
 }
-synth ycbv train 600 5 1 --preset ycbv
-synth ycbv test 40 2 999 --preset ycbv
-synth nosensor train 600 5 1 --preset ycbv --sensor off
+# The first rows were rendered before the mixed table patterns existed: checkers.
+synth ycbv train 600 5 1 --preset ycbv --table-patterns checker
+synth ycbv test 40 2 999 --preset ycbv --table-patterns checker
+synth nosensor train 600 5 1 --preset ycbv --table-patterns checker --sensor off
 synth plainscene train 600 5 1 --preset plain --sensor structured-light
-synth nodistract train 600 5 1 --preset ycbv --distractors 0
-synth noroll train 600 5 1 --preset ycbv --cam-roll 0
+synth nodistract train 600 5 1 --preset ycbv --table-patterns checker --distractors 0
+synth noroll train 600 5 1 --preset ycbv --table-patterns checker --cam-roll 0
+synth mixed train 600 5 1 --preset ycbv --table-patterns mixed
 printf '0000/000001\n0000/000002\n' > "$out/real-list.txt"
 # variant  dataset  augmentation  [extra train flag]
-variants="full:ycbv:strong no-sensor-model:nosensor:strong basic-augment:ycbv:basic plain-scenes:plainscene:strong depth-only:ycbv:strong:--depth-only no-distractors:nodistract:strong no-camera-roll:noroll:strong"
+variants="full:ycbv:strong no-sensor-model:nosensor:strong basic-augment:ycbv:basic plain-scenes:plainscene:strong depth-only:ycbv:strong:--depth-only no-distractors:nodistract:strong no-camera-roll:noroll:strong mixed-tables-wide:mixed:wide wide-augment:ycbv:wide mixed-tables:mixed:strong"
 for v in $variants; do
     IFS=: read -r name data aug extra <<< "$v"
     run=$out/$name

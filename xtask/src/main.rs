@@ -109,15 +109,21 @@ enum Cmd {
         results: PathBuf,
     },
     /// The recipe of the shipped `ycbv-synth` model: an objects directory from the 14
-    /// textured YCB meshes of ../shared (YCB-Video class ids), `synth --preset ycbv`
-    /// train (600 scenes × 5 views) and held-out test (40 × 2) sets at 320×240, `train
-    /// --net base --augment strong` for a time budget, evaluation on the held-out
-    /// renders, `models pack` into `--ship` when given. Resumable: finished steps are
-    /// skipped, training resumes.
+    /// textured YCB meshes of ../shared (YCB-Video class ids); stage 1: `synth --preset
+    /// ycbv --table-patterns checker` train (600 scenes × 5 views, seed 1) and held-out
+    /// test (40 × 2, seed 999) sets at 320×240, `train --net base --augment strong` for
+    /// `--minutes`; stage 2 (`--finetune-minutes` > 0): new renders with the mixed
+    /// table patterns (seed 2, held out: seed 999) and `train --init-from` stage 1
+    /// `--augment wide --lr 0.001`; evaluation on the held-out renders of both stages,
+    /// `models pack` of the last stage into `--ship` when given. Resumable: finished
+    /// steps are skipped, training resumes.
     YcbvSynth {
-        /// Training budget in minutes.
+        /// Stage-1 training budget in minutes.
         #[arg(long, default_value_t = 95.0)]
         minutes: f64,
+        /// Stage-2 (fine-tuning) budget in minutes; 0 = no stage 2.
+        #[arg(long, default_value_t = 80.0)]
+        finetune_minutes: f64,
         #[arg(long, default_value = "runs/ycbv")]
         out: PathBuf,
         /// Model directory to write at the end, e.g. data/models/ycbv-synth.
@@ -196,52 +202,97 @@ fn p(x: &Path) -> String {
 }
 
 /// See [`Cmd::YcbvSynth`] and [`Cmd::LmoSynth`].
-fn synth_recipe(r: &SynthRecipe, minutes: f64, out: &Path, ship: Option<&Path>) -> Result<()> {
+fn synth_recipe(
+    r: &SynthRecipe,
+    minutes: f64,
+    finetune_minutes: f64,
+    out: &Path,
+    ship: Option<&Path>,
+) -> Result<()> {
     let bin = build_release()?;
     let objects = out.join("objects");
-    let ds = out.join("ds");
     if !objects.join("objects.json").is_file() {
         let mut a = s(&["objects"]);
         a.extend(r.objects.iter().cloned());
         a.extend(s(&["--out", &p(&objects)]));
         run(&bin, &a)?;
     }
-    for (split, scenes, views, seed) in [("train", "600", "5", "1"), ("test", "40", "2", "999")] {
-        if ds.join(split).join(".done").is_file() {
+    // Stage 1 renders checker tables (the look the stage was trained on before the
+    // mixed patterns existed); stage 2 the `ycbv` preset's mixed ones.
+    struct Stage {
+        ds: &'static str,
+        run: &'static str,
+        seed: &'static str,
+        tables: &'static str,
+        augment: &'static str,
+        budget: f64,
+        init: Option<&'static str>,
+    }
+    let stages = [
+        Stage {
+            ds: "ds",
+            run: "run",
+            seed: "1",
+            tables: "checker",
+            augment: "strong",
+            budget: minutes,
+            init: None,
+        },
+        Stage {
+            ds: "ds2",
+            run: "run2",
+            seed: "2",
+            tables: "mixed",
+            augment: "wide",
+            budget: finetune_minutes,
+            init: Some("run"),
+        },
+    ];
+    let mut last = None;
+    let mut evals = Vec::new();
+    for Stage { ds: ds_name, run: run_name, seed, tables, augment, budget, init } in stages {
+        if budget <= 0.0 {
             continue;
         }
-        let mut a = s(&["synth"]);
-        a.extend(r.synth.iter().cloned());
-        a.extend(s(&[
-            "--preset",
-            "ycbv",
-            "--width",
-            "320",
-            "--height",
-            "240",
-            "--min-objects",
-            "3",
-            "--max-objects",
-            "7",
-            "--scenes",
-            scenes,
-            "--views",
-            views,
-            "--seed",
-            seed,
-            "--split",
-            split,
-            "--out",
-            &p(&ds),
-        ]));
-        run(&bin, &a)?;
-        std::fs::write(ds.join(split).join(".done"), b"")
-            .with_context(|| format!("marking {split} done"))?;
-    }
-    let run_dir = out.join("run");
-    run(
-        &bin,
-        &s(&[
+        let ds = out.join(ds_name);
+        for (split, scenes, views, seed) in
+            [("train", "600", "5", seed), ("test", "40", "2", "999")]
+        {
+            if ds.join(split).join(".done").is_file() {
+                continue;
+            }
+            let mut a = s(&["synth"]);
+            a.extend(r.synth.iter().cloned());
+            a.extend(s(&[
+                "--preset",
+                "ycbv",
+                "--table-patterns",
+                tables,
+                "--width",
+                "320",
+                "--height",
+                "240",
+                "--min-objects",
+                "3",
+                "--max-objects",
+                "7",
+                "--scenes",
+                scenes,
+                "--views",
+                views,
+                "--seed",
+                seed,
+                "--split",
+                split,
+                "--out",
+                &p(&ds),
+            ]));
+            run(&bin, &a)?;
+            std::fs::write(ds.join(split).join(".done"), b"")
+                .with_context(|| format!("marking {split} done"))?;
+        }
+        let run_dir = out.join(run_name);
+        let mut a = s(&[
             "train",
             "--dataset",
             &p(&ds),
@@ -249,46 +300,62 @@ fn synth_recipe(r: &SynthRecipe, minutes: f64, out: &Path, ship: Option<&Path>) 
             &p(&objects),
             "--out",
             &p(&run_dir),
-            "--steps",
-            "100000",
             "--minutes",
-            &minutes.to_string(),
+            &budget.to_string(),
             "--batch",
             "4",
             "--points",
             r.points,
             "--augment",
-            "strong",
-            "--net",
-            "base",
+            augment,
             "--ckpt-every",
             "500",
             "--seed",
-            "1",
+            seed,
             "--resume",
-        ]),
-    )?;
-    let held = out.join("eval-held-out");
-    run(
-        &bin,
-        &s(&[
-            "eval",
-            "--dataset",
-            &p(&ds),
-            "--objects",
-            &p(&objects),
-            "--checkpoint",
-            &p(&run_dir.join("model.safetensors")),
-            "--out",
-            &p(&held),
-            "--quiet",
-        ]),
-    )?;
+        ]);
+        match init {
+            None => a.extend(s(&["--steps", "100000", "--net", "base"])),
+            Some(parent) => {
+                let ck = out.join(parent).join("model.safetensors");
+                a.extend(s(&["--steps", "6500", "--lr", "0.001", "--init-from", &p(&ck)]));
+            }
+        }
+        run(&bin, &a)?;
+        last = Some(run_dir);
+        evals.push((ds_name, ds));
+    }
+    let Some(run_dir) = last else { bail!("no training stage has a budget") };
+    let mut eval_args = Vec::new();
+    for (name, ds) in &evals {
+        let held = out.join(format!("eval-held-out-{name}"));
+        run(
+            &bin,
+            &s(&[
+                "eval",
+                "--dataset",
+                &p(ds),
+                "--objects",
+                &p(&objects),
+                "--checkpoint",
+                &p(&run_dir.join("model.safetensors")),
+                "--out",
+                &p(&held),
+                "--quiet",
+            ]),
+        )?;
+        let tables = if *name == "ds" { "checker" } else { "mixed" };
+        eval_args.push("--eval".to_string());
+        eval_args.push(format!(
+            "own held-out renders, {tables} tables (40 scenes x 2 views, seed 999)={}",
+            p(&held)
+        ));
+    }
     if let Some(dir) = ship {
-        let eval = format!("own held-out renders (40 scenes x 2 views, seed 999)={}", p(&held));
         // The meshes' licences are not ours: predict --meshes takes the user's copy.
         let mut a = s(&["models", "pack", "--run", &p(&run_dir), "--out", &p(dir), "--no-meshes"]);
-        a.extend(s(&["--description", r.description, "--data", r.data, "--eval", &eval]));
+        a.extend(s(&["--description", r.description, "--data", r.data]));
+        a.extend(eval_args);
         run(&bin, &a)?;
     }
     Ok(())
@@ -451,11 +518,11 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Demo { minutes, out, seed } => demo(minutes, &out, seed),
-        Cmd::YcbvSynth { minutes, out, ship } => {
-            synth_recipe(&SynthRecipe::ycbv()?, minutes, &out, ship.as_deref())
+        Cmd::YcbvSynth { minutes, finetune_minutes, out, ship } => {
+            synth_recipe(&SynthRecipe::ycbv()?, minutes, finetune_minutes, &out, ship.as_deref())
         }
         Cmd::LmoSynth { minutes, out, ship } => {
-            synth_recipe(&SynthRecipe::lmo()?, minutes, &out, ship.as_deref())
+            synth_recipe(&SynthRecipe::lmo()?, minutes, 0.0, &out, ship.as_deref())
         }
         Cmd::Objects => {
             let bin = build_release()?;

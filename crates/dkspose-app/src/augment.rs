@@ -82,6 +82,90 @@ pub fn color_jitter(rgb: &mut Rgb8, rng: &mut ChaCha8Rng) {
     }
 }
 
+/// Wide photometric randomisation in the spirit of GDRNPP's synthetic-to-real recipe:
+/// each of the effects below with its own probability, in random order — saturation
+/// ×0.3–2 (0.4), brightness ×0.5–1.6 (0.5), contrast ×0.5–2 about the mean grey
+/// (0.4), gamma 0.6–1.6 (0.3), per-channel gains ×0.7–1.3 (0.5), per-channel offsets
+/// ±25 (0.4), hue shift ±0.06 of a turn (0.3), one channel inverted (0.03), coarse
+/// dropout of 2–10 % of 8–24 px cells to black (0.3). RGB only; seeded by `rng`.
+pub fn photometric_wide(rgb: &mut Rgb8, rng: &mut ChaCha8Rng) {
+    let mut order: Vec<u8> = (0..9).collect();
+    rand::seq::SliceRandom::shuffle(order.as_mut_slice(), rng);
+    let mut img: Vec<f32> = rgb.data.iter().map(|&x| x as f32).collect();
+    let grey = |p: &[f32]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
+    for op in order {
+        match op {
+            0 if rng.random_bool(0.4) => {
+                let s = rng.random_range(0.3f32..2.0);
+                for px in img.chunks_exact_mut(3) {
+                    let g = grey(px);
+                    px.iter_mut().for_each(|c| *c = (g + (*c - g) * s).clamp(0.0, 255.0));
+                }
+            }
+            1 if rng.random_bool(0.5) => {
+                let b = rng.random_range(0.5f32..1.6);
+                img.iter_mut().for_each(|c| *c = (*c * b).min(255.0));
+            }
+            2 if rng.random_bool(0.4) => {
+                let k = rng.random_range(0.5f32..2.0);
+                let n = (img.len() / 3).max(1) as f32;
+                let mean = img.chunks_exact(3).map(grey).sum::<f32>() / n;
+                img.iter_mut().for_each(|c| *c = ((*c - mean) * k + mean).clamp(0.0, 255.0));
+            }
+            3 if rng.random_bool(0.3) => {
+                let g = rng.random_range(0.6f32..1.6);
+                img.iter_mut().for_each(|c| *c = 255.0 * (*c / 255.0).max(0.0).powf(g));
+            }
+            4 if rng.random_bool(0.5) => {
+                let k: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.7f32..1.3));
+                for px in img.chunks_exact_mut(3) {
+                    px.iter_mut().zip(k).for_each(|(c, k)| *c = (*c * k).min(255.0));
+                }
+            }
+            5 if rng.random_bool(0.4) => {
+                let o: [f32; 3] = std::array::from_fn(|_| rng.random_range(-25.0f32..25.0));
+                for px in img.chunks_exact_mut(3) {
+                    px.iter_mut().zip(o).for_each(|(c, o)| *c = (*c + o).clamp(0.0, 255.0));
+                }
+            }
+            6 if rng.random_bool(0.3) => {
+                let hue = rng.random_range(-0.06f32..0.06);
+                for px in img.chunks_exact_mut(3) {
+                    let [h, s, v] = rgb_to_hsv([px[0], px[1], px[2]]);
+                    px.copy_from_slice(&hsv_to_rgb([h + hue, s, v]));
+                }
+            }
+            7 if rng.random_bool(0.03) => {
+                let c = rng.random_range(0..3usize);
+                for px in img.chunks_exact_mut(3) {
+                    px[c] = 255.0 - px[c];
+                }
+            }
+            8 if rng.random_bool(0.3) => {
+                let (w, h) = (rgb.width, rgb.height);
+                let cell = rng.random_range(8..=24usize);
+                let frac = rng.random_range(0.02f64..0.10);
+                for cy in 0..h.div_ceil(cell) {
+                    for cx in 0..w.div_ceil(cell) {
+                        if !rng.random_bool(frac) {
+                            continue;
+                        }
+                        for y in cy * cell..((cy + 1) * cell).min(h) {
+                            let row = &mut img
+                                [(y * w + cx * cell) * 3..(y * w + ((cx + 1) * cell).min(w)) * 3];
+                            row.fill(0.0);
+                        }
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    for (o, x) in rgb.data.iter_mut().zip(&img) {
+        *o = to_u8(*x);
+    }
+}
+
 /// 3×3 convolution of every channel with `k` (row-major), borders clamped.
 fn convolve3(rgb: &mut Rgb8, k: &[f32; 9]) {
     let (w, h) = (rgb.width, rgb.height);
@@ -303,6 +387,40 @@ mod tests {
         assert!(at(4, 3) > at(5, 3) && at(5, 3) > at(6, 3) && at(6, 3) == 0, "{dot:?}");
         let total: i32 = dot.data.iter().step_by(3).map(|&v| v as i32).sum();
         assert!((total - 255).abs() <= 6, "{total}");
+    }
+
+    #[test]
+    fn wide_photometric_is_seeded_and_spans_far_more_than_jitter() {
+        // A saturated red patch on grey, like a YCB object on a table.
+        let mut base = frame(128, 96, [120, 120, 120], 1.0).rgb;
+        for y in 24..72 {
+            for x in 32..96 {
+                base.put(x, y, [150, 60, 50]);
+            }
+        }
+        let sat = |img: &Rgb8| rgb_to_hsv(img.get(64, 48).map(f32::from))[1];
+        let run = |seed| {
+            let mut img = base.clone();
+            photometric_wide(&mut img, &mut ChaCha8Rng::seed_from_u64(seed));
+            img
+        };
+        assert_eq!(run(3).data, run(3).data);
+        let (mut changed, mut sats, mut dropped) = (0, Vec::new(), 0);
+        for seed in 0..200 {
+            let img = run(seed);
+            assert_eq!((img.width, img.height), (128, 96));
+            changed += usize::from(img.data != base.data);
+            if img.get(64, 48) != [0, 0, 0] {
+                sats.push(sat(&img) / sat(&base));
+            }
+            dropped += usize::from(img.data.chunks_exact(3).any(|p| p == [0, 0, 0]));
+        }
+        let (lo, hi) = sats.iter().fold((f32::MAX, f32::MIN), |(a, b), &s| (a.min(s), b.max(s)));
+        // ColorJitter(0.2, …) moves saturation by ±20 %; the real Xtion frames are far
+        // more saturated than the scanned textures.
+        assert!(changed > 180, "{changed} of 200 changed");
+        assert!(lo < 0.6 && hi > 1.4, "saturation ratio range {lo}..{hi}");
+        assert!(dropped > 10 && dropped < 120, "coarse dropout in {dropped} of 200");
     }
 
     #[test]

@@ -64,6 +64,11 @@ pub struct TrainOptions {
     /// from each source's first frame), else read from disk each time one is drawn.
     #[serde(default = "default_memory_gb")]
     pub memory_gb: f64,
+    /// Start from this checkpoint's weights (fine-tuning: its network config, a fresh
+    /// optimiser and schedule from step 0) instead of a random initialisation. Ignored
+    /// when `resume` finds a checkpoint in `out_dir`.
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
 }
 
 /// Default of [`TrainOptions::memory_gb`].
@@ -84,6 +89,12 @@ pub enum Augment {
     /// of a structured-light sensor (0.8: σ 0.5–1.5 mm + 1.2 mm·z², smooth ±1–4 mm,
     /// 0–2 % blob holes, edge dropout).
     Strong,
+    /// Strong plus, with p = 0.8, GDRNPP-style wide photometric changes
+    /// ([`crate::augment::photometric_wide`]: saturation ×0.3–2, brightness ×0.5–1.6,
+    /// contrast ×0.5–2, gamma 0.6–1.6, per-channel gains and offsets, hue shift,
+    /// channel inversion, coarse dropout): a real camera's colours (YCB-Video's Xtion
+    /// saturates red strongly) lie far outside the scanned textures' range.
+    Wide,
     /// FFB6D's treatment ([`crate::augment`]): ColorJitter(0.2, 0.2, 0.2, 0.05) on
     /// every frame instead of the gain/offset; frames of `synthetic` sources also get
     /// FFB6D's synthetic-frame effects and a real frame's background.
@@ -96,8 +107,9 @@ impl std::str::FromStr for Augment {
         match s {
             "basic" => Ok(Augment::Basic),
             "strong" => Ok(Augment::Strong),
+            "wide" => Ok(Augment::Wide),
             "ffb6d" => Ok(Augment::Ffb6d),
-            _ => Err(format!("unknown augmentation '{s}' (basic, strong, ffb6d)")),
+            _ => Err(format!("unknown augmentation '{s}' (basic, strong, wide, ffb6d)")),
         }
     }
 }
@@ -301,6 +313,13 @@ fn make_batch(
                     jitter(&mut f.rgb, &mut rng);
                     augment_strong(&mut f, &mut rng);
                 }
+                Augment::Wide => {
+                    jitter(&mut f.rgb, &mut rng);
+                    if rng.random::<f64>() < 0.8 {
+                        crate::augment::photometric_wide(&mut f.rgb, &mut rng);
+                    }
+                    augment_strong(&mut f, &mut rng);
+                }
                 Augment::Ffb6d => backgrounds.apply(frames, fi, &mut f, &mut rng)?,
             }
             let p = prepare(&f, objects, prep, true, rng.random())?;
@@ -406,6 +425,31 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             )));
         }
         (model, st.step, st.elapsed_s)
+    } else if let Some(init) = &opts.init_from {
+        let model = Model::load(init)?;
+        let c = model.config();
+        if c.n_classes != objects.n_classes() || c.n_kps != objects.n_kps() {
+            return Err(crate::data_err(format!(
+                "{}: a network of {} classes and {} keypoints cannot start a run on {} ({} classes, {} keypoints)",
+                init.display(),
+                c.n_classes,
+                c.n_kps,
+                opts.objects_dir.display(),
+                objects.n_classes(),
+                objects.n_kps()
+            )));
+        }
+        if c.color != opts.prep.color || c.knn_k != opts.prep.knn_k {
+            return Err(crate::data_err(format!(
+                "{}: trained {} colour and {} neighbours; this run prepares {} colour and {}",
+                init.display(),
+                if c.color { "with" } else { "without" },
+                c.knn_k,
+                if opts.prep.color { "with" } else { "without" },
+                opts.prep.knn_k
+            )));
+        }
+        (model, 0, 0.0)
     } else {
         let net = opts.net.clone().unwrap_or_else(|| {
             let mut n = NetConfig::tiny(objects.n_classes());
@@ -601,6 +645,7 @@ mod tests {
         assert!(rgb_changed >= 15, "{rgb_changed}/20 frames with changed colour");
         assert!(noisy >= 10 && holes >= 5, "noisy {noisy}, with holes {holes}");
         assert_eq!("strong".parse::<Augment>(), Ok(Augment::Strong));
+        assert_eq!("wide".parse::<Augment>(), Ok(Augment::Wide));
         assert!("wild".parse::<Augment>().is_err());
     }
 }

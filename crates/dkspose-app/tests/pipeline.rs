@@ -178,6 +178,64 @@ fn a_depth_only_run_predicts_without_colour() {
     assert!(e.contains("without colour"), "{e}");
 }
 
+/// `train --init-from`: a fine-tuning run starts from the checkpoint's weights (with
+/// a zero learning rate its checkpoint is the starting one, bit for bit), with its own
+/// step count, and a checkpoint of other objects is refused naming the file.
+#[test]
+fn a_run_initialised_from_a_checkpoint_starts_from_its_weights() {
+    let (objects_dir, ds_root) = fixture();
+    let root = tmp("init-from");
+    let base = common::tiny_train_options(ds_root.clone(), objects_dir.clone(), root.join("a"), 2);
+    let a = train(&base).unwrap();
+    // The learned parameters (BatchNorm's running statistics move in any training step).
+    let read = |p: &Path| {
+        let b = std::fs::read(p).unwrap();
+        let t = safetensors::SafeTensors::deserialize(&b).unwrap();
+        let mut v: Vec<(String, Vec<u8>)> = t
+            .tensors()
+            .into_iter()
+            .filter(|(n, _)| !n.contains("running_"))
+            .map(|(n, x)| (n, x.data().to_vec()))
+            .collect();
+        v.sort();
+        assert!(v.len() > 10);
+        v
+    };
+    let same = |a: &[(String, Vec<u8>)], b: &[(String, Vec<u8>)]| {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x == y)
+    };
+    let ft = TrainOptions {
+        out_dir: root.join("b"),
+        steps: 1,
+        lr: 0.0,
+        init_from: Some(a.checkpoint.clone()),
+        ..base.clone()
+    };
+    let b = train(&ft).unwrap();
+    assert_eq!(b.steps, 1);
+    assert!(same(&read(&a.checkpoint), &read(&b.checkpoint)), "the zero-lr run moved its weights");
+    // With a learning rate it moves away from the start.
+    let c = train(&TrainOptions { out_dir: root.join("c"), lr: 1e-3, ..ft.clone() }).unwrap();
+    assert!(!same(&read(&a.checkpoint), &read(&c.checkpoint)), "the run did not train");
+
+    // Objects with another class count: refused, naming the checkpoint.
+    let other = root.join("objects-2");
+    common::copy_dir(objects_dir, &other);
+    let info = other.join("models/models_info.json");
+    let mut j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+    let map = j.as_object_mut().unwrap();
+    let last = map.keys().next_back().unwrap().clone();
+    map.remove(&last);
+    assert!(!map.is_empty());
+    std::fs::write(&info, serde_json::to_vec(&j).unwrap()).unwrap();
+    let e = train(&TrainOptions { out_dir: root.join("d"), objects_dir: other, ..ft })
+        .map(|_| ())
+        .unwrap_err();
+    let e = format!("{e:#}");
+    assert!(e.contains("model.safetensors") && e.contains("classes"), "{e}");
+}
+
 #[test]
 fn fps8_weights_mark_the_points_nearest_the_mesh_keypoints() {
     let (objects_dir, ds_root) = fixture();

@@ -183,6 +183,39 @@ fn a_packed_model_lists_and_predicts_like_its_run() {
     let o = Command::new(bin).arg("models").env("DKSPOSE_MODELS", &root).output().unwrap();
     let listing = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success() && listing.contains("m: test model"), "{listing}");
+
+    // A run fine-tuned from a shipped model: its manifest embeds the parent's; a parent
+    // with nothing to record beside it is an error naming it.
+    let pack_child = |init: &Path, out: &str| {
+        let child = root.join(format!("run-{out}"));
+        common::copy_dir(&run, &child);
+        let cfg_path = child.join("train_config.json");
+        let mut cfg: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
+        cfg["init_from"] = init.to_string_lossy().into_owned().into();
+        std::fs::write(&cfg_path, serde_json::to_vec(&cfg).unwrap()).unwrap();
+        Command::new(bin)
+            .args(["models", "pack", "--description", "fine-tuned", "--data", "more frames"])
+            .arg("--run")
+            .arg(&child)
+            .arg("--out")
+            .arg(root.join(out))
+            .output()
+            .unwrap()
+    };
+    let o = pack_child(&root.join("m/model.safetensors"), "m2");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let child: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("m2/manifest.json")).unwrap())
+            .unwrap();
+    assert_eq!(child["initialised_from"]["model_sha256"], manifest["model_sha256"]);
+    assert_eq!(child["initialised_from"]["description"], "test model");
+    let lone = root.join("lone");
+    std::fs::create_dir_all(&lone).unwrap();
+    std::fs::copy(root.join("m/model.safetensors"), lone.join("model.safetensors")).unwrap();
+    let o = pack_child(&lone.join("model.safetensors"), "m3");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("lone") && err.contains("initialised"), "{err}");
     let s = |p: PathBuf| p.to_string_lossy().into_owned();
     let im = ds.join("test/000000");
     let files = [

@@ -1,4 +1,5 @@
-//! The ground plane (analytic per-pixel depth, checker / image texture with noise)
+//! The ground plane (analytic per-pixel depth; checker, noise, grain or image texture,
+//! with brightness noise)
 //! and the backdrop colour of empty pixels.
 
 use dks_geom::Intrinsics;
@@ -60,12 +61,34 @@ impl<'a> PlaneShade<'a> {
             PlaneTexture::Image { image, tile_m } => {
                 sample_bilinear(image, px / tile_m, py / tile_m)
             }
+            PlaneTexture::Noise { color_a, color_b, cell_m, seed } => {
+                let s = 1.0 / cell_m;
+                let n = 0.57 * value_noise(px * s, py * s, seed)
+                    + 0.29 * value_noise(px * s * 2.7, py * s * 2.7, seed ^ 0x51ed)
+                    + 0.14 * value_noise(px * s * 7.3, py * s * 7.3, seed ^ 0x2c1b);
+                blend(color_a, color_b, n)
+            }
+            PlaneTexture::Stripes { color_a, color_b, period_m, angle, seed } => {
+                let (sa, ca) = angle.sin_cos();
+                let across = (px * ca + py * sa) / period_m;
+                let along = (-px * sa + py * ca) / period_m;
+                // Grain: bands along one direction, bent by slow noise.
+                let warp = 1.5 * value_noise(along * 0.25, across * 0.25, seed);
+                let t = 0.5 + 0.5 * (std::f64::consts::TAU * (across + warp)).sin();
+                blend(color_a, color_b, t * t)
+            }
         };
         let inv_noise = self.inv_noise;
         let nz = hash01(floor_i64(px * inv_noise), floor_i64(py * inv_noise), self.gp.noise_seed);
         let m = 1.0 + self.gp.noise_amp * (2.0 * nz - 1.0);
         [0, 1, 2].map(|c| (base[c] * m * self.sh[c]) as f32)
     }
+}
+
+/// `a + (b − a)·t` per channel.
+#[inline]
+fn blend(a: [u8; 3], b: [u8; 3], t: f64) -> [f64; 3] {
+    [0, 1, 2].map(|c| a[c] as f64 + (b[c] as f64 - a[c] as f64) * t)
 }
 
 /// Writes the ground plane's depth into the whole target (before any object; only

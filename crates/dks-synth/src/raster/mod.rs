@@ -125,6 +125,13 @@ pub enum PlaneTexture<'a> {
     /// An image tiled over world xy, one copy per `tile_m × tile_m` square (m),
     /// bilinear, image row 0 at the +y side of a tile.
     Image { image: &'a Rgb8, tile_m: f64 },
+    /// Three octaves of value noise in world xy (features of about `cell_m`, m)
+    /// blending `color_a` and `color_b`: mottled surfaces such as laminate, granite or
+    /// carpet; with close colours, a nearly plain table.
+    Noise { color_a: [u8; 3], color_b: [u8; 3], cell_m: f64, seed: u32 },
+    /// Wood-like grain: bands of period `period_m` (m) across direction `angle` (rad,
+    /// world xy), warped by value noise, blending `color_a` and `color_b`.
+    Stripes { color_a: [u8; 3], color_b: [u8; 3], period_m: f64, angle: f64, seed: u32 },
 }
 
 /// A textured ground plane `z = 0` of a world frame, with the [`PlaneTexture`]

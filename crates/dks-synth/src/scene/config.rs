@@ -10,6 +10,8 @@ use crate::physics::DropConfig;
 use crate::sensor::SensorConfig;
 use crate::SynthError;
 
+use super::TablePatterns;
+
 // Doc links only.
 #[cfg(doc)]
 use super::generate_dataset;
@@ -124,6 +126,8 @@ pub struct SynthConfig {
     /// depth, but get no `scene_gt` entries and no masks of their own; they cut the
     /// objects' `mask_visib` and lower `visib_fract`. Default 0, at most 64.
     pub distractors: usize,
+    /// Table patterns scenes draw from (without `table_images`). Default: checkers.
+    pub table_patterns: TablePatterns,
 }
 
 /// The YCB-Video camera at 640×480 (the first real camera, videos 0000–0059).
@@ -164,6 +168,7 @@ impl Default for SynthConfig {
             cam_roll_deg: 0.0,
             light_scale: (1.0, 1.0),
             specular: (0.0, 0.0),
+            table_patterns: TablePatterns::Checker,
         }
     }
 }
@@ -171,8 +176,8 @@ impl Default for SynthConfig {
 impl SynthConfig {
     /// YCB-Video-like randomisation (BlenderProc's YCB-V recipe, adapted): camera
     /// 0.6–1.25 m from the clutter at 10–85° elevation with ±25° roll, physics-dropped
-    /// objects with 4 distractors, light strength ×0.6–1.4, specular highlights, and the
-    /// structured-light sensor model ([`SensorConfig::structured_light`]).
+    /// objects with 4 distractors, light strength ×0.6–1.4, specular highlights, mixed
+    /// table patterns ([`TablePatterns::Mixed`]), and the structured-light sensor model ([`SensorConfig::structured_light`]).
     pub fn ycbv_like(self) -> Self {
         SynthConfig {
             cam_distance: (0.6, 1.25),
@@ -184,6 +189,7 @@ impl SynthConfig {
             light_color_jitter: 0.2,
             physics: Some(DropConfig::default()),
             distractors: 4,
+            table_patterns: TablePatterns::Mixed,
             sensor: SensorConfig::structured_light(),
             ..self
         }

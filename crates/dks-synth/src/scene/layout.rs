@@ -8,8 +8,11 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rgbd_io::ObjectModel;
 
-use super::rng::{rng_for, TAG_DISTRACTOR, TAG_LAYOUT};
-use super::{PlacedDistractor, PlacedObject, SceneLayout, SynthConfig, TableLook};
+use super::rng::{rng_for, TAG_DISTRACTOR, TAG_LAYOUT, TAG_TABLE};
+use super::{
+    PlacedDistractor, PlacedObject, SceneLayout, SynthConfig, TableLook, TablePattern,
+    TablePatterns,
+};
 use crate::physics::{drop_objects, DropObject};
 
 /// Rotation taking model axis `up` (0..6 = +x, −x, +y, −y, +z, −z) to world +z.
@@ -147,6 +150,14 @@ pub fn sample_layout(cfg: &SynthConfig, models: &[ObjectModel], scene: u32) -> S
         noise_amp: rng.random_range(0.05..0.3),
         noise_cell_m: rng.random_range(0.004..0.03),
         noise_seed: rng.random::<u32>(),
+        pattern: TablePattern::Checker,
+    };
+    // Its own stream: with checkers only, layouts are those of earlier versions.
+    let table = match cfg.table_patterns {
+        TablePatterns::Checker => table,
+        TablePatterns::Mixed => {
+            mixed_table(table, &mut rng_for(cfg.seed, TAG_TABLE, scene as u64, 0))
+        }
     };
     SceneLayout {
         objects: placed.into_iter().map(|(p, _, _)| p).collect(),
@@ -154,6 +165,31 @@ pub fn sample_layout(cfg: &SynthConfig, models: &[ObjectModel], scene: u32) -> S
         table,
         center,
     }
+}
+
+/// Redraws the pattern and colours of a checker table for [`TablePatterns::Mixed`].
+fn mixed_table(t: TableLook, rng: &mut ChaCha8Rng) -> TableLook {
+    let r = rng.random::<f64>();
+    if r < 0.25 {
+        return t;
+    }
+    let hue = rng.random::<f64>();
+    let (sat, val) = (rng.random_range(0.0..0.6), rng.random_range(0.08..0.9));
+    let color_a = crate::objects::hsv(hue, sat, val);
+    let color_b = crate::objects::hsv(
+        hue + rng.random_range(-0.08..0.08),
+        (sat * rng.random_range(0.5..1.5)).min(1.0),
+        (val * rng.random_range(0.5..1.5)).clamp(0.03, 1.0),
+    );
+    let (pattern, cell_m) = if r < 0.5 {
+        (TablePattern::Plain, t.cell_m)
+    } else if r < 0.8 {
+        (TablePattern::Noise, rng.random_range(0.01..0.2))
+    } else {
+        let angle = rng.random_range(0.0..std::f64::consts::PI);
+        (TablePattern::Grain { angle }, rng.random_range(0.005..0.04))
+    };
+    TableLook { color_a, color_b, cell_m, pattern, ..t }
 }
 
 /// Places `mesh` upright on a random bbox face with a random yaw at a random spot of

@@ -53,6 +53,32 @@ pub struct TableLook {
     pub noise_amp: f64,
     pub noise_cell_m: f64,
     pub noise_seed: u32,
+    /// The procedural pattern when no image is shown.
+    pub pattern: TablePattern,
+}
+
+/// The table's procedural pattern (colours `color_a` / `color_b` of [`TableLook`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TablePattern {
+    /// A checker of cells `cell_m`.
+    Checker,
+    /// One colour (`color_a`).
+    Plain,
+    /// Value noise with features of about `cell_m`.
+    Noise,
+    /// Wood-like grain of period `cell_m` across direction `angle` (rad).
+    Grain { angle: f64 },
+}
+
+/// Which table patterns scenes draw from ([`SynthConfig::table_patterns`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum TablePatterns {
+    /// Checkers of random colours only (the original look).
+    #[default]
+    Checker,
+    /// Per scene one of checker (¼), plain (¼), noise (0.3) and grain (0.2), with
+    /// colours from near-black to near-white and low to medium saturation.
+    Mixed,
 }
 
 /// A distractor placed in a scene: its mesh (m, model frame) and model→world pose.

@@ -7,7 +7,7 @@ use rgbd_io::{GtEntry, GtInfo, ObjectModel};
 
 use super::rng::{rng_for, uniform, TAG_BACKGROUND, TAG_VIEW};
 use super::view::sample_view;
-use super::{PlacedObject, SceneLayout, SynthConfig, SynthFrame};
+use super::{PlacedObject, SceneLayout, SynthConfig, SynthFrame, TablePattern};
 use crate::raster::{self, Backdrop, GroundPlane, PlaneTexture, RenderInstance, RenderOptions};
 use crate::sensor::SensorConfig;
 
@@ -53,7 +53,23 @@ pub fn render_view_with(
     let t = &layout.table;
     let texture = match t.image.and_then(|i| cfg.table_images.0.get(i)) {
         Some(img) => PlaneTexture::Image { image: img, tile_m: t.tile_m },
-        None => PlaneTexture::Checker { color_a: t.color_a, color_b: t.color_b, cell_m: t.cell_m },
+        None => {
+            let (color_a, color_b, cell_m) = (t.color_a, t.color_b, t.cell_m);
+            match t.pattern {
+                TablePattern::Checker => PlaneTexture::Checker { color_a, color_b, cell_m },
+                TablePattern::Plain => PlaneTexture::Checker { color_a, color_b: color_a, cell_m },
+                TablePattern::Noise => {
+                    PlaneTexture::Noise { color_a, color_b, cell_m, seed: t.noise_seed ^ 0x7e57 }
+                }
+                TablePattern::Grain { angle } => PlaneTexture::Stripes {
+                    color_a,
+                    color_b,
+                    period_m: cell_m,
+                    angle,
+                    seed: t.noise_seed ^ 0x9a17,
+                },
+            }
+        }
     };
     let placed: Vec<(&PlacedObject, &ObjectModel)> =
         layout.objects.iter().filter_map(|p| models.get(p.model_index).map(|m| (p, m))).collect();

@@ -21,6 +21,7 @@ pub(super) const TAG_LAYOUT: u64 = 1;
 pub(super) const TAG_VIEW: u64 = 2;
 pub(super) const TAG_DISTRACTOR: u64 = 3;
 pub(super) const TAG_BACKGROUND: u64 = 4;
+pub(super) const TAG_TABLE: u64 = 5;
 
 pub(super) fn uniform(rng: &mut ChaCha8Rng, (lo, hi): (f64, f64)) -> f64 {
     if hi > lo {

@@ -608,3 +608,77 @@ fn pasted_backgrounds_cover_exactly_the_pixels_without_objects() {
         SynthConfig { backgrounds: ImageList(vec![Arc::new(dks_geom::Rgb8::new(0, 0))]), ..cfg };
     assert!(bad.validate().is_err());
 }
+
+#[test]
+fn mixed_table_patterns_change_only_the_table() {
+    let ms = models();
+    let checker = SynthConfig { seed: 4, ..Default::default() };
+    let mixed = SynthConfig { table_patterns: TablePatterns::Mixed, ..checker.clone() };
+    let mut seen = [0usize; 4];
+    for scene in 0..40 {
+        let (a, b) = (sample_layout(&checker, &ms, scene), sample_layout(&mixed, &ms, scene));
+        assert_eq!(a.table.pattern, TablePattern::Checker);
+        // The objects, distractors and view are those of the checker layout.
+        assert_eq!((&a.objects, &a.distractors, a.center), (&b.objects, &b.distractors, b.center));
+        assert_eq!(b, sample_layout(&mixed, &ms, scene), "deterministic");
+        seen[match b.table.pattern {
+            TablePattern::Checker => {
+                assert_eq!(a.table, b.table);
+                0
+            }
+            TablePattern::Plain => 1,
+            TablePattern::Noise => 2,
+            TablePattern::Grain { .. } => 3,
+        }] += 1;
+    }
+    assert!(seen.iter().all(|&n| n >= 3), "patterns drawn {seen:?}");
+    assert_eq!(SynthConfig::default().ycbv_like().table_patterns, TablePatterns::Mixed);
+
+    // Rendered: the same depth and masks; without objects and tile brightness noise
+    // the plain table shows one colour (flat shading), noise and grain vary.
+    let spread = |f: &SynthFrame| {
+        let (mut lo, mut hi) = (255u8, 0u8);
+        for (i, px) in f.rgb.data.chunks_exact(3).enumerate() {
+            if f.depth.data[i] > 0.0 {
+                lo = lo.min(px[1]);
+                hi = hi.max(px[1]);
+            }
+        }
+        hi.saturating_sub(lo)
+    };
+    for want in [0, 1, 2] {
+        let scene = (0..40)
+            .find(|&s| {
+                let p = sample_layout(&mixed, &ms, s).table.pattern;
+                matches!(
+                    (want, p),
+                    (0, TablePattern::Plain)
+                        | (1, TablePattern::Noise)
+                        | (2, TablePattern::Grain { .. })
+                )
+            })
+            .unwrap_or_default();
+        let (f, g) = (
+            render_view(&mixed, &ms, &sample_layout(&mixed, &ms, scene), scene, 0),
+            render_view(&checker, &ms, &sample_layout(&checker, &ms, scene), scene, 0),
+        );
+        assert_eq!(f.depth.data, g.depth.data);
+        assert_eq!(
+            f.gt.iter().map(|x| &x.3).collect::<Vec<_>>(),
+            g.gt.iter().map(|x| &x.3).collect::<Vec<_>>()
+        );
+        let mut lay = sample_layout(&mixed, &ms, scene);
+        lay.objects.clear();
+        lay.distractors.clear();
+        lay.table.noise_amp = 0.0;
+        if want > 0 {
+            (lay.table.color_a, lay.table.color_b) = ([40, 40, 40], [220, 220, 220]);
+        }
+        let s = spread(&render_view(&mixed, &ms, &lay, scene, 0));
+        if want == 0 {
+            assert!(s <= 2, "plain table spread {s}");
+        } else {
+            assert!(s > 60, "pattern {:?}: spread {s}", lay.table.pattern);
+        }
+    }
+}

@@ -100,8 +100,8 @@ pub(crate) struct SynthArgs {
     obj: ObjModelArgs,
     /// Randomisation preset: `plain` (upright objects, 0.45–0.75 m, no sensor model: the
     /// demo's) or `ycbv` (YCB-Video-like: 0.6–1.25 m, 10–85° elevation, ±25° roll,
-    /// physics, 4 distractors, light strength and specular highlights, the
-    /// structured-light sensor model). The options below override it.
+    /// physics, 4 distractors, light strength and specular highlights, mixed table
+    /// patterns, the structured-light sensor model). The options below override it.
     #[arg(long, default_value = "plain", value_parser = ["plain", "ycbv"])]
     preset: String,
     /// Sensor model: `off` or `structured-light` (Kinect/Xtion-like); default: the
@@ -123,9 +123,14 @@ pub(crate) struct SynthArgs {
     /// camera 1, scaled.
     #[arg(long)]
     camera: Option<PathBuf>,
-    /// A directory of images tiled as table textures (instead of procedural checkers).
+    /// A directory of images tiled as table textures (instead of procedural patterns).
     #[arg(long)]
     table_images: Option<PathBuf>,
+    /// Procedural table patterns: `checker` (random-colour checkers) or `mixed`
+    /// (checker, plain, value noise or wood-like grain per scene, near-black to
+    /// near-white); default: the preset's (`plain`: checker, `ycbv`: mixed).
+    #[arg(long, value_parser = ["checker", "mixed"])]
+    table_patterns: Option<String>,
     /// A directory of images (PNG/JPEG, e.g. photos of your robot's workspace without
     /// the objects) pasted behind the rendered objects: every pixel that shows no
     /// object or distractor takes a random crop of one of them (FFB6D's trick for its
@@ -265,6 +270,11 @@ pub(crate) fn synth_config(a: &SynthArgs) -> Result<dks_synth::scene::SynthConfi
     }
     if let Some(r) = a.cam_roll {
         cfg.cam_roll_deg = r;
+    }
+    match a.table_patterns.as_deref() {
+        Some("checker") => cfg.table_patterns = dks_synth::scene::TablePatterns::Checker,
+        Some(_) => cfg.table_patterns = dks_synth::scene::TablePatterns::Mixed,
+        None => {}
     }
     if let Some(dir) = &a.table_images {
         cfg.table_images = dks_synth::scene::ImageList::load_dir(dir)

@@ -59,11 +59,17 @@ pub(crate) struct TrainArgs {
     /// Continue from the run directory's last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Fine-tune: start from this checkpoint's weights (its network; fresh optimiser and
+    /// learning-rate schedule) instead of a random initialisation.
+    #[arg(long, conflicts_with_all = ["net", "depth_only"])]
+    init_from: Option<PathBuf>,
     #[arg(long)]
     max_frames: Option<usize>,
     /// Train-time augmentation: `basic` (colour gain/offset), `strong` (plus colour,
-    /// blur, noise, grey, random erasing and depth-sensor noise; for real frames) or
-    /// `ffb6d` (FFB6D's: ColorJitter on every frame; on the frames of
+    /// blur, noise, grey, random erasing and depth-sensor noise; for real frames),
+    /// `wide` (strong plus GDRNPP-style wide saturation, brightness, contrast, gamma,
+    /// channel gains/offsets, hue, inversion and coarse dropout; for renders meant to
+    /// work on real cameras) or `ffb6d` (FFB6D's: ColorJitter on every frame; on the frames of
     /// `synthetic=1` datasets its synthetic-frame effects and a real frame's
     /// background pasted into colour and missing depth).
     #[arg(long, default_value = "basic")]
@@ -170,6 +176,7 @@ pub(crate) fn cmd_train(a: &TrainArgs) -> Result<()> {
         augment: a.augment,
         stop_at: a.stop_at,
         memory_gb: a.memory_gb,
+        init_from: a.init_from.clone(),
     };
     let s = train(&opts).with_context(|| format!("training into {}", a.out.display()))?;
     println!(

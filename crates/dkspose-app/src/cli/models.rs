@@ -152,6 +152,12 @@ pub(crate) fn cmd_models_pack(
         .with_context(|| format!("checking {}", ck.display()))?;
     let train_config = read_json(&run.join("train_config.json"))?;
     let state = read_json(&run.join("state.json"))?;
+    // A fine-tuned run records where its weights started, so the manifest keeps the
+    // whole training history.
+    let parent = match train_config.get("init_from").and_then(|v| v.as_str()) {
+        Some(init) => Some(parent_record(Path::new(init))?),
+        None => None,
+    };
     let mut evaluations = Vec::new();
     for e in evals {
         let (label, dir) = e.split_once('=').with_context(|| format!("--eval {e}: LABEL=DIR"))?;
@@ -187,6 +193,7 @@ pub(crate) fn cmd_models_pack(
             "obj_id": e.obj_id, "name": e.name, "symmetric": e.symmetric
         })).collect::<Vec<_>>(),
         "evaluations": evaluations,
+        "initialised_from": parent,
     });
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     rgbd_io::atomic_write(&out.join("model.safetensors"), &bytes)?;
@@ -202,6 +209,36 @@ pub(crate) fn cmd_models_pack(
         out.display()
     );
     Ok(())
+}
+
+/// What a run's `init_from` checkpoint was: the manifest of a shipped model, or the
+/// configuration, steps and time of a training run, with the checkpoint's sha256.
+fn parent_record(ck: &Path) -> Result<serde_json::Value> {
+    use sha2::Digest;
+    let dir = ck.parent().unwrap_or(Path::new("."));
+    let sha = std::fs::read(ck)
+        .ok()
+        .map(|b| sha2::Sha256::digest(&b).iter().map(|x| format!("{x:02x}")).collect::<String>());
+    if dir.join("manifest.json").is_file() {
+        let mut m = read_json(&dir.join("manifest.json"))?;
+        m["checkpoint"] = ck.display().to_string().into();
+        return Ok(m);
+    }
+    if dir.join("train_config.json").is_file() && dir.join("state.json").is_file() {
+        let state = read_json(&dir.join("state.json"))?;
+        return Ok(serde_json::json!({
+            "checkpoint": ck.display().to_string(),
+            "model_sha256": sha,
+            "train_config": read_json(&dir.join("train_config.json"))?,
+            "steps": state["step"],
+            "training_seconds": state["elapsed_s"],
+        }));
+    }
+    bail!(
+        "{}: the run was initialised from this checkpoint, which has no manifest.json or \
+         train_config.json + state.json beside it to record",
+        ck.display()
+    )
 }
 
 pub(crate) fn cmd_models() -> Result<()> {

@@ -51,5 +51,6 @@ pub fn tiny_train_options(
         augment: Default::default(),
         stop_at: None,
         memory_gb: dkspose_app::train::default_memory_gb(),
+        init_from: None,
     }
 }
