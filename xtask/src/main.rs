@@ -136,9 +136,12 @@ enum Cmd {
     /// 320×240), 2,048 points per frame (LM-O's objects cover a quarter of the pixels
     /// YCB-Video's do at the same distance: half the focal length).
     LmoSynth {
-        /// Training budget in minutes (the shipped model: 85).
+        /// Stage-1 training budget in minutes (the shipped model: 85).
         #[arg(long, default_value_t = 85.0)]
         minutes: f64,
+        /// Stage-2 (fine-tuning) budget in minutes; 0 = no stage 2.
+        #[arg(long, default_value_t = 60.0)]
+        finetune_minutes: f64,
         #[arg(long, default_value = "runs/lmo")]
         out: PathBuf,
         /// Model directory to write at the end, e.g. data/models/lmo-synth.
@@ -163,6 +166,8 @@ struct SynthRecipe {
     synth: Vec<String>,
     /// Points per frame for training.
     points: &'static str,
+    /// Stage 2's step count (its schedule; the time budget may end it first).
+    finetune_steps: &'static str,
     description: &'static str,
     data: &'static str,
 }
@@ -177,8 +182,9 @@ impl SynthRecipe {
             objects: s(&["--obj-models", &models, "--classes", &classes, "--symmetric", "061_foam_brick"]),
             synth: s(&["--obj-models", &models, "--classes", &classes]),
             points: "1024",
-            description: "DKS-Net (small `base` network) for the 14 textured YCB-Video objects, trained only on dkspose synth renders",
-            data: "cargo xtask ycbv-synth: dkspose synth --preset ycbv of ../shared/data/ycbv/models (14 textured meshes), 320x240, 600 scenes x 5 views (seed 1)",
+            finetune_steps: "6500",
+            description: "DKS-Net (small base network, 830 k parameters) for the 14 textured YCB-Video objects, trained only on dkspose synth renders: 95 min on checker-table renders, then 80 min fine-tuning on mixed-table renders with --augment wide; use predict --icp --meshes YCB_MODELS",
+            data: "cargo xtask ycbv-synth: stage 1 dkspose synth --preset ycbv --table-patterns checker 320x240, 600 scenes x 5 views (seed 1), dkspose train --net base --augment strong --minutes 95 --seed 1 (the former ycbv-synth, recorded in initialised_from); stage 2 dkspose synth --preset ycbv (mixed table patterns) 320x240, 600 x 5 (seed 2), dkspose train --init-from stage 1 --augment wide --lr 0.001 --steps 6500 --minutes 80 --seed 2",
         })
     }
 
@@ -191,8 +197,9 @@ impl SynthRecipe {
             objects: s(&["--bop-models", &models]),
             synth: s(&["--bop-models", &models, "--camera", &camera]),
             points: "2048",
-            description: "DKS-Net (small base network, 829 k parameters) for the 8 LM-O objects, trained only on dkspose synth renders; use predict --icp --meshes LMO_MODELS",
-            data: "cargo xtask lmo-synth: dkspose objects --bop-models lmo/models; dkspose synth --preset ycbv --camera lmo/camera.json 320x240, 600 scenes x 5 views, seed 1; dkspose train --net base --augment strong --points 2048 --minutes 85 --seed 1",
+            finetune_steps: "4000",
+            description: "DKS-Net (small base network, 829 k parameters) for the 8 LM-O objects, trained only on dkspose synth renders: 85 min on checker-table renders, then 60 min fine-tuning on mixed-table renders with --augment wide; use predict --icp --meshes LMO_MODELS",
+            data: "cargo xtask lmo-synth: dkspose objects --bop-models lmo/models; stage 1 dkspose synth --preset ycbv --table-patterns checker --camera lmo/camera.json 320x240, 600 scenes x 5 views (seed 1), dkspose train --net base --augment strong --points 2048 --minutes 85 --seed 1 (the former lmo-synth, recorded in initialised_from); stage 2 dkspose synth --preset ycbv (mixed table patterns) --camera lmo/camera.json 320x240, 600 x 5 (seed 2), dkspose train --init-from stage 1 --augment wide --points 2048 --lr 0.001 --steps 4000 --minutes 60 --seed 2",
         })
     }
 }
@@ -318,7 +325,14 @@ fn synth_recipe(
             None => a.extend(s(&["--steps", "100000", "--net", "base"])),
             Some(parent) => {
                 let ck = out.join(parent).join("model.safetensors");
-                a.extend(s(&["--steps", "6500", "--lr", "0.001", "--init-from", &p(&ck)]));
+                a.extend(s(&[
+                    "--steps",
+                    r.finetune_steps,
+                    "--lr",
+                    "0.001",
+                    "--init-from",
+                    &p(&ck),
+                ]));
             }
         }
         run(&bin, &a)?;
@@ -521,8 +535,8 @@ fn main() -> Result<()> {
         Cmd::YcbvSynth { minutes, finetune_minutes, out, ship } => {
             synth_recipe(&SynthRecipe::ycbv()?, minutes, finetune_minutes, &out, ship.as_deref())
         }
-        Cmd::LmoSynth { minutes, out, ship } => {
-            synth_recipe(&SynthRecipe::lmo()?, minutes, 0.0, &out, ship.as_deref())
+        Cmd::LmoSynth { minutes, finetune_minutes, out, ship } => {
+            synth_recipe(&SynthRecipe::lmo()?, minutes, finetune_minutes, &out, ship.as_deref())
         }
         Cmd::Objects => {
             let bin = build_release()?;
