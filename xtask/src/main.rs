@@ -114,9 +114,12 @@ enum Cmd {
     /// test (40 × 2, seed 999) sets at 320×240, `train --net base --augment strong` for
     /// `--minutes`; stage 2 (`--finetune-minutes` > 0): new renders with the mixed
     /// table patterns (seed 2, held out: seed 999) and `train --init-from` stage 1
-    /// `--augment wide --lr 0.001`; evaluation on the held-out renders of both stages,
-    /// `models pack` of the last stage into `--ship` when given. Resumable: finished
-    /// steps are skipped, training resumes.
+    /// `--augment wide --lr 0.001`; stage 3 (`--balance-steps` > 0): two rounds of
+    /// `train --init-from` the previous round on stage 2's renders with `--seg-balance
+    /// inv-sqrt --lr 0.0005` (seeds 3 and 4);
+    /// evaluation on the held-out renders of both render sets, `models pack` of the last
+    /// stage into `--ship` when given. Resumable: finished steps are skipped, training
+    /// resumes.
     YcbvSynth {
         /// Stage-1 training budget in minutes.
         #[arg(long, default_value_t = 95.0)]
@@ -124,6 +127,10 @@ enum Cmd {
         /// Stage-2 (fine-tuning) budget in minutes; 0 = no stage 2.
         #[arg(long, default_value_t = 80.0)]
         finetune_minutes: f64,
+        /// Steps of each of stage 3's two class-balanced fine-tuning rounds; 0 = no
+        /// stage 3.
+        #[arg(long, default_value_t = 1500)]
+        balance_steps: usize,
         #[arg(long, default_value = "runs/ycbv")]
         out: PathBuf,
         /// Model directory to write at the end, e.g. data/models/ycbv-synth.
@@ -183,8 +190,8 @@ impl SynthRecipe {
             synth: s(&["--obj-models", &models, "--classes", &classes]),
             points: "1024",
             finetune_steps: "6500",
-            description: "DKS-Net (small base network, 830 k parameters) for the 14 textured YCB-Video objects, trained only on dkspose synth renders: 95 min on checker-table renders, then 80 min fine-tuning on mixed-table renders with --augment wide; use predict --icp --meshes YCB_MODELS",
-            data: "cargo xtask ycbv-synth: stage 1 dkspose synth --preset ycbv --table-patterns checker 320x240, 600 scenes x 5 views (seed 1), dkspose train --net base --augment strong --minutes 95 --seed 1 (the former ycbv-synth, recorded in initialised_from); stage 2 dkspose synth --preset ycbv (mixed table patterns) 320x240, 600 x 5 (seed 2), dkspose train --init-from stage 1 --augment wide --lr 0.001 --steps 6500 --minutes 80 --seed 2",
+            description: "DKS-Net (small base network, 830 k parameters) for the 14 textured YCB-Video objects, trained only on dkspose synth renders: 95 min on checker-table renders, 80 min fine-tuning on mixed-table renders with --augment wide, then 2 x 1,500 steps on the same renders with a class-balanced segmentation loss; use predict --icp --meshes YCB_MODELS",
+            data: "cargo xtask ycbv-synth: stage 1 dkspose synth --preset ycbv --table-patterns checker 320x240, 600 scenes x 5 views (seed 1), dkspose train --net base --augment strong --minutes 95 --seed 1 (the former ycbv-synth, recorded in initialised_from); stage 2 dkspose synth --preset ycbv (mixed table patterns) 320x240, 600 x 5 (seed 2), dkspose train --init-from stage 1 --augment wide --lr 0.001 --steps 6500 --minutes 80 --seed 2 (recorded in initialised_from); stage 3 two rounds of dkspose train --init-from the previous round on stage 2's renders --augment wide --seg-balance inv-sqrt --lr 0.0005 --steps 1500 --seed 3, then --seed 4",
         })
     }
 
@@ -213,9 +220,13 @@ fn synth_recipe(
     r: &SynthRecipe,
     minutes: f64,
     finetune_minutes: f64,
+    balance_steps: usize,
     out: &Path,
     ship: Option<&Path>,
 ) -> Result<()> {
+    if balance_steps > 0 && finetune_minutes <= 0.0 {
+        bail!("stage 3 (--balance-steps) fine-tunes stage 2: give --finetune-minutes > 0");
+    }
     let bin = build_release()?;
     let objects = out.join("objects");
     if !objects.join("objects.json").is_file() {
@@ -225,45 +236,102 @@ fn synth_recipe(
         run(&bin, &a)?;
     }
     // Stage 1 renders checker tables (the look the stage was trained on before the
-    // mixed patterns existed); stage 2 the `ycbv` preset's mixed ones.
+    // mixed patterns existed); stage 2 the `ycbv` preset's mixed ones; stage 3 trains
+    // on stage 2's renders again with a class-balanced segmentation loss.
     struct Stage {
         ds: &'static str,
         run: &'static str,
+        /// Seed of the renders (when the stage renders its own) and of the training.
+        data_seed: &'static str,
         seed: &'static str,
         tables: &'static str,
         augment: &'static str,
         budget: f64,
+        /// Step count of a fine-tuning stage's schedule, its learning rate and parent.
+        steps: String,
+        lr: &'static str,
         init: Option<&'static str>,
+        extra: &'static [&'static str],
     }
     let stages = [
         Stage {
             ds: "ds",
             run: "run",
+            data_seed: "1",
             seed: "1",
             tables: "checker",
             augment: "strong",
             budget: minutes,
+            steps: "100000".into(),
+            lr: "0.002",
             init: None,
+            extra: &[],
         },
         Stage {
             ds: "ds2",
             run: "run2",
+            data_seed: "2",
             seed: "2",
             tables: "mixed",
             augment: "wide",
             budget: finetune_minutes,
+            steps: r.finetune_steps.into(),
+            lr: "0.001",
             init: Some("run"),
+            extra: &[],
+        },
+        Stage {
+            ds: "ds2",
+            run: "run3",
+            data_seed: "2",
+            seed: "3",
+            tables: "mixed",
+            augment: "wide",
+            // A step budget; the minutes only cap a slow machine.
+            budget: if balance_steps > 0 { 60.0 } else { 0.0 },
+            steps: balance_steps.to_string(),
+            lr: "0.0005",
+            init: Some("run2"),
+            extra: &["--seg-balance", "inv-sqrt"],
+        },
+        // The shipped model had two such rounds (seeds 3 and 4), each chosen on the
+        // held-out renders over its alternative.
+        Stage {
+            ds: "ds2",
+            run: "run4",
+            data_seed: "2",
+            seed: "4",
+            tables: "mixed",
+            augment: "wide",
+            budget: if balance_steps > 0 { 60.0 } else { 0.0 },
+            steps: balance_steps.to_string(),
+            lr: "0.0005",
+            init: Some("run3"),
+            extra: &["--seg-balance", "inv-sqrt"],
         },
     ];
     let mut last = None;
-    let mut evals = Vec::new();
-    for Stage { ds: ds_name, run: run_name, seed, tables, augment, budget, init } in stages {
+    let mut evals: Vec<(&str, PathBuf)> = Vec::new();
+    for Stage {
+        ds: ds_name,
+        run: run_name,
+        data_seed,
+        seed,
+        tables,
+        augment,
+        budget,
+        steps,
+        lr,
+        init,
+        extra,
+    } in stages
+    {
         if budget <= 0.0 {
             continue;
         }
         let ds = out.join(ds_name);
         for (split, scenes, views, seed) in
-            [("train", "600", "5", seed), ("test", "40", "2", "999")]
+            [("train", "600", "5", data_seed), ("test", "40", "2", "999")]
         {
             if ds.join(split).join(".done").is_file() {
                 continue;
@@ -321,23 +389,20 @@ fn synth_recipe(
             seed,
             "--resume",
         ]);
+        a.extend(s(&["--steps", &steps]));
         match init {
-            None => a.extend(s(&["--steps", "100000", "--net", "base"])),
+            None => a.extend(s(&["--net", "base"])),
             Some(parent) => {
                 let ck = out.join(parent).join("model.safetensors");
-                a.extend(s(&[
-                    "--steps",
-                    r.finetune_steps,
-                    "--lr",
-                    "0.001",
-                    "--init-from",
-                    &p(&ck),
-                ]));
+                a.extend(s(&["--lr", lr, "--init-from", &p(&ck)]));
             }
         }
+        a.extend(s(extra));
         run(&bin, &a)?;
         last = Some(run_dir);
-        evals.push((ds_name, ds));
+        if !evals.iter().any(|(n, _)| *n == ds_name) {
+            evals.push((ds_name, ds));
+        }
     }
     let Some(run_dir) = last else { bail!("no training stage has a budget") };
     let mut eval_args = Vec::new();
@@ -532,11 +597,16 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Demo { minutes, out, seed } => demo(minutes, &out, seed),
-        Cmd::YcbvSynth { minutes, finetune_minutes, out, ship } => {
-            synth_recipe(&SynthRecipe::ycbv()?, minutes, finetune_minutes, &out, ship.as_deref())
-        }
+        Cmd::YcbvSynth { minutes, finetune_minutes, balance_steps, out, ship } => synth_recipe(
+            &SynthRecipe::ycbv()?,
+            minutes,
+            finetune_minutes,
+            balance_steps,
+            &out,
+            ship.as_deref(),
+        ),
         Cmd::LmoSynth { minutes, finetune_minutes, out, ship } => {
-            synth_recipe(&SynthRecipe::lmo()?, minutes, finetune_minutes, &out, ship.as_deref())
+            synth_recipe(&SynthRecipe::lmo()?, minutes, finetune_minutes, 0, &out, ship.as_deref())
         }
         Cmd::Objects => {
             let bin = build_release()?;

@@ -28,6 +28,35 @@ pub fn object_mask(frame: &Frame) -> Option<Mask> {
     out
 }
 
+/// Object colour randomisation: each GT instance with a visible mask of the frame's size
+/// is, with probability `p`, recoloured by rotating the hue of its visible pixels by
+/// 0.15–0.85 of a turn (saturation and value kept, so greys, whites and the texture's
+/// light-dark pattern stay). A network can then not name an object by its colour
+/// alone, and has to use its shape and texture layout as well. Returns the number of
+/// instances recoloured. Deterministic for a seeded `rng`.
+pub fn object_hue(frame: &mut Frame, p: f64, rng: &mut ChaCha8Rng) -> usize {
+    let (w, h) = (frame.rgb.width, frame.rgb.height);
+    let mut n = 0;
+    for g in &frame.gt {
+        let Some(m) = g.mask_visib.as_ref().filter(|m| m.width == w && m.height == h) else {
+            continue;
+        };
+        if rng.random::<f64>() >= p {
+            continue;
+        }
+        let shift = rng.random_range(0.15f32..0.85);
+        for (px, _) in frame.rgb.data.chunks_exact_mut(3).zip(&m.data).filter(|(_, &on)| on) {
+            let [hh, ss, vv] = rgb_to_hsv([px[0] as f32, px[1] as f32, px[2] as f32]);
+            let q = hsv_to_rgb([(hh + shift).rem_euclid(1.0), ss, vv]);
+            for (c, x) in px.iter_mut().zip(q) {
+                *c = to_u8(x);
+            }
+        }
+        n += 1;
+    }
+    n
+}
+
 fn rgb_to_hsv(p: [f32; 3]) -> [f32; 3] {
     let (r, g, b) = (p[0] / 255.0, p[1] / 255.0, p[2] / 255.0);
     let max = r.max(g).max(b);
@@ -368,6 +397,44 @@ mod tests {
             mask_visib: Some(m),
         });
         f
+    }
+
+    #[test]
+    fn object_hue_recolours_only_the_objects_and_keeps_greys() {
+        let mut f = with_object(frame(16, 12, [200, 30, 30], 1.0), 4, 10);
+        // A white stripe on the object: its hue is undefined and must stay white.
+        for y in 0..12 {
+            f.rgb.data[(y * 16 + 5) * 3..(y * 16 + 6) * 3].copy_from_slice(&[250, 250, 250]);
+        }
+        let orig = f.clone();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        assert_eq!(object_hue(&mut f.clone(), 0.0, &mut rng), 0);
+        assert_eq!(object_hue(&mut f, 1.0, &mut rng), 1);
+        for y in 0..12 {
+            for x in 0..16 {
+                let i = (y * 16 + x) * 3;
+                let (a, b) = (&orig.rgb.data[i..i + 3], &f.rgb.data[i..i + 3]);
+                if !(4..10).contains(&x) || x == 5 {
+                    assert_eq!(a, b, "({x}, {y}) outside the red object changed");
+                } else {
+                    // Red became another hue of the same value and saturation.
+                    assert_ne!(a, b);
+                    let (h0, h1) = (
+                        rgb_to_hsv([200.0, 30.0, 30.0]),
+                        rgb_to_hsv([b[0] as f32, b[1] as f32, b[2] as f32]),
+                    );
+                    let dh = (h1[0] - h0[0]).rem_euclid(1.0);
+                    assert!((0.14..0.86).contains(&dh), "hue moved by {dh}");
+                    assert!((h1[2] - h0[2]).abs() < 0.01 && (h1[1] - h0[1]).abs() < 0.02);
+                }
+            }
+        }
+        // Same seed, same result.
+        let mut again = orig.clone();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        object_hue(&mut orig.clone(), 0.0, &mut rng);
+        object_hue(&mut again, 1.0, &mut rng);
+        assert_eq!(again.rgb, f.rgb);
     }
 
     #[test]

@@ -141,7 +141,27 @@ pub struct SegmentationTable {
     pub background: f64,
     /// Mean over `per_object` (%), the paper's mIoU.
     pub miou: f64,
+    /// Where each class's GT points went: one row per class with GT points
+    /// (background first), for telling a missed object from a confused one.
+    pub confusion: Vec<ConfusionRow>,
 }
+
+/// The predicted labels of one GT class's sampled points, pooled over frames.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConfusionRow {
+    /// 0 for background.
+    pub obj_id: u32,
+    pub name: String,
+    /// GT points of this class.
+    pub gt_points: u64,
+    /// `(obj_id, name, share %)` of the predicted labels, largest first (at most
+    /// [`CONFUSION_TOP`] entries; the rest is summed into nothing, so shares may
+    /// add to less than 100).
+    pub predicted_as: Vec<(u32, String, f64)>,
+}
+
+/// Predicted labels listed per GT class in [`ConfusionRow::predicted_as`].
+pub const CONFUSION_TOP: usize = 3;
 
 impl SegmentationTable {
     /// A Markdown table.
@@ -157,6 +177,22 @@ impl SegmentationTable {
             "|  | background | {:.2} |\n|  | **mIoU** | {:.2} |\n",
             self.background, self.miou
         ));
+        if !self.confusion.is_empty() {
+            s.push_str(&format!(
+                "\nWhere the GT points of each class went (share of its sampled points per predicted label, top {CONFUSION_TOP}):\n\n| id | GT class | GT points | predicted as |\n|---:|---|---:|---|\n"
+            ));
+            for r in &self.confusion {
+                let to: Vec<String> =
+                    r.predicted_as.iter().map(|(_, n, p)| format!("{n} {p:.1} %")).collect();
+                s.push_str(&format!(
+                    "| {} | {} | {} | {} |\n",
+                    r.obj_id,
+                    r.name,
+                    r.gt_points,
+                    to.join(", ")
+                ));
+            }
+        }
         s
     }
 }
@@ -168,6 +204,8 @@ struct SegCounts {
     tp: Vec<u64>,
     fp: Vec<u64>,
     fn_: Vec<u64>,
+    /// `cm[g][p]`: points of GT class `g` predicted as `p` (square, grown on demand).
+    cm: Vec<Vec<u64>>,
 }
 
 impl SegCounts {
@@ -178,7 +216,14 @@ impl SegCounts {
                 v.resize(n, 0);
             }
         }
+        if self.cm.len() < n {
+            self.cm.resize(n, Vec::new());
+        }
+        for row in &mut self.cm {
+            row.resize(row.len().max(n), 0);
+        }
         for (&g, &p) in gt.iter().zip(pred) {
+            self.cm[g as usize][p as usize] += 1;
             if g == p {
                 self.tp[g as usize] += 1;
             } else {
@@ -208,11 +253,44 @@ impl SegCounts {
         } else {
             per_object.iter().map(|x| x.2).sum::<f64>() / per_object.len() as f64
         };
+        let name_of = |c: usize| -> Option<(u32, String)> {
+            if c == 0 {
+                Some((0, "background".to_string()))
+            } else {
+                objects.by_class(c as u32).map(|o| (o.obj_id, o.name.clone()))
+            }
+        };
+        let confusion = self
+            .cm
+            .iter()
+            .enumerate()
+            .filter_map(|(g, row)| {
+                let total: u64 = row.iter().sum();
+                let (obj_id, name) = name_of(g)?;
+                if total == 0 {
+                    return None;
+                }
+                let mut to: Vec<(usize, u64)> =
+                    row.iter().copied().enumerate().filter(|x| x.1 > 0).collect();
+                // Largest share first; ties by class for a stable report.
+                to.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+                let predicted_as = to
+                    .into_iter()
+                    .take(CONFUSION_TOP)
+                    .filter_map(|(p, k)| {
+                        let (id, n) = name_of(p)?;
+                        Some((id, n, 100.0 * k as f64 / total as f64))
+                    })
+                    .collect();
+                Some(ConfusionRow { obj_id, name, gt_points: total, predicted_as })
+            })
+            .collect();
         Some(SegmentationTable {
             frames: self.frames,
             per_object,
             background: iou(0).unwrap_or(0.0),
             miou,
+            confusion,
         })
     }
 }
@@ -738,6 +816,27 @@ mod tests {
         assert!((t.background - 50.0).abs() < 1e-9);
         assert!((t.miou - 50.0).abs() < 1e-9);
         assert!(t.to_markdown().contains("mIoU"));
+        // Confusion: background 1 of 2 kept, 1 called class 1; class 1 ⅔ kept, ⅓ called
+        // class 2; class 2 all kept.
+        type Row = (u32, u64, Vec<(u32, f64)>);
+        let rows: Vec<Row> = t
+            .confusion
+            .iter()
+            .map(|r| {
+                let to = r.predicted_as.iter().map(|x| (x.0, x.2)).collect();
+                (r.obj_id, r.gt_points, to)
+            })
+            .collect();
+        let (a, b) = (objects.entries[0].obj_id, objects.entries[1].obj_id);
+        assert_eq!(rows.len(), 3);
+        assert_eq!((rows[0].0, rows[0].1), (0, 2));
+        assert_eq!(rows[0].2, vec![(0, 50.0), (a, 50.0)]);
+        assert_eq!((rows[1].0, rows[1].1), (a, 3));
+        assert_eq!(rows[1].2[0].0, a);
+        assert!((rows[1].2[0].1 - 200.0 / 3.0).abs() < 1e-9);
+        assert!((rows[1].2[1].1 - 100.0 / 3.0).abs() < 1e-9);
+        assert_eq!(rows[2], (b, 1, vec![(b, 100.0)]));
+        assert!(t.to_markdown().contains("predicted as"));
         assert!(SegCounts::default().table(&objects).is_none());
     }
 }

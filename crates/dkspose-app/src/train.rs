@@ -69,6 +69,100 @@ pub struct TrainOptions {
     /// when `resume` finds a checkpoint in `out_dir`.
     #[serde(default)]
     pub init_from: Option<PathBuf>,
+    /// Class balance of the segmentation loss (default: none, every point the same).
+    #[serde(default)]
+    pub seg_balance: SegBalance,
+    /// Probability that each GT instance of a training frame is recoloured by a large
+    /// hue rotation ([`crate::augment::object_hue`]) before the other augmentation; 0 =
+    /// never (and no random numbers drawn for it).
+    #[serde(default)]
+    pub object_hue: f64,
+}
+
+/// Class balance of the segmentation loss.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SegBalance {
+    /// Every sampled point weighs the same: a class's share of the loss is its share of
+    /// the points (a cracker box has ~10× a mug's).
+    #[default]
+    None,
+    /// Object class c weighs clamp(√(n̄ / n_c), 0.25, 4), with n_c its sampled points in
+    /// up to [`SEG_BALANCE_FRAMES`] training frames and n̄ the mean over the object
+    /// classes that occur; background (and classes that never occur) weigh 1. Keeps the
+    /// biggest objects from becoming the default answer for anything of their colour.
+    InvSqrt,
+}
+
+/// Frames (spread evenly over the training set) whose sampled labels estimate the
+/// class frequencies of [`SegBalance::InvSqrt`].
+pub const SEG_BALANCE_FRAMES: usize = 256;
+
+impl std::str::FromStr for SegBalance {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "none" => Ok(SegBalance::None),
+            "inv-sqrt" => Ok(SegBalance::InvSqrt),
+            _ => Err(format!("unknown segmentation balance '{s}' (none, inv-sqrt)")),
+        }
+    }
+}
+
+/// [`SegBalance::InvSqrt`]'s weights from per-class point counts (`counts[0]` =
+/// background); length = `counts.len()`.
+pub fn inv_sqrt_class_weights(counts: &[u64]) -> Vec<f32> {
+    let seen: Vec<u64> = counts.iter().skip(1).copied().filter(|&n| n > 0).collect();
+    if seen.is_empty() {
+        return vec![1.0; counts.len()];
+    }
+    let mean = seen.iter().sum::<u64>() as f64 / seen.len() as f64;
+    counts
+        .iter()
+        .enumerate()
+        .map(
+            |(c, &n)| {
+                if c == 0 || n == 0 {
+                    1.0
+                } else {
+                    (mean / n as f64).sqrt().clamp(0.25, 4.0) as f32
+                }
+            },
+        )
+        .collect()
+}
+
+/// Counts the sampled point labels of up to [`SEG_BALANCE_FRAMES`] frames, evenly
+/// spread over `frames`, prepared without augmentation and with fixed seeds (so a
+/// resumed run computes the same weights).
+fn class_point_counts(
+    frames: &TrainFrames,
+    objects: &ObjectSet,
+    prep: &PrepConfig,
+) -> Result<Vec<u64>> {
+    let n = frames.len();
+    let take = n.min(SEG_BALANCE_FRAMES);
+    let idx: Vec<usize> = (0..take).map(|i| i * n / take.max(1)).collect();
+    let per_frame: Vec<Vec<u32>> = idx
+        .par_iter()
+        .map(|&fi| {
+            let f = frames.frame(fi)?;
+            let p = prepare(&f, objects, prep, true, fi as u64)?;
+            match p.input {
+                NetSample::Compact(s) => Ok(s.labels),
+                NetSample::Ffb6d(_) => Err(crate::data_err("prepare gave an FFB6D input".into())),
+            }
+        })
+        .collect::<Result<_>>()?;
+    let mut counts = vec![0u64; objects.n_classes()];
+    for labels in per_frame {
+        for l in labels {
+            if let Some(c) = counts.get_mut(l as usize) {
+                *c += 1;
+            }
+        }
+    }
+    Ok(counts)
 }
 
 /// Default of [`TrainOptions::memory_gb`].
@@ -300,6 +394,7 @@ fn make_batch(
     seed: u64,
     fps8: bool,
     augment: Augment,
+    object_hue: f64,
     backgrounds: &Backgrounds,
 ) -> Result<Vec<Sample>> {
     idx.par_iter()
@@ -307,6 +402,9 @@ fn make_batch(
         .map(|(j, &fi)| {
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((j as u64 + 1) << 40));
             let mut f = frames.frame(fi)?.into_owned();
+            if object_hue > 0.0 {
+                crate::augment::object_hue(&mut f, object_hue, &mut rng);
+            }
             match augment {
                 Augment::Basic => jitter(&mut f.rgb, &mut rng),
                 Augment::Strong => {
@@ -383,6 +481,12 @@ pub fn lr_at(lr: f64, p: f64) -> f64 {
 /// Trains a model; see [`TrainOptions`].
 pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let t_start = Instant::now();
+    if !(0.0..=1.0).contains(&opts.object_hue) {
+        return Err(crate::data_err(format!(
+            "object hue probability {} is not in [0, 1]",
+            opts.object_hue
+        )));
+    }
     std::fs::create_dir_all(&opts.out_dir).map_err(io_err(&opts.out_dir))?;
     let objects = ObjectSet::load(&opts.objects_dir)?;
     let data = open_sources(&opts.data, &objects, opts.max_frames, opts.memory_gb)?;
@@ -463,10 +567,32 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         (Model::new(net, opts.seed)?, 0, 0.0)
     };
     let n_params = model.n_params();
+    let seg_class_weights = match opts.seg_balance {
+        SegBalance::None => None,
+        SegBalance::InvSqrt => {
+            let counts = class_point_counts(frames, &objects, &opts.prep)?;
+            let w = inv_sqrt_class_weights(&counts);
+            let record = serde_json::json!({
+                "balance": opts.seg_balance,
+                "frames": frames.len().min(SEG_BALANCE_FRAMES),
+                "point_counts": counts,
+                "class_weights": w,
+            });
+            write_json(&opts.out_dir.join("seg_class_weights.json"), &record)?;
+            if opts.progress {
+                eprintln!(
+                    "train: segmentation class weights {:?} (from the point counts {counts:?})",
+                    w.iter().map(|x| (x * 100.0).round() / 100.0).collect::<Vec<_>>()
+                );
+            }
+            Some(w)
+        }
+    };
     let tcfg = TrainConfig {
         lr: opts.lr,
         weight_decay: opts.weight_decay,
         dks: opts.dks,
+        seg_class_weights,
         ..TrainConfig::default()
     };
     let tcfg_again = tcfg.clone();
@@ -551,6 +677,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             opts.seed.wrapping_mul(0x9E37_79B9).wrapping_add(step as u64),
             opts.fps8 && opts.dks.is_none(),
             opts.augment,
+            opts.object_hue,
             &backgrounds,
         )?;
         let l = trainer.step(&batch)?;
@@ -602,6 +729,28 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn inv_sqrt_weights_favour_rare_classes_within_bounds() {
+        // Objects: 400, 100, 0 (absent), 25 points; mean of the present ones 175.
+        let w = inv_sqrt_class_weights(&[5000, 400, 100, 0, 25]);
+        assert_eq!(w.len(), 5);
+        assert_eq!((w[0], w[3]), (1.0, 1.0));
+        assert!((w[1] - (175f32 / 400.0).sqrt()).abs() < 1e-6);
+        assert!((w[2] - (175f32 / 100.0).sqrt()).abs() < 1e-6);
+        assert!((w[4] - (175f32 / 25.0).sqrt()).abs() < 1e-6);
+        assert!(w[4] > w[2] && w[2] > w[1]);
+        // Extreme ratios are clamped to [0.25, 4].
+        // (one class of 10⁶ points among 19 of 1: mean ≈ 5·10⁴.)
+        let mut counts = vec![1u64; 21];
+        counts[1] = 1_000_000;
+        let w = inv_sqrt_class_weights(&counts);
+        assert_eq!((w[1], w[2]), (0.25, 4.0));
+        // No object points: uniform.
+        assert_eq!(inv_sqrt_class_weights(&[10, 0, 0]), vec![1.0; 3]);
+        assert_eq!("inv-sqrt".parse::<SegBalance>(), Ok(SegBalance::InvSqrt));
+        assert!("sqrt".parse::<SegBalance>().unwrap_err().contains("inv-sqrt"));
+    }
 
     fn frame() -> Frame {
         let k = dks_geom::Intrinsics {

@@ -236,6 +236,41 @@ fn a_run_initialised_from_a_checkpoint_starts_from_its_weights() {
     assert!(e.contains("model.safetensors") && e.contains("classes"), "{e}");
 }
 
+/// `train --seg-balance inv-sqrt`: the weights come from the run's own frames, are
+/// written beside the checkpoint, and a resumed run computes the same ones.
+#[test]
+fn a_class_balanced_run_records_its_segmentation_weights() {
+    let (objects_dir, ds_root) = fixture();
+    let out = tmp("seg-balance");
+    let opts = TrainOptions {
+        seg_balance: dkspose_app::train::SegBalance::InvSqrt,
+        ckpt_every: 1,
+        stop_at: Some(1),
+        ..common::tiny_train_options(ds_root.clone(), objects_dir.clone(), out.clone(), 2)
+    };
+    train(&opts).unwrap();
+    let read = || -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join("seg_class_weights.json")).unwrap())
+            .unwrap()
+    };
+    let first = read();
+    let n_classes = ObjectSet::load(objects_dir).unwrap().n_classes();
+    let w: Vec<f64> =
+        first["class_weights"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let counts: Vec<u64> =
+        first["point_counts"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
+    assert_eq!((w.len(), counts.len()), (n_classes, n_classes));
+    assert_eq!(w[0], 1.0);
+    assert!(counts[1..].iter().any(|&n| n > 0), "{counts:?}");
+    assert!(w.iter().all(|&x| (0.25..=4.0).contains(&x)), "{w:?}");
+    // The class with the most object points weighs least among the present ones.
+    let most = (1..n_classes).max_by_key(|&c| counts[c]).unwrap();
+    assert!((1..n_classes).filter(|&c| counts[c] > 0).all(|c| w[c] >= w[most]), "{w:?}");
+    let s = train(&TrainOptions { resume: true, stop_at: None, ..opts }).unwrap();
+    assert_eq!(s.steps, 2);
+    assert_eq!(read(), first);
+}
+
 #[test]
 fn fps8_weights_mark_the_points_nearest_the_mesh_keypoints() {
     let (objects_dir, ds_root) = fixture();

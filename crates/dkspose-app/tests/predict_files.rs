@@ -210,12 +210,34 @@ fn a_packed_model_lists_and_predicts_like_its_run() {
             .unwrap();
     assert_eq!(child["initialised_from"]["model_sha256"], manifest["model_sha256"]);
     assert_eq!(child["initialised_from"]["description"], "test model");
+    // A run fine-tuned from that fine-tuned run: the history goes back two generations.
+    let o = pack_child(&root.join("run-m2/model.safetensors"), "m5");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let grandchild: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("m5/manifest.json")).unwrap())
+            .unwrap();
+    let parent = &grandchild["initialised_from"];
+    assert_eq!(parent["model_sha256"].as_str().map(str::len), Some(64));
+    assert!(parent["train_config"]["init_from"]
+        .as_str()
+        .is_some_and(|p| p.ends_with("model.safetensors")));
+    assert_eq!(parent["initialised_from"]["description"], "test model");
     let lone = root.join("lone");
     std::fs::create_dir_all(&lone).unwrap();
     std::fs::copy(root.join("m/model.safetensors"), lone.join("model.safetensors")).unwrap();
     let o = pack_child(&lone.join("model.safetensors"), "m3");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("lone") && err.contains("initialised"), "{err}");
+    // A shipped parent whose file no longer is the one its manifest describes.
+    let moved = root.join("moved");
+    common::copy_dir(&root.join("m"), &moved);
+    let mut b = std::fs::read(moved.join("model.safetensors")).unwrap();
+    let last = b.len() - 1;
+    b[last] ^= 1;
+    std::fs::write(moved.join("model.safetensors"), b).unwrap();
+    let o = pack_child(&moved.join("model.safetensors"), "m4");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("moved") && err.contains("sha256"), "{err}");
     let s = |p: PathBuf| p.to_string_lossy().into_owned();
     let im = ds.join("test/000000");
     let files = [

@@ -330,3 +330,28 @@ fn full_120x160_image_runs_forward_and_backward() {
     let p = tr.model().predict(&samples).unwrap();
     assert_eq!(p[1].labels.len(), 512);
 }
+
+#[test]
+fn segmentation_class_weights_change_only_the_segmentation_term() {
+    let cfg = small_cfg();
+    let samples = batch(&cfg, &[31, 32]);
+    let step = |w: Option<Vec<f32>>| {
+        let tc = TrainConfig { seg_class_weights: w, ..TrainConfig::default() };
+        Trainer::new(Model::new(cfg.clone(), 5).unwrap(), tc).unwrap().step(&samples).unwrap()
+    };
+    let plain = step(None);
+    // Uniform weights of any scale are the plain mean.
+    let ones = step(Some(vec![2.0; cfg.n_classes]));
+    assert!((ones.seg - plain.seg).abs() < 1e-6, "{ones:?} vs {plain:?}");
+    // Background weight 0: the segmentation loss is that of the object points alone,
+    // and the offset terms (same weights, same forward) are untouched.
+    let mut w = vec![1.0; cfg.n_classes];
+    w[0] = 0.0;
+    let objects_only = step(Some(w));
+    assert!((objects_only.seg - plain.seg).abs() > 1e-6, "{objects_only:?} vs {plain:?}");
+    assert_eq!((objects_only.kp, objects_only.ctr), (plain.kp, plain.ctr));
+    // A weight vector of the wrong length is refused with the counts.
+    let tc = TrainConfig { seg_class_weights: Some(vec![1.0; 2]), ..TrainConfig::default() };
+    let msg = Trainer::new(Model::new(cfg.clone(), 5).unwrap(), tc).unwrap_err().to_string();
+    assert!(msg.contains("2 segmentation class weights"), "{msg}");
+}

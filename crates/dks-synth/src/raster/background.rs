@@ -5,7 +5,7 @@
 use dks_geom::Intrinsics;
 use nalgebra::Vector3;
 
-use super::sampling::{floor_i64, hash01, sample_bilinear, value_noise};
+use super::sampling::{fbm, floor_i64, hash01, sample_bilinear, value_noise};
 use super::target::Target;
 use super::{Backdrop, GroundPlane, Light, PlaneTexture};
 
@@ -63,9 +63,12 @@ impl<'a> PlaneShade<'a> {
             }
             PlaneTexture::Noise { color_a, color_b, cell_m, seed } => {
                 let s = 1.0 / cell_m;
-                let n = 0.57 * value_noise(px * s, py * s, seed)
-                    + 0.29 * value_noise(px * s * 2.7, py * s * 2.7, seed ^ 0x51ed)
-                    + 0.14 * value_noise(px * s * 7.3, py * s * 7.3, seed ^ 0x2c1b);
+                let n = fbm(
+                    px * s,
+                    py * s,
+                    seed,
+                    &[(1.0, 0.57, 0), (2.7, 0.29, 0x51ed), (7.3, 0.14, 0x2c1b)],
+                );
                 blend(color_a, color_b, n)
             }
             PlaneTexture::Stripes { color_a, color_b, period_m, angle, seed } => {
@@ -137,8 +140,7 @@ pub(super) fn backdrop_color(
         Backdrop::Flat(c) => if c == [0, 0, 0] { empty } else { c }.map(f64::from),
         Backdrop::Noise { color_a, color_b, cell_px, seed } => {
             let s = 1.0 / cell_px.max(1.0);
-            let n = 0.65 * value_noise(x * s, y * s, seed)
-                + 0.35 * value_noise(x * s * 4.0, y * s * 4.0, seed ^ 0x5bd1);
+            let n = fbm(x * s, y * s, seed, &[(1.0, 0.65, 0), (4.0, 0.35, 0x5bd1)]);
             [0, 1, 2].map(|k| color_a[k] as f64 + (color_b[k] as f64 - color_a[k] as f64) * n)
         }
         Backdrop::Image(img) => {

@@ -83,6 +83,12 @@ pub(super) fn hash01(x: i64, y: i64, seed: u32) -> f64 {
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
+/// A sum of [`value_noise`] octaves: Σ weight · value_noise(freq·x, freq·y, seed ^ salt)
+/// over `octaves` = `(freq, weight, salt)`, in [0, Σ weight).
+pub(super) fn fbm(x: f64, y: f64, seed: u32, octaves: &[(f64, f64, u32)]) -> f64 {
+    octaves.iter().fold(0.0, |acc, &(f, w, salt)| acc + w * value_noise(x * f, y * f, seed ^ salt))
+}
+
 /// Smooth value noise in [0, 1) at `(x, y)` (lattice units).
 pub(super) fn value_noise(x: f64, y: f64, seed: u32) -> f64 {
     let (xi, yi) = (floor_i64(x), floor_i64(y));

@@ -74,6 +74,17 @@ pub(crate) struct TrainArgs {
     /// background pasted into colour and missing depth).
     #[arg(long, default_value = "basic")]
     augment: dkspose_app::train::Augment,
+    /// Class balance of the segmentation loss: `none` (every point the same) or
+    /// `inv-sqrt` (object class c weighs clamp(√(n̄/n_c), 0.25, 4) by its share of the
+    /// sampled points in up to 256 training frames; written to seg_class_weights.json):
+    /// keeps the biggest objects from becoming the answer for anything of their colour.
+    #[arg(long, default_value = "none")]
+    seg_balance: dkspose_app::train::SegBalance,
+    /// Object colour randomisation: each object instance of a training frame is, with
+    /// this probability, recoloured by a hue rotation of 0.15–0.85 turns (greys, whites
+    /// and light-dark texture kept), so that colour alone cannot name an object.
+    #[arg(long, default_value_t = 0.0)]
+    object_hue: f64,
     /// Network size: `tiny` (153 k parameters) or `base` (wider, 4 stages).
     #[arg(long, default_value = "tiny", value_parser = ["tiny", "base"])]
     net: String,
@@ -177,6 +188,8 @@ pub(crate) fn cmd_train(a: &TrainArgs) -> Result<()> {
         stop_at: a.stop_at,
         memory_gb: a.memory_gb,
         init_from: a.init_from.clone(),
+        seg_balance: a.seg_balance,
+        object_hue: a.object_hue,
     };
     let s = train(&opts).with_context(|| format!("training into {}", a.out.display()))?;
     println!(

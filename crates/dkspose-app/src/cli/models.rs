@@ -155,7 +155,7 @@ pub(crate) fn cmd_models_pack(
     // A fine-tuned run records where its weights started, so the manifest keeps the
     // whole training history.
     let parent = match train_config.get("init_from").and_then(|v| v.as_str()) {
-        Some(init) => Some(parent_record(Path::new(init))?),
+        Some(init) => Some(parent_record(Path::new(init), 0)?),
         None => None,
     };
     let mut evaluations = Vec::new();
@@ -213,25 +213,46 @@ pub(crate) fn cmd_models_pack(
 
 /// What a run's `init_from` checkpoint was: the manifest of a shipped model, or the
 /// configuration, steps and time of a training run, with the checkpoint's sha256.
-fn parent_record(ck: &Path) -> Result<serde_json::Value> {
+/// A manifest is taken only when its sha256 is that of the checkpoint: a shipped
+/// model replaced since the run started would otherwise lend the run a false history.
+/// A run that was itself fine-tuned records its own parent the same way (`depth`:
+/// how many generations up this is; the chain is cut, with an error, at 16).
+fn parent_record(ck: &Path, depth: usize) -> Result<serde_json::Value> {
+    if depth >= 16 {
+        bail!("{}: more than 16 generations of init_from (a cycle?)", ck.display());
+    }
     use sha2::Digest;
     let dir = ck.parent().unwrap_or(Path::new("."));
-    let sha = std::fs::read(ck)
-        .ok()
-        .map(|b| sha2::Sha256::digest(&b).iter().map(|x| format!("{x:02x}")).collect::<String>());
+    let bytes = std::fs::read(ck).with_context(|| {
+        format!("reading {}, the checkpoint the run was initialised from", ck.display())
+    })?;
+    let sha: String = sha2::Sha256::digest(&bytes).iter().map(|x| format!("{x:02x}")).collect();
     if dir.join("manifest.json").is_file() {
         let mut m = read_json(&dir.join("manifest.json"))?;
+        let listed = m.get("model_sha256").and_then(|v| v.as_str()).unwrap_or("none");
+        if listed != sha {
+            bail!(
+                "{}: the run was initialised from this checkpoint, but its manifest.json lists                  sha256 {listed} and the file is {sha} (replaced since?); pack from a run whose                  starting checkpoint is still in place",
+                ck.display()
+            );
+        }
         m["checkpoint"] = ck.display().to_string().into();
         return Ok(m);
     }
     if dir.join("train_config.json").is_file() && dir.join("state.json").is_file() {
         let state = read_json(&dir.join("state.json"))?;
+        let train_config = read_json(&dir.join("train_config.json"))?;
+        let grandparent = match train_config.get("init_from").and_then(|v| v.as_str()) {
+            Some(init) => Some(parent_record(Path::new(init), depth + 1)?),
+            None => None,
+        };
         return Ok(serde_json::json!({
             "checkpoint": ck.display().to_string(),
             "model_sha256": sha,
-            "train_config": read_json(&dir.join("train_config.json"))?,
+            "train_config": train_config,
             "steps": state["step"],
             "training_seconds": state["elapsed_s"],
+            "initialised_from": grandparent,
         }));
     }
     bail!(

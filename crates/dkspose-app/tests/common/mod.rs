@@ -52,5 +52,7 @@ pub fn tiny_train_options(
         stop_at: None,
         memory_gb: dkspose_app::train::default_memory_gb(),
         init_from: None,
+        seg_balance: Default::default(),
+        object_hue: 0.0,
     }
 }

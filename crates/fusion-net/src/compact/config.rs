@@ -143,6 +143,10 @@ pub struct TrainConfig {
     /// Dynamic keypoint selection weights for the offset losses; `None` = FFB6D weights
     /// (1 on ground-truth foreground, 0 on background).
     pub dks: Option<DksConfig>,
+    /// Per-class weights of the segmentation loss (length `n_classes`, class 0 =
+    /// background; a weighted mean, so only their ratios matter); `None` = every point
+    /// weighs the same. Counters the prior of the classes with most points.
+    pub seg_class_weights: Option<Vec<f32>>,
 }
 
 impl Default for TrainConfig {
@@ -155,6 +159,7 @@ impl Default for TrainConfig {
             w_ctr: 1.0,
             w_seg: 1.0,
             dks: None,
+            seg_class_weights: None,
         }
     }
 }
@@ -174,6 +179,13 @@ impl TrainConfig {
             return Err(NetError::TrainConfig(
                 "focal_gamma and loss weights must be finite and ≥ 0".into(),
             ));
+        }
+        if let Some(w) = &self.seg_class_weights {
+            if w.is_empty() || !w.iter().copied().all(ok32) || w.iter().all(|&x| x == 0.0) {
+                return Err(NetError::TrainConfig(format!(
+                    "segmentation class weights must be finite, ≥ 0 and not all 0 (got {w:?})"
+                )));
+            }
         }
         Ok(())
     }
@@ -201,6 +213,10 @@ mod tests {
         assert!(c.validate().is_err());
         let t = TrainConfig { lr: -1.0, ..TrainConfig::default() };
         assert!(t.validate().is_err());
+        for w in [vec![], vec![0.0, 0.0], vec![1.0, f32::NAN], vec![1.0, -1.0]] {
+            let t = TrainConfig { seg_class_weights: Some(w), ..TrainConfig::default() };
+            assert!(t.validate().is_err());
+        }
         assert!(TrainConfig::default().validate().is_ok());
     }
 

@@ -6,6 +6,25 @@ use candle_core::{Result, Tensor, D};
 ///
 /// `logits` (R, C); `onehot` (R, C) with a single 1 per row at the label.
 pub(crate) fn focal_loss(logits: &Tensor, onehot: &Tensor, gamma: f32) -> Result<Tensor> {
+    focal_terms(logits, onehot, gamma)?.mean_all()
+}
+
+/// Class-weighted focal loss: Σ_p w_{l_p} · f_p / Σ_p w_{l_p}, with f_p the focal term
+/// of row p and `class_weights` (C) indexed by the row's label. The normalisation keeps
+/// the loss's scale, so only the balance between classes changes.
+pub(crate) fn weighted_focal_loss(
+    logits: &Tensor,
+    onehot: &Tensor,
+    gamma: f32,
+    class_weights: &Tensor,
+) -> Result<Tensor> {
+    let w = onehot.broadcast_mul(&class_weights.unsqueeze(0)?)?.sum(D::Minus1)?; // (R)
+    let num = (focal_terms(logits, onehot, gamma)? * &w)?.sum_all()?;
+    num / (w.sum_all()?.to_scalar::<f32>()? as f64).max(1e-12)
+}
+
+/// Per-row focal terms −(1 − p_t)^γ · log p_t, shape (R).
+fn focal_terms(logits: &Tensor, onehot: &Tensor, gamma: f32) -> Result<Tensor> {
     let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
     let logp_t = (logp * onehot)?.sum(D::Minus1)?; // (R)
     let p_t = logp_t.exp()?;
@@ -18,7 +37,7 @@ pub(crate) fn focal_loss(logits: &Tensor, onehot: &Tensor, gamma: f32) -> Result
     } else {
         (one_minus + 1e-12)?.powf(gamma as f64)?
     };
-    (modulating * logp_t)?.neg()?.mean_all()
+    (modulating * logp_t)?.neg()
 }
 
 /// FFB6D's `of_l1_loss`, averaged: for each sample b and offset set k,
@@ -55,6 +74,25 @@ mod tests {
         let g15 = focal_loss(&logits, &onehot, 1.5).unwrap().to_scalar::<f32>().unwrap();
         let want = (0.1192029f64.powf(1.5) * 0.1269280 + 0.2689414f64.powf(1.5) * 0.3132617) / 2.0;
         assert!((g15 as f64 - want).abs() < 1e-6, "{g15} vs {want}");
+    }
+
+    #[test]
+    fn class_weights_rebalance_the_focal_loss() {
+        let dev = Device::Cpu;
+        let logits = Tensor::new(&[[2f32, 0.0], [0.0, 1.0]], &dev).unwrap();
+        let onehot = Tensor::new(&[[1f32, 0.0], [0.0, 1.0]], &dev).unwrap();
+        let f = |w: [f32; 2]| {
+            let w = Tensor::new(&w, &dev).unwrap();
+            weighted_focal_loss(&logits, &onehot, 2.0, &w).unwrap().to_scalar::<f32>().unwrap()
+        };
+        // Equal weights of any scale give the plain mean.
+        assert!((f([1.0, 1.0]) - 0.0122308).abs() < 1e-6);
+        assert!((f([3.0, 3.0]) - 0.0122308).abs() < 1e-6);
+        // (1·0.0018036 + 3·0.0226581) / 4: the class-1 row counts three times.
+        let want = (0.0018036 + 3.0 * 0.0226581) / 4.0;
+        assert!((f([1.0, 3.0]) - want).abs() < 1e-6, "{}", f([1.0, 3.0]));
+        // A zero weight removes a class.
+        assert!((f([0.0, 1.0]) - 0.0226581).abs() < 1e-6);
     }
 
     #[test]

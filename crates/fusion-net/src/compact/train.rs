@@ -8,7 +8,7 @@ use safetensors::tensor::{Dtype, SafeTensors};
 
 use crate::compact::inputs::{build_inputs, validate_batch, Sample};
 use crate::compact::layers::{is_buffer, sorted_vars};
-use crate::compact::loss::{focal_loss, offset_l1_loss};
+use crate::compact::loss::{focal_loss, offset_l1_loss, weighted_focal_loss};
 use crate::compact::{Model, TrainConfig};
 use crate::dks::dks_weights;
 use crate::error::Ctx;
@@ -112,6 +112,15 @@ impl Trainer {
     /// Wraps `model`; the optimiser sees every trainable variable (not BN running stats).
     pub fn new(model: Model, cfg: TrainConfig) -> Result<Self, NetError> {
         cfg.validate()?;
+        if let Some(w) = &cfg.seg_class_weights {
+            if w.len() != model.cfg.n_classes {
+                return Err(NetError::TrainConfig(format!(
+                    "{} segmentation class weights for a network of {} classes",
+                    w.len(),
+                    model.cfg.n_classes
+                )));
+            }
+        }
         let vars: Vec<(String, Var)> = sorted_vars(&model.varmap)
             .ctx("collecting variables")?
             .into_iter()
@@ -188,7 +197,13 @@ impl Trainer {
         let tc = &self.cfg;
         let losses = (|| {
             let w = Tensor::from_vec(weights, (b, n), &dev)?;
-            let seg = focal_loss(&out.seg, &onehot, tc.focal_gamma)?;
+            let seg = match &tc.seg_class_weights {
+                None => focal_loss(&out.seg, &onehot, tc.focal_gamma)?,
+                Some(cw) => {
+                    let cw = Tensor::from_slice(cw, cw.len(), &dev)?;
+                    weighted_focal_loss(&out.seg, &onehot, tc.focal_gamma, &cw)?
+                }
+            };
             let ctr = offset_l1_loss(&out.ctr.reshape((b, n, 1, 3))?, &ctr_t, &w)?;
             let kp = offset_l1_loss(&out.kp.reshape((b, n, nk, 3))?, &kp_t, &w)?;
             let total = ((&kp * tc.w_kp as f64)? + (&ctr * tc.w_ctr as f64)?)?;
