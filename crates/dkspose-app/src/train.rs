@@ -84,7 +84,7 @@ pub struct TrainOptions {
 #[serde(rename_all = "kebab-case")]
 pub enum SegBalance {
     /// Every sampled point weighs the same: a class's share of the loss is its share of
-    /// the points (a cracker box has ~10× a mug's).
+    /// the points (in the YCB renders a cracker box has 4× a mug's).
     #[default]
     None,
     /// Object class c weighs clamp(√(n̄ / n_c), 0.25, 4), with n_c its sampled points in

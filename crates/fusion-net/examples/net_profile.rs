@@ -61,7 +61,9 @@ subcommands:
                                      per-phase and per-module profile of FFB6D steps
   compact-step [steps]               the compact network, NetConfig::tiny(7)
   fbp [runs] [fg_fraction]           FFB6D eval forward at paper size, heads on all points
-                                     vs on the foreground only";
+                                     vs on the foreground only
+  conv3x3 [runs]                     f32 3x3 convolution forwards of ResNet34's shapes
+                                     (DKSPOSE_WINOGRAD=1: Winograd F(2x2,3x3); add prof)";
 
 fn main() -> AnyResult {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -73,6 +75,7 @@ fn main() -> AnyResult {
         Some("ops") => ops(rest),
         Some("compact-step") => compact_step(rest),
         Some("fbp") => fbp(rest),
+        Some("conv3x3") => conv3x3(rest),
         Some("-h" | "--help" | "help") => {
             println!("{USAGE}");
             Ok(())
@@ -86,6 +89,42 @@ fn main() -> AnyResult {
 fn usage_error(msg: &str) -> ! {
     eprintln!("profile: {msg}\n{USAGE}");
     std::process::exit(2)
+}
+
+/// `conv3x3 [runs]`: median forward time of `ffb6d::conv::conv2d` (f32, 3×3, stride
+/// 1, padding 1) at the shapes of FFB6D's ResNet34 for a 120×160 input, B = 2.
+fn conv3x3(args: &[String]) -> AnyResult {
+    let runs: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(9).max(1);
+    let dev = Device::Cpu;
+    let shapes =
+        [(64usize, 30usize, 40usize), (128, 15, 20), (256, 15, 20), (512, 15, 20), (64, 60, 80)];
+    for (c, h, w) in shapes {
+        let x = Tensor::randn(0f32, 1.0, (2, c, h, w), &dev)?;
+        let k = Tensor::randn(0f32, 0.05, (c, c, 3, 3), &dev)?;
+        fusion_net::ffb6d::conv::conv2d(&x, &k, 1, 1)?; // warm-up
+        let mut t = Vec::with_capacity(runs);
+        for _ in 0..runs {
+            let s = Instant::now();
+            let y = fusion_net::ffb6d::conv::conv2d(&x, &k, 1, 1)?;
+            drop(y);
+            t.push(s.elapsed().as_secs_f64() * 1e3);
+        }
+        let gmac = 2.0 * 9.0 * (c * c * h * w) as f64 / 1e9;
+        let m = median(t);
+        println!(
+            "conv3x3 B=2 {c}->{c} {h}x{w}: {m:.2} ms ({:.1} direct-equivalent GMAC/s)",
+            gmac / (m / 1e3)
+        );
+        if args.iter().any(|a| a == "prof") {
+            prof::enable(true);
+            fusion_net::ffb6d::conv::conv2d(&x, &k, 1, 1)?;
+            prof::enable(false);
+            for (name, ms, n) in prof::take() {
+                println!("    {name}: {ms:.2} ms ({n}×)");
+            }
+        }
+    }
+    Ok(())
 }
 
 /// `net-timing [runs] [--train]`.

@@ -26,6 +26,10 @@
 //! one product per sample), so no operand is copied into a candle tensor and no result
 //! is transposed. [`conv2d_bias`] adds an optional bias inside the same op.
 //!
+//! With `DKSPOSE_WINOGRAD=1`, f32 3×3 stride-1 convolutions with enough channels run
+//! their forward as Winograd F(2×2, 3×3) instead ([`super::winograd`]: measured, not
+//! faster here, so off by default); the backward is the same for all.
+//!
 //! Shapes: `x` `[B, C, H, W]`, `w` `[O, C, k, k]` (square kernel, `p ≤ k − 1`),
 //! output `[B, O, (H + 2p − k)/s + 1, (W + 2p − k)/s + 1]`; f32 or f64, CPU.
 
@@ -189,7 +193,9 @@ fn conv_fwd<T: WithDType>(
     g: Geo,
     o: usize,
 ) -> Result<Vec<T>> {
-    if g.shifted() {
+    if super::winograd::applies::<T>(g.c, o, g.k, g.pad, g.stride) {
+        super::winograd::conv3x3_fwd(x, w, bias, (g.b, g.c, g.h, g.w), o)
+    } else if g.shifted() {
         conv_fwd_shifted(x, w, bias, g, o)
     } else {
         conv_fwd_im2col(x, w, bias, g, o)

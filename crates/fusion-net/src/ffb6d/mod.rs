@@ -42,6 +42,7 @@ mod net;
 mod portable;
 mod runner;
 mod weights;
+mod winograd;
 
 pub mod optim;
 pub mod train;
