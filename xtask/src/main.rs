@@ -247,12 +247,26 @@ fn synth_recipe(
         tables: &'static str,
         augment: &'static str,
         budget: f64,
-        /// Step count of a fine-tuning stage's schedule, its learning rate and parent.
+        /// Step count of the stage's schedule.
         steps: String,
-        lr: &'static str,
-        init: Option<&'static str>,
+        /// A fine-tuning stage's parent run and learning rate.
+        init: Option<(&'static str, &'static str)>,
         extra: &'static [&'static str],
     }
+    // Stage 3: a class-balanced fine-tuning round on stage 2's renders; a step budget,
+    // the minutes only cap a slow machine.
+    let balanced = |run, seed, parent| Stage {
+        ds: "ds2",
+        run,
+        data_seed: "2",
+        seed,
+        tables: "mixed",
+        augment: "wide",
+        budget: if balance_steps > 0 { 60.0 } else { 0.0 },
+        steps: balance_steps.to_string(),
+        init: Some((parent, "0.0005")),
+        extra: &["--seg-balance", "inv-sqrt"],
+    };
     let stages = [
         Stage {
             ds: "ds",
@@ -263,7 +277,6 @@ fn synth_recipe(
             augment: "strong",
             budget: minutes,
             steps: "100000".into(),
-            lr: "0.002",
             init: None,
             extra: &[],
         },
@@ -276,39 +289,13 @@ fn synth_recipe(
             augment: "wide",
             budget: finetune_minutes,
             steps: r.finetune_steps.into(),
-            lr: "0.001",
-            init: Some("run"),
+            init: Some(("run", "0.001")),
             extra: &[],
-        },
-        Stage {
-            ds: "ds2",
-            run: "run3",
-            data_seed: "2",
-            seed: "3",
-            tables: "mixed",
-            augment: "wide",
-            // A step budget; the minutes only cap a slow machine.
-            budget: if balance_steps > 0 { 60.0 } else { 0.0 },
-            steps: balance_steps.to_string(),
-            lr: "0.0005",
-            init: Some("run2"),
-            extra: &["--seg-balance", "inv-sqrt"],
         },
         // The shipped model had two such rounds (seeds 3 and 4), each chosen on the
         // held-out renders over its alternative.
-        Stage {
-            ds: "ds2",
-            run: "run4",
-            data_seed: "2",
-            seed: "4",
-            tables: "mixed",
-            augment: "wide",
-            budget: if balance_steps > 0 { 60.0 } else { 0.0 },
-            steps: balance_steps.to_string(),
-            lr: "0.0005",
-            init: Some("run3"),
-            extra: &["--seg-balance", "inv-sqrt"],
-        },
+        balanced("run3", "3", "run2"),
+        balanced("run4", "4", "run3"),
     ];
     let mut last = None;
     let mut evals: Vec<(&str, PathBuf)> = Vec::new();
@@ -321,7 +308,6 @@ fn synth_recipe(
         augment,
         budget,
         steps,
-        lr,
         init,
         extra,
     } in stages
@@ -392,7 +378,7 @@ fn synth_recipe(
         a.extend(s(&["--steps", &steps]));
         match init {
             None => a.extend(s(&["--net", "base"])),
-            Some(parent) => {
+            Some((parent, lr)) => {
                 let ck = out.join(parent).join("model.safetensors");
                 a.extend(s(&["--lr", lr, "--init-from", &p(&ck)]));
             }
